@@ -1,0 +1,128 @@
+"""The Zenoh bus: session set-up from the configuration and typed publish/subscribe.
+
+Keys are ``<prefix>/<Kind.KEY>``; payloads are :mod:`gateway.schema` messages with their
+encoding declared on every sample. Sessions default to peer mode with explicit endpoints
+and multicast scouting off; Zenoh timestamping is on so that every sample also carries
+the bus's own HLC time next to the sensor time in the payload.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import threading
+from typing import Callable, Iterable
+
+import zenoh
+
+from gateway.config import Zenoh as ZenohConfig
+from gateway.schema import KINDS, Message, SchemaError
+
+log = logging.getLogger(__name__)
+
+
+def zenoh_config(zc: ZenohConfig, *, mode: str | None = None, connect: Iterable[str] | None = None,
+                 listen: Iterable[str] | None = None, extra: dict | None = None) -> zenoh.Config:
+    """A zenoh.Config from the [zenoh] section; keyword arguments override it."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode or zc.mode))
+    conf.insert_json5("connect/endpoints", json.dumps(list(zc.connect if connect is None else connect)))
+    conf.insert_json5("listen/endpoints", json.dumps(list(zc.listen if listen is None else listen)))
+    conf.insert_json5("connect/timeout_ms", json.dumps(zc.connect_timeout_ms))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(zc.multicast_scouting))
+    conf.insert_json5("timestamping/enabled", '{"router": true, "peer": true, "client": true}')
+    for k, v in (extra or {}).items():
+        conf.insert_json5(k, json.dumps(v))
+    return conf
+
+
+def open_session(zc: ZenohConfig, **overrides) -> zenoh.Session:
+    return zenoh.open(zenoh_config(zc, **overrides))
+
+
+class Bus:
+    """A Zenoh session with typed publishers and subscribers under one key prefix."""
+
+    def __init__(self, session: zenoh.Session, prefix: str, *, owns_session: bool = False):
+        self.session = session
+        self.prefix = prefix.rstrip("/")
+        self._owns = owns_session
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._subscribers: list[zenoh.Subscriber] = []
+        self._lock = threading.Lock()
+
+    @classmethod
+    def open(cls, zc: ZenohConfig, **overrides) -> "Bus":
+        return cls(open_session(zc, **overrides), zc.prefix, owns_session=True)
+
+    def key(self, kind: type[Message], **names: str) -> str:
+        return f"{self.prefix}/{kind.KEY.format(**names) if names else kind.KEY}"
+
+    def publish(self, msg: Message, **names: str) -> None:
+        key = self.key(type(msg), **names)
+        pub = self._publishers.get(key)
+        if pub is None:
+            with self._lock:
+                pub = self._publishers.get(key) or self.session.declare_publisher(
+                    key, encoding=zenoh.Encoding(type(msg).encoding()))
+                self._publishers[key] = pub
+        pub.put(msg.to_bytes())
+
+    def subscribe(self, kind: type[Message], callback: Callable[[Message], None], *,
+                  on_error: Callable[[str, Exception], None] | None = None, **names: str):
+        """Call ``callback(msg)`` for each decoded sample; undecodable ones go to on_error."""
+        key = self.key(kind, **names) if names or "{" not in kind.KEY else \
+            f"{self.prefix}/{kind.KEY.split('{')[0]}*"
+
+        def handler(sample: zenoh.Sample) -> None:
+            try:
+                msg = kind.from_bytes(sample.payload.to_bytes(), str(sample.encoding))
+            except SchemaError as e:
+                (on_error or _log_error)(str(sample.key_expr), e)
+                return
+            callback(msg)
+
+        sub = self.session.declare_subscriber(key, handler)
+        self._subscribers.append(sub)
+        return sub
+
+    def subscribe_any(self, key_expr: str, callback: Callable[[str, Message | None, zenoh.Sample], None]):
+        """Raw subscription under the prefix: decodes by the declared encoding when known."""
+        by_encoding = {k.encoding(): k for k in KINDS.values()}
+
+        def handler(sample: zenoh.Sample) -> None:
+            kind = by_encoding.get(str(sample.encoding))
+            msg = None
+            if kind is not None:
+                try:
+                    msg = kind.from_bytes(sample.payload.to_bytes())
+                except SchemaError:
+                    msg = None
+            callback(str(sample.key_expr), msg, sample)
+
+        sub = self.session.declare_subscriber(f"{self.prefix}/{key_expr}", handler)
+        self._subscribers.append(sub)
+        return sub
+
+    def liveliness_token(self, name: str):
+        """A liveliness token at <prefix>/alive/<name>: it vanishes when this process does."""
+        return self.session.liveliness().declare_token(f"{self.prefix}/alive/{name}")
+
+    def close(self) -> None:
+        for sub in self._subscribers:
+            try:
+                sub.undeclare()
+            except Exception:  # already gone with the session
+                pass
+        self._subscribers.clear()
+        for pub in self._publishers.values():
+            try:
+                pub.undeclare()
+            except Exception:
+                pass
+        self._publishers.clear()
+        if self._owns:
+            self.session.close()
+
+
+def _log_error(key: str, e: Exception) -> None:
+    log.warning("undecodable sample on %s: %s", key, e)

@@ -1,0 +1,348 @@
+"""Vehicle configuration: one TOML file per vehicle, loaded into typed, validated objects.
+
+The nominal Kambara file ships as ``gateway/vehicles/kambara.toml``. A file is either
+complete, or starts with ``extends = "kambara"`` (or a path to another file) and then
+overrides only the keys it names; a calibration written by ``kambara calibrate`` is such a
+file. Every key is checked: a missing, unknown, mistyped or out-of-range key raises
+:class:`ConfigError` naming the dotted key and the offending value.
+
+Adding a parameter: add a field to the section's dataclass with ``param(...)`` (its range
+and unit) and the key to ``kambara.toml``. No parameter lives anywhere else.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+VEHICLES_DIR = Path(__file__).with_name("vehicles")
+NOMINAL = "kambara"
+
+
+class ConfigError(ValueError):
+    """A configuration key is missing, unknown, mistyped or out of range."""
+
+
+def param(lo: float = -math.inf, hi: float = math.inf, shape: tuple[int, ...] | None = None, **kw):
+    """Declare a configuration key with its allowed range (inclusive) and array shape."""
+    return field(metadata={"range": (lo, hi), "shape": shape}, **kw)
+
+
+Vec = np.ndarray  # arrays are stored as read-only float numpy arrays
+
+
+@dataclass(frozen=True)
+class Vehicle:
+    name: str
+    mass_kg: float = param(1.0, 10000.0)
+    inertia_kg_m2: Vec = param(-1e4, 1e4, (3, 3))
+    displacement_m3: float = param(1e-3, 100.0)
+    water_density_kg_m3: float = param(900.0, 1100.0)
+    centre_of_buoyancy_m: Vec = param(-5.0, 5.0, (3,))
+    added_mass: Vec = param(-1e5, 1e5, (6, 6))
+    drag_quadratic: Vec = param(-1e5, 1e5, (6, 6))
+    drag_linear: Vec = param(0.0, 1e5, (6,))
+
+
+@dataclass(frozen=True)
+class ThrusterUnit:
+    name: str
+    position_m: Vec = param(-5.0, 5.0, (3,))
+    direction: Vec = param(-1.0, 1.0, (3,))
+
+
+@dataclass(frozen=True)
+class Thrusters:
+    forward_thrust_n: float = param(0.0, 1e4)
+    reverse_thrust_n: float = param(0.0, 1e4)
+    time_constant_s: float = param(0.0, 10.0)
+    unit: tuple[ThrusterUnit, ...]
+
+
+@dataclass(frozen=True)
+class Icd:
+    adc_full_scale_v: float = param(0.1, 100.0)
+    gyro_v_per_rad_s: float = param(1e-4, 1e3)
+    accel_v_per_m_s2: float = param(1e-4, 1e3)
+    temperature_offset_v: float = param(-10.0, 10.0)
+    temperature_v_per_c: float = param(1e-5, 10.0)
+    vref_nominal_v: float = param(0.1, 10.0)
+    vref_min_v: float = param(0.0, 10.0)
+    vref_max_v: float = param(0.0, 10.0)
+    depth_full_scale_pa: float = param(1e3, 1e8)
+    depth_excitation_divider: float = param(0.1, 100.0)
+    heartbeat_timeout_s: float = param(0.1, 60.0)
+
+
+@dataclass(frozen=True)
+class MotionPak:
+    lever_arm_m: Vec = param(-5.0, 5.0, (3,))
+    latency_s: float = param(0.0, 1.0)
+    rate_hz: float = param(1.0, 10000.0)
+    gyro_noise_density_rad_s_sqrt_hz: float = param(0.0, 1.0)
+    gyro_bias_instability_rad_s: float = param(0.0, 1.0)
+    gyro_bias_random_walk_rad_s2_sqrt_hz: float = param(0.0, 1.0)
+    accel_noise_density_m_s2_sqrt_hz: float = param(0.0, 10.0)
+    accel_bias_instability_m_s2: float = param(0.0, 10.0)
+    accel_bias_random_walk_m_s3_sqrt_hz: float = param(0.0, 10.0)
+    temperature_noise_c: float = param(0.0, 10.0)
+
+
+@dataclass(frozen=True)
+class Depth:
+    position_m: Vec = param(-5.0, 5.0, (3,))
+    latency_s: float = param(0.0, 1.0)
+    rate_hz: float = param(0.1, 1000.0)
+    noise_m: float = param(0.0, 10.0)
+
+
+@dataclass(frozen=True)
+class Tcm2:
+    position_m: Vec = param(-5.0, 5.0, (3,))
+    rotation_body_from_module: Vec = param(-1.0, 1.0, (3, 3))
+    latency_s: float = param(0.0, 1.0)
+    rate_hz: float = param(0.1, 100.0)
+    heading_noise_deg: float = param(0.0, 90.0)
+    tilt_noise_deg: float = param(0.0, 90.0)
+    field_noise_ut: float = param(0.0, 100.0)
+    tilt_range_deg: float = param(1.0, 90.0)
+    port: str
+    baudrate: int = param(300, 4_000_000)
+    restart_silence_s: float = param(0.05, 60.0)
+
+
+@dataclass(frozen=True)
+class Sensors:
+    motionpak: MotionPak
+    depth: Depth
+    tcm2: Tcm2
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Per-unit sensor errors, MODELS.md section 3: reading = S true + k T + b."""
+    accel_sensitivity: Vec = param(-10.0, 10.0, (3, 3))
+    accel_temp_coeff_m_s2_per_c: Vec = param(-10.0, 10.0, (3,))
+    accel_bias_m_s2: Vec = param(-50.0, 50.0, (3,))
+    gyro_sensitivity: Vec = param(-10.0, 10.0, (3, 3))
+    gyro_temp_coeff_rad_s_per_c: Vec = param(-1.0, 1.0, (3,))
+    gyro_bias_rad_s: Vec = param(-5.0, 5.0, (3,))
+    depth_bias_m: float = param(-100.0, 100.0)
+    mag_hard_iron_ut: Vec = param(-1000.0, 1000.0, (3,))
+    mag_soft_iron: Vec = param(-10.0, 10.0, (3, 3))
+
+
+@dataclass(frozen=True)
+class Site:
+    field_ut: float = param(1.0, 100.0)
+    inclination_deg: float = param(-90.0, 90.0)
+    declination_deg: float = param(-180.0, 180.0)
+    latitude_deg: float = param(-90.0, 90.0)
+    longitude_deg: float = param(-180.0, 180.0)
+    altitude_m: float = param(-1000.0, 10000.0)
+
+    @property
+    def field_ned_ut(self) -> np.ndarray:
+        """The earth's field B_I in NED, uT, from strength, inclination and declination."""
+        inc, dec = math.radians(self.inclination_deg), math.radians(self.declination_deg)
+        h = self.field_ut * math.cos(inc)
+        # Magnetic north is `dec` east of true north; inclination positive down.
+        return np.array([h * math.cos(dec), h * math.sin(dec), self.field_ut * math.sin(inc)])
+
+
+@dataclass(frozen=True)
+class Can:
+    interface: str
+    channel: str
+    bitrate: int = param(10_000, 1_000_000)
+
+
+@dataclass(frozen=True)
+class Zenoh:
+    mode: str
+    connect: tuple[str, ...]
+    listen: tuple[str, ...]
+    multicast_scouting: bool
+    prefix: str
+    connect_timeout_ms: int = param(1, 600_000)
+
+
+@dataclass(frozen=True)
+class Estimator:
+    reorder_window_s: float = param(0.0, 5.0)
+    gate_probability: float = param(0.5, 1.0)
+    thrust_stale_s: float = param(0.01, 60.0)
+    sensor_lost_s: float = param(0.05, 600.0)
+    process_noise_scale: float = param(1e-6, 1e6)
+
+
+@dataclass(frozen=True)
+class Mavlink:
+    system_id: int = param(1, 254)
+    component_id: int = param(1, 255)
+    endpoints: tuple[str, ...]
+    gcs_system_ids: tuple[int, ...]
+    signing_key_file: str
+    heartbeat_rate_hz: float = param(0.1, 50.0)
+    attitude_rate_hz: float = param(0.1, 200.0)
+    position_rate_hz: float = param(0.1, 200.0)
+
+
+@dataclass(frozen=True)
+class Config:
+    vehicle: Vehicle
+    thrusters: Thrusters
+    icd: Icd
+    sensors: Sensors
+    calibration: Calibration
+    site: Site
+    can: Can
+    zenoh: Zenoh
+    estimator: Estimator
+    mavlink: Mavlink
+    source: str = ""  # where it was loaded from (not a TOML key)
+
+    def replace(self, **sections: Any) -> "Config":
+        """A copy with whole sections replaced (dataclasses.replace on the root)."""
+        return dataclasses.replace(self, **sections)
+
+
+# --------------------------------------------------------------------------- loading
+
+_NOT_KEYS = {"source"}
+
+
+def _build(cls: type, data: Any, where: str) -> Any:
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where or 'config'}: expected a table, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.name not in _NOT_KEYS}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ConfigError(f"unknown key {where + '.' if where else ''}{unknown[0]} = {data[unknown[0]]!r}")
+    values = {}
+    for name, f in fields.items():
+        key = f"{where}.{name}" if where else name
+        if name not in data:
+            if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING:
+                continue
+            raise ConfigError(f"missing key {key}")
+        values[name] = _value(hints[name], data[name], key, f.metadata)
+    return cls(**values)
+
+
+def _value(tp: Any, raw: Any, key: str, meta: Any) -> Any:
+    lo, hi = meta.get("range", (-math.inf, math.inf))
+    shape = meta.get("shape")
+    if dataclasses.is_dataclass(tp):
+        return _build(tp, raw, key)
+    origin = typing.get_origin(tp)
+    if origin is tuple:
+        (item,) = {a for a in typing.get_args(tp) if a is not Ellipsis}
+        if not isinstance(raw, list):
+            raise ConfigError(f"{key} = {raw!r}: expected a list")
+        return tuple(_value(item, r, f"{key}[{i}]", {}) for i, r in enumerate(raw))
+    if tp is np.ndarray:
+        try:
+            arr = np.array(raw, dtype=float)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{key} = {raw!r}: expected numbers of shape {shape}") from None
+        if shape is not None and arr.shape != shape:
+            raise ConfigError(f"{key} = {raw!r}: expected shape {shape}, got {arr.shape}")
+        if not np.all(np.isfinite(arr)) or np.any(arr < lo) or np.any(arr > hi):
+            raise ConfigError(f"{key} = {raw!r}: out of range [{lo}, {hi}]")
+        arr.setflags(write=False)
+        return arr
+    if tp is bool:
+        if not isinstance(raw, bool):
+            raise ConfigError(f"{key} = {raw!r}: expected true or false")
+        return raw
+    if tp is str:
+        if not isinstance(raw, str):
+            raise ConfigError(f"{key} = {raw!r}: expected a string")
+        return raw
+    if tp in (int, float):
+        if isinstance(raw, bool) or not isinstance(raw, (int, float)) or (tp is int and not isinstance(raw, int)):
+            raise ConfigError(f"{key} = {raw!r}: expected {'an integer' if tp is int else 'a number'}")
+        if not math.isfinite(raw) or not lo <= raw <= hi:
+            raise ConfigError(f"{key} = {raw!r}: out of range [{lo}, {hi}]")
+        return tp(raw)
+    raise ConfigError(f"{key}: unsupported type {tp}")  # pragma: no cover - a dataclass bug
+
+
+def _merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(base[k], v) if isinstance(v, dict) and isinstance(base.get(k), dict) else v
+    return out
+
+
+def _resolve(name_or_path: str | Path, relative_to: Path | None = None) -> Path:
+    p = Path(name_or_path)
+    if p.suffix != ".toml" and (VEHICLES_DIR / f"{p}.toml").exists():
+        return VEHICLES_DIR / f"{p}.toml"
+    if not p.is_absolute() and relative_to is not None and (relative_to / p).exists():
+        return relative_to / p
+    return p
+
+
+def load_raw(path: str | Path, _seen: tuple[Path, ...] = ()) -> dict:
+    """The merged TOML tables of a file and the files it extends (no validation)."""
+    p = _resolve(path)
+    if p.resolve() in _seen:
+        raise ConfigError(f"{p}: 'extends' loops back to itself")
+    try:
+        data = tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"configuration file not found: {p}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{p}: {e}") from None
+    parent = data.pop("extends", None)
+    if parent is None:
+        return data
+    return _merge(load_raw(_resolve(parent, p.parent), _seen + (p.resolve(),)), data)
+
+
+def from_dict(data: dict, source: str = "") -> Config:
+    """Validate plain tables (as TOML gives them) into a :class:`Config`."""
+    cfg = _build(Config, data, "")
+    _check(cfg)
+    return dataclasses.replace(cfg, source=source)
+
+
+def load_config(path: str | Path | None = None) -> Config:
+    """Load and validate a vehicle configuration; None loads the nominal Kambara."""
+    p = _resolve(path if path is not None else NOMINAL)
+    return from_dict(load_raw(p), source=str(p))
+
+
+def _check(cfg: Config) -> None:
+    """Cross-key checks that a per-key range cannot express."""
+    v = cfg.vehicle
+    for key, mat in (("vehicle.inertia_kg_m2", v.inertia_kg_m2), ("vehicle.added_mass", v.added_mass)):
+        if not np.allclose(mat, mat.T) or np.linalg.eigvalsh(mat).min() <= 0:
+            raise ConfigError(f"{key} = {mat.tolist()}: must be symmetric positive definite")
+    if np.linalg.eigvalsh((v.drag_quadratic + v.drag_quadratic.T) / 2).min() < 0:
+        raise ConfigError(f"vehicle.drag_quadratic = {v.drag_quadratic.tolist()}: must be positive semi-definite")
+    for i, u in enumerate(cfg.thrusters.unit):
+        if abs(np.linalg.norm(u.direction) - 1.0) > 1e-6:
+            raise ConfigError(f"thrusters.unit[{i}].direction = {u.direction.tolist()}: must be a unit vector")
+    if len(cfg.thrusters.unit) != 5:
+        raise ConfigError(f"thrusters.unit: THRUST_CMD carries five demands, got {len(cfg.thrusters.unit)} units")
+    R = cfg.sensors.tcm2.rotation_body_from_module
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+        raise ConfigError(f"sensors.tcm2.rotation_body_from_module = {R.tolist()}: must be a rotation matrix")
+    for key in ("accel_sensitivity", "gyro_sensitivity", "mag_soft_iron"):
+        m = getattr(cfg.calibration, key)
+        if abs(np.linalg.det(m)) < 1e-3:
+            raise ConfigError(f"calibration.{key} = {m.tolist()}: singular")
+    if cfg.icd.vref_min_v >= cfg.icd.vref_max_v:
+        raise ConfigError(f"icd.vref_min_v = {cfg.icd.vref_min_v}: must be below icd.vref_max_v")
+    if cfg.zenoh.mode not in ("peer", "client", "router"):
+        raise ConfigError(f"zenoh.mode = {cfg.zenoh.mode!r}: expected peer, client or router")

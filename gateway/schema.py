@@ -1,0 +1,234 @@
+"""Typed, versioned messages on the Zenoh bus: one dataclass per kind.
+
+Every message travels as JSON (UTF-8) with the Zenoh encoding
+``application/json;kambara.<Kind>/<version>`` so that any language can decode it, and the
+JSON Schema of each kind (generated from the dataclass, see :func:`json_schema`) is what
+MCAP recordings and docs/zenoh.md carry. SI units, named in the fields; times are sensor
+times in seconds on the capture/receive clock (``t_s``).
+
+Changing a kind's fields means bumping its ``VERSION``; decoders refuse other versions.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import typing
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+Vec3 = list[float]
+
+
+class SchemaError(ValueError):
+    """A payload does not decode as the kind and version it claims."""
+
+
+@dataclass
+class Message:
+    KIND: ClassVar[str] = ""
+    VERSION: ClassVar[int] = 1
+    KEY: ClassVar[str] = ""  # key suffix under the configured prefix; may hold {name}
+
+    @classmethod
+    def schema_name(cls) -> str:
+        return f"kambara.{cls.__name__}/{cls.VERSION}"
+
+    @classmethod
+    def encoding(cls) -> str:
+        return f"application/json;{cls.schema_name()}"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {f.name: _plain(getattr(self, f.name)) for f in dataclasses.fields(self)}
+
+    def to_bytes(self) -> bytes:
+        # allow_nan=False: a NaN on the bus is a bug upstream, not something to forward.
+        return json.dumps(self.to_dict(), separators=(",", ":"), allow_nan=False).encode()
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]):
+        names = {f.name for f in dataclasses.fields(cls)}
+        missing = [n for n in names if n not in d and _required(cls, n)]
+        if missing:
+            raise SchemaError(f"{cls.schema_name()}: missing field {missing[0]}")
+        return cls(**{k: v for k, v in d.items() if k in names})
+
+    @classmethod
+    def from_bytes(cls, payload: bytes, encoding: str | None = None):
+        if encoding is not None and encoding != cls.encoding():
+            raise SchemaError(f"expected encoding {cls.encoding()}, got {encoding}")
+        try:
+            return cls.from_dict(json.loads(payload))
+        except (json.JSONDecodeError, UnicodeDecodeError, TypeError) as e:
+            raise SchemaError(f"{cls.schema_name()}: {e}") from None
+
+
+def _required(cls: type, name: str) -> bool:
+    f = next(f for f in dataclasses.fields(cls) if f.name == name)
+    return f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+
+
+def _plain(v: Any) -> Any:
+    if hasattr(v, "tolist"):
+        return v.tolist()
+    if isinstance(v, float) and not math.isfinite(v):
+        raise ValueError("non-finite value in a message")
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    if isinstance(v, dict):
+        return {k: _plain(x) for k, x in v.items()}
+    return v
+
+
+# ----------------------------------------------------------------------------- samples
+
+@dataclass
+class MotionPakSample(Message):
+    """One ADC1 conversion of the MotionPak (100 Hz), calibrated, in {B}."""
+    KIND: ClassVar[str] = "motionpak"
+    KEY: ClassVar[str] = "sensors/motionpak"
+    t_s: float                              # sensor time: receive time less latency
+    seq: int                                # ADC1 conversion counter, 0..255
+    rate_body_rad_s: Vec3 | None            # None when the MP_GYRO frame was lost
+    specific_force_body_m_s2: Vec3 | None   # None when the MP_ACCEL frame was lost
+    temperature_c: float | None             # None when the MP_AUX frame was lost
+    vref_v: float | None
+    gyro_clipped: list[bool]                # per axis: the channel was at ADC full scale
+    accel_clipped: list[bool]
+    valid: bool                             # False: reference fault (status bit1 / vref)
+    partial: bool                           # a frame of the conversion never came
+    restart: bool = False                   # first conversion after an ADC1 start
+
+
+@dataclass
+class DepthSample(Message):
+    """Depth transducer (20 Hz): depth of the transducer below the surface zero."""
+    KIND: ClassVar[str] = "depth"
+    KEY: ClassVar[str] = "sensors/depth"
+    t_s: float
+    seq: int
+    depth_m: float              # transducer depth below the surface zero, bias removed
+    pressure_pa: float          # gauge pressure before the surface zero
+    excitation_v: float
+    valid: bool
+    clipped: bool = False
+
+
+@dataclass
+class Tcm2Sample(Message):
+    """One TCM2 output word (10 Hz). Angles in degrees as the module gives them, magnetic."""
+    KIND: ClassVar[str] = "tcm2"
+    KEY: ClassVar[str] = "sensors/tcm2"
+    t_s: float
+    heading_mag_deg: float | None   # None when the field is disabled or the word says invalid
+    pitch_deg: float | None         # positive bow up
+    roll_deg: float | None          # positive starboard down
+    field_body_ut: Vec3 | None      # magnetometer in {B} (module rotation and iron applied)
+    temperature_c: float | None
+    error_code: int = 0             # the E field, 0 when absent
+    flags: list[str] = field(default_factory=list)  # named E bits (magnetic_distortion, ...)
+    heading_valid: bool = True
+    tilt_valid: bool = True
+    field_valid: bool = True
+
+
+@dataclass
+class ThrustSample(Message):
+    """THRUST_CMD (20 Hz) through the thrust model: the five thruster forces."""
+    KIND: ClassVar[str] = "thrust"
+    KEY: ClassVar[str] = "sensors/thrust"
+    t_s: float
+    seq: int
+    demand_pct: list[int]       # t1..t5 as sent
+    force_n: list[float]        # static thrust per thruster, 0 when disabled or stopped
+    enabled: bool
+    emergency_stop: bool
+
+
+@dataclass
+class DriverHealth(Message):
+    """Per-driver health at 1 Hz."""
+    KIND: ClassVar[str] = "driver_health"
+    KEY: ClassVar[str] = "health/{name}"
+    t_s: float                  # wall-clock time of the report
+    driver: str
+    connected: bool
+    frames_seen: int            # frames or lines read
+    published: int              # samples published
+    gaps: int                   # lost conversions (seq gaps) or words
+    rejects: dict[str, int]     # reason -> count
+    last_error: str = ""
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+# ----------------------------------------------------------------------------- state
+
+@dataclass
+class VehicleState(Message):
+    """The estimator's vehicle state at the IMU rate."""
+    KIND: ClassVar[str] = "state"
+    KEY: ClassVar[str] = "state"
+    t_s: float                          # sensor time of the last fused MotionPak conversion
+    position_ned_m: Vec3                # centre of mass; x,y from the start, z depth
+    quaternion_wxyz: list[float]        # {B} to NED, scalar first
+    euler_deg: Vec3                     # roll, pitch, yaw (true heading, 0..360)
+    velocity_body_m_s: Vec3             # u, v, w
+    rate_body_rad_s: Vec3               # p, q, r
+    temperature_c: float
+    sd_position_m: Vec3                 # one standard deviation of the same quantities
+    sd_euler_deg: Vec3
+    sd_velocity_body_m_s: Vec3
+    sd_rate_body_rad_s: Vec3
+    mode: str = "model"                 # model | kinematic (no thrust) | ...
+    gyro_bias_rad_s: Vec3 = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    accel_bias_m_s2: Vec3 = field(default_factory=lambda: [0.0, 0.0, 0.0])
+
+
+@dataclass
+class EstimatorHealth(Message):
+    """The estimator's health at 1 Hz."""
+    KIND: ClassVar[str] = "estimator_health"
+    KEY: ClassVar[str] = "estimator/health"
+    t_s: float
+    mode: str
+    test_ratios: dict[str, float]       # per sensor: innovation test ratio (1 = at the gate)
+    fused: dict[str, int]
+    rejected: dict[str, int]            # gated measurements per sensor
+    late_dropped: int                   # older than the reorder window
+    resets: int
+    sensors_ok: dict[str, bool]         # per sensor: seen within sensor_lost_s
+    last_reset_reason: str = ""
+
+
+KINDS: dict[str, type[Message]] = {
+    c.KIND: c for c in (MotionPakSample, DepthSample, Tcm2Sample, ThrustSample, DriverHealth,
+                        VehicleState, EstimatorHealth)
+}
+
+
+def register(cls: type[Message]) -> type[Message]:
+    """Class decorator for kinds defined elsewhere (e.g. the MAVLink bridge's link events)."""
+    KINDS[cls.KIND] = cls
+    return cls
+
+
+def json_schema(cls: type[Message]) -> dict[str, Any]:
+    """JSON Schema (draft 2020-12) of a kind, generated from its dataclass fields."""
+    hints = typing.get_type_hints(cls)
+    props = {f.name: _type_schema(hints[f.name]) for f in dataclasses.fields(cls)}
+    required = [f.name for f in dataclasses.fields(cls) if _required(cls, f.name)]
+    return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": cls.schema_name(),
+            "type": "object", "properties": props, "required": required}
+
+
+def _type_schema(tp: Any) -> dict[str, Any]:
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
+        kinds = [_type_schema(a) for a in args if a is not type(None)]
+        return {"anyOf": kinds + [{"type": "null"}]} if type(None) in args else {"anyOf": kinds}
+    if origin is list:
+        return {"type": "array", "items": _type_schema(args[0])}
+    if origin is dict:
+        return {"type": "object", "additionalProperties": _type_schema(args[1])}
+    return {float: {"type": "number"}, int: {"type": "integer"}, bool: {"type": "boolean"},
+            str: {"type": "string"}}.get(tp, {})
