@@ -1,0 +1,214 @@
+"""Readers and writers for the ICD's capture formats (ICD section 4).
+
+- CAN capture: candump ``-l`` text, ``(1700000000.123456) can0 181#2EFB0000FF7F1104``.
+  Read through python-can's ``CanutilsLogReader`` (what ``can.LogReader`` picks for ``.log``);
+  it raises bare ``ValueError``/``IndexError`` on a bad line and silently accepts odd hex
+  digits or more than 8 data bytes, so :func:`read_can_log` tracks the line number, wraps its
+  errors and checks what it lets through. Written here (not with python-can's writer, which
+  appends `` R``/`` T`` and clamps decreasing timestamps) so the file is candump's own form.
+- Serial capture: ``(<seconds>) <text>``, the text without its CR LF, every byte outside
+  printable ASCII written as ``\\xHH``. The backslash itself is also written ``\\x5C`` so
+  that a round trip is exact (a literal ``\\x41`` in the text would otherwise read back as
+  ``A``). Text is a ``str`` with one character per received byte (latin-1).
+- Truth: CSV ``t,x,y,z,qw,qx,qy,qz,u,v,w,p,q,r`` (s, NED m of the centre of mass, quaternion
+  {B}->{I} scalar first, body velocity m/s, body rate rad/s).
+"""
+from __future__ import annotations
+
+import csv
+import re
+from pathlib import Path
+from typing import Iterable, Iterator
+
+import can
+import numpy as np
+from can.io.canutils import CanutilsLogReader
+
+TRUTH_COLUMNS = ("t", "x", "y", "z", "qw", "qx", "qy", "qz", "u", "v", "w", "p", "q", "r")
+# Fixed decimals per column: 0.1 ms, 0.1 mm, 1e-7 in q, 10 um/s, 1 urad/s. Deterministic text.
+_TRUTH_FORMAT = ("{:.6f}", "{:.4f}", "{:.4f}", "{:.4f}", "{:.7f}", "{:.7f}", "{:.7f}", "{:.7f}",
+                 "{:.5f}", "{:.5f}", "{:.5f}", "{:.6f}", "{:.6f}", "{:.6f}")
+DEFAULT_CHANNEL = "can0"
+
+
+class CaptureError(ValueError):
+    """A capture file has a line that is not in the ICD's format (names file and line)."""
+
+    def __init__(self, path, line_no: int, reason: str, line: str = ""):
+        self.path, self.line_no, self.reason = str(path), line_no, reason
+        shown = line.rstrip("\n")
+        if len(shown) > 80:
+            shown = shown[:77] + "..."
+        super().__init__(f"{path}:{line_no}: {reason}" + (f": {shown!r}" if shown else ""))
+
+
+# ------------------------------------------------------------------------ CAN (candump -l)
+
+class _CountingLines:
+    """A text file that remembers the number and text of the last line handed out."""
+
+    def __init__(self, f):
+        self._f, self.line_no, self.line = f, 0, ""
+
+    def __iter__(self):
+        for line in self._f:
+            self.line_no += 1
+            self.line = line
+            yield line
+
+    def close(self):
+        self._f.close()
+
+
+_CAN_LINE = re.compile(r"^\(\d+(\.\d+)?\) \S+ [0-9A-Fa-f]{3}([0-9A-Fa-f]{5})?#([0-9A-Fa-f]{2}){0,8}( [RT])?$")
+
+
+def read_can_log(path) -> Iterator[can.Message]:
+    """The frames of a candump ``-l`` file, in file order, ``timestamp`` = receive time (s).
+
+    A malformed line raises :class:`CaptureError` with the file and line number.
+    """
+    f = open(path, "r", encoding="ascii", errors="strict", newline=None)
+    lines = _CountingLines(f)
+    reader = CanutilsLogReader(lines)
+    it = iter(reader)
+    while True:
+        try:
+            msg = next(it)
+        except StopIteration:
+            return
+        except UnicodeDecodeError as e:
+            f.close()
+            raise CaptureError(path, lines.line_no + 1, f"not ASCII text ({e.reason})") from e
+        except (ValueError, IndexError) as e:
+            f.close()
+            raise CaptureError(path, lines.line_no, f"not a candump -l line ({e})", lines.line) from e
+        # python-can accepts some lines that are not candump's: check the text itself.
+        if not _CAN_LINE.match(lines.line.strip()):
+            f.close()
+            raise CaptureError(path, lines.line_no,
+                               "not a candump -l line '(<seconds>) <if> <hex id>#<0-8 hex bytes>'", lines.line)
+        yield msg
+
+
+def can_log_line(msg: can.Message, channel: str = DEFAULT_CHANNEL) -> str:
+    """One candump ``-l`` line (without newline) for a classic CAN frame."""
+    ident = f"{msg.arbitration_id:08X}" if msg.is_extended_id else f"{msg.arbitration_id:03X}"
+    return f"({msg.timestamp:.6f}) {channel} {ident}#{bytes(msg.data).hex().upper()}"
+
+
+def write_can_log(path, msgs: Iterable[can.Message], channel: str = DEFAULT_CHANNEL) -> int:
+    """Write frames in candump ``-l`` form; returns the number written."""
+    n = 0
+    with open(path, "w", encoding="ascii", newline="\n") as f:
+        for msg in msgs:
+            f.write(can_log_line(msg, channel) + "\n")
+            n += 1
+    return n
+
+
+# ------------------------------------------------------------------------ serial capture
+
+_HEX = re.compile(r"\\x([0-9A-Fa-f]{2})")
+_SERIAL_LINE = re.compile(r"^\((-?\d+(?:\.\d+)?)\) (.*)$", re.DOTALL)
+
+
+def escape_serial(text: str | bytes) -> str:
+    """Bytes outside printable ASCII (and the backslash) as ``\\xHH``."""
+    if isinstance(text, (bytes, bytearray)):
+        text = bytes(text).decode("latin-1")
+    out = []
+    for ch in text:
+        o = ord(ch)
+        if o > 0xFF:
+            raise ValueError(f"serial text holds a character that is not a byte: {ch!r}")
+        out.append(ch if 0x20 <= o <= 0x7E and ch != "\\" else f"\\x{o:02X}")
+    return "".join(out)
+
+
+def unescape_serial(text: str) -> str:
+    return _HEX.sub(lambda m: chr(int(m.group(1), 16)), text)
+
+
+def serial_log_line(t_s: float, text: str | bytes) -> str:
+    return f"({t_s:.6f}) {escape_serial(text)}"
+
+
+def read_serial_log(path) -> Iterator[tuple[float, str]]:
+    """``(t_s, text)`` per line; text has one character per byte (latin-1), no CR LF."""
+    with open(path, "r", encoding="ascii", errors="strict", newline="\n") as f:
+        line_no = 0
+        while True:
+            try:
+                line = f.readline()
+            except UnicodeDecodeError as e:
+                raise CaptureError(path, line_no + 1, f"not ASCII text ({e.reason})") from e
+            if not line:
+                return
+            line_no += 1
+            body = line[:-1] if line.endswith("\n") else line
+            if body.endswith("\r"):  # a raw CR is never text (it would be \x0D)
+                body = body[:-1]
+            if not body.strip():
+                continue
+            m = _SERIAL_LINE.match(body)
+            if not m:
+                raise CaptureError(path, line_no, "not a serial capture line '(<seconds>) <text>'", line)
+            rest = m.group(2)
+            if re.search(r"\\(?!x[0-9A-Fa-f]{2})", rest):
+                raise CaptureError(path, line_no, "a backslash that is not a \\xHH escape", line)
+            yield float(m.group(1)), unescape_serial(rest)
+
+
+def write_serial_log(path, lines: Iterable[tuple[float, str | bytes]]) -> int:
+    n = 0
+    with open(path, "w", encoding="ascii", newline="\n") as f:
+        for t_s, text in lines:
+            f.write(serial_log_line(t_s, text) + "\n")
+            n += 1
+    return n
+
+
+# ------------------------------------------------------------------------ truth CSV
+
+def truth_row_text(row) -> str:
+    if len(row) != len(TRUTH_COLUMNS):
+        raise ValueError(f"a truth row has {len(TRUTH_COLUMNS)} values, got {len(row)}")
+    return ",".join(fmt.format(float(v)) for fmt, v in zip(_TRUTH_FORMAT, row))
+
+
+def write_truth(path, rows: Iterable) -> int:
+    """Rows of 14 numbers in TRUTH_COLUMNS order."""
+    n = 0
+    with open(path, "w", encoding="ascii", newline="\n") as f:
+        f.write(",".join(TRUTH_COLUMNS) + "\n")
+        for row in rows:
+            f.write(truth_row_text(row) + "\n")
+            n += 1
+    return n
+
+
+def read_truth(path) -> dict[str, np.ndarray]:
+    """Column name -> float array. Raises :class:`CaptureError` on a bad header or row."""
+    with open(path, "r", encoding="ascii", newline="") as f:
+        reader = csv.reader(f)
+        header = next(reader, None)
+        if header is None or tuple(h.strip() for h in header) != TRUTH_COLUMNS:
+            raise CaptureError(path, 1, f"truth header must be {','.join(TRUTH_COLUMNS)}", ",".join(header or []))
+        rows = []
+        for row in reader:
+            if not row:
+                continue
+            if len(row) != len(TRUTH_COLUMNS):
+                raise CaptureError(path, reader.line_num, f"expected {len(TRUTH_COLUMNS)} values", ",".join(row))
+            try:
+                rows.append([float(v) for v in row])
+            except ValueError as e:
+                raise CaptureError(path, reader.line_num, f"not a number ({e})", ",".join(row)) from e
+    a = np.array(rows, dtype=float).reshape(-1, len(TRUTH_COLUMNS))
+    return {name: a[:, i].copy() for i, name in enumerate(TRUTH_COLUMNS)}
+
+
+def truth_array(truth: dict[str, np.ndarray]) -> np.ndarray:
+    """N x 14 array in TRUTH_COLUMNS order (from :func:`read_truth`)."""
+    return np.column_stack([truth[c] for c in TRUTH_COLUMNS])
