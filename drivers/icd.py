@@ -24,6 +24,14 @@ STATUS_CLIPPED, STATUS_REF_FAULT, STATUS_FIRST = 0x01, 0x02, 0x04
 FLAG_ENABLED, FLAG_ESTOP = 0x01, 0x02
 NMT_OPERATIONAL, NMT_PRE_OPERATIONAL, NMT_BOOT_UP = 0x05, 0x7F, 0x00
 COUNT_MIN, COUNT_MAX = -32768, 32767
+# ADC1's ten channels in conversion order (ICD section 1) and the frame that carries each.
+ADC_CHANNELS = ("gyro_x", "gyro_y", "gyro_z", "accel_x", "accel_y", "accel_z",
+                "temperature", "vref", "pressure", "excitation")
+ADC_FRAME_CHANNELS = {MP_GYRO: (0, 1, 2), MP_ACCEL: (3, 4, 5), MP_AUX: (6, 7), DEPTH: (8, 9)}
+DEPTH_EVERY_SEQ = 5          # DEPTH is sent on every conversion with seq % 5 == 0
+SEQ_MODULO = 256             # seq is uint8, wraps 255 -> 0
+THRUST_PCT_MIN, THRUST_PCT_MAX = -100, 100
+NMEA_HEADING_TALKER = "HCHDM"  # sdo=n: $HCHDM,<hdg>,M*cs
 
 
 @functools.cache
@@ -162,6 +170,12 @@ def tcm2_format_word(values: dict[str, float], error_code: int = 0) -> str:
     body = "".join(k + TCM2_FIELD_FORMATS[k].format(values[k]) for k in TCM2_FIELDS if k in values)
     if error_code:
         body += f"E{error_code:03X}"
+    return f"${body}*{tcm2_checksum(body)}"
+
+
+def tcm2_format_nmea(heading_deg: float) -> str:
+    """sdo=n output: ``$HCHDM,<hdg>,M*cs`` (heading only, NMEA 0183 checksum, no CR LF)."""
+    body = f"{NMEA_HEADING_TALKER},{wrap_heading_deg(heading_deg):.1f},M"
     return f"${body}*{tcm2_checksum(body)}"
 
 
