@@ -92,6 +92,7 @@ class MotionPak:
     accel_bias_instability_m_s2: float = param(0.0, 10.0)
     accel_bias_random_walk_m_s3_sqrt_hz: float = param(0.0, 10.0)
     temperature_noise_c: float = param(0.0, 10.0)
+    group_timeout_s: float = param(0.001, 1.0)  # wait this long for a conversion's missing frames
 
 
 @dataclass(frozen=True)
@@ -100,6 +101,8 @@ class Depth:
     latency_s: float = param(0.0, 1.0)
     rate_hz: float = param(0.1, 1000.0)
     noise_m: float = param(0.0, 10.0)
+    surface_zero_samples: int = param(1, 10000)  # samples averaged into the surface zero
+    surface_zero_max_m: float = param(0.0, 100.0)  # a larger start reading is refused as a zero
 
 
 @dataclass(frozen=True)
@@ -115,6 +118,7 @@ class Tcm2:
     port: str
     baudrate: int = param(300, 4_000_000)
     restart_silence_s: float = param(0.05, 60.0)
+    reconnect_interval_s: float = param(0.01, 60.0)
 
 
 @dataclass(frozen=True)
