@@ -199,6 +199,43 @@ class Mavlink:
 
 
 @dataclass(frozen=True)
+class Service:
+    """`kambara run` supervision (gateway/supervisor.py)."""
+    sim_listen: tuple[str, ...]             # Zenoh listen endpoints of `run --sim`
+    restart_backoff_s: float = param(0.01, 60.0)      # first restart delay, doubled per crash
+    restart_backoff_max_s: float = param(0.01, 3600.0)
+    restart_stable_s: float = param(0.1, 3600.0)      # up this long: the back-off starts over
+    stop_timeout_s: float = param(0.1, 1.8)           # SIGTERM to SIGKILL (whole stop < 2 s)
+    health_rate_hz: float = param(0.1, 10.0)
+    log_format: str                          # text | json (one JSON object a line)
+
+
+@dataclass(frozen=True)
+class Recorder:
+    """MCAP recording (gateway/recorder.py)."""
+    key_expr: str                            # under the prefix; "**" is everything
+    rotate_size_mb: float = param(0.001, 1e6)
+    rotate_s: float = param(1.0, 1e6)
+    flush_s: float = param(0.05, 1.0)        # chunk flushed and fsynced: a crash loses < this
+    queue_max: int = param(10, 10_000_000)   # messages; beyond it they are dropped and counted
+    compression: str                         # zstd | lz4 | none
+
+
+@dataclass(frozen=True)
+class Tether:
+    """Zenoh link security across the tether (gateway/router.py). Empty string: off.
+    Relative paths are relative to the configuration file."""
+    credentials_file: str                    # one line "user:password" this side presents
+    dictionary_file: str                     # zenoh usrpwd dictionary this side requires
+    tls_root_ca_certificate: str             # CA of the other side's certificate (tls/ endpoints)
+    tls_certificate: str                     # this side's certificate and key (tls/ endpoints)
+    tls_private_key: str
+    tls_mtls: bool                           # also require the other side's certificate
+    router_listen: tuple[str, ...]           # `kambara router` endpoints
+    router_connect: tuple[str, ...]
+
+
+@dataclass(frozen=True)
 class Config:
     vehicle: Vehicle
     thrusters: Thrusters
@@ -210,6 +247,9 @@ class Config:
     zenoh: Zenoh
     estimator: Estimator
     mavlink: Mavlink
+    service: Service
+    recorder: Recorder
+    tether: Tether
     source: str = ""  # where it was loaded from (not a TOML key)
 
     def replace(self, **sections: Any) -> "Config":
@@ -350,3 +390,9 @@ def _check(cfg: Config) -> None:
         raise ConfigError(f"icd.vref_min_v = {cfg.icd.vref_min_v}: must be below icd.vref_max_v")
     if cfg.zenoh.mode not in ("peer", "client", "router"):
         raise ConfigError(f"zenoh.mode = {cfg.zenoh.mode!r}: expected peer, client or router")
+    if cfg.service.log_format not in ("text", "json"):
+        raise ConfigError(f"service.log_format = {cfg.service.log_format!r}: expected text or json")
+    if cfg.service.restart_backoff_s > cfg.service.restart_backoff_max_s:
+        raise ConfigError(f"service.restart_backoff_s = {cfg.service.restart_backoff_s}: above restart_backoff_max_s")
+    if cfg.recorder.compression not in ("zstd", "lz4", "none"):
+        raise ConfigError(f"recorder.compression = {cfg.recorder.compression!r}: expected zstd, lz4 or none")
