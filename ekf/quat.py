@@ -103,3 +103,84 @@ def euler_from_quat(q: np.ndarray) -> np.ndarray:
     pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
     yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
     return np.array([roll, pitch, yaw])
+
+
+# ---------------------------------------------------------------- derivative helpers
+# Jacobians with respect to the four raw quaternion components, of the formulas as written
+# (quat_to_rot, euler_from_quat): tests compare them with finite differences of those
+# functions. For a 3-parameter attitude error q = q_hat (x) exp(dtheta) use
+# quat_tangent(q_hat) (dq/ddtheta) to map them.
+
+def quat_left(q: np.ndarray) -> np.ndarray:
+    """L(q), 4x4: q (x) p = L(q) p."""
+    w, x, y, z = q
+    return np.array([[w, -x, -y, -z], [x, w, -z, y], [y, z, w, -x], [z, -y, x, w]])
+
+
+def quat_right(p: np.ndarray) -> np.ndarray:
+    """Rt(p), 4x4: q (x) p = Rt(p) q."""
+    w, x, y, z = p
+    return np.array([[w, -x, -y, -z], [x, w, z, -y], [y, -z, w, x], [z, y, -x, w]])
+
+
+def quat_tangent(q: np.ndarray) -> np.ndarray:
+    """d(q (x) exp(dtheta)) / d dtheta at 0, 4x3 (= 1/2 L(q)[:, 1:], right perturbation in {B})."""
+    w, x, y, z = q
+    return 0.5 * np.array([[-x, -y, -z], [w, -z, y], [z, w, -x], [-y, x, w]])
+
+
+def rotate_jacobian(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """d(R(q) v)/dq, 3x4. R(q) v = v + 2w (u x v) + 2 u x (u x v), u = q[1:]."""
+    w, x, y, z = q
+    a, b, c = v
+    cx, cy, cz = y * c - z * b, z * a - x * c, x * b - y * a    # u x v
+    d = x * a + y * b + z * c                                     # u . v
+    # d/du [2w u x v] = -2w S(v);  d/du [2 u x (u x v)] = 2 (u v^T + (u.v) I - 2 v u^T)
+    return np.array([
+        [2 * cx, 2 * (x * a + d - 2 * a * x), 2 * (w * c + x * b - 2 * a * y), 2 * (-w * b + x * c - 2 * a * z)],
+        [2 * cy, 2 * (-w * c + y * a - 2 * b * x), 2 * (y * b + d - 2 * b * y), 2 * (w * a + y * c - 2 * b * z)],
+        [2 * cz, 2 * (w * b + z * a - 2 * c * x), 2 * (-w * a + z * b - 2 * c * y), 2 * (z * c + d - 2 * c * z)],
+    ])
+
+
+def rotate_inverse_jacobian(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """d(R(q)^T v)/dq, 3x4. R(q)^T v = v - 2w (u x v) + 2 u x (u x v)."""
+    J = rotate_jacobian(q, v)
+    # R^T(q) = R(q*): the u-part keeps its sign in the quadratic term and flips in the w u x v term.
+    w = q[0]
+    a, b, c = v
+    J[:, 0] = -J[:, 0]
+    J[:, 1:] += 4 * w * np.array([[0.0, -c, b], [c, 0.0, -a], [-b, a, 0.0]])
+    return J
+
+
+def euler_jacobian(q: np.ndarray) -> np.ndarray:
+    """d[roll, pitch, yaw]/dq, 3x4, of euler_from_quat (pitch away from +/-90 deg)."""
+    w, x, y, z = q
+    a_r, b_r = 2 * (w * x + y * z), 1 - 2 * (x * x + y * y)
+    s = 2 * (w * y - z * x)
+    a_y, b_y = 2 * (w * z + x * y), 1 - 2 * (y * y + z * z)
+    nr, ny = a_r * a_r + b_r * b_r, a_y * a_y + b_y * b_y
+    cp = np.sqrt(max(1.0 - s * s, 1e-300))
+    # atan2(a, b)' = (b a' - a b') / (a^2 + b^2)
+    return np.array([
+        [2 * b_r * x / nr, (2 * b_r * w + 4 * a_r * x) / nr, (2 * b_r * z + 4 * a_r * y) / nr, 2 * b_r * y / nr],
+        [2 * y / cp, -2 * z / cp, 2 * w / cp, -2 * x / cp],
+        [2 * b_y * z / ny, 2 * b_y * y / ny, (2 * b_y * x + 4 * a_y * y) / ny, (2 * b_y * w + 4 * a_y * z) / ny],
+    ])
+
+
+def quat_exp_jacobian(rotvec: np.ndarray) -> np.ndarray:
+    """d quat_exp(phi) / d phi, 4x3 (smooth through phi = 0)."""
+    phi = np.asarray(rotvec, dtype=float)
+    a2 = float(phi @ phi)
+    a = np.sqrt(a2)
+    if a < 1e-4:  # series: cos(a/2) ~ 1 - a^2/8, sin(a/2)/a ~ 1/2 - a^2/48
+        s, ds = 0.5 - a2 / 48.0, -1.0 / 24.0 + a2 / 960.0   # ds = (d s/da) / a
+    else:
+        s = np.sin(a / 2) / a
+        ds = (0.5 * np.cos(a / 2) / a - np.sin(a / 2) / a2) / a
+    J = np.empty((4, 3))
+    J[0] = -0.5 * s * phi            # d cos(a/2) = -sin(a/2)/2 * phi/a
+    J[1:] = s * np.eye(3) + ds * np.outer(phi, phi)
+    return J

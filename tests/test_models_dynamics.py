@@ -1,0 +1,185 @@
+"""Process model (MODELS.md 2): the Coriolis form against MODELS.md's terms, every analytic
+Jacobian against central finite differences at random states, the two discretisations."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from drivers.icd import G
+from ekf.dynamics import VehicleModel
+from ekf.quat import quat_exp, quat_mult
+from ekf.state import IQ, IR, IT, IV, IW, NX, make_state
+
+N_STATES = 60
+H_FD = 1e-6
+RTOL = 1e-6   # |J - J_fd| <= RTOL * (1 + max|J|), elementwise max
+
+
+def rich_config(cfg, seed=7):
+    """The nominal vehicle with full (non-diagonal) added mass and drag and an off-axis r_b,
+    so that every coupling term of the model is exercised."""
+    rng = np.random.default_rng(seed)
+    a = rng.normal(0, 8.0, (6, 6))
+    ma = np.array(cfg.vehicle.added_mass) + (a + a.T) / 2 * 0.5
+    ma = ma + np.eye(6) * max(0.0, 1.0 - np.linalg.eigvalsh(ma).min())
+    d = rng.normal(0, 20.0, (6, 6))
+    dq = np.array(cfg.vehicle.drag_quadratic) + (d + d.T) / 2 * 0.3
+    veh = dataclasses.replace(cfg.vehicle, added_mass=ma, drag_quadratic=dq,
+                              centre_of_buoyancy_m=np.array([0.02, -0.01, -0.10]),
+                              inertia_kg_m2=np.array([[14.0, 0.5, -0.3], [0.5, 12.0, 0.2], [-0.3, 0.2, 16.0]]))
+    return cfg.replace(vehicle=veh)
+
+
+def random_states(n, seed=1):
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        x = make_state(rng.normal(0, 0.6, 3), rng.normal(0, 0.6, 3), rng.normal(0, 5, 3), q, rng.uniform(0, 40))
+        u = rng.uniform(-30, 40, 5)
+        out.append((x, u))
+    return out
+
+
+def fd_jacobian(fun, x, h=H_FD):
+    x = np.asarray(x, dtype=float)
+    cols = []
+    for i in range(x.size):
+        e = np.zeros_like(x)
+        e[i] = h
+        cols.append((np.asarray(fun(x + e)) - np.asarray(fun(x - e))) / (2 * h))
+    return np.stack(cols, axis=-1)
+
+
+def rel_err(J, J_fd):
+    return float(np.max(np.abs(J - J_fd)) / (1.0 + np.max(np.abs(J_fd))))
+
+
+@pytest.fixture(params=["nominal", "rich"])
+def model(request, cfg):
+    return VehicleModel(cfg if request.param == "nominal" else rich_config(cfg))
+
+
+def test_coriolis_and_forces_match_models_md(model):
+    """M nu_dot equals MODELS.md's right-hand side written term by term."""
+    m, ib, ma, r_b = model.mass_kg, model.inertia_kg_m2, model.added_mass, model.r_b
+    for x, u in random_states(20, seed=3):
+        v, w, q = x[IV], x[IW], x[IQ]
+        nu = x[:6]
+        a1 = ma[:3] @ nu
+        a2 = ma[3:] @ nu
+        c_rb = np.concatenate([m * np.cross(w, v), np.cross(w, ib @ w)])
+        c_a = np.concatenate([np.cross(w, a1), np.cross(v, a1) + np.cross(w, a2)])
+        drag = np.abs(nu) * (model.D_quad @ nu) + model.D_lin * nu
+        from ekf.quat import quat_to_rot
+        k = quat_to_rot(q).T @ np.array([0.0, 0.0, 1.0])
+        f_b = -model.buoyancy_n * k
+        grav = np.concatenate([m * G * k + f_b, np.cross(r_b, f_b)])
+        tau = model.tau_thrusters(u)
+        rhs = tau - c_rb - c_a - drag + grav
+        np.testing.assert_allclose(model.M @ model.nu_dot(nu, q, u), rhs, rtol=1e-12, atol=1e-9)
+
+
+def test_thruster_geometry_nominal(cfg):
+    """Equal horizontal pair: pure surge; differential pair: pure yaw of 2 * 0.55 F."""
+    vm = VehicleModel(cfg)
+    np.testing.assert_allclose(vm.tau_thrusters([10, 10, 0, 0, 0]), [20, 0, 0, 0, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(vm.tau_thrusters([10, -10, 0, 0, 0]), [0, 0, 0, 0, 0, 11.0], atol=1e-12)
+    # Vertical trim 0.4 (t3 + t4) = 0.5 t5: no pitch moment.
+    np.testing.assert_allclose(vm.tau_thrusters([0, 0, 5, 5, 8]), [0, 0, 18, 0, 0, 0], atol=1e-12)
+
+
+def test_nu_dot_jacobian_vs_finite_differences(model):
+    worst = 0.0
+    for x, u in random_states(N_STATES):
+        nu, q = x[:6], x[IQ]
+        j_nu, j_q = model.nu_dot_jacobian(nu, q, u)
+        worst = max(worst, rel_err(j_nu, fd_jacobian(lambda n: model.nu_dot(n, q, u), nu)),
+                    rel_err(j_q, fd_jacobian(lambda qq: model.nu_dot(nu, qq, u), q)))
+        fd_u = fd_jacobian(lambda uu: model.nu_dot(nu, q, uu), u)
+        worst = max(worst, rel_err(model.nu_dot_input_jacobian, fd_u))
+    assert worst < RTOL, worst
+
+
+def test_continuous_jacobian_vs_finite_differences(model):
+    worst = 0.0
+    for x, u in random_states(N_STATES, seed=2):
+        worst = max(worst, rel_err(model.jacobian(x, u), fd_jacobian(lambda xx: model.f(xx, u), x)))
+    assert worst < RTOL, worst
+
+
+def test_euler_step_jacobian_is_exact(model):
+    """The Euler step's Jacobian (with both normalisations) vs FD of the step itself."""
+    worst = 0.0
+    for x, u in random_states(N_STATES, seed=4):
+        for dt in (0.01, 0.1):
+            F = model.step_jacobian(x, u, dt, "euler")
+            worst = max(worst, rel_err(F, fd_jacobian(lambda xx: model.step(xx, u, dt, "euler"), x)))
+    assert worst < RTOL, worst
+
+
+def test_rk4_step_jacobian_taylor_accuracy(model):
+    """F = I + A dt + (A dt)^2/2 + (A dt)^3/6 vs FD of the actual RK4 step. The error of (F - I)
+    relative to |F - I| is measured 5.7e-3 (rich config) / 1e-3 at 10 ms and 1.5e-4 at 2 ms:
+    it falls faster than dt (the missing dA/dt dt^2/2 term is small for this slow vehicle)."""
+    errs = {}
+    for dt in (0.01, 0.002):
+        worst = 0.0
+        for x, u in random_states(N_STATES, seed=5):
+            F = model.step_jacobian(x, u, dt, "rk4")
+            Ffd = fd_jacobian(lambda xx: model.step(xx, u, dt, "rk4"), x)
+            worst = max(worst, float(np.max(np.abs(F - Ffd)) / np.max(np.abs(Ffd - np.eye(NX)))))
+        errs[dt] = worst
+    assert errs[0.01] < 1e-2, errs
+    assert errs[0.002] < 5e-4, errs
+
+
+@pytest.mark.parametrize("method", ["rk4", "euler"])
+def test_step_keeps_unit_quaternion_and_temperature(model, method):
+    for x, u in random_states(20, seed=6):
+        x = x.copy()
+        x[IQ] *= 1.3       # a non-unit input is normalised first
+        y = model.step(x, u, 0.05, method)
+        assert abs(np.linalg.norm(y[IQ]) - 1.0) < 1e-14
+        assert y[IT] == x[IT]
+
+
+def test_rk4_constant_rate_is_the_quaternion_exponential(cfg):
+    """Torque-free spin about a principal axis (no drag, no buoyancy moment, neutral): w stays
+    constant and the RK4 attitude is exactly q_k (x) exp(w dt / 2) (quat_exp of w dt)."""
+    veh = dataclasses.replace(cfg.vehicle, drag_quadratic=np.zeros((6, 6)), drag_linear=np.zeros(6),
+                              centre_of_buoyancy_m=np.zeros(3),
+                              displacement_m3=cfg.vehicle.mass_kg / cfg.vehicle.water_density_kg_m3)
+    vm = VehicleModel(cfg.replace(vehicle=veh))
+    q = np.array([0.9, 0.1, -0.3, 0.2])
+    q /= np.linalg.norm(q)
+    w = np.array([0.0, 0.0, 1.7])
+    x = make_state(w=w, q=q)
+    dt = 0.05
+    for _ in range(100):
+        y = vm.step(x, np.zeros(5), dt)
+        np.testing.assert_allclose(y[IW], w, atol=1e-12)
+        np.testing.assert_allclose(y[IQ], quat_mult(x[IQ], quat_exp(w * dt)), atol=1e-14)
+        x = y
+
+
+def test_unknown_method_is_a_clear_error(cfg):
+    vm = VehicleModel(cfg)
+    with pytest.raises(ValueError, match="unknown integration method"):
+        vm.step(make_state(), np.zeros(5), 0.01, "midpoint")
+    with pytest.raises(ValueError, match="unknown integration method"):
+        vm.step_jacobian(make_state(), np.zeros(5), 0.01, "midpoint")
+
+
+def test_f_layout(cfg):
+    """dr/dt = R(q) v and dq/dt = 1/2 q (x) [0, w] in the right slots."""
+    vm = VehicleModel(cfg)
+    q = np.array([np.cos(0.3), 0.0, 0.0, np.sin(0.3)])   # yaw 0.6 rad
+    x = make_state(v=[1.0, 0.0, 0.0], w=[0.0, 0.0, 0.2], q=q)
+    d = vm.f(x, np.zeros(5))
+    np.testing.assert_allclose(d[IR], [np.cos(0.6), np.sin(0.6), 0.0], atol=1e-12)
+    np.testing.assert_allclose(d[IQ], 0.5 * quat_mult(q, np.array([0.0, 0.0, 0.0, 0.2])), atol=1e-15)
+    assert d[IT] == 0.0
