@@ -194,8 +194,18 @@ class Mavlink:
     gcs_system_ids: tuple[int, ...]
     signing_key_file: str
     heartbeat_rate_hz: float = param(0.1, 50.0)
-    attitude_rate_hz: float = param(0.1, 200.0)
-    position_rate_hz: float = param(0.1, 200.0)
+    # Stream rates by ArduPilot stream group (SR0_* parameters); 0 stops a group.
+    attitude_rate_hz: float = param(0.0, 200.0)         # EXTRA1: ATTITUDE, ATTITUDE_QUATERNION
+    position_rate_hz: float = param(0.0, 200.0)         # POSITION: GLOBAL/LOCAL_POSITION, ODOMETRY
+    raw_sensors_rate_hz: float = param(0.0, 200.0)      # RAW_SENS: SCALED_IMU, SCALED_PRESSURE
+    extended_status_rate_hz: float = param(0.0, 50.0)   # EXT_STAT: SYS_STATUS
+    hud_rate_hz: float = param(0.0, 200.0)              # EXTRA2: VFR_HUD
+    extra3_rate_hz: float = param(0.0, 50.0)            # EXTRA3: SYSTEM_TIME, EKF_STATUS_REPORT, ...
+    link_timeout_s: float = param(0.5, 600.0)           # a GCS silent this long is reported lost
+    state_timeout_s: float = param(0.01, 60.0)          # older state is not forwarded
+    surface_pressure_pa: float = param(50_000.0, 120_000.0)  # SCALED_PRESSURE absolute = this + gauge
+    params_file: str                                    # overlay TOML of parameters set over MAVLink
+    tlog_file: str                                      # "": no telemetry log
 
 
 @dataclass(frozen=True)
