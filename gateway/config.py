@@ -119,6 +119,7 @@ class Tcm2:
     baudrate: int = param(300, 4_000_000)
     restart_silence_s: float = param(0.05, 60.0)
     reconnect_interval_s: float = param(0.01, 60.0)
+    module_delay_s: float = param(0.0, 1.0)  # measurement to first byte; the wire time is added per word
 
 
 @dataclass(frozen=True)
