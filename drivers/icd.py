@@ -183,3 +183,10 @@ def wrap_heading_deg(h: float) -> float:
     """0.0 <= h < 360.0 at the module's 0.1 deg resolution."""
     h = round(h % 360.0, 1)
     return 0.0 if h >= 360.0 else h
+
+
+# ---------------------------------------------------------------- driver-side plausibility (H3)
+# The transducer's output span (ICD: "ratiometric 0.5-4.5 V"); a reading beyond it by more
+# than the margin (after the ratiometric rescale) is out of range, not a depth.
+DEPTH_OUTPUT_MIN_V, DEPTH_OUTPUT_MAX_V, DEPTH_OUTPUT_MARGIN_V = 0.5, 4.5, 0.1
+DEPTH_SLOTS_PER_WRAP = len(range(0, SEQ_MODULO, DEPTH_EVERY_SEQ))  # 52 DEPTH frames per seq wrap

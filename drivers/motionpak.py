@@ -1,0 +1,338 @@
+"""MotionPak over ADC1: the three frames of a conversion (MP_GYRO, MP_ACCEL, MP_AUX) grouped by
+``seq`` into one calibrated :class:`MotionPakSample` in {B}. Pure: frames in, samples out.
+
+What the ICD leaves to the driver, decided here:
+
+- Grouping. Frames of one conversion share ``seq``; the bus may reorder or drop them. A
+  conversion is published as soon as its three frames are in. One still missing a frame
+  ``group_timeout_s`` after its first frame arrived (timed on the frames' own receive
+  timestamps, so replay behaves as live) is published with ``partial=True`` and ``None`` for
+  the lost frame's quantities. Samples leave strictly in conversion order: a complete
+  conversion waits behind an older unresolved one (at most ``group_timeout_s``), so sensor
+  times are monotonic downstream.
+- Gaps. A conversion none of whose frames ever came is one gap, counted exactly, including
+  across the 255 -> 0 wrap. Beyond one wrap (an outage of more than 2.56 s) the number of
+  wraps is taken from the elapsed receive time. A conversion whose frames come after a later
+  conversion's (reordering) is not a gap if it comes within ``group_timeout_s``.
+- Late and duplicate frames (after their conversion was published, or twice) are rejected
+  and counted, never merged into a later conversion.
+- Restart (status bit2, or the heartbeat's boot-up, see :mod:`drivers.can_decoder`): what
+  is pending is published, missing conversions are counted as gaps, and seq tracking starts
+  again from the next frame without counting a gap; the first conversion carries
+  ``restart=True``. A restart without either sign looks like lost data and is counted so.
+- Validity: status bit1 in any frame, or the reference monitor outside 2.45-2.55 V, makes
+  the conversion invalid (``valid=False``, values still shown). So does a temperature channel
+  at full scale, or an unknown temperature when the calibration needs one.
+- Clipping: an axis is clipped when its channel is at full scale (+/-32767, -32768); status
+  bit0 without such a channel marks the whole frame clipped (counted as inconsistent). After
+  calibration an output axis is clipped when it depends (through S^-1) on a clipped channel.
+- Calibration (MODELS.md section 3, reading = S true + k T + b): true = S^-1 (reading - k T - b),
+  T the MotionPak temperature of the same conversion (else the last one seen).
+- Sample time = earliest receive timestamp of the conversion's frames - ``latency_s``
+  (GYRO is sent first, at sample time + latency).
+"""
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+
+import numpy as np
+
+from drivers import icd
+from drivers.base import Counters
+from gateway.config import Config
+from gateway.schema import MotionPakSample
+
+GYRO, ACCEL, AUX = 0, 1, 2
+FRAME_KIND = {icd.MP_GYRO: GYRO, icd.MP_ACCEL: ACCEL, icd.MP_AUX: AUX}
+_RECENT_KEEP = 64  # published conversions remembered (late/duplicate detection, depth cross-check)
+
+
+def seq_advance(last_seq: int, last_t: float, seq: int, t: float, period_s: float) -> int:
+    """Conversions from ``last_seq`` forward to ``seq`` (1 = the next one), 8-bit wrap resolved.
+
+    ``(seq - last_seq) mod 256`` plus as many whole wraps as the elapsed receive time says.
+    """
+    d = (seq - last_seq) % icd.SEQ_MODULO
+    dt = t - last_t
+    if period_s > 0 and math.isfinite(dt) and dt > 0:
+        d += icd.SEQ_MODULO * max(0, round((dt / period_s - d) / icd.SEQ_MODULO))
+    return d
+
+
+class ImuCalibration:
+    """true = S^-1 (reading - k T - b) per instrument (MODELS.md section 3)."""
+
+    def __init__(self, cfg: Config, apply: bool = True):
+        cal = cfg.calibration
+        eye, zero = np.eye(3), np.zeros(3)
+        self.gyro_Sinv = np.linalg.inv(cal.gyro_sensitivity) if apply else eye
+        self.gyro_k = np.array(cal.gyro_temp_coeff_rad_s_per_c) if apply else zero
+        self.gyro_b = np.array(cal.gyro_bias_rad_s) if apply else zero
+        self.accel_Sinv = np.linalg.inv(cal.accel_sensitivity) if apply else eye
+        self.accel_k = np.array(cal.accel_temp_coeff_m_s2_per_c) if apply else zero
+        self.accel_b = np.array(cal.accel_bias_m_s2) if apply else zero
+        # Which readings each output axis depends on (for clipping after the inversion).
+        self.gyro_dep = np.abs(self.gyro_Sinv) > 1e-12
+        self.accel_dep = np.abs(self.accel_Sinv) > 1e-12
+
+    def needs_temperature(self, which: str) -> bool:
+        return bool(np.any(self.gyro_k if which == "gyro" else self.accel_k))
+
+    def gyro(self, w_m: np.ndarray, temp_c: float | None) -> np.ndarray:
+        return self.gyro_Sinv @ (w_m - self.gyro_k * (temp_c or 0.0) - self.gyro_b)
+
+    def accel(self, a_m: np.ndarray, temp_c: float | None) -> np.ndarray:
+        return self.accel_Sinv @ (a_m - self.accel_k * (temp_c or 0.0) - self.accel_b)
+
+
+class _Conv:
+    __slots__ = ("index", "seq", "t_first", "frames", "restart")
+
+    def __init__(self, index: int, seq: int, t: float, restart: bool):
+        self.index, self.seq, self.t_first, self.restart = index, seq, t, restart
+        self.frames: list = [None, None, None]  # (counts tuple, status) per GYRO, ACCEL, AUX
+
+    @property
+    def complete(self) -> bool:
+        return all(f is not None for f in self.frames)
+
+    @property
+    def mask(self) -> int:
+        return sum(1 << k for k, f in enumerate(self.frames) if f is not None)
+
+
+class MotionPakAssembler:
+    """Frames (already decoded to counts) in, :class:`MotionPakSample` out, in conversion order."""
+
+    def __init__(self, cfg: Config, counters: Counters, apply_calibration: bool = True):
+        mp = cfg.sensors.motionpak
+        self.icd = cfg.icd
+        self.period_s = 1.0 / mp.rate_hz
+        self.timeout_s = mp.group_timeout_s
+        self.latency_s = mp.latency_s
+        # How many conversions back a frame may still belong to (reordering within the timeout).
+        self.window = max(2, math.ceil(self.timeout_s / self.period_s) + 1)
+        self.cal = ImuCalibration(cfg, apply_calibration)
+        self.c = counters
+        self._pending: dict[int, _Conv] = {}
+        self._missing: dict[int, float] = {}            # index -> receive time it was found missing
+        self._recent: OrderedDict[int, tuple] = OrderedDict()  # index -> (seq, mask, t_first, valid, restart)
+        self._last_index: int | None = None
+        self._last_seq = 0
+        self._last_t = 0.0
+        self._fresh = 0                                  # base for indices after a resync
+        self._booted = False                             # a boot-up heartbeat announced the restart
+        self._now = -math.inf
+        self.last_temperature_c: float | None = None
+
+    # ------------------------------------------------------------------ input
+
+    def add(self, frame_id: int, seq: int, counts: tuple, status: int, t: float) -> list[MotionPakSample]:
+        kind = FRAME_KIND[frame_id]
+        self._now = max(self._now, t)
+        out: list[MotionPakSample] = []
+        idx = self._locate(seq, t)
+        first = bool(status & icd.STATUS_FIRST)
+        if idx is not None and first and not self._is_restart(idx):
+            idx = None  # bit2 on what looked like a known conversion: the node started again
+        if idx is None:
+            if first and not self._booted:
+                out += self.resync("status bit2 (first conversion after node start)")
+            idx = self._new_index(seq, t)
+            restart = first or self._booted
+            self._booted = False
+            self._pending[idx] = _Conv(idx, seq, t, restart)
+            self.c.inc("mp_conversions_started")
+        elif idx in self._missing:
+            del self._missing[idx]
+            self.c.inc("mp_conversions_reordered")
+            self._pending[idx] = _Conv(idx, seq, t, first)
+        elif idx in self._recent:
+            mask = self._recent[idx][1]
+            if mask & (1 << kind):
+                self.c.reject("duplicate_frame", f"0x{frame_id:03X} seq {seq} twice")
+            else:
+                self.c.reject("late_frame", f"0x{frame_id:03X} seq {seq} after its conversion was published")
+            return out + self._release()
+        conv = self._pending[idx]
+        if conv.frames[kind] is not None:
+            self.c.reject("duplicate_frame", f"0x{frame_id:03X} seq {seq} twice")
+            return out + self._release()
+        conv.frames[kind] = (counts, status)
+        conv.t_first = min(conv.t_first, t)
+        return out + self._release()
+
+    def tick(self, now: float) -> list[MotionPakSample]:
+        """Advance time without a frame (live: nothing on the bus)."""
+        self._now = max(self._now, now)
+        return self._release()
+
+    def flush(self) -> list[MotionPakSample]:
+        """Publish everything pending (end of a capture); missing conversions become gaps."""
+        return self._release(math.inf)
+
+    def resync(self, reason: str) -> list[MotionPakSample]:
+        """ADC1 restarted: publish what is pending, then track seq afresh from the next frame."""
+        out = self.flush()
+        self.c.inc("adc1_restarts")
+        self.c.note("restart", f"ADC1 restart ({reason}): seq tracking resynchronised")
+        if self._last_index is not None:
+            self._fresh = self._last_index + 2 * icd.SEQ_MODULO
+        self._last_index = None
+        self._recent.clear()
+        return out
+
+    def boot_up(self) -> list[MotionPakSample]:
+        """The heartbeat said boot-up: resync now; the next conversion is the first one."""
+        out = self.resync("heartbeat boot-up")
+        self._booted = True
+        return out
+
+    def verdict(self, seq: int, t: float) -> bool | None:
+        """Validity of the conversion with this seq if it was seen recently (for DEPTH)."""
+        idx = self._locate(seq, t)
+        if idx is None:
+            return None
+        if idx in self._recent:
+            return self._recent[idx][3]
+        conv = self._pending.get(idx)
+        if conv is None:
+            return None
+        return not any(f is not None and f[1] & icd.STATUS_REF_FAULT for f in conv.frames)
+
+    # ------------------------------------------------------------------ seq tracking
+
+    def _is_restart(self, idx: int) -> bool:
+        if idx in self._pending:
+            return self._pending[idx].restart
+        if idx in self._recent:
+            return self._recent[idx][4]
+        return False
+
+    def _time_of(self, idx: int) -> float:
+        if idx in self._pending:
+            return self._pending[idx].t_first
+        if idx in self._recent:
+            return self._recent[idx][2]
+        return self._missing.get(idx, -math.inf)
+
+    def _locate(self, seq: int, t: float) -> int | None:
+        """The index of a known (pending, missing or recently published) conversion, or None."""
+        if self._last_index is None:
+            return None
+        back = (self._last_seq - seq) % icd.SEQ_MODULO
+        if back > self.window:
+            return None
+        idx = self._last_index - back
+        if idx in self._pending or idx in self._missing or idx in self._recent:
+            # The same seq a wrap later is another conversion.
+            if abs(t - self._time_of(idx)) < 0.5 * icd.SEQ_MODULO * self.period_s:
+                return idx
+        return None
+
+    def _new_index(self, seq: int, t: float) -> int:
+        if self._last_index is None:
+            idx = self._fresh + seq
+        else:
+            adv = seq_advance(self._last_seq, self._last_t, seq, t, self.period_s)
+            if adv == 0:  # same seq, no time passed, not known: only after timestamps ran backwards
+                adv = icd.SEQ_MODULO
+            idx = self._last_index + adv
+            lost = adv - 1
+            # Recent ones may still come (reordering); older ones are gone for good.
+            for j in range(max(self._last_index + 1, idx - self.window), idx):
+                self._missing[j] = t
+            direct = max(0, lost - self.window)
+            if direct:
+                self.c.inc("mp_gaps", direct)
+                self.c.note("gap", f"{direct}+ conversions lost before seq {seq}")
+        self._last_index, self._last_seq, self._last_t = idx, seq, t
+        return idx
+
+    # ------------------------------------------------------------------ output
+
+    def _release(self, now: float | None = None) -> list[MotionPakSample]:
+        now = self._now if now is None else now
+        out = []
+        while self._pending or self._missing:
+            head = min(min(self._pending, default=math.inf), min(self._missing, default=math.inf))
+            if head in self._missing:
+                if now - self._missing[head] > self.timeout_s:
+                    del self._missing[head]
+                    self.c.inc("mp_gaps")
+                    self.c.note("gap", f"conversion {head % icd.SEQ_MODULO} lost")
+                    continue
+                break
+            conv = self._pending[head]
+            if conv.complete or now - conv.t_first > self.timeout_s:
+                del self._pending[head]
+                out.append(self._sample(conv))
+                continue
+            break
+        return out
+
+    def _sample(self, conv: _Conv) -> MotionPakSample:
+        c, cal, icd_cfg = self.c, self.cal, self.icd
+        g, a, x = conv.frames
+        partial = not conv.complete
+        valid = True
+        if any(f is not None and f[1] & icd.STATUS_REF_FAULT for f in conv.frames):
+            valid = False
+            c.inc("mp_ref_faults")
+        temp_c = vref_v = None
+        temp_ok = False
+        if x is not None:
+            (tc, vc), status = x[0][:2], x[1]
+            vref_v = float(icd.counts_to_volts(vc, icd_cfg))
+            temp_c = icd.temperature_counts_to_c(tc, icd_cfg)
+            rail = icd.at_full_scale([tc, vc])
+            if status & icd.STATUS_CLIPPED and not rail.any():
+                c.inc("mp_status_clip_inconsistent")
+                rail[:] = True
+            if not icd.vref_ok(vref_v, icd_cfg):
+                valid = False
+                c.inc("mp_vref_faults")
+            if rail[0]:
+                valid = False  # temperature at a rail: a fault, not a temperature
+                c.inc("mp_temperature_clipped")
+            else:
+                temp_ok = True
+                self.last_temperature_c = temp_c
+        temp_for_cal = temp_c if temp_ok else self.last_temperature_c
+
+        def triad(frame, to_si, correct, dep, which):
+            nonlocal valid
+            if frame is None:
+                return None, [False, False, False]
+            counts, status = frame
+            raw_clip = icd.at_full_scale(counts)
+            if status & icd.STATUS_CLIPPED and not raw_clip.any():
+                c.inc("mp_status_clip_inconsistent")
+                raw_clip = np.ones(3, dtype=bool)
+            if cal.needs_temperature(which) and temp_for_cal is None:
+                valid = False  # cannot compensate without a temperature
+            value = correct(to_si(counts, icd_cfg), temp_for_cal)
+            clipped = (dep & raw_clip[None, :]).any(axis=1)
+            return [float(v) for v in value], [bool(b) for b in clipped]
+
+        rate, gclip = triad(g, icd.gyro_counts_to_rad_s, cal.gyro, cal.gyro_dep, "gyro")
+        force, aclip = triad(a, icd.accel_counts_to_m_s2, cal.accel, cal.accel_dep, "accel")
+        if any(gclip):
+            c.inc("mp_gyro_clipped_conversions")
+        if any(aclip):
+            c.inc("mp_accel_clipped_conversions")
+        if partial:
+            c.inc("mp_partial_conversions")
+            c.inc("mp_frames_missing", 3 - bin(conv.mask).count("1"))
+        c.inc("mp_conversions")
+        if not valid:
+            c.inc("mp_invalid_conversions")
+        self._recent[conv.index] = (conv.seq, conv.mask, conv.t_first, valid, conv.restart)
+        while len(self._recent) > _RECENT_KEEP:
+            self._recent.popitem(last=False)
+        return MotionPakSample(
+            t_s=conv.t_first - self.latency_s, seq=conv.seq, rate_body_rad_s=rate,
+            specific_force_body_m_s2=force, temperature_c=temp_c, vref_v=vref_v,
+            gyro_clipped=gclip, accel_clipped=aclip, valid=valid, partial=partial,
+            restart=conv.restart)
