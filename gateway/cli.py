@@ -13,6 +13,7 @@ import sys
 
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "sim": ("tools.sim.cli", "run the simulated Kambara and write captures and truth"),
+    "calibrate": ("tools.calibration.cli", "fit MotionPak bias and sensitivity against robot-arm poses (paper section 5)"),
 }
 
 
