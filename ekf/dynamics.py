@@ -43,7 +43,7 @@ import math
 import numpy as np
 
 from drivers.icd import G, thruster_geometry
-from ekf.quat import quat_exp, quat_to_rot, rotate_jacobian, skew
+from ekf.quat import quat_to_rot, rotate_jacobian, skew
 from ekf.state import IQ, IR, IT, IV, IW, NX
 from gateway.config import Config
 
@@ -92,7 +92,10 @@ class VehicleModel:
         pos, dirs = thruster_geometry(cfg)
         self.B_thr = np.vstack([dirs.T, np.cross(pos, dirs).T])   # 6x5
         self._minv_b = self.M_inv @ self.B_thr
-        self._M_list = self.M.tolist()
+        self._MD = np.vstack([self.M, self.D_quad])
+        self._net_weight = self.weight_n - self.buoyancy_n
+        self._rb = self.r_b.tolist()
+        self._dl = self.D_lin.tolist()
 
     # ------------------------------------------------------------------ continuous model
 
@@ -100,59 +103,59 @@ class VehicleModel:
         """Generalised thruster force [F; moment] in {B} from the five forces (N)."""
         return self.B_thr @ np.asarray(force_n, dtype=float)
 
-    def _rest_force(self, nu: np.ndarray, q) -> np.ndarray:
-        """-C(nu) nu - D(nu) nu - D_lin nu + g(q): everything but the thrusters."""
-        p = self.M @ nu
-        p0, p1, p2, p3, p4, p5 = p.tolist()
-        v0, v1, v2, w0, w1, w2 = nu.tolist()
-        dq = self.D_quad @ nu
+    def _rest_force(self, nu: list, q) -> list:
+        """-C(nu) nu - D(nu) nu - D_lin nu + g(q): everything but the thrusters (floats: this
+        runs four times per RK4 step, and numpy is slow on 3-vectors)."""
+        pd = (self._MD @ np.array(nu)).tolist()      # [M nu ; D nu]
+        p0, p1, p2, p3, p4, p5, d0, d1, d2, d3, d4, d5 = pd
+        v0, v1, v2, w0, w1, w2 = nu
         k0, k1, k2 = _k_body(q)
-        gk = self.G_k
-        wb, bb = gk[0, 0], self.buoyancy_n
-        rb0, rb1, rb2 = self.r_b.tolist()
-        # C nu = [w x p1 ; w x p2 + v x p1]
-        c = np.array([
-            w1 * p2 - w2 * p1,
-            w2 * p0 - w0 * p2,
-            w0 * p1 - w1 * p0,
-            w1 * p5 - w2 * p4 + v1 * p2 - v2 * p1,
-            w2 * p3 - w0 * p5 + v2 * p0 - v0 * p2,
-            w0 * p4 - w1 * p3 + v0 * p1 - v1 * p0,
-        ])
-        # g(q): net weight along k, buoyancy moment r_b x (-rho g V k)
-        grav = np.array([
-            wb * k0, wb * k1, wb * k2,
-            -bb * (rb1 * k2 - rb2 * k1), -bb * (rb2 * k0 - rb0 * k2), -bb * (rb0 * k1 - rb1 * k0),
-        ])
-        # D(nu) nu = Diag(|nu|) D nu  [3.4, "Hydrodynamic drag"], plus the linear term
-        return grav - c - np.abs(nu) * dq - self.D_lin * nu
+        wb, bb = self._net_weight, self.buoyancy_n
+        rb0, rb1, rb2 = self._rb
+        l0, l1, l2, l3, l4, l5 = self._dl
+        # C nu = [w x p1 ; w x p2 + v x p1] (module docstring); g(q) = [(mg - rho g V) k ;
+        # r_b x (-rho g V k)]; D(nu) nu = Diag(|nu|) D nu [3.4 "Hydrodynamic drag"] + D_lin nu.
+        return [
+            wb * k0 - (w1 * p2 - w2 * p1) - abs(v0) * d0 - l0 * v0,
+            wb * k1 - (w2 * p0 - w0 * p2) - abs(v1) * d1 - l1 * v1,
+            wb * k2 - (w0 * p1 - w1 * p0) - abs(v2) * d2 - l2 * v2,
+            -bb * (rb1 * k2 - rb2 * k1) - (w1 * p5 - w2 * p4 + v1 * p2 - v2 * p1) - abs(w0) * d3 - l3 * w0,
+            -bb * (rb2 * k0 - rb0 * k2) - (w2 * p3 - w0 * p5 + v2 * p0 - v0 * p2) - abs(w1) * d4 - l4 * w1,
+            -bb * (rb0 * k1 - rb1 * k0) - (w0 * p4 - w1 * p3 + v0 * p1 - v1 * p0) - abs(w2) * d5 - l5 * w2,
+        ]
 
     def nu_dot(self, nu, q, force_n) -> np.ndarray:
         """dnu/dt = M^-1 (tau_thr(u) - C nu - D nu + g(q)), (6,)."""
         nu = np.asarray(nu, dtype=float)
-        return self.M_inv @ self._rest_force(nu, q) + self._minv_b @ np.asarray(force_n, dtype=float)
+        return self.M_inv @ self._rest_force(nu.tolist(), q) + self._minv_b @ np.asarray(force_n, dtype=float)
 
     def nu_dot_jacobian(self, nu, q, force_n=None) -> tuple[np.ndarray, np.ndarray]:
         """(d nu_dot/d nu 6x6, d nu_dot/d q 6x4). (d nu_dot/d u = M^-1 B_thr, constant.)"""
         nu = np.asarray(nu, dtype=float)
-        p = self.M @ nu
-        v, w = nu[:3], nu[3:]
-        sw, sv = skew(w), skew(v)
+        pd = self._MD @ nu
+        p0, p1, p2, p3, p4, p5 = pd[:6].tolist()
+        v0, v1, v2, w0, w1, w2 = nu.tolist()
         # d(C nu)/d nu = [[S(w), 0], [S(v), S(w)]] M + [[0, -S(p1)], [-S(p1), -S(p2)]]
-        jc = np.empty((6, 6))
-        M = self.M
-        jc[:3] = sw @ M[:3]
-        jc[3:] = sv @ M[:3] + sw @ M[3:]
-        sp1 = skew(p[:3])
-        jc[:3, 3:] -= sp1
-        jc[3:, :3] -= sp1
-        jc[3:, 3:] -= skew(p[3:])
-        # d(Diag(|nu|) D nu)/d nu = Diag(sign(nu) D nu) + Diag(|nu|) D
-        jd = np.abs(nu)[:, None] * self.D_quad
-        jd[np.diag_indices(6)] += np.sign(nu) * (self.D_quad @ nu) + self.D_lin
-        j_nu = -self.M_inv @ (jc + jd)
-        j_q = self._minv_gk @ _k_body_jacobian(q)
-        return j_nu, j_q
+        K = np.array([
+            [0.0, -w2, w1, 0.0, 0.0, 0.0],
+            [w2, 0.0, -w0, 0.0, 0.0, 0.0],
+            [-w1, w0, 0.0, 0.0, 0.0, 0.0],
+            [0.0, -v2, v1, 0.0, -w2, w1],
+            [v2, 0.0, -v0, w2, 0.0, -w0],
+            [-v1, v0, 0.0, -w1, w0, 0.0],
+        ])
+        P = np.array([
+            [0.0, 0.0, 0.0, 0.0, p2, -p1],
+            [0.0, 0.0, 0.0, -p2, 0.0, p0],
+            [0.0, 0.0, 0.0, p1, -p0, 0.0],
+            [0.0, p2, -p1, 0.0, p5, -p4],
+            [-p2, 0.0, p0, -p5, 0.0, p3],
+            [p1, -p0, 0.0, p4, -p3, 0.0],
+        ])
+        # d(Diag(|nu|) D nu)/d nu = Diag(sign(nu) D nu) + Diag(|nu|) D; plus D_lin
+        J = K @ self.M + P + np.abs(nu)[:, None] * self.D_quad
+        J.flat[::7] += np.sign(nu) * pd[6:] + self.D_lin
+        return -(self.M_inv @ J), self._minv_gk @ _k_body_jacobian(q)
 
     @property
     def nu_dot_input_jacobian(self) -> np.ndarray:
@@ -181,17 +184,16 @@ class VehicleModel:
         x = np.asarray(x, dtype=float)
         q = x[IQ]
         A = np.zeros((NX, NX))
-        j_nu, j_q = self.nu_dot_jacobian(x[:6], q, force_n)
-        A[:6, :6] = j_nu
-        A[:6, IQ] = j_q
+        A[:6, :6], A[:6, IQ] = self.nu_dot_jacobian(x[:6], q, force_n)
         A[IR, IV] = quat_to_rot(q)
         A[IR, IQ] = rotate_jacobian(q, x[IV])
         qw, qx, qy, qz = q.tolist()
         w0, w1, w2 = x[IW].tolist()
         # d(1/2 q (x) [0,w])/dw = 1/2 Xi(q);  d/dq = 1/2 Omega(w)
-        A[IQ, IW] = 0.5 * np.array([[-qx, -qy, -qz], [qw, -qz, qy], [qz, qw, -qx], [-qy, qx, qw]])
-        A[IQ, IQ] = 0.5 * np.array([[0.0, -w0, -w1, -w2], [w0, 0.0, w2, -w1], [w1, -w2, 0.0, w0],
-                                    [w2, w1, -w0, 0.0]])
+        A[IQ, 3:13] = [[-0.5 * qx, -0.5 * qy, -0.5 * qz, 0.0, 0.0, 0.0, 0.0, -0.5 * w0, -0.5 * w1, -0.5 * w2],
+                       [0.5 * qw, -0.5 * qz, 0.5 * qy, 0.0, 0.0, 0.0, 0.5 * w0, 0.0, 0.5 * w2, -0.5 * w1],
+                       [0.5 * qz, 0.5 * qw, -0.5 * qx, 0.0, 0.0, 0.0, 0.5 * w1, -0.5 * w2, 0.0, 0.5 * w0],
+                       [-0.5 * qy, 0.5 * qx, 0.5 * qw, 0.0, 0.0, 0.0, 0.5 * w2, 0.5 * w1, -0.5 * w0, 0.0]]
         return A
 
     # ------------------------------------------------------------------ discrete steps
@@ -212,34 +214,37 @@ class VehicleModel:
             return out
         if method != "rk4":
             raise ValueError(f"unknown integration method {method!r}: expected 'rk4' or 'euler'")
-        h2 = 0.5 * dt
-        k1n, k1r, k1t = self._stage(nu0, q0, None, u)
-        k2n, k2r, k2t = self._stage(nu0 + h2 * k1n, q0, h2 * k1t, u)
-        k3n, k3r, k3t = self._stage(nu0 + h2 * k2n, q0, h2 * k2t, u)
-        k4n, k4r, k4t = self._stage(nu0 + dt * k3n, q0, dt * k3t, u)
-        s = dt / 6.0
-        out[:6] = nu0 + s * (k1n + 2.0 * (k2n + k3n) + k4n)
-        out[IR] = x[IR] + s * (k1r + 2.0 * (k2r + k3r) + k4r)
-        theta = s * (k1t + 2.0 * (k2t + k3t) + k4t)
-        qn = _qmul(q0, quat_exp(theta))
-        out[IQ] = qn / math.sqrt(float(qn @ qn))
+        bu = (self._minv_b @ u).tolist()
+        n0 = x[:6].tolist()
+        qt = q0.tolist()
+        h2, s6 = 0.5 * dt, dt / 6.0
+        k1n, k1r, k1t = self._stage(n0, qt, None, bu)
+        k2n, k2r, k2t = self._stage([a + h2 * b for a, b in zip(n0, k1n)], qt, [h2 * b for b in k1t], bu)
+        k3n, k3r, k3t = self._stage([a + h2 * b for a, b in zip(n0, k2n)], qt, [h2 * b for b in k2t], bu)
+        k4n, k4r, k4t = self._stage([a + dt * b for a, b in zip(n0, k3n)], qt, [dt * b for b in k3t], bu)
+        out[:6] = [a + s6 * (b1 + 2.0 * (b2 + b3) + b4) for a, b1, b2, b3, b4 in zip(n0, k1n, k2n, k3n, k4n)]
+        out[IR] = [a + s6 * (b1 + 2.0 * (b2 + b3) + b4) for a, b1, b2, b3, b4 in zip(x[IR].tolist(), k1r, k2r, k3r, k4r)]
+        theta = [s6 * (b1 + 2.0 * (b2 + b3) + b4) for b1, b2, b3, b4 in zip(k1t, k2t, k3t, k4t)]
+        qn = _qmul_exp(qt, theta)
+        nq = math.sqrt(sum(c * c for c in qn))
+        out[IQ] = [c / nq for c in qn]
         return out
 
-    def _stage(self, nu, q0, theta, u):
-        """One RK4 stage in (nu, r, theta): (nu_dot, r_dot, theta_dot)."""
-        w = nu[3:]
+    def _stage(self, nu: list, q0: list, theta, bu: list):
+        """One RK4 stage in (nu, r, theta): (nu_dot, r_dot, theta_dot), lists of floats."""
+        w0, w1, w2 = nu[3:]
         if theta is None:
-            q, thd = q0, w
+            q, thd = q0, (w0, w1, w2)
         else:
-            q = _qmul(q0, quat_exp(theta))
-            tw = np.array([theta[1] * w[2] - theta[2] * w[1], theta[2] * w[0] - theta[0] * w[2],
-                           theta[0] * w[1] - theta[1] * w[0]])
-            ttw = np.array([theta[1] * tw[2] - theta[2] * tw[1], theta[2] * tw[0] - theta[0] * tw[2],
-                            theta[0] * tw[1] - theta[1] * tw[0]])
-            thd = w + 0.5 * tw + ttw / 12.0      # dexp^-1_theta(w), truncated at O(theta^2)
-        nd = self.M_inv @ self._rest_force(nu, q) + self._minv_b @ u
-        rd = quat_to_rot(q) @ nu[:3]
-        return nd, rd, thd
+            q = _qmul_exp(q0, theta)
+            t0, t1, t2 = theta
+            a0, a1, a2 = t1 * w2 - t2 * w1, t2 * w0 - t0 * w2, t0 * w1 - t1 * w0          # theta x w
+            b0, b1, b2 = t1 * a2 - t2 * a1, t2 * a0 - t0 * a2, t0 * a1 - t1 * a0          # theta x (theta x w)
+            # dexp^-1_theta(w), truncated at O(theta^2)
+            thd = (w0 + 0.5 * a0 + b0 / 12.0, w1 + 0.5 * a1 + b1 / 12.0, w2 + 0.5 * a2 + b2 / 12.0)
+        nd = (self.M_inv @ np.array(self._rest_force(nu, q))).tolist()
+        nd = [a + b for a, b in zip(nd, bu)]
+        return nd, _rotate(q, nu[:3]), thd
 
     def step_jacobian(self, x, force_n, dt: float, method: str = "rk4") -> np.ndarray:
         """d x_{k+1} / d x_k, 14x14 (see the module docstring for each method's accuracy)."""
@@ -249,22 +254,25 @@ class VehicleModel:
         q0 = qin / nin
         xh = x.copy()
         xh[IQ] = q0
-        A = self.jacobian(xh, force_n)
-        Ah = A * dt
+        Ah = self.jacobian(xh, force_n) * dt
+        qt = q0.tolist()
+        w = x[IW].tolist()
         if method == "euler":
             F = _I14 + Ah
-            qn = q0 + dt * self.f(xh, force_n)[IQ]
+            qn = q0 + (0.5 * dt) * np.array(_qdot(qt, w))
         elif method == "rk4":
-            A2 = Ah @ Ah
-            F = _I14 + Ah + A2 @ (0.5 * _I14 + Ah / 6.0)
-            qn = _qmul(q0, quat_exp(x[IW] * dt))   # q_{k+1} to O(dt^2): enough for the projection
+            F = _I14 + Ah + (Ah @ Ah) @ (0.5 * _I14 + Ah / 6.0)
+            # q_{k+1} to O(dt^2): enough for the output projection
+            qn = np.array(_qmul_exp(qt, (w[0] * dt, w[1] * dt, w[2] * dt)))
         else:
             raise ValueError(f"unknown integration method {method!r}: expected 'rk4' or 'euler'")
-        # Input normalisation q0 = q/|q| and output normalisation, (I - n n^T)/|q|.
-        F[:, IQ] = F[:, IQ] @ ((np.eye(4) - np.outer(q0, q0)) / nin)
+        # Input normalisation q0 = q/|q|: d q0/dq = (I - q0 q0^T)/|q|; output likewise at q_{k+1}.
+        fq = F[:, IQ]
+        F[:, IQ] = (fq - np.outer(fq @ q0, q0)) / nin
         nn = math.sqrt(float(qn @ qn))
         n = qn / nn
-        F[IQ, :] = ((np.eye(4) - np.outer(n, n)) / nn) @ F[IQ, :]
+        fq = F[IQ, :]
+        F[IQ, :] = (fq - np.outer(n, n @ fq)) / nn
         return F
 
     # ------------------------------------------------------------------ energy (tests, tools)
@@ -279,6 +287,42 @@ class VehicleModel:
         x = np.asarray(x, dtype=float)
         k = np.array(_k_body(x[IQ]))
         return -(self.weight_n - self.buoyancy_n) * float(x[8]) + self.buoyancy_n * float(k @ self.r_b)
+
+
+def _rotate(q, v) -> tuple[float, float, float]:
+    """R(q) v = v + 2w (u x v) + 2 u x (u x v), floats."""
+    w, x, y, z = q
+    a, b, c = v
+    c0, c1, c2 = y * c - z * b, z * a - x * c, x * b - y * a
+    d0, d1, d2 = y * c2 - z * c1, z * c0 - x * c2, x * c1 - y * c0
+    return a + 2.0 * (w * c0 + d0), b + 2.0 * (w * c1 + d1), c + 2.0 * (w * c2 + d2)
+
+
+def _qmul_exp(p, theta) -> list:
+    """p (x) quat_exp(theta), floats (quat_exp: rotation vector theta, rad)."""
+    t0, t1, t2 = theta
+    a2 = t0 * t0 + t1 * t1 + t2 * t2
+    if a2 < 1e-16:
+        c, s = 1.0 - a2 / 8.0, 0.5 - a2 / 48.0
+    else:
+        a = math.sqrt(a2)
+        c, s = math.cos(0.5 * a), math.sin(0.5 * a) / a
+    qw, qx, qy, qz = c, s * t0, s * t1, s * t2
+    pw, px, py, pz = p
+    return [
+        pw * qw - px * qx - py * qy - pz * qz,
+        pw * qx + px * qw + py * qz - pz * qy,
+        pw * qy - px * qz + py * qw + pz * qx,
+        pw * qz + px * qy - py * qx + pz * qw,
+    ]
+
+
+def _qdot(q, w) -> list:
+    """q (x) [0, w], floats (dq/dt = 1/2 of it)."""
+    qw, qx, qy, qz = q
+    w0, w1, w2 = w
+    return [-qx * w0 - qy * w1 - qz * w2, qw * w0 + qy * w2 - qz * w1,
+            qw * w1 + qz * w0 - qx * w2, qw * w2 + qx * w1 - qy * w0]
 
 
 def _qmul(p, q) -> np.ndarray:
