@@ -1,0 +1,397 @@
+"""The estimator around the filter: sensor-time ordering, modes, pseudo-measurements, the
+NaN/PD guard and the bookkeeping that health reports. The same object runs live
+(gateway/estimator_service.py) and offline (tools/replay.py).
+
+Timing. Samples are pushed in arrival order; a heap keyed on sensor time releases them once
+the newest sensor time seen is ``reorder_window_s`` ahead (so a TCM2 word, whose sample time
+is ~55 ms before its last byte arrives, still goes in before the IMU samples after it). The
+filter predicts to each released sample's time; one older than the filter's time (it came
+later than the window allows) is counted in ``late_dropped`` and dropped.
+
+Modes. "model" while a fresh THRUST_CMD (not older than ``thrust_stale_s``) says the
+thrusters are enabled, else "kinematic" (ekf/filter.py). Depth and TCM2 are reported lost
+after ``sensor_lost_s`` of silence; the filter carries on without them.
+
+Kinematic-mode aids (there is no velocity sensor): at rest (gyro and specific-force
+magnitude steady over ``rest_window_s``) a zero-velocity and zero-rate update; in motion a
+weak bounded-velocity prior every ``velocity_prior_interval_s``.
+"""
+from __future__ import annotations
+
+import heapq
+import itertools
+import logging
+import math
+from collections import Counter, deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from drivers.icd import G
+from ekf.filter import (KambaraEKF, attitude_from_gravity_and_field, tilt_compensated_heading, NE)
+from gateway.config import Config
+from gateway.schema import (DepthSample, EstimatorHealth, MotionPakSample, Tcm2Sample, ThrustSample,
+                            VehicleState)
+
+log = logging.getLogger(__name__)
+
+STATE_COLUMNS = ("t,x,y,z,qw,qx,qy,qz,roll_deg,pitch_deg,yaw_deg,u,v,w,p,q,r,temp_c,"
+                 "sd_x,sd_y,sd_z,sd_roll_deg,sd_pitch_deg,sd_yaw_deg,sd_u,sd_v,sd_w").split(",")
+SENSORS = ("imu", "depth", "magnetometer", "inclinometer", "euler", "zero_velocity", "zero_rate",
+           "velocity_prior")
+# Order of simultaneous samples: thrust first (it is an input), then the IMU conversion.
+_PRIORITY = {ThrustSample: 0, MotionPakSample: 1, DepthSample: 2, Tcm2Sample: 3}
+
+
+@dataclass
+class Counts:
+    fused: Counter = field(default_factory=Counter)
+    rejected: Counter = field(default_factory=Counter)     # gated per sensor
+    skipped: Counter = field(default_factory=Counter)      # flagged invalid by the driver, not offered
+    late_dropped: int = 0
+    resets: int = 0
+    conversions: int = 0
+    mode_changes: int = 0
+    time_in_mode_s: Counter = field(default_factory=Counter)
+    last_reset_reason: str = ""
+
+
+class Estimator:
+    """Feed it driver samples (:meth:`push`); it calls ``on_state(row)`` once per MotionPak
+    conversion with the values of :data:`STATE_COLUMNS` (a tuple of floats)."""
+
+    def __init__(self, cfg: Config, on_state=None):
+        self.cfg = cfg
+        est = cfg.estimator
+        self.ekf = KambaraEKF(cfg)
+        self.on_state = on_state
+        self.window_s = est.reorder_window_s
+        self.counts = Counts()
+        self._heap: list = []
+        self._tick = itertools.count()
+        self._newest = -math.inf
+        self.initialised = False
+        self.heading_known = False
+        self._last_imu: MotionPakSample | None = None
+        self._gyro = np.zeros(3)
+        self._accel = np.array([0.0, 0.0, -G])
+        self._field: np.ndarray | None = None
+        self._thrust: ThrustSample | None = None
+        self._last_seen: dict[str, float] = {}
+        self._last_depth_m: float | None = None
+        self._good = None               # last healthy nominal state (for a reset)
+        self._good_t = -math.inf
+        self.mode = "kinematic"
+        self._gyro_clip, self._accel_clip = (False,) * 3, False
+        self._rest = deque(maxlen=max(2, int(round(est.rest_window_s * cfg.sensors.motionpak.rate_hz))))
+        self._prior_due = -math.inf
+        self.at_rest = False
+        self.fusion = est.tcm2_fusion
+        self.decl = math.radians(cfg.site.declination_deg)
+        self.row: tuple | None = None
+        self._sd_euler = (0.0, 0.0, 0.0)
+        self._sd_every = max(1, int(est.euler_sd_every))
+        self._sd_age = self._sd_every
+
+    # ------------------------------------------------------------------ input
+
+    def push(self, sample) -> None:
+        """A driver sample in arrival order; fuses whatever the reorder window releases."""
+        t = sample.t_s
+        heapq.heappush(self._heap, (t, _PRIORITY[type(sample)], next(self._tick), sample))
+        if t > self._newest:
+            self._newest = t
+        limit = self._newest - self.window_s
+        heap = self._heap
+        while heap and heap[0][0] <= limit:
+            self._process(heapq.heappop(heap)[3])
+
+    def flush(self) -> None:
+        """Fuse everything still buffered (end of a replay)."""
+        while self._heap:
+            self._process(heapq.heappop(self._heap)[3])
+
+    # ------------------------------------------------------------------ dispatch
+
+    def _process(self, s) -> None:
+        ekf = self.ekf
+        if self.initialised and s.t_s < ekf.t - 1e-9:
+            self.counts.late_dropped += 1
+            return
+        kind = type(s)
+        if kind is MotionPakSample:
+            self._imu(s)
+        elif kind is ThrustSample:
+            self._thrust = s
+            self._last_seen["thrust"] = s.t_s
+        elif not self.initialised:
+            if kind is Tcm2Sample and s.field_valid and s.field_body_ut is not None:
+                self._field = np.asarray(s.field_body_ut, dtype=float)
+            return
+        elif kind is DepthSample:
+            self._depth(s)
+        elif kind is Tcm2Sample:
+            self._tcm2(s)
+
+    def _predict_to(self, t: float) -> None:
+        ekf = self.ekf
+        if t <= ekf.t:
+            return
+        if self.mode == "model":
+            ekf.predict_model(t, self._thrust_force())
+        else:
+            ekf.predict_kinematic(t, self._gyro, self._accel, self._gyro_clip, self._accel_clip)
+
+    def _thrust_force(self):
+        th = self._thrust
+        if th is None or not th.enabled or th.emergency_stop:
+            return (0.0,) * 5
+        return th.force_n
+
+    # ------------------------------------------------------------------ MotionPak
+
+    def _imu(self, s: MotionPakSample) -> None:
+        est = self.cfg.estimator
+        self.counts.conversions += 1
+        self._last_seen["imu"] = s.t_s
+        ok = s.valid
+        if not ok:
+            self.counts.skipped["imu"] += 1
+        gyro_ok = ok and s.rate_body_rad_s is not None
+        accel_ok = ok and s.specific_force_body_m_s2 is not None
+        if not self.initialised:
+            if gyro_ok and accel_ok:
+                self._initialise(s)
+            return
+        prev_gyro = self._gyro
+        self._gyro_clip = tuple(s.gyro_clipped) if gyro_ok else (True, True, True)
+        self._accel_clip = any(s.accel_clipped) if accel_ok else True
+        new_gyro = np.asarray(s.rate_body_rad_s, dtype=float) if gyro_ok else prev_gyro
+        new_accel = np.asarray(s.specific_force_body_m_s2, dtype=float) if accel_ok else self._accel
+        self._update_mode(s.t_s)
+        ekf = self.ekf
+        dt = s.t_s - ekf.t
+        if self.mode == "kinematic":
+            # Trapezoidal inputs over the step: the mean of the last and this conversion.
+            self._gyro = 0.5 * (prev_gyro + new_gyro)
+            self._accel = 0.5 * (self._accel + new_accel)
+            self._predict_to(s.t_s)
+            self._gyro, self._accel = new_gyro, new_accel
+            if s.temperature_c is not None and ok:
+                ekf.update_temperature(s.temperature_c)
+        else:
+            self._gyro, self._accel = new_gyro, new_accel
+            self._predict_to(s.t_s)
+            gmask = tuple(not c for c in s.gyro_clipped)
+            amask = tuple(not c for c in s.accel_clipped)
+            inn = ekf.update_imu(s.rate_body_rad_s if gyro_ok else None,
+                                 s.specific_force_body_m_s2 if accel_ok else None,
+                                 s.temperature_c if ok else None, gyro_ok=gmask, accel_ok=amask)
+            self._count(inn)
+        self.counts.time_in_mode_s[self.mode] += max(dt, 0.0)
+        if gyro_ok and accel_ok:
+            self._rest_aids(s.t_s, new_gyro, new_accel)
+        if self.mode == "kinematic" and s.t_s >= self._prior_due and not self.at_rest:
+            self._prior_due = s.t_s + est.velocity_prior_interval_s
+            self._count(ekf.update_velocity("velocity_prior", (0.0, 0.0, 0.0), est.velocity_prior_sd_m_s,
+                                            gate=False))
+        self._emit(s.t_s)
+
+    def _rest_aids(self, t: float, gyro: np.ndarray, accel: np.ndarray) -> None:
+        """Zero-velocity / zero-rate updates while the IMU says the body is still."""
+        est = self.cfg.estimator
+        self._rest.append((float(gyro @ gyro), float(accel @ accel)))
+        if len(self._rest) < self._rest.maxlen:
+            self.at_rest = False
+            return
+        w2 = est.rest_rate_rad_s ** 2
+        lo, hi = (G - est.rest_accel_m_s2) ** 2, (G + est.rest_accel_m_s2) ** 2
+        still = all(g2 < w2 and lo < a2 < hi for g2, a2 in self._rest)
+        self.at_rest = still
+        if not still:
+            return
+        ekf = self.ekf
+        self._count(ekf.update_velocity("zero_velocity", (0.0, 0.0, 0.0), est.zero_velocity_sd_m_s))
+        self._count(ekf.update_zero_rate(gyro, ekf.cfg.sensors.motionpak.gyro_noise_density_rad_s_sqrt_hz
+                                         * math.sqrt(ekf.rate_hz)))
+
+    def _update_mode(self, t: float) -> None:
+        est = self.cfg.estimator
+        th = self._thrust
+        fresh = th is not None and t - th.t_s <= est.thrust_stale_s and th.enabled and not th.emergency_stop
+        want = "model" if fresh else "kinematic"
+        if want != self.mode:
+            self.counts.mode_changes += 1
+            log.info("estimator mode %s -> %s at t=%.3f", self.mode, want, t)
+            self.mode = want
+            if want == "model":
+                self.ekf.enter_model_mode()
+                # The model needs dnu/dt and its Jacobian at the current state before the
+                # first accelerometer update: one zero-length prediction provides them.
+                self.ekf._jac = self.ekf.model.nu_dot_jacobian(self.ekf.xn[0:6], self.ekf.xn[9:13],
+                                                               self.ekf.force_n)
+            else:
+                self.ekf.enter_kinematic_mode()
+
+    # ------------------------------------------------------------------ depth, TCM2
+
+    def _depth(self, s: DepthSample) -> None:
+        self._last_seen["depth"] = s.t_s
+        if not s.valid or s.clipped:
+            self.counts.skipped["depth"] += 1
+            return
+        self._predict_to(s.t_s)
+        self._count(self.ekf.update_depth(s.depth_m))
+        self._last_depth_m = s.depth_m
+
+    def _tcm2(self, s: Tcm2Sample) -> None:
+        self._last_seen["tcm2"] = s.t_s
+        ekf = self.ekf
+        self._predict_to(s.t_s)
+        field_ok = s.field_valid and s.field_body_ut is not None
+        if field_ok:
+            self._field = np.asarray(s.field_body_ut, dtype=float)
+        if not self.heading_known:
+            self._seed_heading(s, field_ok)
+            return
+        if self.fusion == "euler":
+            h = math.radians(s.heading_mag_deg) if s.heading_valid and s.heading_mag_deg is not None else None
+            tilt = s.tilt_valid and s.pitch_deg is not None and s.roll_deg is not None
+            if h is None and not tilt:
+                self.counts.skipped["euler"] += 1
+                return
+            self._count(ekf.update_euler(h, math.radians(s.pitch_deg) if tilt else None,
+                                         math.radians(s.roll_deg) if tilt else None))
+            return
+        if field_ok:
+            self._count(ekf.update_magnetometer(self._field))
+        else:
+            self.counts.skipped["magnetometer"] += 1
+        if self.mode == "model":
+            # In kinematic mode the "modelled" specific force is the accelerometer's own, so
+            # the compensated inclinometer would say nothing about attitude: skipped there.
+            if s.tilt_valid and s.pitch_deg is not None and s.roll_deg is not None:
+                self._count(ekf.update_inclinometer(math.radians(s.pitch_deg), math.radians(s.roll_deg)))
+            else:
+                self.counts.skipped["inclinometer"] += 1
+
+    def _seed_heading(self, s: Tcm2Sample, field_ok: bool) -> None:
+        """First heading (start or after a reset): tilt-compensated from the field with the
+        filter's own roll and pitch, else the TCM2's heading."""
+        ekf = self.ekf
+        roll, pitch, _ = np.radians(ekf.euler_deg_and_sd()[0])
+        if field_ok:
+            yaw = tilt_compensated_heading(self._field, roll, pitch) + self.decl
+        elif s.heading_valid and s.heading_mag_deg is not None:
+            yaw = math.radians(s.heading_mag_deg) + self.decl
+        else:
+            return
+        ekf.set_heading(yaw, math.radians(self.cfg.estimator.seed_heading_sd_deg))
+        self.heading_known = True
+
+    # ------------------------------------------------------------------ start, reset
+
+    def _initialise(self, s: MotionPakSample, reason: str = "") -> None:
+        est = self.cfg.estimator
+        a = np.asarray(s.specific_force_body_m_s2, dtype=float)
+        q = attitude_from_gravity_and_field(a, None, self.decl)
+        good = self._good
+        biases = (good[14:17].copy(), good[17:20].copy()) if good is not None else None
+        self.ekf.initialise(s.t_s, q, depth_m=self._last_depth_m or 0.0,
+                            temperature_c=s.temperature_c if s.temperature_c is not None else 20.0,
+                            biases=biases, sd={"yaw": math.pi})
+        if good is not None:
+            self.ekf.xn[6:8] = good[6:8]
+        self._gyro = np.asarray(s.rate_body_rad_s, dtype=float)
+        self._accel = a
+        self._gyro_clip, self._accel_clip = (False,) * 3, False
+        self.initialised = True
+        self.heading_known = False
+        self.mode = "kinematic"
+        self.ekf.enter_kinematic_mode()
+        self._update_mode(s.t_s)
+        if self._field is not None and not reason:
+            self._seed_heading(Tcm2Sample(t_s=s.t_s, heading_mag_deg=None, pitch_deg=None, roll_deg=None,
+                                          field_body_ut=list(self._field), temperature_c=None), True)
+        if self._last_depth_m is None:
+            self.ekf.P[8, 8] = est.initial_depth_sd_m ** 2
+        self._emit(s.t_s)
+
+    def reset(self, reason: str) -> None:
+        """The guard: the filter is re-initialised from the next IMU conversion (attitude from
+        gravity, heading from the next field, biases and horizontal position kept)."""
+        self.counts.resets += 1
+        self.counts.last_reset_reason = reason
+        log.warning("estimator reset: %s", reason)
+        self.initialised = False
+        self._rest.clear()
+
+    # ------------------------------------------------------------------ output
+
+    def _count(self, inn) -> None:
+        if inn.accepted:
+            self.counts.fused[inn.sensor] += 1
+        else:
+            self.counts.rejected[inn.sensor] += 1
+
+    def _emit(self, t: float) -> None:
+        ekf = self.ekf
+        xn, P = ekf.xn, ekf.P
+        why = ekf.healthy()
+        if why:
+            self.reset(why)
+            self.row = None
+            return
+        if t - self._good_t >= 1.0:
+            self._good, self._good_t = xn.copy(), t
+        self._sd_age += 1
+        if self._sd_age >= self._sd_every:
+            deg, sd = ekf.euler_deg_and_sd()
+            self._sd_euler = (float(sd[0]), float(sd[1]), float(sd[2]))
+            self._sd_age = 0
+        else:
+            deg = ekf.euler_deg()
+        d = P.diagonal()
+        row = (t, xn[6], xn[7], xn[8], xn[9], xn[10], xn[11], xn[12], deg[0], deg[1], deg[2],
+               xn[0], xn[1], xn[2], xn[3], xn[4], xn[5], xn[13],
+               math.sqrt(d[6]), math.sqrt(d[7]), math.sqrt(d[8]), *self._sd_euler,
+               math.sqrt(d[0]), math.sqrt(d[1]), math.sqrt(d[2]))
+        self.row = row
+        if self.on_state is not None:
+            self.on_state(row)
+
+    def vehicle_state(self) -> VehicleState | None:
+        """The last emitted row as a VehicleState (None before the first)."""
+        r = self.row
+        if r is None:
+            return None
+        xn, d = self.ekf.xn, self.ekf.P.diagonal()
+        return VehicleState(
+            t_s=r[0], position_ned_m=[r[1], r[2], r[3]], quaternion_wxyz=[r[4], r[5], r[6], r[7]],
+            euler_deg=[r[8], r[9], r[10]], velocity_body_m_s=[r[11], r[12], r[13]],
+            rate_body_rad_s=[r[14], r[15], r[16]], temperature_c=r[17],
+            sd_position_m=[r[18], r[19], r[20]], sd_euler_deg=[r[21], r[22], r[23]],
+            sd_velocity_body_m_s=[r[24], r[25], r[26]],
+            sd_rate_body_rad_s=[math.sqrt(d[3]), math.sqrt(d[4]), math.sqrt(d[5])], mode=self.mode,
+            gyro_bias_rad_s=[float(b) for b in xn[14:17]], accel_bias_m_s2=[float(b) for b in xn[17:20]])
+
+    def sensors_ok(self, t: float) -> dict[str, bool]:
+        lost = self.cfg.estimator.sensor_lost_s
+        return {k: (k in self._last_seen and t - self._last_seen[k] <= lost) for k in ("imu", "depth", "tcm2")} | \
+            {"thrust": self.mode == "model"}
+
+    def health(self, t_s: float) -> EstimatorHealth:
+        c = self.counts
+        now = self.ekf.t if self.ekf.t is not None else t_s
+        return EstimatorHealth(
+            t_s=t_s, mode=self.mode,
+            test_ratios={k: float(v.ratio) for k, v in self.ekf.last_innovation.items() if math.isfinite(v.ratio)},
+            fused=dict(c.fused), rejected=dict(c.rejected), late_dropped=c.late_dropped, resets=c.resets,
+            sensors_ok=self.sensors_ok(now), last_reset_reason=c.last_reset_reason)
+
+    def summary(self) -> dict:
+        c = self.counts
+        return {"conversions": c.conversions, "fused": dict(c.fused), "gated": dict(c.rejected),
+                "skipped_invalid": dict(c.skipped), "late_dropped": c.late_dropped, "resets": c.resets,
+                "last_reset_reason": c.last_reset_reason, "mode_changes": c.mode_changes,
+                "time_in_mode_s": {k: round(v, 3) for k, v in c.time_in_mode_s.items()}}
