@@ -190,3 +190,22 @@ def wrap_heading_deg(h: float) -> float:
 # than the margin (after the ratiometric rescale) is out of range, not a depth.
 DEPTH_OUTPUT_MIN_V, DEPTH_OUTPUT_MAX_V, DEPTH_OUTPUT_MARGIN_V = 0.5, 4.5, 0.1
 DEPTH_SLOTS_PER_WRAP = len(range(0, SEQ_MODULO, DEPTH_EVERY_SEQ))  # 52 DEPTH frames per seq wrap
+
+# ---------------------------------------------------------------- TCM2 commands (ICD section 2)
+TCM2_CMD_END = "\r"                       # every command ends with CR
+TCM2_REPLY_OK = ":"                       # success; ":<param>=<value>" to a query
+TCM2_ERR_INVALID_COMMAND = 0x010          # E code digit 2 bit0
+TCM2_ERR_INVALID_PARAMETER = 0x040        # E code digit 2 bit2
+TCM2_FIELD_COMMANDS = {"C": "ec", "P": "ep", "R": "er", "X": "ex", "Y": "ey", "Z": "ez", "T": "et"}
+TCM2_CLOCK_MIN_HZ, TCM2_CLOCK_MAX_HZ = 1, 30  # clock=N accepted range (emulator; the ICD sets 10)
+
+
+def tcm2_error_reply(code: int) -> str:
+    """``:E<err>`` reply to a bad command (three hex digits)."""
+    return f":E{code:03X}"
+
+
+def tcm2_startup_commands(rate_hz: float) -> list[str]:
+    """The ICD's start-up sequence: h, the field enables, ed=e, sdo=t, clock=<rate>, go."""
+    return (["h"] + [f"{TCM2_FIELD_COMMANDS[k]}=e" for k in TCM2_FIELDS]
+            + ["ed=e", "sdo=t", f"clock={int(round(rate_hz))}", "go"])
