@@ -43,7 +43,7 @@ import math
 import numpy as np
 
 from drivers.icd import G, thruster_geometry
-from ekf.quat import quat_to_rot, rotate_jacobian, skew
+from ekf.quat import skew
 from ekf.state import IQ, IR, IT, IV, IW, NX
 from gateway.config import Config
 
@@ -168,32 +168,41 @@ class VehicleModel:
         out = np.empty(NX)
         q = x[IQ]
         out[:6] = self.nu_dot(x[:6], q, force_n)
-        out[IR] = quat_to_rot(q) @ x[IV]
-        qw, qx, qy, qz = q.tolist()
-        w0, w1, w2 = x[IW].tolist()
-        # dq/dt = 1/2 q (x) [0, w]
-        out[9] = 0.5 * (-qx * w0 - qy * w1 - qz * w2)
-        out[10] = 0.5 * (qw * w0 + qy * w2 - qz * w1)
-        out[11] = 0.5 * (qw * w1 + qz * w0 - qx * w2)
-        out[12] = 0.5 * (qw * w2 + qx * w1 - qy * w0)
+        qt = q.tolist()
+        out[IR] = _rotate(qt, x[IV].tolist())
+        out[IQ] = [0.5 * c for c in _qdot(qt, x[IW].tolist())]
         out[IT] = 0.0   # temperature random walk: the noise is the filter's
         return out
 
     def jacobian(self, x, force_n) -> np.ndarray:
         """Continuous Jacobian A = df/dx, 14x14."""
         x = np.asarray(x, dtype=float)
-        q = x[IQ]
         A = np.zeros((NX, NX))
-        A[:6, :6], A[:6, IQ] = self.nu_dot_jacobian(x[:6], q, force_n)
-        A[IR, IV] = quat_to_rot(q)
-        A[IR, IQ] = rotate_jacobian(q, x[IV])
-        qw, qx, qy, qz = q.tolist()
-        w0, w1, w2 = x[IW].tolist()
-        # d(1/2 q (x) [0,w])/dw = 1/2 Xi(q);  d/dq = 1/2 Omega(w)
-        A[IQ, 3:13] = [[-0.5 * qx, -0.5 * qy, -0.5 * qz, 0.0, 0.0, 0.0, 0.0, -0.5 * w0, -0.5 * w1, -0.5 * w2],
-                       [0.5 * qw, -0.5 * qz, 0.5 * qy, 0.0, 0.0, 0.0, 0.5 * w0, 0.0, 0.5 * w2, -0.5 * w1],
-                       [0.5 * qz, 0.5 * qw, -0.5 * qx, 0.0, 0.0, 0.0, 0.5 * w1, -0.5 * w2, 0.0, 0.5 * w0],
-                       [-0.5 * qy, 0.5 * qx, 0.5 * qw, 0.0, 0.0, 0.0, 0.5 * w2, 0.5 * w1, -0.5 * w0, 0.0]]
+        A[:6, :6], A[:6, IQ] = self.nu_dot_jacobian(x[:6], x[IQ], force_n)
+        qw, qx, qy, qz = x[IQ].tolist()
+        a, b, c, w0, w1, w2 = x[:6].tolist()
+        # dr/dt = R(q) v: d/dv = R(q); d/dq = rotate_jacobian(q, v) (ekf/quat.py), inlined.
+        cx, cy, cz = qy * c - qz * b, qz * a - qx * c, qx * b - qy * a
+        d = qx * a + qy * b + qz * c
+        hw, hx, hy, hz = 0.5 * qw, 0.5 * qx, 0.5 * qy, 0.5 * qz
+        hw0, hw1, hw2 = 0.5 * w0, 0.5 * w1, 0.5 * w2
+        # rows 6-8: [R(q), 0, 0, dRv/dq, 0]; rows 9-12: dq/dt = 1/2 q (x) [0, w]:
+        # d/dw = 1/2 Xi(q), d/dq = 1/2 Omega(w).
+        A[6:13] = [
+            [1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qw * qz), 2 * (qx * qz + qw * qy), 0.0, 0.0, 0.0,
+             0.0, 0.0, 0.0, 2 * cx, 2 * (qx * a + d - 2 * a * qx), 2 * (qw * c + qx * b - 2 * a * qy),
+             2 * (-qw * b + qx * c - 2 * a * qz), 0.0],
+            [2 * (qx * qy + qw * qz), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qw * qx), 0.0, 0.0, 0.0,
+             0.0, 0.0, 0.0, 2 * cy, 2 * (-qw * c + qy * a - 2 * b * qx), 2 * (qy * b + d - 2 * b * qy),
+             2 * (qw * a + qy * c - 2 * b * qz), 0.0],
+            [2 * (qx * qz - qw * qy), 2 * (qy * qz + qw * qx), 1 - 2 * (qx * qx + qy * qy), 0.0, 0.0, 0.0,
+             0.0, 0.0, 0.0, 2 * cz, 2 * (qw * b + qz * a - 2 * c * qx), 2 * (-qw * a + qz * b - 2 * c * qy),
+             2 * (qz * c + d - 2 * c * qz), 0.0],
+            [0.0, 0.0, 0.0, -hx, -hy, -hz, 0.0, 0.0, 0.0, 0.0, -hw0, -hw1, -hw2, 0.0],
+            [0.0, 0.0, 0.0, hw, -hz, hy, 0.0, 0.0, 0.0, hw0, 0.0, hw2, -hw1, 0.0],
+            [0.0, 0.0, 0.0, hz, hw, -hx, 0.0, 0.0, 0.0, hw1, -hw2, 0.0, hw0, 0.0],
+            [0.0, 0.0, 0.0, -hy, hx, hw, 0.0, 0.0, 0.0, hw2, hw1, -hw0, 0.0, 0.0],
+        ]
         return A
 
     # ------------------------------------------------------------------ discrete steps
@@ -267,12 +276,15 @@ class VehicleModel:
         else:
             raise ValueError(f"unknown integration method {method!r}: expected 'rk4' or 'euler'")
         # Input normalisation q0 = q/|q|: d q0/dq = (I - q0 q0^T)/|q|; output likewise at q_{k+1}.
-        fq = F[:, IQ]
-        F[:, IQ] = (fq - np.outer(fq @ q0, q0)) / nin
+        fq = F[:, IQ]                      # views: updated in place
+        fq -= np.outer(fq @ q0, q0)
+        if nin != 1.0:
+            fq /= nin
         nn = math.sqrt(float(qn @ qn))
         n = qn / nn
         fq = F[IQ, :]
-        F[IQ, :] = (fq - np.outer(n, n @ fq)) / nn
+        fq -= np.outer(n, n @ fq)
+        fq /= nn
         return F
 
     # ------------------------------------------------------------------ energy (tests, tools)
@@ -323,14 +335,3 @@ def _qdot(q, w) -> list:
     w0, w1, w2 = w
     return [-qx * w0 - qy * w1 - qz * w2, qw * w0 + qy * w2 - qz * w1,
             qw * w1 + qz * w0 - qx * w2, qw * w2 + qx * w1 - qy * w0]
-
-
-def _qmul(p, q) -> np.ndarray:
-    pw, px, py, pz = p.tolist()
-    qw, qx, qy, qz = q.tolist()
-    return np.array([
-        pw * qw - px * qx - py * qy - pz * qz,
-        pw * qx + px * qw + py * qz - pz * qy,
-        pw * qy - px * qz + py * qw + pz * qx,
-        pw * qz + px * qy - py * qx + pz * qw,
-    ])

@@ -6,13 +6,12 @@ import dataclasses
 import math
 
 import numpy as np
-import pytest
 
 from drivers.icd import G
 from ekf.dynamics import VehicleModel
 from ekf.quat import euler_from_quat, quat_from_euler
 from ekf.sensors import SensorModels
-from ekf.state import IQ, IR, IV, IW, make_state
+from ekf.state import IQ, IV, IW, make_state
 
 
 def simulate(vm, x, force_n, dt, n, method="rk4"):
