@@ -14,6 +14,11 @@ import sys
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "sim": ("tools.sim.cli", "run the simulated Kambara and write captures and truth"),
     "calibrate": ("tools.calibration.cli", "fit MotionPak bias and sensitivity against robot-arm poses (paper section 5)"),
+    "run": ("gateway.service", "run the onboard gateway (drivers, estimator, MAVLink bridge); --sim on the simulator"),
+    "router": ("gateway.router", "run the surface Zenoh router for the tether"),
+    "record": ("gateway.recorder", "record every sample, state and health message to MCAP"),
+    "echo": ("gateway.surface", "decode and print the messages on a key"),
+    "status": ("gateway.surface", "live view of drivers, estimator, supervisor and ground-station links"),
 }
 
 

@@ -1,0 +1,308 @@
+"""Recording to MCAP: every sample, state and health message, as Foxglove opens them.
+
+`kambara record` (a surface or onboard client) and `kambara run --record DIR` (a
+component of the onboard service) both use :class:`McapRecorder`:
+
+* one MCAP channel per Zenoh key (the topic is the full key, e.g.
+  ``kambara/kambara/sensors/motionpak``), message encoding ``json`` (the payload exactly
+  as it travelled), schema encoding ``jsonschema`` with :func:`gateway.schema.json_schema`
+  of the kind named by the sample's Zenoh encoding. Foxglove plots the fields directly.
+  Samples of an unknown encoding are kept too, on a schemaless channel.
+* log time = arrival at the recorder, publish time = the sample's Zenoh (HLC) timestamp,
+  both Unix nanoseconds. The sensor time stays in the payload (``t_s``).
+* never blocks the data path: the Zenoh callback only appends to a bounded queue
+  (``recorder.queue_max``; beyond it messages are dropped and counted); a writer
+  thread does the encoding, compression and I/O.
+* crash loss: every ``recorder.flush_s`` (<= 1 s) the chunk in progress is closed,
+  written, flushed and fsynced, so a crash or power loss costs at most that much; a
+  truncated file (no summary) is still readable sequentially by :func:`read_mcap`
+  (and by ``mcap recover``).
+* rotation: a new file past ``rotate_size_mb`` or ``rotate_s``; names
+  ``<name>-<UTC start>-<NNN>.mcap``.
+
+:func:`read_mcap` reads a file or a directory of rotated files back into decoded
+messages (see there; ``kambara replay`` uses it for MCAP input).
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import queue
+import signal
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, Iterator, NamedTuple
+
+from gateway.schema import KINDS, Message, SchemaError, json_schema
+
+log = logging.getLogger(__name__)
+
+_STOP = object()
+
+
+def ntp64_to_ns(ntp: int) -> int:
+    """Zenoh's HLC time (NTP64 on the Unix epoch: 32.32 fixed point seconds) to ns."""
+    return (ntp >> 32) * 1_000_000_000 + (((ntp & 0xFFFFFFFF) * 1_000_000_000) >> 32)
+
+
+@dataclass
+class RecorderStats:
+    received: int = 0
+    written: int = 0
+    dropped: int = 0            # queue full: the writer could not keep up
+    files: int = 0
+    bytes_closed: int = 0       # size of the files already rotated out
+    errors: int = 0
+
+
+class McapRecorder:
+    """Queue + writer thread into rotating MCAP files in ``out_dir``."""
+
+    def __init__(self, out_dir: str | Path, rc, *, name: str = "kambara", metadata: dict | None = None):
+        from mcap.writer import CompressionType
+        self.out_dir = Path(out_dir)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.rc = rc
+        self.name = name
+        self.metadata = {k: str(v) for k, v in (metadata or {}).items()}
+        self.stats = RecorderStats()
+        self.paths: list[Path] = []
+        self._compression = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
+                             "none": CompressionType.NONE}[rc.compression]
+        self._q: queue.Queue = queue.Queue(rc.queue_max)
+        self._thread = threading.Thread(target=self._loop, name="mcap-writer", daemon=True)
+        self._by_encoding = {k.encoding(): k for k in KINDS.values()}
+        self._writer = None
+        self._file = None
+
+    # -- data path side (any thread, never blocks)
+    def offer(self, key: str, encoding: str, payload: bytes, publish_time_ns: int | None = None) -> bool:
+        self.stats.received += 1
+        now = time.time_ns()
+        try:
+            self._q.put_nowait((key, encoding, payload, now, publish_time_ns or now))
+            return True
+        except queue.Full:
+            self.stats.dropped += 1
+            return False
+
+    def zenoh_handler(self, sample) -> None:
+        """A Zenoh subscriber callback."""
+        ts = sample.timestamp
+        self.offer(str(sample.key_expr), str(sample.encoding), sample.payload.to_bytes(),
+                   ntp64_to_ns(ts.get_time_as_ntp64()) if ts is not None else None)
+
+    def start(self) -> "McapRecorder":
+        self._thread.start()
+        return self
+
+    def close(self, timeout_s: float = 1.0) -> None:
+        """Write what is queued (within timeout_s), finish the file (summary, index)."""
+        try:
+            self._q.put(_STOP, timeout=timeout_s)
+        except queue.Full:
+            pass
+        self._thread.join(timeout_s)
+
+    # -- writer thread
+    def _open(self) -> None:
+        from mcap.writer import Writer
+        stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+        path = self.out_dir / f"{self.name}-{stamp}-{len(self.paths):03d}.mcap"
+        self._file = open(path, "wb")
+        self._writer = Writer(self._file, compression=self._compression,
+                              chunk_size=1 << 20)  # and closed every flush_s anyway
+        self._writer.start(profile="", library="kambara-gateway")
+        if self.metadata:
+            self._writer.add_metadata("kambara", self.metadata)
+        self._channels: dict[tuple[str, str], int] = {}
+        self._schemas: dict[str, int] = {}
+        self._opened = time.monotonic()
+        self.paths.append(path)
+        self.stats.files += 1
+        log.info("recording to %s", path)
+
+    def _finish(self) -> None:
+        if self._writer is None:
+            return
+        try:
+            self._writer.finish()
+            self._file.flush()
+            os.fsync(self._file.fileno())
+        finally:
+            self.stats.bytes_closed += self._file.tell()
+            self._file.close()
+            self._writer = self._file = None
+
+    def _channel(self, key: str, encoding: str) -> int:
+        ch = self._channels.get((key, encoding))
+        if ch is not None:
+            return ch
+        kind = self._by_encoding.get(encoding)
+        schema_id = 0
+        if kind is not None:
+            schema_id = self._schemas.get(kind.schema_name(), 0)
+            if not schema_id:
+                schema_id = self._writer.register_schema(
+                    name=kind.schema_name(), encoding="jsonschema",
+                    data=json.dumps(json_schema(kind)).encode())
+                self._schemas[kind.schema_name()] = schema_id
+        msg_encoding = "json" if kind is not None or encoding.startswith(("application/json", "text/json")) \
+            else encoding
+        ch = self._writer.register_channel(topic=key, message_encoding=msg_encoding, schema_id=schema_id,
+                                           metadata={"zenoh_encoding": encoding})
+        self._channels[(key, encoding)] = ch
+        return ch
+
+    def _loop(self) -> None:
+        flush_every = self.rc.flush_s
+        rotate_bytes = self.rc.rotate_size_mb * 1e6
+        next_flush = time.monotonic() + flush_every
+        dirty = False
+        try:
+            while True:
+                try:
+                    item = self._q.get(timeout=max(0.0, next_flush - time.monotonic()))
+                except queue.Empty:
+                    item = None
+                if item is _STOP:
+                    break
+                if item is not None:
+                    if self._writer is None:
+                        self._open()
+                    key, encoding, payload, log_ns, pub_ns = item
+                    try:
+                        self._writer.add_message(self._channel(key, encoding), log_time=log_ns,
+                                                 data=payload, publish_time=pub_ns)
+                        self.stats.written += 1
+                        dirty = True
+                    except Exception as e:  # one bad message must not end the recording
+                        self.stats.errors += 1
+                        if self.stats.errors <= 10 or self.stats.errors % 1000 == 0:
+                            log.warning("recorder: cannot write a message on %s: %s", key, e)
+                now = time.monotonic()
+                if now >= next_flush:
+                    if dirty and self._writer is not None:
+                        self._writer.flush()   # closes the chunk: readable after a crash
+                        os.fsync(self._file.fileno())
+                        dirty = False
+                        if self._file.tell() >= rotate_bytes or now - self._opened >= self.rc.rotate_s:
+                            self._finish()
+                    next_flush = now + flush_every
+        finally:
+            self._finish()
+
+
+# ----------------------------------------------------------------------------- reading
+
+class Recorded(NamedTuple):
+    key: str                    # the full Zenoh key
+    log_time_s: float           # arrival at the recorder (Unix s)
+    publish_time_s: float       # the Zenoh timestamp (Unix s)
+    msg: Message | None         # decoded; None for an unknown or undecodable payload
+    data: bytes                 # the payload as recorded
+
+
+def _mcap_files(path: str | Path) -> list[Path]:
+    p = Path(path)
+    if p.is_dir():
+        files = sorted(p.glob("*.mcap"))
+        if not files:
+            raise FileNotFoundError(f"{p}: no .mcap files")
+        return files
+    if not p.exists():
+        raise FileNotFoundError(f"{p}: no such recording")
+    return [p]
+
+
+def read_mcap(path: str | Path, kinds: Iterable[type[Message]] | None = None) -> Iterator[Recorded]:
+    """Messages of a recording (a file, or a directory of rotated files) in recorded order.
+
+    Reads sequentially, so a file cut short by a crash yields everything up to its last
+    complete chunk (a warning is logged). ``kinds``: only these message classes.
+    """
+    from mcap.exceptions import McapError
+    from mcap.reader import NonSeekingReader
+    wanted = None if kinds is None else {k.schema_name() for k in kinds}
+    by_schema = {k.schema_name(): k for k in KINDS.values()}
+    for f in _mcap_files(path):
+        with open(f, "rb") as stream:
+            reader = NonSeekingReader(stream)
+            try:
+                for schema, channel, message in reader.iter_messages(log_time_order=False):
+                    name = schema.name if schema is not None else ""
+                    if wanted is not None and name not in wanted:
+                        continue
+                    kind = by_schema.get(name)
+                    msg = None
+                    if kind is not None:
+                        try:
+                            msg = kind.from_bytes(message.data)
+                        except SchemaError as e:
+                            log.warning("%s: undecodable %s message: %s", f, name, e)
+                    yield Recorded(channel.topic, message.log_time * 1e-9, message.publish_time * 1e-9,
+                                   msg, message.data)
+            except (McapError, EOFError, ValueError, OSError) as e:
+                log.warning("%s ends early (%s): a crash or a file still being written", f, e)
+
+
+# ----------------------------------------------------------------------------- runtime
+
+def record(cfg, bus, stop: threading.Event, out_dir: str, key_expr: str | None = None,
+           duration_s: float | None = None) -> RecorderStats:
+    """Record ``<prefix>/<key_expr>`` from ``bus`` into ``out_dir`` until ``stop``."""
+    rec = McapRecorder(out_dir, cfg.recorder, name=cfg.vehicle.name,
+                       metadata={"vehicle": cfg.vehicle.name, "config": cfg.source,
+                                 "prefix": bus.prefix}).start()
+    sub = bus.session.declare_subscriber(f"{bus.prefix}/{key_expr or cfg.recorder.key_expr}",
+                                         rec.zenoh_handler)
+    deadline = None if duration_s is None else time.monotonic() + duration_s
+    last = 0.0
+    try:
+        while not stop.wait(0.2):
+            if deadline is not None and time.monotonic() >= deadline:
+                break
+            if time.monotonic() - last >= 10.0:
+                last = time.monotonic()
+                log.debug("recorder: %s", rec.stats)
+    finally:
+        sub.undeclare()
+        rec.close()
+    if rec.stats.dropped:
+        log.warning("recorder: %d messages dropped (queue full)", rec.stats.dropped)
+    log.info("recorded %d messages in %d file(s) under %s", rec.stats.written, rec.stats.files, out_dir)
+    return rec.stats
+
+
+def run_component(cfg, bus, stop, out_dir: str) -> None:
+    """The `run --record DIR` component (gateway/supervisor.py runs it in its own process)."""
+    record(cfg, bus, stop, out_dir)
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--config", help="configuration file (default: the nominal kambara)")
+    p.add_argument("--out", default="recordings", metavar="DIR", help="directory for the .mcap files")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="Zenoh endpoint (repeatable; default zenoh.connect, else service.sim_listen)")
+    p.add_argument("--key", default=None, help="key expression under the prefix (default recorder.key_expr)")
+    p.add_argument("--duration", type=float, help="stop after S seconds")
+
+
+def run(args) -> int:
+    from gateway.config import load_config
+    from gateway.surface import open_surface_bus
+    cfg = load_config(args.config)
+    stop = threading.Event()
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, lambda *_: stop.set())
+    bus = open_surface_bus(cfg, args.connect)
+    if bus is None:
+        return 1
+    try:
+        stats = record(cfg, bus, stop, args.out, args.key, args.duration)
+    finally:
+        bus.close()
+    return 0 if stats.errors == 0 else 1

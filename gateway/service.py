@@ -1,0 +1,228 @@
+"""`kambara run`: the whole onboard gateway under one supervisor.
+
+    kambara run [--config FILE] [--sim] [--duration S] [--record DIR]
+                [--zenoh-listen EP]... [--zenoh-connect EP]... [--mavlink EP]...
+
+Components, each its own process (why: gateway/supervisor.py):
+
+=========  ===============================================  =========================
+name       entry point                                      in --sim
+=========  ===============================================  =========================
+can        drivers.runner.run_can                           on the sim CAN wire
+tcm2       drivers.runner.run_tcm2                          on the emulator's pty
+estimator  gateway.estimator_service.run
+bridge     gateway.mavlink.bridge.run                       udpout 127.0.0.1:14550
+recorder   gateway.recorder.run_component (--record DIR)
+world      (--sim only) the simulator's event stream        ADC1 node + TCM2 device
+           through tools.emulators' Adc1Node / Tcm2Device
+=========  ===============================================  =========================
+
+The supervisor's Zenoh session is the hub (mode ``zenoh.mode``: peer or router). It
+listens on ``zenoh.listen`` (``service.sim_listen``, tcp/127.0.0.1:7447, with --sim)
+for the tether or a surface process on this machine, with the [tether] security, and
+on a private Unix socket for the components.
+
+Exit codes: 0 stopped by SIGINT/SIGTERM or at --duration, every component stopped on
+its own; 1 runtime failure (the hub could not open: endpoint in use, bad TLS file);
+2 bad usage or configuration; 3 stopped, but a component ignored SIGTERM for
+``service.stop_timeout_s`` and was killed.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import secrets
+import shutil
+import signal
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+from gateway.config import ConfigError, from_dict, load_raw, _merge, _resolve, NOMINAL
+from gateway.supervisor import Component, Supervisor, configure_logging
+
+log = logging.getLogger(__name__)
+
+EXIT_OK, EXIT_FAILURE, EXIT_CONFIG, EXIT_KILLED = 0, 1, 2, 3
+COMPONENTS = ("can", "tcm2", "estimator", "bridge")
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--config", help="vehicle configuration (default: the nominal kambara)")
+    p.add_argument("--sim", action="store_true", help="the simulator's hardware emulators as the hardware")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    p.add_argument("--record", metavar="DIR", help="also record everything to MCAP files in DIR")
+    p.add_argument("--zenoh-listen", action="append", metavar="EP",
+                   help="Zenoh listen endpoint (repeatable; replaces zenoh.listen / service.sim_listen)")
+    p.add_argument("--zenoh-connect", action="append", metavar="EP",
+                   help="Zenoh connect endpoint (repeatable; replaces zenoh.connect)")
+    p.add_argument("--mavlink", action="append", metavar="EP",
+                   help="MAVLink endpoint (repeatable; replaces mavlink.endpoints)")
+    p.add_argument("--scenario", default=None, help="--sim: simulator scenario (default: the simulator's)")
+    p.add_argument("--seed", type=int, default=1, help="--sim: simulator seed")
+    p.add_argument("--without", action="append", default=[], choices=COMPONENTS, metavar="NAME",
+                   help=f"leave a component out (repeatable): {', '.join(COMPONENTS)}")
+    p.add_argument("--log-format", choices=("text", "json"), help="default service.log_format")
+
+
+def build_tables(args) -> tuple[dict, str]:
+    """The configuration tables with the command line's overrides (validated by the caller)."""
+    path = _resolve(args.config or NOMINAL)
+    tables = load_raw(path)
+    over: dict = {}
+    if args.zenoh_listen:
+        over.setdefault("zenoh", {})["listen"] = list(args.zenoh_listen)
+    elif args.sim:
+        over.setdefault("zenoh", {})["listen"] = list(tables["service"]["sim_listen"])
+    if args.zenoh_connect:
+        over.setdefault("zenoh", {})["connect"] = list(args.zenoh_connect)
+    if args.mavlink:
+        over.setdefault("mavlink", {})["endpoints"] = list(args.mavlink)
+    return _merge(tables, over), str(path)
+
+
+def _auth(cfg, rundir: Path) -> tuple[dict, dict]:
+    """Zenoh extras of the hub (the [tether] security) and of the components.
+
+    If the hub requires user-password authentication, the components authenticate with
+    a user made up for this run, added to a private copy of the dictionary.
+    """
+    from gateway.router import _path, tether_extra
+    hub = tether_extra(cfg)
+    child: dict = {}
+    if cfg.tether.dictionary_file:
+        user, password = f"kambara-{secrets.token_hex(4)}", secrets.token_urlsafe(24)
+        merged = rundir / "usrpwd.txt"
+        text = Path(_path(cfg, cfg.tether.dictionary_file)).read_text().rstrip("\n")
+        fd = os.open(merged, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        with os.fdopen(fd, "w") as f:
+            f.write(f"{text}\n{user}:{password}\n")
+        hub["transport/auth/usrpwd/dictionary_file"] = str(merged)
+        child = {"transport/auth/usrpwd/user": user, "transport/auth/usrpwd/password": password}
+    return hub, child
+
+
+def components(args, rundir: Path) -> list[Component]:
+    comps: list[Component] = []
+    if args.record:
+        comps.append(Component("recorder", "gateway.recorder:run_component",
+                               {"out_dir": str(Path(args.record).resolve())}))
+    if "estimator" not in args.without:
+        comps.append(Component("estimator", "gateway.estimator_service:run"))
+    if "bridge" not in args.without:
+        comps.append(Component("bridge", "gateway.mavlink.bridge:run"))
+    if args.sim:
+        wire, pty_link = str(rundir / "can-wire"), str(rundir / "tcm2")
+        if "can" not in args.without:
+            comps.append(Component("can", "gateway.service:sim_can", {"wire": wire}))
+        comps.append(Component("world", "gateway.service:sim_world",
+                               {"wire": wire, "tcm2_link": pty_link, "scenario": args.scenario,
+                                "seed": args.seed, "duration_s": args.duration}))
+        if "tcm2" not in args.without:
+            comps.append(Component("tcm2", "drivers.runner:run_tcm2", {"port": pty_link},
+                                   wait_for=pty_link))
+    else:
+        if "can" not in args.without:
+            comps.append(Component("can", "drivers.runner:run_can"))
+        if "tcm2" not in args.without:
+            comps.append(Component("tcm2", "drivers.runner:run_tcm2"))
+    return comps
+
+
+def run(args) -> int:
+    tables, source = build_tables(args)
+    cfg = from_dict(tables, source)
+    configure_logging(args.log_format or cfg.service.log_format, "service")
+    if cfg.zenoh.mode == "client":
+        raise ConfigError("zenoh.mode = 'client': the onboard hub routes for its components, "
+                          "so kambara run needs peer (or router)")
+    stop = threading.Event()
+
+    def on_signal(signum, _frame) -> None:
+        log.info("%s: stopping", signal.Signals(signum).name)
+        stop.set()
+
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, on_signal)
+    base = os.environ.get("RUNTIME_DIRECTORY")  # systemd's RuntimeDirectory=, else /tmp
+    rundir = Path(tempfile.mkdtemp(prefix="kambara-run-", dir=base))
+    try:
+        return _run(args, cfg, tables, source, rundir, stop)
+    finally:
+        shutil.rmtree(rundir, ignore_errors=True)
+
+
+def _run(args, cfg, tables, source, rundir: Path, stop: threading.Event) -> int:
+    from gateway.bus import Bus
+    hub_extra, child_extra = _auth(cfg, rundir)
+    hub_ep = f"unixsock-stream/{rundir / 'hub.sock'}"
+    try:
+        hub = Bus.open(cfg.zenoh, listen=[*cfg.zenoh.listen, hub_ep], extra=hub_extra)
+    except Exception as e:  # zenoh.ZError: endpoint in use, unreadable certificate ...
+        log.error("cannot open the Zenoh hub on %s: %s", list(cfg.zenoh.listen), e)
+        return EXIT_FAILURE
+    log.info("gateway %s%s: Zenoh on %s (prefix %s), MAVLink to %s", cfg.vehicle.name,
+             " (sim)" if args.sim else "", list(cfg.zenoh.listen), cfg.zenoh.prefix,
+             list(cfg.mavlink.endpoints))
+    sup = Supervisor(components(args, rundir), config_tables=tables, config_source=source,
+                     hub_endpoint=hub_ep, child_zenoh_extra=child_extra, service_cfg=cfg.service,
+                     log_format=args.log_format or cfg.service.log_format, publish=hub.publish,
+                     sim=args.sim)
+    try:
+        sup.run(stop, args.duration)
+    finally:
+        hub.close()
+    log.info("stopped%s", "" if sup.clean_stop else " (a component had to be killed)")
+    return EXIT_OK if sup.clean_stop else EXIT_KILLED
+
+
+# ----------------------------------------------------------------------------- --sim parts
+
+def sim_can(cfg, bus, stop, wire: str) -> None:
+    """The CAN driver on the simulated wire (gateway/simwire.py) instead of can0."""
+    from drivers.runner import run_can
+    from gateway.simwire import WireBus
+    can_bus = WireBus(wire)
+    try:
+        run_can(cfg, bus, stop, can_bus=can_bus)
+    finally:
+        can_bus.shutdown()
+
+
+def sim_world(cfg, bus, stop, wire: str, tcm2_link: str, scenario: str | None, seed: int,
+              duration_s: float | None) -> None:
+    """The simulated vehicle as hardware: the simulator's live event stream drives the
+    ADC1 node (frames on the sim CAN wire) and the TCM2 device (a pty, linked at
+    ``tcm2_link`` for the driver). Runs in real time until ``stop``."""
+    from gateway.simwire import WireBus
+    from tools.emulators.adc1_node import Adc1Node
+    from tools.emulators.tcm2_device import Tcm2Device
+    from tools.sim import run as sim
+
+    can_bus = WireBus(wire)
+    can_events, tcm2_events = _split_stream(sim, cfg, scenario, seed, duration_s, stop)
+    node = Adc1Node(can_bus, can_events, speed=1.0)
+    device = Tcm2Device(cfg, tcm2_events)
+    tmp = f"{tcm2_link}.tmp"
+    os.symlink(device.port, tmp)
+    os.replace(tmp, tcm2_link)  # atomic: the tcm2 driver waits for this path
+    node.start()
+    device.start()
+    try:
+        stop.wait()
+    finally:
+        node.stop()
+        device.stop()
+        can_bus.shutdown()
+
+
+def _split_stream(sim, cfg, scenario, seed, duration_s, stop):
+    """Two iterators (CAN events, TCM2 events) over one simulator stream."""
+    raise NotImplementedError("waiting for the simulator's streaming event source (tools/sim/run.py)")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    from gateway.cli import main
+    sys.exit(main(["run", *sys.argv[1:]]))

@@ -1,0 +1,356 @@
+"""Supervision of the onboard components: one OS process each, restarted when they die.
+
+Why processes, not threads: a driver that dies must not take the others with it, and
+"dies" includes what a thread cannot survive: a segfault or abort in a C extension
+(python-can, pyserial, zenoh, numpy), a wedged ``read`` that never returns, memory
+growth. A process can be killed and started again from nothing; a thread cannot. Each
+process also has its own GIL, so the estimator's numpy work and the drivers' decoding
+use both cores of the vehicle computer instead of queueing on one interpreter.
+The cost is memory (one interpreter each, ~40-60 MB) and one Zenoh hop between
+processes (tens of microseconds over a Unix socket; bench/bench_stack.py measures it).
+
+Data between the processes goes over Zenoh only. The supervisor's own session is the
+hub: it listens on a private Unix socket for its children (clients) and on the
+configured endpoints for the tether, so the onboard data path does not depend on the
+tether (a peer routes for its clients; a client could not). python-can's ``virtual``
+bus is in-process only, so in --sim the CAN "wire" between the simulated ADC1 and the
+CAN driver is :mod:`gateway.simwire`.
+
+A child runs ``python -m gateway.supervisor`` with its spec as JSON on stdin: the
+validated configuration tables, the hub endpoint and ``target`` = "module:function",
+called as ``function(cfg, bus, stop, **kwargs)`` and expected to block until ``stop``.
+Child exit codes: 0 stopped when asked, 1 raised, 3 returned without being asked, 2 bad
+spec; negative numbers are the signal that killed it. Children live in their own process
+group (a terminal's Ctrl-C reaches only the supervisor, which stops them in order) and
+get SIGTERM if the supervisor dies (PR_SET_PDEATHSIG).
+
+Each exit is reported as a :class:`ServiceEvent` (severity as MAVLink's MAV_SEVERITY,
+text short enough for one STATUSTEXT) and every component's state, pid and restart count
+as :class:`ServiceHealth` at ``service.health_rate_hz``. A crashed component restarts
+after ``restart_backoff_s``, doubling per consecutive crash up to
+``restart_backoff_max_s``; one that stayed up ``restart_stable_s`` starts over at the
+first delay. It is never given up on: on the vehicle a driver must keep trying.
+"""
+from __future__ import annotations
+
+import ctypes
+import dataclasses
+import importlib
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+import traceback
+from dataclasses import dataclass, field
+from typing import Any, Callable, ClassVar
+
+from gateway.schema import Message, register
+
+log = logging.getLogger(__name__)
+
+# MAVLink MAV_SEVERITY values, so the bridge can forward events as STATUSTEXT unchanged.
+SEVERITY = {"emergency": 0, "alert": 1, "critical": 2, "error": 3, "warning": 4, "notice": 5,
+            "info": 6, "debug": 7}
+STATUSTEXT_MAX = 50
+
+EXIT_STOPPED, EXIT_RAISED, EXIT_BAD_SPEC, EXIT_RETURNED = 0, 1, 2, 3
+
+
+# ----------------------------------------------------------------------------- messages
+
+@register
+@dataclass
+class ServiceEvent(Message):
+    """Something an operator should see (a STATUSTEXT): component start, exit, restart."""
+    KIND: ClassVar[str] = "service_event"
+    KEY: ClassVar[str] = "service/event"
+    t_s: float                  # wall-clock time
+    severity: int               # MAV_SEVERITY: 3 error (crash), 4 warning, 6 info
+    component: str
+    event: str                  # started | exited | stopped | killed
+    text: str                   # <= 50 characters: fits one STATUSTEXT
+    exit_code: int | None = None
+    restarts: int = 0
+
+
+@register
+@dataclass
+class ServiceHealth(Message):
+    """The supervisor's view of every component, at service.health_rate_hz."""
+    KIND: ClassVar[str] = "service_health"
+    KEY: ClassVar[str] = "service/health"
+    t_s: float
+    uptime_s: float
+    sim: bool
+    components: dict[str, dict[str, Any]]  # name -> state, pid, restarts, up_s, last_exit
+
+
+# ----------------------------------------------------------------------------- logging
+
+class JsonFormatter(logging.Formatter):
+    """One JSON object a line: t (unix s), level, logger, component, msg, exc."""
+
+    def __init__(self, component: str = "service"):
+        super().__init__()
+        self.component = component
+
+    def format(self, record: logging.LogRecord) -> str:
+        d = {"t": round(record.created, 6), "level": record.levelname, "logger": record.name,
+             "component": self.component, "pid": record.process, "msg": record.getMessage()}
+        if record.exc_info:
+            d["exc"] = self.formatException(record.exc_info)
+        return json.dumps(d, separators=(",", ":"))
+
+
+def configure_logging(fmt: str, component: str = "service", level: int | None = None) -> None:
+    """Set the root handler's format: "text" (the component in every line) or "json"."""
+    root = logging.getLogger()
+    if not root.handlers:
+        root.addHandler(logging.StreamHandler())
+    if level is not None:
+        root.setLevel(level)
+    formatter = JsonFormatter(component) if fmt == "json" else logging.Formatter(
+        f"%(asctime)s %(levelname)s {component} %(name)s: %(message)s")
+    for h in root.handlers:
+        h.setFormatter(formatter)
+
+
+# ----------------------------------------------------------------------------- components
+
+@dataclass
+class Component:
+    name: str
+    target: str                         # "module:function(cfg, bus, stop, **kwargs)"
+    kwargs: dict[str, Any] = field(default_factory=dict)
+    wait_for: str | None = None         # a path that must exist first (the sim's TCM2 pty)
+    wait_for_s: float = 10.0
+
+
+@dataclass
+class _Child:
+    spec: Component
+    proc: subprocess.Popen | None = None
+    started_mono: float = 0.0
+    restarts: int = 0
+    consecutive: int = 0                # crashes without a stable run between them
+    next_start: float = 0.0             # monotonic time of the next (re)start
+    last_exit: int | None = None
+    state: str = "pending"              # pending | waiting | running | backoff | stopped
+
+
+class Supervisor:
+    """Start the components, restart the ones that exit, stop them all on request."""
+
+    def __init__(self, components: list[Component], *, config_tables: dict, config_source: str,
+                 hub_endpoint: str, child_zenoh_extra: dict, service_cfg, log_format: str,
+                 publish: Callable[[Message], None] | None = None, sim: bool = False,
+                 env: dict[str, str] | None = None):
+        self.children = {c.name: _Child(c) for c in components}
+        self._tables = config_tables
+        self._source = config_source
+        self._hub = hub_endpoint
+        self._child_extra = child_zenoh_extra
+        self._svc = service_cfg
+        self._log_format = log_format
+        self._publish = publish or (lambda m: None)
+        self._sim = sim
+        self._env = env
+        self._t0 = time.monotonic()
+        self.events: list[ServiceEvent] = []
+        self.clean_stop = True
+
+    # -- reporting
+    def _event(self, child: _Child, event: str, severity: str, text: str, code: int | None = None):
+        ev = ServiceEvent(t_s=time.time(), severity=SEVERITY[severity], component=child.spec.name,
+                          event=event, text=text[:STATUSTEXT_MAX], exit_code=code, restarts=child.restarts)
+        self.events.append(ev)
+        getattr(log, "error" if severity in ("error", "critical") else
+                "warning" if severity == "warning" else "info")("%s", text)
+        self._send(ev)
+
+    def _send(self, msg: Message) -> None:
+        try:
+            self._publish(msg)
+        except Exception as e:  # reporting must never stop supervision
+            log.warning("could not publish %s: %s", type(msg).__name__, e)
+
+    def health(self) -> ServiceHealth:
+        now = time.monotonic()
+        comps = {}
+        for name, c in self.children.items():
+            running = c.proc is not None and c.proc.poll() is None
+            comps[name] = {"state": c.state, "pid": c.proc.pid if running else None,
+                           "restarts": c.restarts,
+                           "up_s": round(now - c.started_mono, 3) if running else 0.0,
+                           "last_exit": c.last_exit}
+        return ServiceHealth(t_s=time.time(), uptime_s=round(now - self._t0, 3), sim=self._sim,
+                             components=comps)
+
+    # -- processes
+    def _spawn(self, child: _Child) -> None:
+        spec = {"name": child.spec.name, "target": child.spec.target, "kwargs": child.spec.kwargs,
+                "config": self._tables, "source": self._source, "hub": self._hub,
+                "zenoh_extra": self._child_extra, "log_format": self._log_format,
+                "log_level": logging.getLogger().getEffectiveLevel(), "parent": os.getpid()}
+        proc = subprocess.Popen([sys.executable, "-m", "gateway.supervisor", child.spec.name],
+                                stdin=subprocess.PIPE, env=self._env, process_group=0)
+        try:
+            proc.stdin.write(json.dumps(spec).encode())
+            proc.stdin.close()
+        except BrokenPipeError:
+            pass  # it died at once; poll() reports it
+        child.proc, child.started_mono, child.state = proc, time.monotonic(), "running"
+        if child.restarts:
+            self._event(child, "started", "notice", f"{child.spec.name} restarted (#{child.restarts})")
+        else:
+            self._event(child, "started", "info", f"{child.spec.name} started pid {proc.pid}")
+
+    def _on_exit(self, child: _Child, code: int) -> None:
+        now = time.monotonic()
+        child.last_exit, child.proc = code, None
+        if now - child.started_mono >= self._svc.restart_stable_s:
+            child.consecutive = 0
+        child.consecutive += 1
+        delay = min(self._svc.restart_backoff_max_s,
+                    self._svc.restart_backoff_s * 2 ** (child.consecutive - 1))
+        child.restarts += 1
+        child.next_start, child.state = now + delay, "backoff"
+        how = f"signal {-code}" if code < 0 else f"code {code}"
+        self._event(child, "exited", "error", f"{child.spec.name} died ({how}), retry {delay:.1f}s", code)
+
+    def _start_due(self, child: _Child, now: float) -> None:
+        if child.spec.wait_for and not os.path.exists(child.spec.wait_for):
+            if child.state != "waiting":
+                child.state, child.wait_deadline = "waiting", now + child.spec.wait_for_s
+            if now < child.wait_deadline:
+                return
+            log.warning("%s: %s did not appear within %.0f s; starting anyway", child.spec.name,
+                        child.spec.wait_for, child.spec.wait_for_s)
+        self._spawn(child)
+
+    def step(self) -> None:
+        """One pass: reap exits, start what is due."""
+        now = time.monotonic()
+        for child in self.children.values():
+            if child.proc is not None:
+                code = child.proc.poll()
+                if code is not None:
+                    self._on_exit(child, code)
+            elif now >= child.next_start:
+                self._start_due(child, now)
+
+    def run(self, stop: threading.Event, duration_s: float | None = None, poll_s: float = 0.05) -> None:
+        deadline = None if duration_s is None else time.monotonic() + duration_s
+        period = 1.0 / self._svc.health_rate_hz
+        next_health = time.monotonic()
+        try:
+            while not stop.is_set():
+                self.step()
+                now = time.monotonic()
+                if now >= next_health:
+                    self._send(self.health())
+                    next_health = now + period
+                if deadline is not None and now >= deadline:
+                    log.info("duration %.1f s reached", duration_s)
+                    break
+                stop.wait(poll_s)
+        finally:
+            self.shutdown()
+
+    def shutdown(self) -> bool:
+        """SIGTERM to every child, SIGKILL to those still up after stop_timeout_s.
+        Returns True when all stopped on their own."""
+        running = [c for c in self.children.values() if c.proc is not None and c.proc.poll() is None]
+        for c in running:
+            try:
+                c.proc.send_signal(signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+        deadline = time.monotonic() + self._svc.stop_timeout_s
+        clean = True
+        for c in running:
+            try:
+                c.proc.wait(max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                clean = False
+                c.proc.kill()
+                c.proc.wait()
+                self._event(c, "killed", "warning", f"{c.spec.name} did not stop: killed")
+        for c in self.children.values():
+            if c.proc is not None:
+                c.last_exit = c.proc.returncode
+            c.proc, c.state = None, "stopped"
+        self._send(self.health())
+        self.clean_stop = clean
+        return clean
+
+
+# ----------------------------------------------------------------------------- child side
+
+def _die_with_parent(parent: int) -> None:
+    """PR_SET_PDEATHSIG: SIGTERM when the supervisor goes, however it goes."""
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG = 1
+    except OSError:
+        pass
+    if os.getppid() != parent:  # it is already gone
+        os._exit(EXIT_STOPPED)
+
+
+def resolve(target: str) -> Callable:
+    module, _, name = target.partition(":")
+    return getattr(importlib.import_module(module), name)
+
+
+def child_main(name: str) -> int:
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the supervisor decides; it sends SIGTERM
+    try:
+        spec = json.loads(sys.stdin.read())
+    except json.JSONDecodeError as e:
+        print(f"gateway.supervisor {name}: bad spec on stdin: {e}", file=sys.stderr)
+        return EXIT_BAD_SPEC
+    _die_with_parent(spec["parent"])
+    configure_logging(spec["log_format"], name, spec.get("log_level", logging.INFO))
+    from gateway.bus import Bus
+    from gateway.config import from_dict
+    cfg = from_dict(spec["config"], spec["source"])
+    try:
+        fn = resolve(spec["target"])
+        bus = Bus.open(cfg.zenoh, mode="client", connect=[spec["hub"]], listen=[],
+                       extra=spec["zenoh_extra"])
+    except Exception:
+        log.error("%s cannot start:\n%s", spec["target"], traceback.format_exc())
+        return EXIT_RAISED
+    token = bus.liveliness_token(name)
+    code = EXIT_STOPPED
+    try:
+        fn(cfg, bus, stop, **spec["kwargs"])
+        if not stop.is_set():
+            log.error("%s returned without being asked to stop", spec["target"])
+            code = EXIT_RETURNED
+    except Exception:
+        log.error("%s raised:\n%s", spec["target"], traceback.format_exc())
+        code = EXIT_RAISED
+    finally:
+        try:
+            token.undeclare()
+            bus.close()
+        except Exception:
+            pass
+    logging.shutdown()
+    return code
+
+
+if __name__ == "__main__":
+    # os._exit: a component's leftover non-daemon threads must not keep the process up.
+    _code = child_main(sys.argv[1] if len(sys.argv) > 1 else "component")
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(_code)

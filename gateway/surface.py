@@ -1,0 +1,274 @@
+"""Surface tools: `kambara echo KEY` and `kambara status`.
+
+Both are Zenoh clients (of the surface router, or directly of a vehicle or `run --sim`
+on this machine) and decode with the documented schemas (gateway/schema.py and the
+kinds registered by the supervisor and the MAVLink bridge): a sample is shown by the
+kind its Zenoh encoding names, never guessed from the key.
+
+One module serves both subcommands: cli.py hands each its own parser, and
+``add_arguments`` tells them apart by the parser's name.
+"""
+from __future__ import annotations
+
+import collections
+import json
+import logging
+import signal
+import sys
+import threading
+import time
+from typing import Any
+
+from gateway.schema import DriverHealth, EstimatorHealth, Message, VehicleState
+
+log = logging.getLogger(__name__)
+
+
+def _import_kinds() -> None:
+    """Register the kinds defined outside gateway/schema.py (supervisor, MAVLink bridge)."""
+    import importlib
+    for mod in ("gateway.supervisor", "gateway.mavlink.bridge"):
+        try:
+            importlib.import_module(mod)
+        except Exception as e:  # a tool must work even if the bridge is not installed
+            log.debug("kinds of %s not available: %s", mod, e)
+
+
+def surface_endpoints(cfg, connect=None) -> list[str]:
+    """--connect, else zenoh.connect, else where `run --sim` listens on this machine."""
+    return list(connect or cfg.zenoh.connect or cfg.service.sim_listen)
+
+
+def open_surface_bus(cfg, connect=None):
+    """A client Bus with this side's [tether] credentials, or None (error printed)."""
+    from gateway.bus import Bus
+    from gateway.router import tether_extra
+    endpoints = surface_endpoints(cfg, connect)
+    try:
+        return Bus.open(cfg.zenoh, mode="client", connect=endpoints, listen=[],
+                        extra=tether_extra(cfg, require=False))
+    except Exception as e:  # zenoh.ZError: nothing there, or credentials refused
+        print(f"kambara: cannot connect to {', '.join(endpoints)} "
+              f"(is it running, are the [tether] credentials right?): {e}", file=sys.stderr)
+        return None
+
+
+def _relative(prefix: str, key: str) -> str:
+    return key[len(prefix) + 1:] if key.startswith(prefix + "/") else key
+
+
+# ----------------------------------------------------------------------------- echo
+
+def _echo_args(p) -> None:
+    p.add_argument("key", help="key under the prefix, wildcards allowed: state, sensors/*, health/**")
+    p.add_argument("--count", type=int, help="exit after N messages")
+    p.add_argument("--raw", action="store_true", help="print the payload as received")
+
+
+def echo(args, bus, stop: threading.Event) -> int:
+    key = _relative(bus.prefix, args.key)
+    done = threading.Event()
+    n = [0]
+    lock = threading.Lock()
+
+    def on_sample(full_key: str, msg: Message | None, sample) -> None:
+        with lock:
+            if done.is_set():
+                return
+            if args.raw or msg is None:
+                body = sample.payload.to_bytes().decode("utf-8", "replace")
+                if msg is None and not args.raw:
+                    body = f"<undecoded, encoding {sample.encoding}> {body}"
+            else:
+                body = json.dumps(msg.to_dict(), separators=(",", ":"))
+            print(f"{_relative(bus.prefix, full_key)} {body}", flush=True)
+            n[0] += 1
+            if args.count is not None and n[0] >= args.count:
+                done.set()
+
+    bus.subscribe_any(key, on_sample)
+    deadline = None if args.duration is None else time.monotonic() + args.duration
+    while not (stop.is_set() or done.is_set()):
+        if deadline is not None and time.monotonic() >= deadline:
+            break
+        stop.wait(0.05)
+    done.set()
+    return 0 if args.count is None or n[0] >= args.count else 1
+
+
+# ----------------------------------------------------------------------------- status
+
+class StatusModel:
+    """What `kambara status` shows, fed by samples; render() is the text of one screen."""
+
+    RATE_WINDOW_S = 5.0
+
+    def __init__(self, prefix: str):
+        self.prefix = prefix
+        self.arrivals: dict[str, collections.deque] = {}
+        self.drivers: dict[str, tuple[float, DriverHealth]] = {}
+        self.estimator: tuple[float, EstimatorHealth] | None = None
+        self.state: tuple[float, VehicleState] | None = None
+        self.service: tuple[float, Any] | None = None
+        self.events: collections.deque = collections.deque(maxlen=6)
+        self.links: dict[str, tuple[float, Message]] = {}
+        self.other: dict[str, tuple[float, Any]] = {}
+        self.alive: set[str] = set()
+        self.lock = threading.Lock()
+
+    def on_sample(self, key: str, msg: Message | None, sample=None) -> None:
+        now = time.monotonic()
+        rel = _relative(self.prefix, key)
+        with self.lock:
+            dq = self.arrivals.setdefault(rel, collections.deque())
+            dq.append(now)
+            while dq and now - dq[0] > self.RATE_WINDOW_S:
+                dq.popleft()
+            kind = getattr(msg, "KIND", None)
+            if isinstance(msg, DriverHealth):
+                self.drivers[msg.driver] = (now, msg)
+            elif isinstance(msg, EstimatorHealth):
+                self.estimator = (now, msg)
+            elif isinstance(msg, VehicleState):
+                self.state = (now, msg)
+            elif kind == "service_health":
+                self.service = (now, msg)
+            elif kind == "service_event":
+                self.events.append(msg)
+            elif msg is not None and ("link" in kind or "gcs" in kind or rel.startswith("mavlink/")):
+                self.links[rel] = (now, msg)
+            elif msg is not None and not rel.startswith("sensors/"):
+                self.other[rel] = (now, msg)
+
+    def on_alive(self, key: str, present: bool) -> None:
+        name = key.rsplit("/", 1)[-1]
+        with self.lock:
+            (self.alive.add if present else self.alive.discard)(name)
+
+    def rate_hz(self, rel: str, now: float) -> float:
+        dq = self.arrivals.get(rel)
+        if not dq:
+            return 0.0
+        recent = [t for t in dq if now - t <= self.RATE_WINDOW_S]
+        if len(recent) < 2:
+            return 0.0
+        span = max(now - recent[0], recent[-1] - recent[0])
+        return (len(recent) - 1) / span if span > 0 else 0.0
+
+    def render(self, header: str = "") -> str:
+        now = time.monotonic()
+        out: list[str] = []
+        w = out.append
+        with self.lock:
+            w(f"kambara status  {time.strftime('%H:%M:%S')}  {header}")
+            w(f"alive: {' '.join(sorted(self.alive)) or '-'}")
+            if self.service:
+                t, s = self.service
+                w(f"\nservice  up {s.uptime_s:.0f} s{'  (sim)' if s.sim else ''}  report {now - t:.1f} s ago")
+                w(f"  {'component':<11}{'state':<9}{'pid':>8}{'restarts':>10}{'up s':>9}  last exit")
+                for name, c in sorted(s.components.items()):
+                    w(f"  {name:<11}{c.get('state', '?'):<9}{str(c.get('pid') or '-'):>8}"
+                      f"{c.get('restarts', 0):>10}{c.get('up_s', 0):>9.1f}  {c.get('last_exit')}")
+            w("\ndrivers")
+            if not self.drivers:
+                w("  (no health/* messages)")
+            for name, (t, d) in sorted(self.drivers.items()):
+                rejects = ",".join(f"{k}={v}" for k, v in sorted(d.rejects.items()) if v) or "-"
+                w(f"  {name:<10}{'up' if d.connected else 'DOWN':<5} frames {d.frames_seen:<8} "
+                  f"published {d.published:<8} gaps {d.gaps:<5} rejects {rejects}  "
+                  f"({now - t:.1f} s ago){'  ' + d.last_error if d.last_error else ''}")
+            w("\nrates (Hz, last 5 s)")
+            keys = sorted(k for k in self.arrivals if not k.startswith(("health/", "service/")))
+            w("  " + "  ".join(f"{k} {self.rate_hz(k, now):.1f}" for k in keys) if keys else "  (nothing)")
+            w("\nestimator")
+            if self.estimator:
+                t, e = self.estimator
+                w(f"  mode {e.mode}  resets {e.resets}  late dropped {e.late_dropped}"
+                  f"  last reset: {e.last_reset_reason or '-'}  ({now - t:.1f} s ago)")
+                for s in sorted(set(e.sensors_ok) | set(e.fused)):
+                    w(f"  {s:<12}{'ok' if e.sensors_ok.get(s) else 'LOST':<6}"
+                      f"ratio {e.test_ratios.get(s, float('nan')):6.2f}  fused {e.fused.get(s, 0):<8}"
+                      f" rejected {e.rejected.get(s, 0)}")
+            else:
+                w("  (no estimator/health)")
+            if self.state:
+                t, s = self.state
+                r, p, y = s.euler_deg
+                w(f"  state  rpy {r:7.2f} {p:7.2f} {y:7.2f} deg  depth {s.position_ned_m[2]:6.2f} m"
+                  f"  mode {s.mode}  ({now - t:.1f} s ago)")
+            w("\nground-station links")
+            if not self.links:
+                w("  (none reported)")
+            for k, (t, m) in sorted(self.links.items()):
+                w(f"  {k}: {_compact(m.to_dict())}  ({now - t:.1f} s ago)")
+            for k, (t, m) in sorted(self.other.items()):
+                if k not in ("state", "estimator/health"):
+                    w(f"  {k}: {_compact(m.to_dict())}")
+            if self.events:
+                w("\nevents")
+                for ev in self.events:
+                    w(f"  {time.strftime('%H:%M:%S', time.localtime(ev.t_s))} [{ev.severity}] {ev.text}")
+        return "\n".join(out)
+
+
+def _compact(d: dict, limit: int = 110) -> str:
+    s = json.dumps(d, separators=(",", ":"))
+    return s if len(s) <= limit else s[: limit - 3] + "..."
+
+
+def _status_args(p) -> None:
+    p.add_argument("--interval", type=float, default=1.0, help="refresh period, s")
+    p.add_argument("--count", type=int, help="exit after N screens")
+
+
+def status(args, bus, stop: threading.Event) -> int:
+    import zenoh
+    model = StatusModel(bus.prefix)
+    bus.subscribe_any("**", model.on_sample)
+
+    def on_alive(sample) -> None:
+        model.on_alive(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+
+    alive_sub = bus.session.liveliness().declare_subscriber(f"{bus.prefix}/alive/**", on_alive,
+                                                           history=True)
+    tty = sys.stdout.isatty()
+    deadline = None if args.duration is None else time.monotonic() + args.duration
+    screens = 0
+    try:
+        while not stop.wait(args.interval):
+            text = model.render(f"prefix {bus.prefix}")
+            sys.stdout.write(("\x1b[H\x1b[2J" if tty else "\n" + "-" * 78 + "\n") + text + "\n")
+            sys.stdout.flush()
+            screens += 1
+            if (args.count is not None and screens >= args.count) or \
+                    (deadline is not None and time.monotonic() >= deadline):
+                break
+    finally:
+        alive_sub.undeclare()
+    return 0
+
+
+# ----------------------------------------------------------------------------- command
+
+def add_arguments(p) -> None:
+    p.add_argument("--config", help="configuration file (default: the nominal kambara)")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="Zenoh endpoint (repeatable; default zenoh.connect, else service.sim_listen)")
+    p.add_argument("--duration", type=float, help="exit after S seconds")
+    (_echo_args if p.prog.split()[-1] == "echo" else _status_args)(p)
+
+
+def run(args) -> int:
+    from gateway.config import load_config
+    _import_kinds()
+    cfg = load_config(args.config)
+    stop = threading.Event()
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, lambda *_: stop.set())
+    bus = open_surface_bus(cfg, args.connect)
+    if bus is None:
+        return 1
+    try:
+        return (echo if args.command == "echo" else status)(args, bus, stop)
+    finally:
+        bus.close()

@@ -1,0 +1,137 @@
+"""The supervisor with stand-in components (tests/service_components.py) in real processes:
+restarts with back-off, a SIGKILLed component comes back and its data resumes, the
+others keep running, and stop is bounded even for a component that ignores SIGTERM."""
+from __future__ import annotations
+
+import dataclasses
+import os
+import signal
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from gateway.bus import Bus
+from gateway.schema import DriverHealth
+from gateway.supervisor import Component, ServiceEvent, ServiceHealth, Supervisor
+
+TESTS = Path(__file__).resolve().parent
+
+
+@pytest.fixture
+def hub(cfg):
+    d = tempfile.mkdtemp(prefix="kambara-test-")
+    ep = f"unixsock-stream/{d}/hub.sock"
+    bus = Bus.open(cfg.zenoh, listen=[ep])
+    yield bus, ep
+    bus.close()
+
+
+def _supervisor(cfg, hub, comps, **svc):
+    bus, ep = hub
+    from gateway.config import load_raw
+    service = dataclasses.replace(cfg.service, **svc)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")]))
+    return Supervisor(comps, config_tables=load_raw(cfg.source), config_source=cfg.source,
+                      hub_endpoint=ep, child_zenoh_extra={}, service_cfg=service, log_format="text",
+                      publish=bus.publish, env=env)
+
+
+class Collector:
+    def __init__(self, bus):
+        self.health: list[tuple[float, DriverHealth]] = []
+        self.service: list[ServiceHealth] = []
+        self.events: list[ServiceEvent] = []
+        bus.subscribe(DriverHealth, lambda m: self.health.append((time.monotonic(), m)))
+        bus.subscribe(ServiceHealth, self.service.append)
+        bus.subscribe(ServiceEvent, self.events.append)
+
+
+def _wait(pred, timeout_s: float) -> bool:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_crash_restarts_with_backoff_while_others_run(cfg, hub):
+    col = Collector(hub[0])
+    sup = _supervisor(cfg, hub, [Component("steady", "service_components:ticker", {"name": "steady"}),
+                                 Component("flaky", "service_components:crasher", {"after_s": 0.2})],
+                      restart_backoff_s=0.1, restart_backoff_max_s=0.4, restart_stable_s=30.0)
+    stop = threading.Event()
+    t = threading.Thread(target=sup.run, args=(stop,))
+    t.start()
+    try:
+        assert _wait(lambda: sum(e.event == "exited" and e.component == "flaky" for e in sup.events) >= 4, 25)
+    finally:
+        stop.set()
+        t.join(5)
+    exits = [e for e in sup.events if e.component == "flaky" and e.event == "exited"]
+    assert all(e.exit_code == 1 and e.severity == 3 for e in exits)           # raised -> code 1, MAV error
+    assert [e.text.rsplit("retry ", 1)[1] for e in exits[:4]] == ["0.1s", "0.2s", "0.4s", "0.4s"]
+    starts = [e for e in sup.events if e.component == "flaky" and e.event == "started"]
+    for ex, st in zip(exits[:3], starts[1:4]):    # each restart waited its back-off
+        delay = st.t_s - ex.t_s
+        assert float(ex.text.rsplit("retry ", 1)[1][:-1]) - 0.02 <= delay < 1.0
+    assert all(len(e.text) <= 50 for e in sup.events)                       # one STATUSTEXT each
+    # The steady component was never restarted and published all along.
+    steady = [m for _, m in col.health if m.driver == "steady"]
+    assert {m.extra["pid"] for m in steady} and len({m.extra["pid"] for m in steady}) == 1
+    assert not [e for e in sup.events if e.component == "steady" and e.event == "exited"]
+    gaps = [b - a for (a, m1), (b, m2) in zip(col.health, col.health[1:])
+            if m1.driver == m2.driver == "steady"]
+    assert max(gaps) < 0.5
+    assert col.events and col.service                                      # reported on Zenoh too
+    last = col.service[-1].components
+    assert last["flaky"]["restarts"] >= 4 and last["steady"]["restarts"] == 0
+
+
+def test_killed_component_comes_back_and_data_resumes(cfg, hub):
+    col = Collector(hub[0])
+    sup = _supervisor(cfg, hub, [Component("a", "service_components:ticker", {"name": "a"}),
+                                 Component("b", "service_components:ticker", {"name": "b"})],
+                      restart_backoff_s=0.2)
+    stop = threading.Event()
+    t = threading.Thread(target=sup.run, args=(stop,))
+    t.start()
+    try:
+        assert _wait(lambda: any(m.driver == "a" for _, m in col.health), 20)
+        pid = sup.health().components["a"]["pid"]
+        os.kill(pid, signal.SIGKILL)
+        t_kill = time.monotonic()
+        assert _wait(lambda: any(m.driver == "a" and m.extra["pid"] != pid and t > t_kill
+                                 for t, m in col.health), 20)
+        b_after = [t for t, m in col.health if m.driver == "b" and t > t_kill]
+    finally:
+        stop.set()
+        t.join(5)
+    ev = [e for e in sup.events if e.component == "a" and e.event == "exited"]
+    assert len(ev) == 1 and ev[0].exit_code == -signal.SIGKILL and "signal 9" in ev[0].text
+    assert sup.children["a"].restarts == 1 and sup.children["b"].restarts == 0
+    assert len(b_after) >= 10                     # b published through a's death and restart
+
+
+def test_stop_is_bounded_and_reports_the_killed(cfg, hub):
+    sup = _supervisor(cfg, hub, [Component("ok", "service_components:ticker"),
+                                 Component("wedged", "service_components:stubborn")],
+                      stop_timeout_s=0.5)
+    stop = threading.Event()
+    t = threading.Thread(target=sup.run, args=(stop,))
+    t.start()
+    try:
+        assert _wait(lambda: all(c["pid"] for c in sup.health().components.values()), 20)
+        time.sleep(1.5)  # let the children import and install their handlers
+    finally:
+        t0 = time.monotonic()
+        stop.set()
+        t.join(5)
+        elapsed = time.monotonic() - t0
+    assert elapsed < 0.5 + 0.4
+    assert sup.clean_stop is False
+    assert [e.component for e in sup.events if e.event == "killed"] == ["wedged"]
+    assert sup.children["ok"].last_exit == 0 and sup.children["wedged"].last_exit == -signal.SIGKILL
