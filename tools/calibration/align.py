@@ -109,29 +109,36 @@ def build(poses: Poses, imu: ImuStream, diff: Differentiator, *, max_gap_s: floa
                       temperature_c=at(temp), motion=motion, t0_s=a0, t1_s=a1, cutoff_hz=diff.cutoff_hz)
 
 
-def estimate_lag_s(poses: Poses, imu: ImuStream, diff: Differentiator, max_lag_s: float = 0.2) -> tuple[float, float]:
-    """Time shift to add to the sensor times that best matches |w| (sensor vs arm).
+def estimate_lag_s(poses: Poses, imu: ImuStream, diff: Differentiator, max_lag_s: float = 0.2,
+                   correct=None) -> tuple[float, float]:
+    """Time shift to add to the sensor times that best matches the gyro to the arm's rate.
 
-    Cross-correlation of the rate magnitudes on the common grid (magnitudes: independent of
-    the axis mapping and of the calibration). Returns (lag_s, correlation at the peak).
+    Without ``correct``: cross-correlation of the rate magnitudes |w| (independent of the
+    axis mapping and of the calibration, but biased a little by scale and bias errors).
+    With ``correct`` (readings -> calibrated rates), of the rate vectors, axis by axis.
+    The peak is refined between grid steps by a parabola. Returns (lag_s, correlation).
     """
     t0, t1 = overlap(poses, imu, 4.0 * diff.settle_s())
     fs = min(MAX_GRID_HZ, max(poses.rate_hz, imu.rate_hz))
     grid = t0 + np.arange(int(np.floor((t1 - t0) * fs)) + 1) / fs
     motion = plate_motion(poses.t_s, poses.q, poses.position_w_m, grid, diff)
-    a = np.linalg.norm(motion.rate_body_rad_s, axis=1)
-    b = np.linalg.norm(diff.smooth(resample_linear(imu.t_s, imu.rate_rad_s, grid), fs), axis=1)
+    gyro = diff.smooth(resample_linear(imu.t_s, imu.rate_rad_s, grid), fs)
+    if correct is None:
+        a = np.linalg.norm(motion.rate_body_rad_s, axis=1)[:, None]
+        b = np.linalg.norm(gyro, axis=1)[:, None]
+    else:
+        a, b = motion.rate_body_rad_s, correct(gyro)
     m = int(diff.settle_s() * fs)
-    a, b = a[m:-m] - a[m:-m].mean(), b[m:-m] - b[m:-m].mean()
-    n = int(max_lag_s * fs)
-    best, best_c = 0, -np.inf
-    for k in range(-n, n + 1):
-        # Sensor shifted by +k samples later: b(t - k) against a(t).
-        if k >= 0:
-            x, y = a[k:], b[:len(b) - k]
-        else:
-            x, y = a[:k], b[-k:]
-        c = float(np.dot(x, y) / (np.linalg.norm(x) * np.linalg.norm(y) + 1e-300))
-        if c > best_c:
-            best, best_c = k, c
-    return best / fs, best_c
+    a, b = a[m:-m] - a[m:-m].mean(axis=0), b[m:-m] - b[m:-m].mean(axis=0)
+    n = min(int(max_lag_s * fs), len(a) // 4)
+    cs = np.empty(2 * n + 1)
+    for j, k in enumerate(range(-n, n + 1)):
+        # k > 0: the sensor's sample at t matches the arm at t + k: its true time is later.
+        x, y = (a[k:], b[:len(b) - k]) if k >= 0 else (a[:k], b[-k:])
+        cs[j] = float(np.sum(x * y) / (np.linalg.norm(x) * np.linalg.norm(y) + 1e-300))
+    j = int(np.argmax(cs))
+    frac = 0.0
+    if 0 < j < len(cs) - 1:
+        den = cs[j - 1] - 2 * cs[j] + cs[j + 1]
+        frac = 0.5 * (cs[j - 1] - cs[j + 1]) / den if den < 0 else 0.0
+    return (j - n + frac) / fs, float(cs[j])

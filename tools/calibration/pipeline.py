@@ -118,12 +118,20 @@ def calibrate(truth_path, can_path, cfg: Config, opt: Options | None = None, tcm
         diff = Differentiator(opt.method, cutoff)
     except ValueError as e:
         raise InputError(str(e)) from None
+    # Lag: the rate magnitudes first (calibration-blind), then, after a first fit, the
+    # calibrated rate vectors (sharper, free of the scale and bias errors).
     lag_est, lag_corr = align.estimate_lag_s(poses, imu, diff)
     lag = lag_est if opt.lag_s == "auto" else float(opt.lag_s)
-    if lag:
-        imu = imu.shifted(lag)
-    C = align.build(poses, imu, diff, max_gap_s=opt.max_gap_s)
+    C = align.build(poses, imu.shifted(lag), diff, max_gap_s=opt.max_gap_s)
     fits, lever, lever_fitted = fit_all(C, opt, cfg)
+    fg0 = fits[("gyro", opt.form)]
+    d2, lag_corr2 = align.estimate_lag_s(poses, imu.shifted(lag), diff, correct=lambda g: fg0.correct(g))
+    lag_est2 = lag + d2
+    if opt.lag_s == "auto":
+        lag = lag_est2
+        C = align.build(poses, imu.shifted(lag), diff, max_gap_s=opt.max_gap_s)
+        fits, lever, lever_fitted = fit_all(C, opt, cfg)
+    imu = imu.shifted(lag)
 
     # Residuals of the nominal transfer at the same samples (what the calibration improves on).
     nominal = {"gyro": rms_total(C.rate_true - C.gyro), "accel": rms_total(C.force_true(lever) - C.accel)}
@@ -153,8 +161,6 @@ def calibrate(truth_path, can_path, cfg: Config, opt: Options | None = None, tcm
         drift_rep["tcm2"] = drift.public(tr)
 
     warnings = [w for f in (fa, fg) for w in f.warnings]
-    if lever_fitted:
-        warnings = [w for w in warnings]
     report = {
         "convention": "reading = S true + k T + b (MODELS.md section 3); SI units; {B} = the plate frame",
         "form": opt.form,
@@ -172,7 +178,8 @@ def calibrate(truth_path, can_path, cfg: Config, opt: Options | None = None, tcm
                           "coefficient_fitted": fa.temp_fitted},
         "forms": {f"{k}_{form}": _fit_dict(f, nominal[k]) for (k, form), f in fits.items()},
         "drift": drift_rep,
-        "sync": {"lag_estimated_s": lag_est, "lag_correlation": lag_corr, "lag_applied_s": lag,
+        "sync": {"lag_estimated_s": lag_est2, "lag_correlation": lag_corr2,
+                 "lag_estimated_from_magnitudes_s": lag_est, "lag_correlation_magnitudes": lag_corr, "lag_applied_s": lag,
                  "overlap_s": [C.t0_s, C.t1_s], "comparison_samples": int(len(C.t_s)),
                  "grid_hz": C.motion.fs_hz},
         "differentiator": {"method": diff.method, "cutoff_hz": diff.cutoff_hz, "order": diff.order,
