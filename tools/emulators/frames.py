@@ -9,6 +9,7 @@ about 0.25 ms at 500 kbit/s), in the ICD's order GYRO, ACCEL, AUX (, DEPTH).
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import can
@@ -44,10 +45,12 @@ class AdcConversion:
             raise ValueError(f"seq must be 0..255, got {self.seq}")
 
 
-def frame_status(counts: np.ndarray, frame_id: int, first: bool, ref_fault: bool) -> int:
+def frame_status(counts: np.ndarray, frame_id: int, first: bool, ref_fault: bool,
+                 full_scale: np.ndarray | None = None) -> int:
     """ICD status byte of one frame: bit0 a channel *of this frame* at full scale."""
+    fs = icd.at_full_scale(counts) if full_scale is None else full_scale
     status = 0
-    if icd.at_full_scale(counts[list(icd.ADC_FRAME_CHANNELS[frame_id])]).any():
+    if any(fs[c] for c in icd.ADC_FRAME_CHANNELS[frame_id]):
         status |= icd.STATUS_CLIPPED
     if ref_fault:
         status |= icd.STATUS_REF_FAULT
@@ -70,20 +73,26 @@ def frame_ids(seq: int) -> tuple[int, ...]:
 def encode_conversion(conv: AdcConversion, latency_s: float, spacing_s: float = FRAME_SPACING_S
                       ) -> list[can.Message]:
     """MP_GYRO, MP_ACCEL, MP_AUX (and DEPTH when seq % 5 == 0), receive-timestamped."""
-    db = icd.database()
     counts = np.clip(conv.counts, icd.COUNT_MIN, icd.COUNT_MAX)
+    full_scale = icd.at_full_scale(counts)
+    c = counts.tolist()
     out = []
     for k, frame_id in enumerate(frame_ids(conv.seq)):
         name, signals = _MP_SIGNALS[frame_id]
-        chans = icd.ADC_FRAME_CHANNELS[frame_id]
-        values = {s: int(counts[c]) for s, c in zip(signals, chans)}
+        values = {s: c[ch] for s, ch in zip(signals, icd.ADC_FRAME_CHANNELS[frame_id])}
         if frame_id in (icd.MP_AUX, icd.DEPTH):
             values["spare"] = 0
         values["seq"] = conv.seq
-        values["status"] = frame_status(counts, frame_id, conv.first, conv.ref_fault)
-        data = db.get_message_by_name(name).encode(values, scaling=False)
+        values["status"] = frame_status(counts, frame_id, conv.first, conv.ref_fault, full_scale)
+        # Every value is in its signal's range by construction (clipped int16, uint8 seq, 3 status bits).
+        data = _dbc_message(name).encode(values, scaling=False, strict=False)
         out.append(_message(conv.t_s + latency_s + k * spacing_s, frame_id, data))
     return out
+
+
+@functools.cache
+def _dbc_message(name: str):
+    return icd.database().get_message_by_name(name)
 
 
 def encode_thrust(t_s: float, seq: int, demand_pct, enabled: bool = True, estop: bool = False,
