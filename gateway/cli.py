@@ -19,6 +19,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "record": ("gateway.recorder", "record every sample, state and health message to MCAP"),
     "echo": ("gateway.surface", "decode and print the messages on a key"),
     "status": ("gateway.surface", "live view of drivers, estimator, supervisor and ground-station links"),
+    "replay": ("tools.replay", "run the decoders and the estimator over CAN/TCM2 captures to a state CSV"),
 }
 
 

@@ -1,0 +1,228 @@
+"""``kambara replay``: the drivers' decoders and the estimator over captures in the ICD's
+formats (ICD 4), as fast as the CPU allows, to a state CSV.
+
+    kambara replay --can can.log --tcm2 tcm2.log [--config FILE] --out state.csv [--summary s.json]
+
+The CAN and serial captures are merged on their receive timestamps and fed, in that order,
+to the same pure decoders the live drivers use (drivers.can_decoder.CanDecoder,
+drivers.tcm2.Tcm2Parser) and the same estimator the service runs (ekf/estimator.py). One
+row per MotionPak conversion, header :data:`ekf.estimator.STATE_COLUMNS`.
+
+Bad input: a missing file or a line that is not in the capture format stops the replay
+with the file and line named (tools.captures.CaptureError); frames and words that are in
+the format but corrupt (checksum, DLC, lost conversions, out-of-range values) are counted
+by the decoders and the estimator and reported in the summary (printed, and written as
+JSON with --summary).
+"""
+from __future__ import annotations
+
+import heapq
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Callable, Iterable
+
+from ekf.estimator import STATE_COLUMNS, Estimator
+from gateway.config import Config, load_config
+
+ROW_FORMAT = ",".join(["%.6f"] + ["%.6f"] * 3 + ["%.8f"] * 4 + ["%.4f"] * 3 + ["%.5f"] * 3 + ["%.6f"] * 3
+                      + ["%.3f"] + ["%.5f"] * 3 + ["%.4f"] * 3 + ["%.5f"] * 3)
+
+
+class Replay:
+    """Decoders + estimator. Feed receive-ordered events, collect rows (or stream them)."""
+
+    def __init__(self, cfg: Config, on_row: Callable[[tuple], None] | None = None):
+        from drivers.can_decoder import CanDecoder
+        from drivers.tcm2 import Tcm2Parser
+        self.cfg = cfg
+        self.rows: list[tuple] = []
+        self.est = Estimator(cfg, on_state=on_row if on_row is not None else self.rows.append)
+        self.can = CanDecoder(cfg)
+        self.tcm2 = Tcm2Parser(cfg)
+        self.t_first = None
+        self.t_last = None
+
+    def feed_can(self, msg) -> None:
+        push = self.est.push
+        for s in self.can.feed(msg):
+            push(s)
+
+    def feed_tcm2(self, t_s: float, text: str) -> None:
+        s = self.tcm2.feed(t_s, text)
+        if s is not None:
+            self.est.push(s)
+
+    def finish(self) -> None:
+        for s in self.can.flush():
+            self.est.push(s)
+        self.est.flush()
+
+    def run_events(self, events: Iterable[tuple]) -> None:
+        """Simulator-style events: ("can", t, can.Message) and ("tcm2", t_eol, reading, text)."""
+        feed_can, feed_tcm2 = self.feed_can, self.feed_tcm2
+        for ev in events:
+            if ev[0] == "can":
+                feed_can(ev[2])
+            else:
+                feed_tcm2(ev[1], ev[3])
+        self.finish()
+
+    def summary(self) -> dict:
+        cc, tc = self.can.counters, self.tcm2.counters
+        est = self.est.summary()
+        return {
+            "rows": est["conversions"],
+            "can": {"frames": cc.counts.get("frames", 0), "lost_conversions": cc.counts.get("mp_gaps", 0),
+                    "rejected": dict(cc.rejects), "counts": dict(cc.counts)},
+            "tcm2": {"lines": tc.counts.get("lines", 0), "words": tc.counts.get("words", 0),
+                     "rejected_words": sum(tc.rejects.values()), "rejected": dict(tc.rejects),
+                     "counts": dict(tc.counts)},
+            "estimator": est,
+        }
+
+
+def merged_captures(can_path, tcm2_path) -> Iterable[tuple]:
+    """The two captures as one receive-time-ordered stream of ("can", t, msg) / ("tcm2", t, None, text)."""
+    from tools.captures import read_can_log, read_serial_log
+    streams = []
+    if can_path is not None:
+        streams.append((("can", m.timestamp, m) for m in read_can_log(can_path)))
+    if tcm2_path is not None:
+        streams.append((("tcm2", t, None, text) for t, text in read_serial_log(tcm2_path)))
+    return heapq.merge(*streams, key=lambda e: e[1])
+
+
+def _last_time(path) -> float | None:
+    """Timestamp of a capture's last line (for the progress bar's total), or None."""
+    try:
+        with open(path, "rb") as f:
+            f.seek(0, os.SEEK_END)
+            n = f.tell()
+            f.seek(max(0, n - 4096))
+            tail = f.read().decode("latin-1").strip().splitlines()
+        for line in reversed(tail):
+            if line.startswith("("):
+                return float(line[1:line.index(")")])
+    except (OSError, ValueError):
+        return None
+    return None
+
+
+def replay_files(cfg: Config, can_path, tcm2_path, out_path=None, *, progress: bool | None = None) -> dict:
+    """Replay two capture files; write the CSV (if ``out_path``) and return the summary."""
+    from tqdm import tqdm
+    for p in (can_path, tcm2_path):
+        if p is not None and not Path(p).is_file():
+            raise FileNotFoundError(f"capture not found: {p}")
+    out = open(out_path, "w", buffering=1 << 20) if out_path is not None else None
+    fmt = ROW_FORMAT + "\n"
+    write = out.write if out is not None else None
+    if out is not None:
+        out.write(",".join(STATE_COLUMNS) + "\n")
+    n_rows = [0]
+
+    def on_row(row):
+        n_rows[0] += 1
+        if write is not None:
+            write(fmt % row)
+
+    rep = Replay(cfg, on_row=on_row)
+    ends = [t for t in (_last_time(can_path) if can_path else None, _last_time(tcm2_path) if tcm2_path else None)
+            if t is not None]
+    t_end = max(ends) if ends else None
+    bar = None
+    wall0 = time.perf_counter()
+    t0 = t_last = None
+    try:
+        events = merged_captures(can_path, tcm2_path)
+        feed_can, feed_tcm2 = rep.feed_can, rep.feed_tcm2
+        k = 0
+        for ev in events:
+            if ev[0] == "can":
+                feed_can(ev[2])
+            else:
+                feed_tcm2(ev[1], ev[3])
+            k += 1
+            if k & 4095 == 0:
+                t_last = ev[1]
+                if t0 is None:
+                    t0 = t_last
+                if bar is None and t_end is not None:
+                    bar = tqdm(total=round(t_end - t0, 1), unit="s", desc="replay", disable=progress is False
+                               if progress is not None else None, leave=False)
+                if bar is not None:
+                    bar.n = round(t_last - t0, 1)
+                    bar.refresh()
+            elif t0 is None:
+                t0 = ev[1]
+            t_last = ev[1]
+        rep.finish()
+    finally:
+        if bar is not None:
+            bar.close()
+        if out is not None:
+            out.close()
+    wall = time.perf_counter() - wall0
+    s = rep.summary()
+    span = (t_last - t0) if t0 is not None and t_last is not None else 0.0
+    s["rows_written"] = n_rows[0]
+    s["capture_span_s"] = round(span, 3)
+    s["wall_s"] = round(wall, 3)
+    s["speed_x_real_time"] = round(span / wall, 1) if wall > 0 else None
+    return s
+
+
+def format_summary(s: dict) -> str:
+    e = s["estimator"]
+    lines = [
+        f"rows {s['rows_written']}  capture {s['capture_span_s']:.1f} s  wall {s['wall_s']:.2f} s  "
+        f"({s['speed_x_real_time']}x real time)",
+        f"CAN: {s['can']['frames']} frames, lost conversions {s['can']['lost_conversions']}, "
+        f"rejected {s['can']['rejected'] or 0}",
+        f"TCM2: {s['tcm2']['lines']} lines, {s['tcm2']['words']} words, rejected {s['tcm2']['rejected_words']} "
+        f"{s['tcm2']['rejected'] or ''}",
+        f"estimator: fused {e['fused']}",
+        f"  gated {e['gated'] or 0}, skipped (flagged invalid) {e['skipped_invalid'] or 0}",
+        f"  late dropped {e['late_dropped']}, resets {e['resets']}"
+        + (f" (last: {e['last_reset_reason']})" if e['last_reset_reason'] else "")
+        + f", mode time {e['time_in_mode_s']}",
+    ]
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------- CLI
+
+def add_arguments(p) -> None:
+    p.add_argument("--can", required=True, help="CAN capture, candump -l text (ICD 4)")
+    p.add_argument("--tcm2", required=True, help="TCM2 serial capture, '(t) text' lines (ICD 4)")
+    p.add_argument("--config", default=None, help="vehicle configuration TOML (default: the nominal Kambara)")
+    p.add_argument("--out", required=True, help="state CSV to write")
+    p.add_argument("--summary", default=None, help="also write the summary as JSON here")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args) -> int:
+    from tools.captures import CaptureError
+    cfg = load_config(args.config)
+    try:
+        s = replay_files(cfg, args.can, args.tcm2, args.out, progress=False if args.no_progress else None)
+    except (FileNotFoundError, IsADirectoryError, PermissionError) as e:
+        print(f"kambara replay: {e}", file=sys.stderr)
+        return 1
+    except CaptureError as e:
+        print(f"kambara replay: bad capture: {e}", file=sys.stderr)
+        return 1
+    print(format_summary(s))
+    if args.summary:
+        Path(args.summary).write_text(json.dumps(s, indent=2, default=_plain) + "\n")
+    return 0
+
+
+def _plain(o):
+    try:
+        return float(o)
+    except (TypeError, ValueError):
+        return str(o)
