@@ -93,6 +93,8 @@ class VehicleModel:
         self.B_thr = np.vstack([dirs.T, np.cross(pos, dirs).T])   # 6x5
         self._minv_b = self.M_inv @ self.B_thr
         self._MD = np.vstack([self.M, self.D_quad])
+        basis = np.eye(4)
+        self._jq_map = np.stack([(self._minv_gk @ _k_body_jacobian(e)).ravel() for e in basis], axis=1)
         self._net_weight = self.weight_n - self.buoyancy_n
         self._rb = self.r_b.tolist()
         self._dl = self.D_lin.tolist()
@@ -144,18 +146,21 @@ class VehicleModel:
             [v2, 0.0, -v0, w2, 0.0, -w0],
             [-v1, v0, 0.0, -w1, w0, 0.0],
         ])
+        # d(Diag(|nu|) D nu)/d nu = Diag(sign(nu) D nu) + Diag(|nu|) D; plus D_lin. The diagonal
+        # part rides on P (whose diagonal is zero).
+        g0, g1, g2, g3, g4, g5 = (np.sign(nu) * pd[6:] + self.D_lin).tolist()
         P = np.array([
-            [0.0, 0.0, 0.0, 0.0, p2, -p1],
-            [0.0, 0.0, 0.0, -p2, 0.0, p0],
-            [0.0, 0.0, 0.0, p1, -p0, 0.0],
-            [0.0, p2, -p1, 0.0, p5, -p4],
-            [-p2, 0.0, p0, -p5, 0.0, p3],
-            [p1, -p0, 0.0, p4, -p3, 0.0],
+            [g0, 0.0, 0.0, 0.0, p2, -p1],
+            [0.0, g1, 0.0, -p2, 0.0, p0],
+            [0.0, 0.0, g2, p1, -p0, 0.0],
+            [0.0, p2, -p1, g3, p5, -p4],
+            [-p2, 0.0, p0, -p5, g4, p3],
+            [p1, -p0, 0.0, p4, -p3, g5],
         ])
-        # d(Diag(|nu|) D nu)/d nu = Diag(sign(nu) D nu) + Diag(|nu|) D; plus D_lin
         J = K @ self.M + P + np.abs(nu)[:, None] * self.D_quad
-        J.flat[::7] += np.sign(nu) * pd[6:] + self.D_lin
-        return -(self.M_inv @ J), self._minv_gk @ _k_body_jacobian(q)
+        # d nu_dot/dq = M^-1 G_k dk/dq, and dk/dq is linear in q: a precomputed (24 x 4) map.
+        j_q = (self._jq_map @ np.asarray(q, dtype=float)).reshape(6, 4)
+        return -(self.M_inv @ J), j_q
 
     @property
     def nu_dot_input_jacobian(self) -> np.ndarray:
@@ -211,7 +216,7 @@ class VehicleModel:
         """x_{k+1} from x_k with the thruster forces held over dt (zero-order hold)."""
         x = np.asarray(x, dtype=float)
         u = np.asarray(force_n, dtype=float)
-        q0 = x[IQ] / math.sqrt(float(x[IQ] @ x[IQ]))
+        q0 = x[IQ] / _quat_norm(x[IQ])
         nu0 = x[:6]
         out = np.empty(NX)
         out[IT] = x[IT]
@@ -259,7 +264,7 @@ class VehicleModel:
         """d x_{k+1} / d x_k, 14x14 (see the module docstring for each method's accuracy)."""
         x = np.asarray(x, dtype=float)
         qin = x[IQ]
-        nin = math.sqrt(float(qin @ qin))
+        nin = _quat_norm(qin)
         q0 = qin / nin
         xh = x.copy()
         xh[IQ] = q0
@@ -299,6 +304,13 @@ class VehicleModel:
         x = np.asarray(x, dtype=float)
         k = np.array(_k_body(x[IQ]))
         return -(self.weight_n - self.buoyancy_n) * float(x[8]) + self.buoyancy_n * float(k @ self.r_b)
+
+
+def _quat_norm(q: np.ndarray) -> float:
+    n = math.sqrt(float(q @ q))
+    if not 1e-6 < n < 1e6:   # also catches NaN
+        raise ValueError(f"state quaternion {q.tolist()} has norm {n}: not an attitude")
+    return n
 
 
 def _rotate(q, v) -> tuple[float, float, float]:

@@ -174,6 +174,15 @@ def test_unknown_method_is_a_clear_error(cfg):
         vm.step_jacobian(make_state(), np.zeros(5), 0.01, "midpoint")
 
 
+def test_degenerate_quaternion_is_a_clear_error(cfg):
+    vm = VehicleModel(cfg)
+    for q in ([0.0, 0.0, 0.0, 0.0], [np.nan, 0.0, 0.0, 1.0]):
+        with pytest.raises(ValueError, match="not an attitude"):
+            vm.step(make_state(q=q), np.zeros(5), 0.01)
+        with pytest.raises(ValueError, match="not an attitude"):
+            vm.step_jacobian(make_state(q=q), np.zeros(5), 0.01)
+
+
 def test_f_layout(cfg):
     """dr/dt = R(q) v and dq/dt = 1/2 q (x) [0, w] in the right slots."""
     vm = VehicleModel(cfg)
