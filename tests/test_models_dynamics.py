@@ -122,9 +122,10 @@ def test_euler_step_jacobian_is_exact(model):
 
 
 def test_rk4_step_jacobian_taylor_accuracy(model):
-    """F = I + A dt + (A dt)^2/2 + (A dt)^3/6 vs FD of the actual RK4 step. The error of (F - I)
-    relative to |F - I| is measured 5.7e-3 (rich config) / 1e-3 at 10 ms and 1.5e-4 at 2 ms:
-    it falls faster than dt (the missing dA/dt dt^2/2 term is small for this slow vehicle)."""
+    """F = I + A dt + (A dt)^2/2 + (A dt)^3/6 vs FD of the actual RK4 step: max|F - F_fd| over
+    max|F_fd - I|. Measured at 10 ms: 4.4e-3 (nominal), 5.7e-3 (rich; up to 1.5e-2 with other
+    seeds, where a rate crosses zero inside the step and the off-diagonal drag's derivative
+    jumps); at 2 ms: 1.5e-4. The Euler step's Jacobian is exact (above)."""
     errs = {}
     for dt in (0.01, 0.002):
         worst = 0.0
