@@ -45,17 +45,15 @@ class SetPoint:
 @dataclass
 class Gains:
     # Natural frequencies / damping chosen for the nominal inertias (M + M_A): slow and calm.
-    depth_wn: float = 0.4          # rad/s
-    depth_zeta: float = 1.0
-    depth_ki: float = 0.05         # 1/s^2 share of the integral (cancels buoyancy errors)
+    depth_pole: float = 0.35       # rad/s: PID with a triple pole at -a (kp 3a^2 m, kd 3a m, ki a^3 m)
     speed_kp: float = 150.0        # N/(m/s)
     speed_ki: float = 30.0         # N/(m s)
     att_wn: float = 1.2            # roll/pitch
     att_zeta: float = 0.9
-    yaw_wn: float = 0.6
+    yaw_wn: float = 0.8
     yaw_zeta: float = 1.0
     yaw_rate_max: float = 0.25     # rad/s, the heading error is turned into a bounded rate
-    yaw_ki: float = 0.05           # 1/s, integral of the heading error (thruster mismatch)
+    yaw_ki: float = 0.1            # 1/s, integral of the heading error (thruster mismatch)
     integral_limit_n: float = 40.0
     depth_rate_max: float = 0.25   # m/s, the depth reference moves toward the set-point this fast
 
@@ -76,6 +74,11 @@ class Autopilot:
         # Nominal net weight (positive: sinks) and righting arm come from the configuration.
         self.net_weight_n = (v.mass_kg - v.water_density_kg_m3 * v.displacement_m3) * icd.G
         self.drag_surge = float(np.asarray(v.drag_quadratic)[0, 0])
+        self.drag_heave = float(np.asarray(v.drag_quadratic)[2, 2])
+        # Righting moment of the buoyancy at r_b: r_b x f_b = -rho g V r_b x k, k = R^T e_z
+        # (MODELS.md 2, g(q)); the roll/pitch loops cancel it (nominal) to hold a tilt set-point.
+        self.buoyancy_n = v.water_density_kg_m3 * v.displacement_m3 * icd.G
+        self.r_b = np.asarray(v.centre_of_buoyancy_m, dtype=float)
         self.z_int = 0.0
         self.u_int = 0.0
         self.psi_int = 0.0
@@ -94,8 +97,8 @@ class Autopilot:
         w_inertial_z = float(R[2] @ v)  # NED down rate of the centre of mass
 
         # Depth: PID with the nominal net weight as feed-forward, in {I} then mapped into {B}.
-        m_z = self.m_eff[2]
-        kp, kd = m_z * g.depth_wn ** 2, 2 * g.depth_zeta * g.depth_wn * m_z
+        m_z, a = self.m_eff[2], g.depth_pole
+        kp, kd, ki = 3 * a * a * m_z, 3 * a * m_z, a ** 3 * m_z
         # The depth reference ramps toward the set-point (no thruster saturation on a big step).
         if self.z_ref is None:
             self.z_ref = float(r[2])
@@ -104,10 +107,11 @@ class Autopilot:
         self.z_ref += z_rate
         z_rate /= dt
         e_z = self.z_ref - r[2]
-        lim = g.integral_limit_n / (m_z * g.depth_ki + 1e-9)
+        lim = g.integral_limit_n / ki
         if abs(e_z) < 0.3:  # integrate near the reference only (no wind-up while lagging a ramp)
             self.z_int = float(np.clip(self.z_int + e_z * dt, -lim, lim))
-        f_down = kp * e_z - kd * (w_inertial_z - z_rate) + m_z * g.depth_ki * self.z_int - self.net_weight_n
+        drag_ff = self.drag_heave * z_rate * abs(z_rate)
+        f_down = drag_ff + kp * e_z - kd * (w_inertial_z - z_rate) + ki * self.z_int - self.net_weight_n
 
         # Speed: PI plus drag feed-forward.
         e_u = sp.speed_m_s - v[0]
@@ -118,8 +122,13 @@ class Autopilot:
         def pd(wn, zeta, inertia, err, rate):
             return inertia * (wn ** 2 * err - 2 * zeta * wn * rate)
 
-        k = pd(g.att_wn, g.att_zeta, self.m_eff[3], wrap_pi(sp.roll_rad - roll), w[0])
-        m = pd(g.att_wn, g.att_zeta, self.m_eff[4], wrap_pi(sp.pitch_rad - pitch), w[1])
+        # Hold the tilt set-point against the buoyancy's righting moment *at the set-point*
+        # (the vehicle keeps its natural stiffness about it).
+        sr, cr = math.sin(sp.roll_rad), math.cos(sp.roll_rad)
+        st, ct = math.sin(sp.pitch_rad), math.cos(sp.pitch_rad)
+        righting = -self.buoyancy_n * np.cross(self.r_b, [-st, sr * ct, cr * ct])
+        k = pd(g.att_wn, g.att_zeta, self.m_eff[3], wrap_pi(sp.roll_rad - roll), w[0]) - righting[0]
+        m = pd(g.att_wn, g.att_zeta, self.m_eff[4], wrap_pi(sp.pitch_rad - pitch), w[1]) - righting[1]
         e_psi = wrap_pi(sp.heading_rad - yaw)
         # Integrate only near the set-point (no wind-up through a turn).
         self.psi_int = float(np.clip(self.psi_int + (e_psi * dt if abs(e_psi) < 0.2 else 0.0), -0.5, 0.5))
