@@ -108,7 +108,7 @@ def components(args, rundir: Path) -> list[Component]:
     comps: list[Component] = []
     if args.record:
         comps.append(Component("recorder", "gateway.recorder:run_component",
-                               {"out_dir": str(Path(args.record).resolve())}))
+                               {"out_dir": str(Path(args.record).resolve())}, stop_last=True))
     if "estimator" not in args.without:
         comps.append(Component("estimator", "gateway.estimator_service:run"))
     if "bridge" not in args.without:
@@ -119,7 +119,7 @@ def components(args, rundir: Path) -> list[Component]:
             comps.append(Component("can", "gateway.service:sim_can", {"wire": wire}))
         comps.append(Component("world", "gateway.service:sim_world",
                                {"wire": wire, "tcm2_link": pty_link, "scenario": args.scenario,
-                                "seed": args.seed, "duration_s": args.duration}))
+                                "seed": args.seed}, stop_last=True))
         if "tcm2" not in args.without:
             comps.append(Component("tcm2", "drivers.runner:run_tcm2", {"port": pty_link},
                                    wait_for=pty_link))
@@ -191,36 +191,110 @@ def sim_can(cfg, bus, stop, wire: str) -> None:
         can_bus.shutdown()
 
 
-def sim_world(cfg, bus, stop, wire: str, tcm2_link: str, scenario: str | None, seed: int,
-              duration_s: float | None) -> None:
-    """The simulated vehicle as hardware: the simulator's live event stream drives the
-    ADC1 node (frames on the sim CAN wire) and the TCM2 device (a pty, linked at
-    ``tcm2_link`` for the driver). Runs in real time until ``stop``."""
+def sim_world(cfg, bus, stop, wire: str, tcm2_link: str, scenario: str | None, seed: int) -> None:
+    """The simulated vehicle as hardware: the simulator's live event stream
+    (tools.sim.run.stream) drives the ADC1 node (frames on the sim CAN wire) and the TCM2
+    device (a pty; ``tcm2_link`` points at it for the driver). Real time, until ``stop``."""
     from gateway.simwire import WireBus
     from tools.emulators.adc1_node import Adc1Node
     from tools.emulators.tcm2_device import Tcm2Device
-    from tools.sim import run as sim
+    from tools.sim.run import stream
 
+    events = stream(scenario or DEFAULT_SCENARIO, seed, None, cfg)
+    split = _Split(events, stop)
     can_bus = WireBus(wire)
-    can_events, tcm2_events = _split_stream(sim, cfg, scenario, seed, duration_s, stop)
-    node = Adc1Node(can_bus, can_events, speed=1.0)
-    device = Tcm2Device(cfg, tcm2_events)
+    node = Adc1Node(can_bus, split.iterate("can"), speed=1.0)
+    device = Tcm2Device(cfg, split.iterate("tcm2"))
     tmp = f"{tcm2_link}.tmp"
     os.symlink(device.port, tmp)
     os.replace(tmp, tcm2_link)  # atomic: the tcm2 driver waits for this path
+    split.start()
     node.start()
     device.start()
+    log.info("sim: scenario %s seed %d, CAN on %s, TCM2 on %s", scenario or DEFAULT_SCENARIO, seed,
+             wire, os.path.realpath(device.port))
     try:
-        stop.wait()
+        while not stop.wait(0.5):
+            if node.done.is_set() or not device._thread.is_alive() or not split.alive():
+                raise RuntimeError("sim: an emulator or the event stream ended")
     finally:
         node.stop()
         device.stop()
         can_bus.shutdown()
+        try:
+            os.unlink(tcm2_link)
+        except OSError:
+            pass
 
 
-def _split_stream(sim, cfg, scenario, seed, duration_s, stop):
-    """Two iterators (CAN events, TCM2 events) over one simulator stream."""
-    raise NotImplementedError("waiting for the simulator's streaming event source (tools/sim/run.py)")
+DEFAULT_SCENARIO = "survey"
+
+
+class _Split:
+    """One simulator stream as two iterators, CAN and TCM2, for two emulators that each
+    pace their events from their first one. The TCM2 iterator holds its first event back
+    until the CAN node's clock reaches it, so both map sim time to the same wall time."""
+
+    def __init__(self, events, stop: threading.Event, maxsize: int = 4000):
+        import queue
+        self._events, self._stop = events, stop
+        self._q = {"can": queue.Queue(maxsize), "tcm2": queue.Queue(maxsize)}
+        self._origin = None                     # (sim t, monotonic) of the first CAN event
+        self._origin_set = threading.Event()
+        self._thread = threading.Thread(target=self._pump, name="sim-split", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def alive(self) -> bool:
+        return self._thread.is_alive()
+
+    def _put(self, kind: str, item) -> bool:
+        import queue
+        while not self._stop.is_set():
+            try:
+                self._q[kind].put(item, timeout=0.2)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def _pump(self) -> None:
+        try:
+            for ev in self._events:
+                if ev[0] in self._q and not self._put(ev[0], ev):
+                    return
+        finally:
+            for kind in self._q:
+                try:
+                    self._q[kind].put_nowait(None)
+                except Exception:
+                    pass
+
+    def iterate(self, kind: str):
+        import queue
+        first = True
+        while not self._stop.is_set():
+            try:
+                ev = self._q[kind].get(timeout=0.2)
+            except queue.Empty:
+                continue
+            if ev is None:
+                return
+            if first:
+                first = False
+                if kind == "can":
+                    self._origin = (ev[1], time.monotonic())
+                    self._origin_set.set()
+                else:
+                    while not self._origin_set.wait(0.2):
+                        if self._stop.is_set():
+                            return
+                    t0, wall0 = self._origin
+                    delay = wall0 + (ev[1] - t0) - time.monotonic()
+                    if delay > 0 and self._stop.wait(delay):
+                        return
+            yield ev
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -66,8 +66,10 @@ class WireBus(can.BusABC):
             self._sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMP, 1)
         except (OSError, TypeError):
             pass  # then time.time() at the read, a little later than the kernel's stamp
-        self._peers: list[str] = []
+        self._peers: dict[str, socket.socket] = {}
         self._peers_t = 0.0
+        self.send_timeout_s = 0.05
+        self._stuck_until: dict[str, float] = {}
         self.sent = 0
         self.undelivered = 0      # frames a listener could not take (gone or full)
         self._open = True
@@ -77,7 +79,19 @@ class WireBus(can.BusABC):
 
     def _refresh_peers(self) -> None:
         me = str(self._path)
-        self._peers = [str(p) for p in self._dir.glob("*.sock") if str(p) != me]
+        paths = {str(p) for p in self._dir.glob("*.sock") if str(p) != me}
+        for gone in set(self._peers) - paths:
+            self._peers.pop(gone).close()
+        for path in paths - set(self._peers):
+            out = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+            try:
+                out.connect(path)
+            except OSError:        # a stale file of a killed listener
+                out.close()
+                _unlink(path)
+                continue
+            out.settimeout(self.send_timeout_s)
+            self._peers[path] = out
         self._peers_t = time.monotonic()
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
@@ -86,19 +100,29 @@ class WireBus(can.BusABC):
         if time.monotonic() - self._peers_t > _PEERS_REFRESH_S:
             self._refresh_peers()
         raw = encode(msg)
-        for peer in list(self._peers):
+        now = time.monotonic()
+        for path, out in list(self._peers.items()):
             try:
-                self._sock.sendto(raw, peer)
-            except (ConnectionRefusedError, FileNotFoundError):
-                # The listener was killed and left its socket file: remove it.
+                # Connected, so a full receive queue (net.unix.max_dgram_qlen, only 10 by
+                # default) blocks this send until the listener reads, as a CAN controller's
+                # FIFO would buffer; a listener stuck for send_timeout_s loses frames, and
+                # for the next second it is not waited for (a stopped process must not
+                # slow the wire for the others).
+                if now < self._stuck_until.get(path, 0.0):
+                    out.setblocking(False)
+                    out.send(raw)
+                    out.settimeout(self.send_timeout_s)
+                else:
+                    out.send(raw)
+            except (socket.timeout, BlockingIOError):
                 self.undelivered += 1
-                self._peers.remove(peer)
-                try:
-                    os.unlink(peer)
-                except OSError:
-                    pass
-            except BlockingIOError:
-                self.undelivered += 1   # its receive buffer is full: the frame is lost
+                out.settimeout(self.send_timeout_s)
+                if now >= self._stuck_until.get(path, 0.0):
+                    self._stuck_until[path] = now + 1.0
+            except OSError:        # ECONNREFUSED: the listener was killed
+                self.undelivered += 1
+                self._peers.pop(path).close()
+                _unlink(path)
         self.sent += 1
 
     def _recv_internal(self, timeout: float | None):
@@ -129,8 +153,15 @@ class WireBus(can.BusABC):
         self._open = False
         super().shutdown()
         self._sock.close()
-        try:
-            os.unlink(self._path)
-        except OSError as e:
-            if e.errno != errno.ENOENT:
-                raise
+        for out in self._peers.values():
+            out.close()
+        self._peers.clear()
+        _unlink(self._path)
+
+
+def _unlink(path) -> None:
+    try:
+        os.unlink(path)
+    except OSError as e:
+        if e.errno != errno.ENOENT:
+            raise

@@ -128,6 +128,7 @@ class Component:
     kwargs: dict[str, Any] = field(default_factory=dict)
     wait_for: str | None = None         # a path that must exist first (the sim's TCM2 pty)
     wait_for_s: float = 10.0
+    stop_last: bool = False             # SIGTERM in the second wave (see Supervisor.shutdown)
 
 
 @dataclass
@@ -263,23 +264,37 @@ class Supervisor:
 
     def shutdown(self) -> bool:
         """SIGTERM to every child, SIGKILL to those still up after stop_timeout_s.
+
+        Two waves within that bound: first the consumers of the hardware and the bus,
+        then the ``stop_last`` ones (the simulated hardware, so drivers do not log a lost
+        device on the way out; the recorder, so it keeps the last messages).
         Returns True when all stopped on their own."""
-        running = [c for c in self.children.values() if c.proc is not None and c.proc.poll() is None]
-        for c in running:
-            try:
-                c.proc.send_signal(signal.SIGTERM)
-            except ProcessLookupError:
-                pass
         deadline = time.monotonic() + self._svc.stop_timeout_s
+        first_wave_end = time.monotonic() + 0.5 * self._svc.stop_timeout_s
         clean = True
-        for c in running:
-            try:
-                c.proc.wait(max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                clean = False
-                c.proc.kill()
-                c.proc.wait()
-                self._event(c, "killed", "warning", f"{c.spec.name} did not stop: killed")
+        for wave, wave_end in ((False, first_wave_end), (True, deadline)):
+            running = [c for c in self.children.values() if c.spec.stop_last == wave
+                       and c.proc is not None and c.proc.poll() is None]
+            for c in running:
+                try:
+                    c.proc.send_signal(signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
+            for c in running:
+                try:
+                    c.proc.wait(max(0.0, (deadline if wave else wave_end) - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    if not wave:
+                        continue  # still has until the deadline, after the second wave's SIGTERM
+        for c in self.children.values():
+            if c.proc is not None and c.proc.poll() is None:
+                try:
+                    c.proc.wait(max(0.0, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    clean = False
+                    c.proc.kill()
+                    c.proc.wait()
+                    self._event(c, "killed", "warning", f"{c.spec.name} did not stop: killed")
         for c in self.children.values():
             if c.proc is not None:
                 c.last_exit = c.proc.returncode

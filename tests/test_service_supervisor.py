@@ -87,8 +87,9 @@ def test_crash_restarts_with_backoff_while_others_run(cfg, hub):
             if m1.driver == m2.driver == "steady"]
     assert max(gaps) < 0.5
     assert col.events and col.service                                      # reported on Zenoh too
-    last = col.service[-1].components
-    assert last["flaky"]["restarts"] >= 4 and last["steady"]["restarts"] == 0
+    assert sup.children["flaky"].restarts >= 4 and sup.children["steady"].restarts == 0
+    assert max(h.components["flaky"]["restarts"] for h in col.service) >= 1
+    assert all(h.components["steady"]["restarts"] == 0 for h in col.service)
 
 
 def test_killed_component_comes_back_and_data_resumes(cfg, hub):
