@@ -13,6 +13,7 @@ import sys
 
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "sim": ("tools.sim.cli", "run the simulated Kambara and write captures and truth"),
+    "bridge": ("gateway.mavlink.cli", "serve MAVLink 2 (QGroundControl, MAVProxy, MAVSDK) from the state on Zenoh"),
     "calibrate": ("tools.calibration.cli", "fit MotionPak bias and sensitivity against robot-arm poses (paper section 5)"),
     "run": ("gateway.service", "run the onboard gateway (drivers, estimator, MAVLink bridge); --sim on the simulator"),
     "router": ("gateway.router", "run the surface Zenoh router for the tether"),
