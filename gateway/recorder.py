@@ -43,9 +43,9 @@ log = logging.getLogger(__name__)
 _STOP = object()
 
 
-def ntp64_to_ns(ntp: int) -> int:
-    """Zenoh's HLC time (NTP64 on the Unix epoch: 32.32 fixed point seconds) to ns."""
-    return (ntp >> 32) * 1_000_000_000 + (((ntp & 0xFFFFFFFF) * 1_000_000_000) >> 32)
+def zenoh_time_ns(ts) -> int | None:
+    """A sample's Zenoh (HLC) timestamp as Unix nanoseconds, None if it has none."""
+    return None if ts is None else ts.get_time_as_ntp64().as_nanos()
 
 
 @dataclass
@@ -91,9 +91,8 @@ class McapRecorder:
 
     def zenoh_handler(self, sample) -> None:
         """A Zenoh subscriber callback."""
-        ts = sample.timestamp
         self.offer(str(sample.key_expr), str(sample.encoding), sample.payload.to_bytes(),
-                   ntp64_to_ns(ts.get_time_as_ntp64()) if ts is not None else None)
+                   zenoh_time_ns(sample.timestamp))
 
     def start(self) -> "McapRecorder":
         self._thread.start()
