@@ -9,8 +9,14 @@ Butterworth differentiator and named its noise the weak point; it proposed an ac
 - ``zero_phase``: the same low-pass run forward and backward (``sosfiltfilt``, so the
   magnitude response is squared: the -3 dB point moves down to about 0.8 fc), then central
   differences. No lag.
-- ``savgol``: Savitzky-Golay (local polynomial, linear phase, centred: no lag), the window
-  chosen so that its -3 dB frequency is about ``cutoff_hz``.
+- ``savgol``: Savitzky-Golay smoothing (local polynomial, linear phase, centred: no lag),
+  the window chosen so that its -3 dB frequency is about ``cutoff_hz``, then central
+  differences. (The filter's own derivative outputs are not used: the deriv=2 response
+  is not the deriv=0 response times (jw)^2 — at 1 Hz with a 3 Hz cubic window they differ
+  by 12 % — so the truth would no longer see the filter the sensor stream sees.)
+
+All three are "low-pass, then differences", and differences commute with the low-pass, so
+d/dt of the smoothed poses is the smoothed d/dt of the poses: the same filter on both sides.
 
 The comparison rule of the calibration: whatever smoothing the truth went through, the
 sensor stream it is compared with goes through the same (:meth:`Differentiator.smooth`).
@@ -69,7 +75,11 @@ class Differentiator:
         if self.method == "savgol":
             w = self.savgol_window(fs_hz)
             _check_length(x, w)
-            return signal.savgol_filter(x, w, self.polyorder, axis=0, mode="interp")
+            # Twice: one pass has sidelobes that let doubly differentiated quantisation noise
+            # through (the position ticks); two passes square them, as filtfilt does for the
+            # Butterworth.
+            y = signal.savgol_filter(x, w, self.polyorder, axis=0, mode="interp")
+            return signal.savgol_filter(y, w, self.polyorder, axis=0, mode="interp")
         sos = self.sos(fs_hz)
         if self.method == "causal":
             # Start in steady state at the first value: no step transient at t0.
@@ -82,11 +92,6 @@ class Differentiator:
         """[smoothed x, dx/dt, ..., d^n x/dt^n] along axis 0, sampled at fs_hz."""
         x = np.asarray(x, dtype=float)
         dt = 1.0 / fs_hz
-        if self.method == "savgol":
-            w = self.savgol_window(fs_hz)
-            _check_length(x, w)
-            return [signal.savgol_filter(x, w, self.polyorder, deriv=k, delta=dt, axis=0, mode="interp")
-                    for k in range(n + 1)]
         out = [self.smooth(x, fs_hz)]
         for _ in range(n):
             y = out[-1]

@@ -102,12 +102,12 @@ def make_motion(rng: np.random.Generator, duration_s: float) -> Motion:
         amps = rng.uniform(0.5, 1.0, 3)
         amps *= half / amps.sum()
         pos.append([(a, 2 * math.pi * rng.uniform(0.04, 0.25), rng.uniform(0, 2 * math.pi)) for a in amps])
-    # Angles: roll to ~130 deg, pitch to ~100 deg (through +/-90), yaw to ~180 deg, peak rates ~1.2 rad/s.
+    # Angles: roll to ~130 deg, pitch to ~100 deg (through +/-90), yaw to ~180 deg.
+    # One dominant term per angle (the small second one cannot cancel it): pitch passes
+    # +/-90 deg within one period of its main term (< 25 s).
     eul = []
-    for amp, (f_lo, f_hi) in ((2.3, (0.05, 0.15)), (1.75, (0.04, 0.12)), (3.1, (0.03, 0.08))):
-        a = rng.uniform(0.5, 1.0, 2)
-        a *= amp / a.sum()
-        eul.append([(ai, 2 * math.pi * rng.uniform(f_lo, f_hi), rng.uniform(0, 2 * math.pi)) for ai in a])
+    for amps, (f_lo, f_hi) in (((1.7, 0.6), (0.05, 0.15)), ((1.65, 0.1), (0.04, 0.12)), ((2.6, 0.5), (0.03, 0.08))):
+        eul.append([(ai, 2 * math.pi * rng.uniform(f_lo, f_hi), rng.uniform(0, 2 * math.pi)) for ai in amps])
     m = Motion(pos=pos, eul=eul, pos_offset=np.array(CENTRE_W_M))
     # Keep the gyro within its rated +/-100 deg/s: slow the whole motion down if needed.
     t = np.linspace(0.0, duration_s, int(duration_s * 50) + 2)
