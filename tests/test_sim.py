@@ -50,6 +50,23 @@ def test_cli_outputs_byte_identical_for_a_seed(tmp_path):
     assert len(captures.read_truth(a / "truth.csv")["t"]) == 601
 
 
+def test_cli_fault_switches(tmp_path, capsys):
+    plan = tmp_path / "plan.json"
+    plan.write_text(json.dumps([{"kind": "depth_spike", "t_s": 2.5, "params": {"magnitude_m": 4.0}},
+                                {"kind": "tcm2_silent", "t_s": 1.0, "duration_s": 1.0, "enabled": False}]))
+    out = tmp_path / "o"
+    assert kambara(["sim", "--scenario", "survey", "--duration", "4", "--faults", str(plan), "--out", str(out)]) == 0
+    c = json.loads((out / "faults.json").read_text())["counts"]
+    assert c["depth"]["spikes_delivered"] == 1 and c["tcm2"]["readings_silenced"] == 0
+    assert kambara(["sim", "--scenario", "survey_faults", "--duration", "4", "--disable", "can_drop",
+                    "--disable", "adc_restart", "--out", str(out)]) == 0
+    doc = json.loads((out / "faults.json").read_text())
+    assert not {"can_drop", "adc_restart"} & {e["kind"] for e in doc["log"]}
+    assert doc["counts"]["can"]["frames_dropped"] == {} and doc["counts"]["adc"]["restarts"] == 0
+    assert kambara(["sim", "--scenario", "survey", "--duration", "1", "--disable", "nonsense", "--out", str(out)]) == 2
+    assert "nonsense" in capsys.readouterr().err
+
+
 def test_stream_equals_simulate(cfg):
     out = simulate("manoeuvre", 3, 2.0, cfg)
     ev = list(stream("manoeuvre", 3, 2.0, cfg))

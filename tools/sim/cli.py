@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import logging
+import sys
 import time
 from pathlib import Path
 
@@ -30,6 +31,8 @@ def add_arguments(p) -> None:
     p.add_argument("--truth-rate", type=float, default=100.0, help="truth.csv rows per second (divides 500)")
     p.add_argument("--faults", type=Path, default=None,
                    help="JSON list of extra faults {kind, t_s, duration_s, params} added to the scenario's")
+    p.add_argument("--disable", action="append", default=[], metavar="KIND",
+                   help="switch a fault kind of the scenario off (repeatable), e.g. --disable can_drop")
     p.add_argument("--no-perturb", action="store_true", help="truth = configuration exactly (no seeded errors)")
     p.add_argument("--t0", type=float, default=T0_S, help="capture clock at the start, s")
 
@@ -57,9 +60,14 @@ def write_outputs(sim: Simulation, out: Path) -> dict:
 
 def run(args) -> int:
     cfg = load_config(args.config)
-    extra = plan_from_json(json.loads(args.faults.read_text())) if args.faults else None
-    sim = Simulation(args.scenario, args.seed, args.duration, cfg, t0_s=args.t0, truth_rate_hz=args.truth_rate,
-                     perturbation=Perturbation.none() if args.no_perturb else None, extra_faults=extra)
+    try:
+        extra = plan_from_json(json.loads(args.faults.read_text())) if args.faults else None
+        sim = Simulation(args.scenario, args.seed, args.duration, cfg, t0_s=args.t0, truth_rate_hz=args.truth_rate,
+                         perturbation=Perturbation.none() if args.no_perturb else None, extra_faults=extra,
+                         disabled_kinds=tuple(args.disable))
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        print(f"kambara sim: {e}", file=sys.stderr)
+        return 2
     t = time.perf_counter()
     write_outputs(sim, args.out)
     wall = time.perf_counter() - t

@@ -19,7 +19,7 @@ from __future__ import annotations
 import heapq
 import itertools
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable, Iterator
 
 import numpy as np
@@ -28,7 +28,7 @@ from drivers import icd
 from gateway.config import Config, load_config
 from tools.emulators.frames import (FRAME_SPACING_S, encode_conversion, encode_heartbeat, encode_thrust,
                                     tcm2_end_of_line_s, tcm2_line)
-from tools.faults import Fault, FaultInjector
+from tools.faults import KINDS, Fault, FaultInjector
 from tools.sim.autopilot import Autopilot
 from tools.sim.scenarios import Scenario, make
 from tools.sim.sensors import MotionPakAdc, Tcm2Module
@@ -75,6 +75,7 @@ class Simulation:
                  cfg: Config | None = None, *, t0_s: float = T0_S, rate_hz: float = MIN_RATE_HZ,
                  truth_rate_hz: float = 100.0, perturbation: Perturbation | None = None,
                  faults: list[Fault] | None = None, extra_faults: list[Fault] | None = None,
+                 disabled_kinds: tuple[str, ...] = (),
                  keep_truth: bool = True, on_truth: Callable[[list], None] | None = None, method: str = "rk4"):
         self.cfg = cfg or load_config()
         dur = math.inf if duration_s is None else float(duration_s)
@@ -100,6 +101,12 @@ class Simulation:
         self.adc = MotionPakAdc(self.cfg, self.params, r_adc)
         self.tcm2 = Tcm2Module(self.cfg, self.params, r_tcm)
         plan = list(self.scenario.faults if faults is None else faults) + list(extra_faults or [])
+        unknown = set(disabled_kinds) - set(KINDS)
+        if unknown:
+            raise ValueError(f"unknown fault kind(s) {sorted(unknown)}; known: {', '.join(KINDS)}")
+        for f in plan:
+            if f.kind in disabled_kinds:
+                f.enabled = False  # switched off: neither applied nor logged
         self.injector = FaultInjector(plan, r_fault, t0_s)
         self.keep_truth, self.on_truth = keep_truth, on_truth
         self.truth: list = []
