@@ -101,8 +101,9 @@ class CanDecoder:
             out += self.motionpak.add(fid, int(sig["seq"]), counts, int(sig["status"]), t)
         elif fid == icd.DEPTH:
             seq, status = int(sig["seq"]), int(sig["status"])
-            verdict = self.motionpak.verdict(seq, t)
-            s = self.depth.add(seq, int(sig["pressure"]), int(sig["excitation"]), status, t, verdict)
+            conv = self.motionpak.conversion(seq, t)
+            s = self.depth.add(seq, int(sig["pressure"]), int(sig["excitation"]), status, t,
+                               conv[0] if conv else None, conv[1] if conv else None)
             if s is not None:
                 out.append(s)
         elif fid == icd.THRUST_CMD:

@@ -15,6 +15,9 @@ Decided here (the ICD says only "the surface reading captured at start"):
   said reference fault; pressure or excitation at full scale or status bit0 (``clipped``);
   output beyond the transducer's 0.5-4.5 V span (+/- margin). Rejected (not published): an
   excitation at or below 0 V, where the formula has no value.
+- Sample time: the conversion's (the MotionPak frames of the same seq, see drivers.motionpak)
+  when they were seen, else the DEPTH frame's receive time - ``sensors.depth.latency_s``
+  (DEPTH is the fourth frame of its conversion on the bus, ~0.75 ms after GYRO).
 - A lost DEPTH frame (a seq % 5 == 0 conversion without one) is counted in ``depth_gaps``;
   the 255 -> 0 step is one conversion, as the ICD warns.
 """
@@ -57,7 +60,7 @@ class DepthDecoder:
         self._last_seq = None
 
     def add(self, seq: int, pressure_counts: int, excitation_counts: int, status: int, t: float,
-            conversion_valid: bool | None = None) -> DepthSample | None:
+            conversion_valid: bool | None = None, conversion_t_s: float | None = None) -> DepthSample | None:
         if status & icd.STATUS_FIRST:
             self.resync()
         if not self._track(seq, t):
@@ -91,7 +94,8 @@ class DepthDecoder:
         self.c.inc("depth_samples")
         if not valid:
             self.c.inc("depth_invalid")
-        return DepthSample(t_s=t - self.latency_s, seq=seq, depth_m=raw_m - zero - self.bias_m,
+        t_s = conversion_t_s if conversion_t_s is not None else t - self.latency_s
+        return DepthSample(t_s=t_s, seq=seq, depth_m=raw_m - zero - self.bias_m,
                            pressure_pa=pressure_pa, excitation_v=exc_v, valid=valid, clipped=clipped)
 
     def _take_zero(self, raw_m: float) -> None:

@@ -189,17 +189,18 @@ class MotionPakAssembler:
         self._booted = True
         return out
 
-    def verdict(self, seq: int, t: float) -> bool | None:
-        """Validity of the conversion with this seq if it was seen recently (for DEPTH)."""
+    def conversion(self, seq: int, t: float) -> tuple[bool, float] | None:
+        """(valid, sample time) of the conversion with this seq if seen recently (for DEPTH)."""
         idx = self._locate(seq, t)
         if idx is None:
             return None
         if idx in self._recent:
-            return self._recent[idx][3]
+            return self._recent[idx][3], self._recent[idx][2] - self.latency_s
         conv = self._pending.get(idx)
         if conv is None:
             return None
-        return not any(f is not None and f[1] & icd.STATUS_REF_FAULT for f in conv.frames)
+        ok = not any(f is not None and f[1] & icd.STATUS_REF_FAULT for f in conv.frames)
+        return ok, conv.t_first - self.latency_s
 
     # ------------------------------------------------------------------ seq tracking
 

@@ -16,6 +16,9 @@ pty slave, so it survives unplug/replug) for the driver to open; ``start()`` / `
   settings the event's ``text`` is sent as given (it may carry an injected corruption), with
   others the word is rebuilt from the reading (tools.emulators.frames.tcm2_line). At another
   ``clock`` the latest reading is sent every 1/clock s. ``ed=d`` clears the E001 bit.
+- ``hold_until_go=True`` (replaying a capture): the events' clock starts at the first ``go``,
+  so no word is lost before the host has started the module. ``streaming=False``: the module
+  powers up in standby.
 - Faults: ``unplug()`` closes the pty (the driver's reads fail, the path dangles),
   ``replug(reset=False)`` opens a new one behind the same path (``reset=True``: power-on
   state, in standby); ``mute(seconds)`` makes the module send and answer nothing;
@@ -41,12 +44,14 @@ _ON_OFF = {"e": True, "d": False}
 
 
 class Tcm2Device:
-    def __init__(self, cfg, events: Iterable | None = None, speed: float = 1.0, *, streaming: bool = True):
+    def __init__(self, cfg, events: Iterable | None = None, speed: float = 1.0, *, streaming: bool = True,
+                 hold_until_go: bool = False):
         t = cfg.sensors.tcm2
         self.byte_s = 10.0 / t.baudrate
         self.events_rate_hz = t.rate_hz
         self.events = events if events is not None else []
         self.speed = speed
+        self.hold_until_go = hold_until_go  # replay: the events' clock starts at the first 'go'
         self._dir = tempfile.mkdtemp(prefix="tcm2-")
         self.port = str(Path(self._dir) / "tty")
         self.power_on_streaming = streaming
@@ -261,7 +266,7 @@ class Tcm2Device:
             with self._lock:
                 muted = now < self._mute_until
                 # Events: keep the latest reading; stream the event's own word when due.
-                while pending is not None:
+                while pending is not None and not (self.hold_until_go and t0 is None and not self.streaming):
                     _, t_eol, reading, text = pending
                     if t0 is None:
                         t0, wall0 = t_eol, now
