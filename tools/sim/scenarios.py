@@ -147,6 +147,7 @@ SCENARIOS: dict[str, Callable[[Config, int, float], Scenario]] = {
     "survey": survey,
     "manoeuvre": manoeuvre,
     "survey_faults": survey_faults,
+    "arm_rig": lambda cfg, seed, duration_s: __import__("tools.sim.arm_rig", fromlist=["scenario"]).scenario(cfg, seed, duration_s),
 }
 
 
