@@ -275,7 +275,7 @@ def test_can_counts_match_can_log(faulty_run, cfg):
                 if prev is not None:
                     gaps += (s - prev[0] - 1) % 256
                 prev = (s, m.timestamp)
-    assert gaps == c["adc"]["conversions_fully_lost"]
+    assert gaps == c["adc"]["conversions_fully_lost"] > 0
 
 
 def test_tcm2_counts_match_tcm2_log(faulty_run):

@@ -126,6 +126,7 @@ def survey_faults(cfg: Config, seed: int, duration_s: float = 600.0) -> Scenario
 
     sc.faults = [
         Fault("can_drop", at(0.05), 0.08 * span, {"p": 0.05}),
+        Fault("can_drop", at(0.135), 0.045, {"p": 1.0}),   # a burst: whole conversions lost (seq gap)
         Fault("can_reorder", at(0.15), 0.06 * span, {"p": 0.2}),
         Fault("adc_restart", at(0.24), 0.0, {"gap_s": 0.3}),
         Fault("ref_fault", at(0.30), max(0.3, 0.01 * span), {"vref_v": 2.40}),
