@@ -59,6 +59,7 @@ def write_outputs(sim: Simulation, out: Path) -> dict:
 
 
 def run(args) -> int:
+    if args.scenario == "arm_rig": from tools.sim.arm_rig import run_cli; return run_cli(args)  # kinematic rig, poses.csv too
     cfg = load_config(args.config)
     try:
         extra = plan_from_json(json.loads(args.faults.read_text())) if args.faults else None
