@@ -172,13 +172,17 @@ class ArmRigOutput:
 
 def simulate(cfg: Config | None = None, seed: int = 0, duration_s: float = 120.0,
              errors: RigErrors = RigErrors(), lever_arm_m=RIG_LEVER_ARM_M, temperature_ramp_c: float = RAMP_C,
-             tcm2: bool = True) -> ArmRigOutput:
+             tcm2: bool = True, t0_s: float = T_START_S, truth_rate_hz: float | None = None) -> ArmRigOutput:
+    """The rig run: events (CAN, TCM2), the arm's poses, truth rows (at ``truth_rate_hz``, by
+    default at the MotionPak's conversions) and the unit's known errors."""
     cfg = cfg or load_config()
+    if not duration_s > 1.0:
+        raise ValueError(f"arm_rig: duration {duration_s} s is too short")
     ss = np.random.SeedSequence([seed, 0xA4A])
     r_motion, r_unit, r_adc, r_tcm = (np.random.default_rng(s) for s in ss.spawn(4))
     motion = make_motion(r_motion, duration_s)
     truth = rig_truth(cfg, r_unit, errors, lever_arm_m)
-    t0, t1 = T_START_S, T_START_S + duration_s
+    t0, t1 = t0_s, t0_s + duration_s
     T0_c = 20.0
 
     def temperature(t):
@@ -226,7 +230,12 @@ def simulate(cfg: Config | None = None, seed: int = 0, duration_s: float = 120.0
             if t_end <= t1:
                 events.append(("tcm2", t_end, reading, line))
     events.sort(key=lambda e: e[1])
-    truth_rows = np.column_stack([ts, X[:, 6:9], X[:, 9:13], X[:, 0:3], X[:, 3:6]])
+    if truth_rate_hz:
+        tt = t0 + np.arange(int(duration_s * truth_rate_hz) + 1) / truth_rate_hz
+        Xr, _ = state(tt)
+    else:
+        tt, Xr = ts, X
+    truth_rows = np.column_stack([tt, Xr[:, 6:9], Xr[:, 9:13], Xr[:, 0:3], Xr[:, 3:6]])
     w_all = motion.rate_body(ts - t0)
     info = {"duration_s": duration_s, "seed": seed, "pose_rate_hz": POSE_RATE_HZ,
             "position_tick_m": POSITION_TICK_M, "workspace_m": [float(np.ptp(pos[:, i])) for i in range(3)],
@@ -245,7 +254,7 @@ def write_poses(path, poses: np.ndarray) -> int:
 
 
 def write_outputs(out: ArmRigOutput, out_dir) -> dict:
-    """can.log, tcm2.log, poses.csv, truth.csv, faults.json, arm_rig.json."""
+    """can.log, tcm2.log, poses.csv, truth.csv, faults.json, truth_params.json, arm_rig.json."""
     from tools.captures import write_can_log, write_serial_log, write_truth
     d = Path(out_dir)
     d.mkdir(parents=True, exist_ok=True)
@@ -253,6 +262,36 @@ def write_outputs(out: ArmRigOutput, out_dir) -> dict:
     n_tcm = write_serial_log(d / "tcm2.log", ((e[1], e[3]) for e in out.events if e[0] == "tcm2"))
     n_pose = write_poses(d / "poses.csv", out.poses)
     write_truth(d / "truth.csv", out.truth)
-    (d / "faults.json").write_text(json.dumps(out.faults) + "\n")
+    (d / "faults.json").write_text(json.dumps({"scenario": "arm_rig", "log": out.faults, "counts": {}}) + "\n")
+    (d / "truth_params.json").write_text(json.dumps(out.truth_params.summary(), indent=1) + "\n")
     (d / "arm_rig.json").write_text(json.dumps(out.summary(), indent=1) + "\n")
     return {"can_frames": n_can, "tcm2_lines": n_tcm, "poses": n_pose}
+
+
+# ------------------------------------------------------------------ the simulator's registry and CLI
+
+def scenario(cfg: Config, seed: int, duration_s: float):
+    """Registry entry (tools/sim/scenarios.SCENARIOS): the rig is kinematic, not a vehicle run."""
+    raise ValueError("arm_rig is the arm test rig (kinematic, no vehicle dynamics): run it with "
+                     "`kambara sim --scenario arm_rig` or tools.sim.arm_rig.simulate()")
+
+
+def run_cli(args) -> int:
+    """`kambara sim --scenario arm_rig ...`: the rig's captures, poses.csv and its truth."""
+    import sys
+    import time
+    if getattr(args, "faults", None) or getattr(args, "disable", None):
+        print("kambara sim: the arm_rig scenario takes no faults (--faults, --disable)", file=sys.stderr)
+        return 2
+    cfg = load_config(args.config)
+    errors = RigErrors(**{f.name: 0.0 for f in dataclasses.fields(RigErrors)}) if args.no_perturb else RigErrors()
+    t = time.perf_counter()
+    try:
+        out = simulate(cfg, args.seed, args.duration, errors=errors, t0_s=args.t0, truth_rate_hz=args.truth_rate)
+    except ValueError as e:
+        print(f"kambara sim: {e}", file=sys.stderr)
+        return 2
+    n = write_outputs(out, args.out)
+    print(f"arm_rig seed {args.seed}: {args.duration:.1f} s in {time.perf_counter() - t:.2f} s -> {args.out} "
+          f"({n['poses']} poses, {n['can_frames']} CAN frames, {n['tcm2_lines']} TCM2 lines)")
+    return 0
