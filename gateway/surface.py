@@ -27,7 +27,7 @@ log = logging.getLogger(__name__)
 def _import_kinds() -> None:
     """Register the kinds defined outside gateway/schema.py (supervisor, MAVLink bridge)."""
     import importlib
-    for mod in ("gateway.supervisor", "gateway.mavlink.bridge"):
+    for mod in ("gateway.supervisor", "gateway.mavlink.messages"):
         try:
             importlib.import_module(mod)
         except Exception as e:  # a tool must work even if the bridge is not installed
@@ -106,7 +106,7 @@ class StatusModel:
     def __init__(self, prefix: str):
         self.prefix = prefix
         self.arrivals: dict[str, collections.deque] = {}
-        self.drivers: dict[str, tuple[float, DriverHealth]] = {}
+        self.drivers: dict[str, tuple[float, DriverHealth, float | None]] = {}  # + published/s
         self.estimator: tuple[float, EstimatorHealth] | None = None
         self.state: tuple[float, VehicleState] | None = None
         self.service: tuple[float, Any] | None = None
@@ -116,8 +116,8 @@ class StatusModel:
         self.alive: set[str] = set()
         self.lock = threading.Lock()
 
-    def on_sample(self, key: str, msg: Message | None, sample=None) -> None:
-        now = time.monotonic()
+    def on_sample(self, key: str, msg: Message | None, sample=None, now: float | None = None) -> None:
+        now = time.monotonic() if now is None else now
         rel = _relative(self.prefix, key)
         with self.lock:
             dq = self.arrivals.setdefault(rel, collections.deque())
@@ -126,7 +126,11 @@ class StatusModel:
                 dq.popleft()
             kind = getattr(msg, "KIND", None)
             if isinstance(msg, DriverHealth):
-                self.drivers[msg.driver] = (now, msg)
+                prev = self.drivers.get(msg.driver)
+                rate = None
+                if prev is not None and msg.t_s > prev[1].t_s:   # published samples a second
+                    rate = (msg.published - prev[1].published) / (msg.t_s - prev[1].t_s)
+                self.drivers[msg.driver] = (now, msg, rate if rate is None or rate >= 0 else None)
             elif isinstance(msg, EstimatorHealth):
                 self.estimator = (now, msg)
             elif isinstance(msg, VehicleState):
@@ -135,8 +139,8 @@ class StatusModel:
                 self.service = (now, msg)
             elif kind == "service_event":
                 self.events.append(msg)
-            elif msg is not None and ("link" in kind or "gcs" in kind or rel.startswith("mavlink/")):
-                self.links[rel] = (now, msg)
+            elif kind == "mavlink_link":                  # a ground station came or went
+                self.links[f"{msg.endpoint} {msg.peer} sys {msg.system_id}"] = (now, msg)
             elif msg is not None and not rel.startswith("sensors/"):
                 self.other[rel] = (now, msg)
 
@@ -155,8 +159,8 @@ class StatusModel:
         span = max(now - recent[0], recent[-1] - recent[0])
         return (len(recent) - 1) / span if span > 0 else 0.0
 
-    def render(self, header: str = "") -> str:
-        now = time.monotonic()
+    def render(self, header: str = "", now: float | None = None) -> str:
+        now = time.monotonic() if now is None else now
         out: list[str] = []
         w = out.append
         with self.lock:
@@ -172,9 +176,12 @@ class StatusModel:
             w("\ndrivers")
             if not self.drivers:
                 w("  (no health/* messages)")
-            for name, (t, d) in sorted(self.drivers.items()):
+            for name, (t, d, rate) in sorted(self.drivers.items()):
+                if name == "mavlink":
+                    continue   # shown with the ground-station links
                 rejects = ",".join(f"{k}={v}" for k, v in sorted(d.rejects.items()) if v) or "-"
-                w(f"  {name:<10}{'up' if d.connected else 'DOWN':<5} frames {d.frames_seen:<8} "
+                w(f"  {name:<10}{'up' if d.connected else 'DOWN':<5}"
+                  f"{'-' if rate is None else f'{rate:.1f}':>7} Hz  frames {d.frames_seen:<8} "
                   f"published {d.published:<8} gaps {d.gaps:<5} rejects {rejects}  "
                   f"({now - t:.1f} s ago){'  ' + d.last_error if d.last_error else ''}")
             w("\nrates (Hz, last 5 s)")
@@ -197,10 +204,18 @@ class StatusModel:
                 w(f"  state  rpy {r:7.2f} {p:7.2f} {y:7.2f} deg  depth {s.position_ned_m[2]:6.2f} m"
                   f"  mode {s.mode}  ({now - t:.1f} s ago)")
             w("\nground-station links")
-            if not self.links:
-                w("  (none reported)")
+            bridge = self.drivers.get("mavlink")
+            if bridge:
+                t, b, _ = bridge
+                w(f"  bridge: {b.extra.get('gcs', 0)} GCS connected, load {b.extra.get('load_pct', 0)} %,"
+                  f" rx {b.frames_seen} tx {b.published} ({now - t:.1f} s ago)")
+                for ep, l in sorted(b.extra.get("links", {}).items()):
+                    w(f"  {ep:<28} peers {l.get('peers', 0)}  rx {l.get('rx_bytes', 0)} B  "
+                      f"tx {l.get('tx_bytes', 0)} B  dropped {l.get('tx_dropped', 0)}  errors {l.get('errors', 0)}")
             for k, (t, m) in sorted(self.links.items()):
-                w(f"  {k}: {_compact(m.to_dict())}  ({now - t:.1f} s ago)")
+                w(f"  {k}: {m.event} ({m.gcs_connected} connected)  {now - t:.1f} s ago")
+            if not bridge and not self.links:
+                w("  (no bridge health)")
             for k, (t, m) in sorted(self.other.items()):
                 if k not in ("state", "estimator/health"):
                     w(f"  {k}: {_compact(m.to_dict())}")
