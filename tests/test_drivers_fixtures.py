@@ -232,13 +232,69 @@ def _fixture_dirs():
     return sorted(d for d in FIXTURES.glob("*/") if (d / "can.log").exists() and (d / "faults.json").exists())
 
 
+def truth_calibrated(cfg, d):
+    """The configuration with the fixture unit's own calibration (truth_params.json), if any."""
+    p = d / "truth_params.json"
+    if not p.exists():
+        return cfg, False
+    cal = json.loads(p.read_text())["calibration"]
+    return cfg.replace(calibration=dataclasses.replace(
+        cfg.calibration, **{k: (np.array(v) if isinstance(v, list) else v) for k, v in cal.items()})), True
+
+
+def check_residuals(cfg, d, got, lines):
+    """With the unit's calibration inverted, what is left against the truth is the configured
+    sensor noise (MODELS.md 3 error model, the simulator's densities): zero mean, its size."""
+    truth = captures.read_truth(d / "truth.csv")
+    tt = truth["t"]
+    mp = [s for s in got[MotionPakSample] if s.valid and not s.partial and not any(s.gyro_clipped)]
+    k = np.searchsorted(tt, [s.t_s for s in mp])
+    on_grid = [(s, j) for s, j in zip(mp, k) if j < len(tt) and abs(tt[j] - s.t_s) < 1e-6]
+    err = np.array([np.array(s.rate_body_rad_s) - [truth["p"][j], truth["q"][j], truth["r"][j]] for s, j in on_grid])
+    sd = cfg.sensors.motionpak.gyro_noise_density_rad_s_sqrt_hz * math.sqrt(cfg.sensors.motionpak.rate_hz)
+    assert len(err) > 300
+    # Bias left: the drift (instability 0.2 mrad/s); spread: the white noise.
+    assert np.abs(err.mean(axis=0)).max() < 5 * cfg.sensors.motionpak.gyro_bias_instability_rad_s + 4 * sd / math.sqrt(len(err))
+    assert 0.85 * sd < err.std(axis=0).min() and err.std(axis=0).max() < 1.2 * sd
+    # Depth: transducer depth (MODELS.md 3) from the interpolated truth; spikes excluded.
+    faults = json.loads((d / "faults.json").read_text())["log"]
+    spikes = {e["detail"]["seq"] for e in faults if e["kind"] == "depth_spike"}
+    ds = [s for s in got[DepthSample] if s.valid and s.seq not in spikes]
+    r_d = cfg.sensors.depth.position_m
+    q = np.column_stack([truth[c] for c in ("qw", "qx", "qy", "qz")])
+    z_true = np.maximum(truth["z"] + np.array([(quat_to_rot(qq) @ r_d)[2] for qq in q]), 0.0)
+    derr = np.array([s.depth_m for s in ds]) - np.interp([s.t_s for s in ds], tt, z_true)
+    sd_d = cfg.sensors.depth.noise_m
+    assert abs(derr.mean()) < 4 * sd_d / math.sqrt(len(derr)) + 0.002 and derr.std() < 1.3 * sd_d
+    # TCM2 field in {B} (rotation and iron inverted) against R^T B_I; words with E flags excluded.
+    p = Tcm2Parser(cfg)
+    parsed = [s for t, text in lines if (s := p.feed(t, text)) is not None]
+    words = got[Tcm2Sample]
+    assert [w.error_code for w in words] == [s.error_code for s in parsed]
+    B_I = cfg.site.field_ned_ut
+    ferr = []
+    for w, s in zip(words, parsed):
+        if w.field_valid and not w.flags:
+            j = min(np.searchsorted(tt, s.t_s), len(tt) - 1)
+            if abs(tt[j] - s.t_s) < 1e-6:
+                ferr.append(np.array(w.field_body_ut) - quat_to_rot(q[j]).T @ B_I)
+    ferr = np.array(ferr)
+    sd_b = cfg.sensors.tcm2.field_noise_ut
+    assert len(ferr) > 20
+    assert np.abs(ferr.mean(axis=0)).max() < 4 * sd_b / math.sqrt(len(ferr)) + 0.02
+    assert ferr.std(axis=0).max() < 1.4 * sd_b
+
+
 @pytest.mark.skipif(not _fixture_dirs(), reason="no fixtures/*/can.log + faults.json yet")
 @pytest.mark.parametrize("d", _fixture_dirs(), ids=lambda d: d.name)
 def test_fixture_captures(cfg, d):
     counts = json.loads((d / "faults.json").read_text())["counts"]
     lines = list(captures.read_serial_log(d / "tcm2.log")) if (d / "tcm2.log").exists() else []
-    got, health = play(cfg, list(captures.read_can_log(d / "can.log")), lines, timeout_s=120.0)
+    ucfg, have_truth = truth_calibrated(cfg, d)
+    got, health = play(ucfg, list(captures.read_can_log(d / "can.log")), lines, timeout_s=120.0)
     check_counts(got, health, counts)
+    if have_truth and (d / "truth.csv").exists():
+        check_residuals(ucfg, d, got, lines)
 
 
 # ------------------------------------------------------------------------ BROAD (real data)
