@@ -65,6 +65,13 @@ FTP_NAK = {  # request opcode -> error: nothing exists, nothing may be written, 
 }
 
 
+def _params(msg) -> list[float]:
+    """param1..7 of a COMMAND_LONG, or of a COMMAND_INT (x, y, z as params 5..7)."""
+    if msg.get_type() == "COMMAND_INT":
+        return [msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y), msg.z]
+    return [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7]
+
+
 def firmware_version() -> int:
     """AUTOPILOT_VERSION.flight_sw_version from the installed gateway package's version."""
     try:
@@ -161,18 +168,25 @@ class Protocol:
         if cmd not in READ_ONLY_COMMANDS and self.sec.refusal(msg):
             self._ack(reply, msg, cmd, mav.MAV_RESULT_DENIED)
             return
+        try:
+            self._dispatch_command(msg, reply, cmd, _params(msg))
+        except Exception:
+            self._ack(reply, msg, cmd, mav.MAV_RESULT_FAILED)  # still one ACK per command
+            raise
+
+    def _dispatch_command(self, msg, reply: Send, cmd: int, p: list[float]) -> None:
         now = time.monotonic()
         if cmd == mav.MAV_CMD_REQUEST_MESSAGE:
-            self._request_message(msg, reply, int(msg.param1) if math.isfinite(msg.param1) else -1,
-                                  broadcast=msg.param7 == 2, now=now)
+            self._request_message(msg, reply, int(p[0]) if math.isfinite(p[0]) else -1,
+                                  broadcast=p[6] == 2, now=now)
         elif cmd == mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             self._request_message(msg, reply, mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION, now=now)
         elif cmd == mav.MAV_CMD_GET_HOME_POSITION:
             self._request_message(msg, reply, mav.MAVLINK_MSG_ID_HOME_POSITION, now=now)
         elif cmd == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
-            self._ack(reply, msg, cmd, self._set_interval(msg.param1, msg.param2))
+            self._ack(reply, msg, cmd, self._set_interval(p[0], p[1]))
         elif cmd == mav.MAV_CMD_GET_MESSAGE_INTERVAL:
-            mid = int(msg.param1) if math.isfinite(msg.param1) else -1
+            mid = int(p[0]) if math.isfinite(p[0]) else -1
             iv = self.sched.interval_s(mid) if mid in SPECS else 0
             us = 0 if mid not in SPECS else (-1 if iv is None else int(round(iv * 1e6)))
             self._ack(reply, msg, cmd, mav.MAV_RESULT_ACCEPTED)

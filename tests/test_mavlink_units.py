@@ -1,0 +1,247 @@
+"""MAVLink bridge pieces without sockets: mapping, scheduling, parameters, signing keys, FTP."""
+from __future__ import annotations
+
+import dataclasses
+import math
+import struct
+import tomllib
+
+import numpy as np
+import pytest
+
+from gateway.config import ConfigError, load_config
+from gateway.mavlink import mavlink as mav
+from gateway.mavlink.commands import CAPABILITIES, Protocol
+from gateway.mavlink.links import EndpointError, parse_endpoint
+from gateway.mavlink.params import DEFS, Params, get_key, key_range, with_key
+from gateway.mavlink.signing import Security, load_key
+from gateway.mavlink.telemetry import SPECS, Scheduler, Telemetry, ned_to_lat_lon
+from gateway.mavlink.world import World
+from tools.state_source import StateSource, Trajectory
+
+
+def _cfg(tmp_path, **m):
+    cfg = load_config()
+    m.setdefault("params_file", str(tmp_path / "p.toml"))
+    return cfg.replace(mavlink=dataclasses.replace(cfg.mavlink, **m))
+
+
+def test_endpoints_parse_and_refuse():
+    assert parse_endpoint("udpout:127.0.0.1:14550") == ("udpout", "127.0.0.1", 14550)
+    assert parse_endpoint("tcpin:0.0.0.0:5760") == ("tcpin", "0.0.0.0", 5760)
+    assert parse_endpoint("serial:/dev/ttyUSB0:115200") == ("serial", "/dev/ttyUSB0", 115200)
+    assert parse_endpoint("serial:/dev/ttyUSB0") == ("serial", "/dev/ttyUSB0", 57600)
+    for bad in ("udp:1.2.3.4:5", "udpout:1.2.3.4", "udpin:host:0", "udpout:h:99999", "serial:"):
+        with pytest.raises(EndpointError):
+            parse_endpoint(bad)
+
+
+def test_ned_offset_to_lat_lon_against_wgs84_radii():
+    lat0, lon0 = -35.2809, 149.13
+    lat, lon = ned_to_lat_lon(lat0, lon0, 1000.0, 0.0)
+    # One arc-minute of latitude is about 1849 m at 35 S: 1 km north is 0.5408'.
+    assert (lat - lat0) * 60 == pytest.approx(1000.0 / 1849.1, rel=2e-3)
+    lat, lon = ned_to_lat_lon(lat0, lon0, 0.0, 1000.0)
+    assert lat == lat0
+    assert (lon - lon0) * 60 == pytest.approx(1000.0 / (1855.3 * math.cos(math.radians(lat0))), rel=2e-3)
+
+
+def test_telemetry_is_the_state(tmp_path):
+    cfg = _cfg(tmp_path)
+    w = World(cfg)
+    tel = Telemetry(cfg, w, boot_s=0.0)
+    src = StateSource(cfg, bus=None, trajectory=Trajectory())
+    st = src.state(37.0)
+    assert tel.attitude(1.0) is None            # nothing before a state
+    w.on_state(st, now=1.0)
+    a = tel.attitude(1.0)
+    assert [a.roll, a.pitch] == pytest.approx([math.radians(st.euler_deg[0]), math.radians(st.euler_deg[1])])
+    assert math.degrees(a.yaw) % 360 == pytest.approx(st.euler_deg[2], abs=1e-9)
+    assert [a.rollspeed, a.pitchspeed, a.yawspeed] == pytest.approx(st.rate_body_rad_s)
+    q = tel.attitude_quaternion(1.0)
+    assert [q.q1, q.q2, q.q3, q.q4] == pytest.approx(st.quaternion_wxyz)
+    g = tel.global_position_int(1.0)
+    depth = st.position_ned_m[2]
+    assert g.relative_alt == round(-depth * 1000)
+    assert g.alt == round((cfg.site.altitude_m - depth) * 1000)
+    lat, lon = ned_to_lat_lon(cfg.site.latitude_deg, cfg.site.longitude_deg, *st.position_ned_m[:2])
+    assert (g.lat, g.lon) == (round(lat * 1e7), round(lon * 1e7))
+    lp = tel.local_position_ned(1.0)
+    k = Trajectory().at(37.0)
+    assert [lp.x, lp.y, lp.z] == pytest.approx(st.position_ned_m)
+    assert [lp.vx, lp.vy, lp.vz] == pytest.approx(k["v_ned"].tolist(), abs=1e-9)
+    hud = tel.vfr_hud(1.0)
+    assert hud.climb == pytest.approx(-k["v_ned"][2])
+    assert hud.heading == round(st.euler_deg[2]) % 360
+    od = tel.odometry(1.0)
+    assert od.pose_covariance[0] == pytest.approx(st.sd_position_m[0] ** 2)
+    assert od.pose_covariance[20] == pytest.approx(math.radians(st.sd_euler_deg[2]) ** 2)
+    assert od.velocity_covariance[6] == pytest.approx(st.sd_velocity_body_m_s[1] ** 2)
+    assert od.frame_id == mav.MAV_FRAME_LOCAL_NED and od.child_frame_id == mav.MAV_FRAME_BODY_FRD
+    # stale state: not forwarded
+    assert tel.attitude(1.0 + cfg.mavlink.state_timeout_s + 0.01) is None
+
+
+def test_sys_status_bits_follow_samples_and_silence(tmp_path):
+    cfg = _cfg(tmp_path)
+    w = World(cfg)
+    tel = Telemetry(cfg, w, boot_s=0.0)
+    b = mav
+    gyro, accel, mag, press, ahrs = (b.MAV_SYS_STATUS_SENSOR_3D_GYRO, b.MAV_SYS_STATUS_SENSOR_3D_ACCEL,
+                                     b.MAV_SYS_STATUS_SENSOR_3D_MAG, b.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE,
+                                     b.MAV_SYS_STATUS_AHRS)
+    allbits = gyro | accel | mag | press | ahrs
+    present, enabled, health = tel.sensor_bits(0.0)
+    assert present == allbits and enabled == 0 and health == 0
+    bus = _Recorder()
+    src = StateSource(cfg, bus)
+    src.publish_at(0.0)
+    for m in bus.msgs:
+        (w.on_state if m.KIND == "state" else w.on_estimator if m.KIND == "estimator_health"
+         else w.on_driver if m.KIND == "driver_health" else w.on_sample)(m, 0.0)
+    present, enabled, health = tel.sensor_bits(0.1)
+    assert (present, enabled, health) == (allbits, allbits, allbits)
+    # the depth transducer goes silent: lost after sensor_lost_s, a STATUSTEXT-worthy event
+    later = cfg.estimator.sensor_lost_s + 0.5
+    for m in bus.msgs:
+        if m.KIND in ("motionpak", "tcm2", "state"):
+            (w.on_state if m.KIND == "state" else w.on_sample)(m, later)
+    w.check(later)
+    _, enabled, health = tel.sensor_bits(later)
+    assert health & press == 0 and health & gyro and health & mag
+    assert any("Sensor lost: depth" in t for _, t in w.events)
+    w.on_sample(next(m for m in bus.msgs if m.KIND == "depth"), later + 0.1)
+    assert any("Sensor back: depth" in t for _, t in w.events)
+    assert tel.sensor_bits(later + 0.1)[2] & press
+
+
+class _Recorder:
+    def __init__(self):
+        self.msgs = []
+
+    def publish(self, msg, **names):
+        self.msgs.append(msg)
+
+
+def test_scheduler_rates_groups_and_overrides(tmp_path):
+    cfg = _cfg(tmp_path)
+    s = Scheduler(cfg)
+    att = mav.MAVLINK_MSG_ID_ATTITUDE
+    assert s.interval_s(att) == pytest.approx(1 / cfg.mavlink.attitude_rate_hz)
+    assert s.interval_s(mav.MAVLINK_MSG_ID_HOME_POSITION) is None       # only when asked
+    # states at 100 Hz with jitter: ATTITUDE keeps its 10 Hz average
+    rng = np.random.default_rng(1)
+    t, sent = 0.0, 0
+    for _ in range(1000):
+        t += 0.01 + rng.uniform(-0.002, 0.002)
+        sent += s.due(att, t)
+    assert sent / t == pytest.approx(10.0, rel=0.02)
+    s.set_group_rate(mav.MAV_DATA_STREAM_EXTRA1, 20)
+    assert s.interval_s(att) == pytest.approx(0.05)
+    assert s.interval_s(mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION) == pytest.approx(0.05)
+    assert s.set_interval(att, 250_000) and s.interval_s(att) == pytest.approx(0.25)
+    assert s.set_interval(att, -1) and s.interval_s(att) is None
+    assert s.set_interval(att, 0) and s.interval_s(att) == pytest.approx(0.05)
+    assert not s.set_interval(9999, 1000)
+    s.set_group_rate(mav.MAV_DATA_STREAM_ALL, 0)
+    assert all(s.interval_s(m) is None for m, sp in SPECS.items() if sp.group is not None)
+
+
+def test_params_validate_apply_persist_and_restore(tmp_path):
+    cfg = _cfg(tmp_path)
+    changes = []
+    p = Params(cfg, publish=changes.append)
+    assert len({d.name for d in DEFS}) == p.count and all(len(d.name) <= 16 for d in DEFS)
+    i = p.lookup("KMB_EST_GATE_P")
+    R = mav.MAV_PARAM_TYPE_REAL32
+    assert p.set("KMB_EST_GATE_P", float("nan"), R, source="t") == (i, "not finite")
+    assert p.set("KMB_EST_GATE_P", 0.2, R, source="t")[1].startswith("out of range")
+    assert p.set("KMB_EST_GATE_P", 0.99, mav.MAV_PARAM_TYPE_INT32, source="t") == (i, "wrong type")
+    assert p.set("NO_SUCH_PARAM", 1.0, R, source="t") == (None, "unknown")
+    assert p.set("SYSID_THISMAV", 7, mav.MAV_PARAM_TYPE_INT16, source="t")[1] == "read-only"
+    assert p.set("SR0_EXTRA1", 2.5, mav.MAV_PARAM_TYPE_INT16, source="t")[1] == "not an integer of its type"
+    assert p.set("KMB_EST_GATE_P", 0.999, R, source="t", authorized="not_gcs") == (i, "not_gcs")
+    assert p.cfg.estimator.gate_probability == cfg.estimator.gate_probability and not changes
+    assert p.rejects == {"not finite": 1, "out of range [0.5, 1]": 1, "wrong type": 1, "unknown": 1,
+                         "read-only": 1, "not an integer of its type": 1, "not_gcs": 1}
+    # accepted: applied, announced, persisted as the float32's shortest decimal
+    assert p.set("KMB_EST_GATE_P", np.float32(0.999).item(), R, source="t") == (i, "")
+    assert p.cfg.estimator.gate_probability == 0.999
+    assert changes[-1].key == "estimator.gate_probability" and changes[-1].value == 0.999 and changes[-1].persisted
+    assert p.set("COMPASS_DEC", math.radians(10.0), R, source="t")[1] == ""
+    assert p.cfg.site.declination_deg == pytest.approx(10.0, abs=1e-5)
+    assert p.set("SR0_EXTRA1", 20, mav.MAV_PARAM_TYPE_INT16, source="t")[1] == ""
+    raw = tomllib.loads((tmp_path / "p.toml").read_text())
+    assert raw["estimator"]["gate_probability"] == 0.999 and raw["mavlink"]["attitude_rate_hz"] == 20.0
+    assert raw["extends"].endswith("kambara.toml")
+    # the overlay is a configuration file in its own right, and a new table restores from it
+    full = load_config(tmp_path / "p.toml")
+    assert full.estimator.gate_probability == 0.999 and full.mavlink.attitude_rate_hz == 20.0
+    p2 = Params(cfg, publish=changes.append)
+    assert p2.cfg.estimator.gate_probability == 0.999
+    assert p2.value(DEFS[p2.lookup("COMPASS_DEC")]) == pytest.approx(math.radians(10.0), rel=1e-6)
+    m = p2.param_value(p2.lookup("SR0_EXTRA1"))
+    assert (m.param_value, m.param_type, m.param_count) == (20.0, mav.MAV_PARAM_TYPE_INT16, p2.count)
+
+
+def test_every_param_round_trips_its_own_value(tmp_path):
+    cfg = _cfg(tmp_path)
+    p = Params(cfg)
+    for d in DEFS:
+        if d.readonly:
+            continue
+        v = np.float32(p.value(d)).item() if d.ptype == mav.MAV_PARAM_TYPE_REAL32 else p.value(d)
+        idx, why = p.set(d.name, v, d.ptype, source="t")
+        assert why == "", (d.name, why)
+        lo, hi, _ = key_range(d.key)
+        assert lo <= get_key(p.cfg, d.key) <= hi
+        assert get_key(p.cfg, d.key) == pytest.approx(get_key(cfg, d.key), rel=1e-6, abs=1e-9)
+
+
+def test_with_key_runs_the_configuration_checks(tmp_path):
+    cfg = _cfg(tmp_path)
+    assert with_key(cfg, "estimator.gate_probability", 0.95).estimator.gate_probability == 0.95
+    with pytest.raises(ConfigError):
+        with_key(cfg, "estimator.gate_probability", 2.0)
+
+
+def test_signing_key_file_formats(tmp_path):
+    raw = bytes(range(32))
+    (tmp_path / "k.bin").write_bytes(raw)
+    (tmp_path / "k.hex").write_text(raw.hex() + "\n")
+    (tmp_path / "k.bad").write_text("short")
+    assert load_key(tmp_path / "k.bin") == raw == load_key(tmp_path / "k.hex")
+    with pytest.raises(ConfigError):
+        load_key(tmp_path / "k.bad")
+    with pytest.raises(ConfigError):
+        load_key(tmp_path / "missing")
+    cfg = _cfg(tmp_path, signing_key_file=str(tmp_path / "k.hex"))
+    assert Security(cfg.mavlink).signing
+    with pytest.raises(ConfigError):
+        Security(_cfg(tmp_path, gcs_system_ids=(0,)).mavlink)
+
+
+def test_ftp_open_is_nak_file_not_found_and_reset_is_ack(tmp_path):
+    cfg = _cfg(tmp_path)
+    w = World(cfg)
+    tel = Telemetry(cfg, w)
+    proto = Protocol(cfg, tel, Scheduler(cfg), Params(cfg), Security(cfg.mavlink), broadcast=lambda m: None)
+    enc = mav.MAVLink(None, 255, 190)
+    out = []
+
+    def ask(opcode: int, seq: int):
+        hdr = struct.pack("<HBBBBBBI", seq, 0, opcode, 16, 0, 0, 0, 0) + b"@PARAM/param.pck"
+        req = mav.MAVLink_file_transfer_protocol_message(0, 1, 1, list(hdr + bytes(251 - len(hdr))))
+        req.pack(enc)
+        msg = mav.MAVLink(None).decode(bytearray(req.get_msgbuf()))
+        proto.handle(msg, out.append, "test")
+        r = bytes(out[-1].payload)
+        return struct.unpack_from("<HBBBBBBI", r), r[12]
+
+    (seq, _, op, size, req_op, _, _, _), err = ask(4, 41)          # OpenFileRO
+    assert (seq, op, size, req_op, err) == (42, 129, 1, 4, 10)     # NAK, FileNotFound
+    assert out[-1].target_system == 255 and out[-1].target_component == 190
+    (seq, _, op, size, req_op, *_), _ = ask(2, 7)                   # ResetSessions
+    assert (seq, op, size, req_op) == (8, 128, 0, 2)
+    assert CAPABILITIES & mav.MAV_PROTOCOL_CAPABILITY_FTP == 0
+    assert CAPABILITIES & mav.MAV_PROTOCOL_CAPABILITY_MISSION_INT == 0
