@@ -241,8 +241,17 @@ class Estimator:
             self.counts.skipped["depth"] += 1
             return
         self._predict_to(s.t_s)
-        self._count(self.ekf.update_depth(s.depth_m))
         self._last_depth_m = s.depth_m
+        ekf = self.ekf
+        sd = self.cfg.sensors.depth.noise_m
+        if s.depth_m <= 3.0 * sd:
+            # At the surface a gauge transducer reads (about) zero however high it is: the
+            # reading says "depth <= 0", so it corrects the state only if the state is deeper.
+            h, _ = ekf.sensors.depth(ekf.xn[:14])
+            if h[0] <= s.depth_m:
+                self.counts.skipped["depth_at_surface"] += 1
+                return
+        self._count(ekf.update_depth(s.depth_m))
 
     def _tcm2(self, s: Tcm2Sample) -> None:
         self._last_seen["tcm2"] = s.t_s
@@ -296,7 +305,7 @@ class Estimator:
         a = np.asarray(s.specific_force_body_m_s2, dtype=float)
         q = attitude_from_gravity_and_field(a, None, self.decl)
         good = self._good
-        biases = (good[14:17].copy(), good[17:20].copy()) if good is not None else None
+        biases = (good[14:17].copy(), good[17:20].copy(), good[23:26].copy()) if good is not None else None
         self.ekf.initialise(s.t_s, q, depth_m=self._last_depth_m or 0.0,
                             temperature_c=s.temperature_c if s.temperature_c is not None else 20.0,
                             biases=biases, sd={"yaw": math.pi})

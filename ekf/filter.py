@@ -7,11 +7,13 @@ three additions (docs/estimator.md says why each pays):
 - b_g, gyro bias (rad/s) and b_a, accelerometer bias (m/s^2): the residual after the
   drivers' calibration, random walks with the configured densities. Readings are
   w_m = w + b_g and a_m = f(r_a) + b_a (the drivers already removed S, k T and b).
+- b_m, magnetometer bias (uT, {B}): the residual hard iron after calibration, a slow
+  random walk; observable whenever the vehicle turns.
 - d, the model's linear acceleration error (m/s^2, {B}): dv/dt = model + d, a first-order
   Gauss-Markov process. It is the part of the vehicle's acceleration that the (uncertain)
   parameters get wrong; the accelerometer sees it, so it is estimated, not assumed white.
 
-Covariance: error state [dv, dw, dr, dtheta, dT, db_g, db_a, dd] (22 numbers), the
+Covariance: error state [dv, dw, dr, dtheta, dT, db_g, db_a, dd, db_m] (25 numbers), the
 attitude as a rotation vector in {B}, q = q_hat (x) exp(dtheta) (ekf/quat.quat_tangent).
 After each update the error is injected into the nominal state and q renormalised.
 
@@ -49,11 +51,11 @@ from gateway.config import Calibration, Config
 # ---------------------------------------------------------------- error-state layout
 EV, EW, ER, ETH = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12)
 ET = 12
-EBG, EBA, ED = slice(13, 16), slice(16, 19), slice(19, 22)
-NE = 22
-# Nominal layout: the 14 of ekf/state.py, then b_g, b_a, d.
-NBG, NBA, ND = slice(14, 17), slice(17, 20), slice(20, 23)
-NN = 23
+EBG, EBA, ED, EBM = slice(13, 16), slice(16, 19), slice(19, 22), slice(22, 25)
+NE = 25
+# Nominal layout: the 14 of ekf/state.py, then b_g, b_a, d, b_m.
+NBG, NBA, ND, NBM = slice(14, 17), slice(17, 20), slice(20, 23), slice(23, 26)
+NN = 26
 # 14-state Jacobian columns that map one to one onto the error state (all but q).
 _DIRECT = np.r_[0:9]
 
@@ -142,11 +144,17 @@ class KambaraEKF(ExtendedKalmanFilter):
         self.q_bg = mp.gyro_bias_random_walk_rad_s2_sqrt_hz ** 2 * scale
         self.q_ba = mp.accel_bias_random_walk_m_s3_sqrt_hz ** 2 * scale
         self.q_temp = est.temperature_random_walk_c_sqrt_s ** 2 * scale
+        self.q_bm = est.mag_bias_random_walk_ut_sqrt_s ** 2 * scale
         self.q_model_ang = est.model_angular_accel_noise_rad_s2_sqrt_hz ** 2 * scale
         self.q_model_lin_white = est.model_accel_noise_m_s2_sqrt_hz ** 2 * scale
         self.tau_d = est.model_accel_error_tau_s
         self.sd_d = est.model_accel_error_sd_m_s2
         self.q_clip = est.clipped_rate_sd_rad_s ** 2
+        self.gyro_scale_sd = est.gyro_scale_sd
+        self.rel_model = est.model_relative_error
+        self.r_mag = cfg.sensors.tcm2.field_noise_ut ** 2 + est.mag_model_error_ut ** 2
+        self._sd_d2 = np.full(3, self.sd_d ** 2)
+        self._m_lin = np.diagonal(self.model.M)[0:3].copy()
         self.gate_p = est.gate_probability
         self._gate = {}
         self.rate_hz = mp.rate_hz
@@ -183,15 +191,17 @@ class KambaraEKF(ExtendedKalmanFilter):
         self.xn[8] = depth_m
         self.xn[IT] = temperature_c
         if biases is not None:
-            self.xn[NBG], self.xn[NBA] = biases
+            self.xn[NBG], self.xn[NBA], self.xn[NBM] = biases
         s = dict(v=est.initial_velocity_sd_m_s, w=0.05, r=0.0, z=est.initial_depth_sd_m,
                  tilt=math.radians(est.initial_tilt_sd_deg), yaw=math.pi,
-                 T=1.0, bg=est.gyro_bias_sd_rad_s, ba=est.accel_bias_sd_m_s2, d=self.sd_d)
+                 T=1.0, bg=est.gyro_bias_sd_rad_s, ba=est.accel_bias_sd_m_s2, d=self.sd_d,
+                 bm=est.mag_bias_sd_ut)
         s.update(sd or {})
         P = np.zeros((NE, NE))
         d = np.diagonal(P).copy()
         d[EV], d[EW], d[6:8], d[8] = s["v"] ** 2, s["w"] ** 2, max(s["r"], 1e-3) ** 2, s["z"] ** 2
         d[ET], d[EBG], d[EBA], d[ED] = s["T"] ** 2, s["bg"] ** 2, s["ba"] ** 2, s["d"] ** 2
+        d[EBM] = s["bm"] ** 2
         P[np.diag_indices(NE)] = d
         # Attitude: tilt and heading sds given in NED axes, mapped into the {B} rotation vector.
         R = np.array(_rot(self.xn[9:13])).reshape(3, 3)
@@ -268,12 +278,14 @@ class KambaraEKF(ExtendedKalmanFilter):
         P[0:3, 0:3][idx] += qa * (4.0 if accel_clipped else 1.0) + (self.q_gyro * (v0 * v0 + v1 * v1 + v2 * v2)) * dt
         th = P[9:12, 9:12]
         th[idx] += qg
+        self._attitude_scale_noise(P, w0, w1, w2, dt)
         for i in range(3):
             if clipped[i]:
                 th[i, i] += self.q_clip * dt * dt
         P[ET, ET] += self.q_temp * dt
         P[13:16, 13:16][idx] += self.q_bg * dt
         P[16:19, 16:19][idx] += self.q_ba * dt
+        P[22:25, 22:25][idx] += self.q_bm * dt
         # Rate error in this mode is -db_g plus the gyro's white noise over one sample.
         P[3:6, :] = -P[13:16, :]
         P[:, 3:6] = -P[:, 13:16]
@@ -281,6 +293,16 @@ class KambaraEKF(ExtendedKalmanFilter):
         P[3:6, 3:6][idx] += self.q_gyro * self.rate_hz
         self.P = P
         self.t = t_s
+
+    def _attitude_scale_noise(self, P, w0, w1, w2, dt) -> None:
+        """The gyro's residual scale and misalignment errors (not states) as rate-proportional
+        attitude noise: q_theta_i += (gyro_scale_sd |w|)^2 dt (rad^2/s, 1 s correlation)."""
+        k = self.gyro_scale_sd
+        if k > 0.0:
+            q = k * k * (w0 * w0 + w1 * w1 + w2 * w2) * dt
+            P[9, 9] += q
+            P[10, 10] += q
+            P[11, 11] += q
 
     def set_thrust(self, force_cmd_n, dt: float) -> None:
         """First-order thruster lag (ICD 1, time constant): the model's input follows the
@@ -304,6 +326,13 @@ class KambaraEKF(ExtendedKalmanFilter):
         if self._jac is None or self._jac_age >= self.jacobian_every:
             self._jac = self.model.nu_dot_jacobian(nu, q, self.force_n)
             self._jac_age = 0
+            # The model-error state's spread follows the forces the uncertain parameters
+            # scale (thrust, drag): sd^2 = floor^2 + (rel |F| / m)^2 per linear axis.
+            m = self.model
+            v = nu[0:3]
+            f_abs = np.abs(m.tau_thrusters(self.force_n)[0:3]) + np.abs(np.abs(v) * (m.D_quad[0:3] @ nu)) \
+                + np.abs(m.D_lin[0:3] * v)
+            self._sd_d2 = self.sd_d ** 2 + (self.rel_model * f_abs / self._m_lin) ** 2
         self._jac_age += 1
         j_nu, j_q = self._jac
         nd[0:3] += xn[20:23]
@@ -340,7 +369,9 @@ class KambaraEKF(ExtendedKalmanFilter):
         P[ET, ET] += self.q_temp * dt
         P[13:16, 13:16][idx] += self.q_bg * dt
         P[16:19, 16:19][idx] += self.q_ba * dt
-        P[19:22, 19:22][idx] += self.sd_d ** 2 * (1.0 - phi * phi)
+        P[19:22, 19:22][idx] += self._sd_d2 * (1.0 - phi * phi)
+        self._attitude_scale_noise(P, w0, w1, w2, dt)
+        P[22:25, 22:25][idx] += self.q_bm * dt
         self.P = P
         self.t = t_s
 
@@ -406,7 +437,7 @@ class KambaraEKF(ExtendedKalmanFilter):
         xn[0:9] += dx[0:9]
         _qmul_exp(xn[9:13], dx[9], dx[10], dx[11])
         xn[IT] += dx[ET]
-        xn[14:23] += dx[13:22]
+        xn[14:26] += dx[13:25]
 
     # ------------------------------------------------------------------ measurements
 
@@ -487,9 +518,9 @@ class KambaraEKF(ExtendedKalmanFilter):
         """B_m = R(q)^T B_I (site field, declination included), uT: the vector form."""
         h, H14 = self.sensors.magnetometer(self.xn[:NX])
         H = self._to_error(H14)
-        y = np.asarray(field_body_ut, dtype=float) - h
-        sd = self.cfg.sensors.tcm2.field_noise_ut
-        return self.fuse("magnetometer", y, H, np.full(3, sd * sd))
+        H[0, 22] = H[1, 23] = H[2, 24] = 1.0
+        y = np.asarray(field_body_ut, dtype=float) - h - self.xn[NBM]
+        return self.fuse("magnetometer", y, H, np.full(3, self.r_mag))
 
     def update_inclinometer(self, pitch_rad: float, roll_rad: float) -> Innovation:
         """Acceleration-compensated inclinometer (model mode): roll and pitch as the direction
