@@ -216,3 +216,21 @@ def test_can_capture_out_of_time_order_is_a_clear_error(small_rig, tmp_path):
     (tmp_path / "can.log").write_text("\n".join(lines) + "\n")
     with pytest.raises(InputError, match="not in receive-time order"):
         read_motionpak(tmp_path / "can.log", load_config())
+
+
+def test_kambara_sim_arm_rig_writes_poses_and_the_units_errors(tmp_path, capsys):
+    assert kambara(["sim", "--scenario", "arm_rig", "--seed", "4", "--duration", "5", "--out", str(tmp_path)]) == 0
+    head = (tmp_path / "poses.csv").read_text().splitlines()
+    assert head[0] == "t,x,y,z,roll_deg,pitch_deg,yaw_deg"
+    assert len(head) - 1 == 5 * 1100 + 1  # 1.1 kHz
+    xyz = np.array([[float(v) for v in row.split(",")[1:4]] for row in head[1:200]])
+    ticks = xyz / arm_rig.POSITION_TICK_M
+    np.testing.assert_allclose(ticks, np.round(ticks), atol=1e-6)  # 0.5 mm quantisation
+    info = json.loads((tmp_path / "arm_rig.json").read_text())
+    assert np.array(info["accel_sensitivity"]).shape == (3, 3) and len(info["gyro_bias_rad_s"]) == 3
+    for name in ("can.log", "tcm2.log", "truth.csv", "faults.json", "truth_params.json"):
+        assert (tmp_path / name).stat().st_size > 0, name
+    # 100 Hz MotionPak (3 frames a conversion + DEPTH every 5th), 10 Hz TCM2.
+    n_can = len((tmp_path / "can.log").read_text().splitlines())
+    assert abs(n_can - 5 * 100 * 3.2) < 20
+    assert abs(len((tmp_path / "tcm2.log").read_text().splitlines()) - 50) <= 1
