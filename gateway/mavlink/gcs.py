@@ -26,12 +26,14 @@ class GroundStation:
     """A minimal GCS over pymavlink's mavutil: heartbeats, waits, rates, params, commands."""
 
     def __init__(self, url: str, *, sysid: int = 255, compid: int = 190, key: bytes | None = None,
-                 target_system: int = 1, target_component: int = 1):
+                 target_system: int = 1, target_component: int = 1, verify: bool = True):
         self.conn = mavutil.mavlink_connection(url, source_system=sysid, source_component=compid,
                                                dialect="ardupilotmega", autoreconnect=True)
         self.target = (target_system, target_component)
         if key is not None:
-            self.conn.setup_signing(key, sign_outgoing=True)
+            # verify=False: a GCS with the wrong key still decodes what it receives.
+            self.conn.setup_signing(key, sign_outgoing=True,
+                                    allow_unsigned_callback=None if verify else (lambda _m, _id: True))
         self._last_hb = 0.0
 
     @property
