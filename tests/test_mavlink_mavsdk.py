@@ -1,0 +1,98 @@
+"""A real ground station, MAVSDK (its C++ core, through the mavsdk package), against the bridge:
+it detects the vehicle, downloads every parameter, sets one and sees it applied and persisted,
+and receives attitude that matches the state on Zenoh."""
+from __future__ import annotations
+
+import math
+import socket
+import threading
+import time
+import tomllib
+
+import pytest
+
+mavsdk = pytest.importorskip("mavsdk")
+
+from conftest import free_port  # noqa: E402
+from gateway.config import load_config  # noqa: E402
+from gateway.mavlink.bridge import Bridge  # noqa: E402
+from gateway.mavlink.gcs import BridgeHarness  # noqa: E402
+from gateway.mavlink.messages import ParamChange  # noqa: E402
+from gateway.schema import VehicleState  # noqa: E402
+
+MAVSDK_SYSID = 245   # MAVSDK's default ground-station system id
+
+
+def test_mavsdk_detects_downloads_sets_and_sees_attitude(tmp_path):
+    from mavsdk import Autopilot, ComponentType, Configuration, Mavsdk, Vehicle
+    from mavsdk.plugins.info.info import Info
+    from mavsdk.plugins.param.param import Param
+    from mavsdk.plugins.telemetry.telemetry import Telemetry
+
+    port = free_port(socket.SOCK_DGRAM)
+    with BridgeHarness(load_config(), endpoints=[f"udpout:127.0.0.1:{port}"], workdir=tmp_path,
+                       zenoh_port=free_port(), gcs_system_ids=(MAVSDK_SYSID,)) as h:
+        conf = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+        assert conf.system_id == MAVSDK_SYSID
+        m = Mavsdk(conf)
+        try:
+            assert m.add_any_connection(f"udpin://127.0.0.1:{port}").value == 0   # SUCCESS
+            system = m.first_autopilot(10.0)
+            assert system is not None
+            assert system.autopilot_type() == Autopilot.ARDUPILOT and system.vehicle_type() == Vehicle.SUBMARINE
+            version = Info(system).get_version()
+            assert (version.flight_sw_major, version.flight_sw_minor) == (0, 1)
+
+            param = Param(system)
+            allp = param.get_all_params()
+            got = {p.name: p.value for p in allp.int_params} | {p.name: p.value for p in allp.float_params}
+            table = h.bridge.params
+            assert set(got) == {d.name for d in table.defs}
+            for d in table.defs:
+                assert got[d.name] == pytest.approx(table.value(d), rel=1e-6), d.name
+
+            changes = []
+            sub = h.bus.subscribe(ParamChange, changes.append)
+            param.set_param_float("KMB_EST_GATE_P", 0.995)
+            assert param.get_param_float("KMB_EST_GATE_P") == pytest.approx(0.995)
+            param.set_param_int("SR0_EXTRA1", 20)
+            assert param.get_param_int("SR0_EXTRA1") == 20
+            deadline = time.monotonic() + 2.0
+            while len(changes) < 2 and time.monotonic() < deadline:
+                time.sleep(0.02)
+            sub.undeclare()
+            assert [(c.key, c.value) for c in changes] == [("estimator.gate_probability", 0.995),
+                                                           ("mavlink.attitude_rate_hz", 20.0)]
+            assert h.bridge.cfg.estimator.gate_probability == 0.995                 # applied live
+            assert h.bridge.sched.interval_s(30) == pytest.approx(0.05)             # ATTITUDE at 20 Hz
+
+            states, att = [], []
+            zsub = h.bus.subscribe(VehicleState, states.append)
+            tel = Telemetry(system)
+            lock = threading.Lock()
+
+            def on_att(e, _ud):
+                with lock:
+                    att.append(e)
+            handle = tel.subscribe_attitude_euler(on_att)
+            time.sleep(1.5)
+            tel.unsubscribe_attitude_euler(handle)
+            zsub.undeclare()
+            with lock:
+                samples = [a for a in att if a.timestamp_us or not math.isnan(a.roll_deg)][5:]
+            assert len(samples) >= 10
+            for a in samples:
+                err = min(max(abs(s.euler_deg[0] - a.roll_deg), abs(s.euler_deg[1] - a.pitch_deg),
+                              abs(math.remainder(s.euler_deg[2] - a.yaw_deg, 360.0))) for s in states)
+                assert err < 1e-3        # degrees: the very state published on Zenoh
+        finally:
+            m.destroy()
+        overlay = h.bridge.params.overlay
+    raw = tomllib.loads(overlay.read_text())
+    assert raw["estimator"]["gate_probability"] == 0.995 and raw["mavlink"]["attitude_rate_hz"] == 20.0
+    # persisted: a bridge started again on the same overlay has the values
+    again = Bridge(h.cfg, None)
+    try:
+        assert again.cfg.estimator.gate_probability == 0.995 and again.cfg.mavlink.attitude_rate_hz == 20.0
+    finally:
+        again.close()
