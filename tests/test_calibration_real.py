@@ -6,7 +6,6 @@ truth (low frequency: both through the same ~2 Hz low-pass, at the robot's repor
 from __future__ import annotations
 
 import json
-import logging
 
 import pytest
 
@@ -26,7 +25,6 @@ pytestmark = pytest.mark.skipif(not all((ARM / r / "can.log").is_file() for r in
 
 @pytest.mark.parametrize("fit_on,apply_to", [("S1", "S3"), ("S3", "S1")])
 def test_cross_run_residual_cut(fit_on, apply_to, tmp_path):
-    logging.getLogger("drivers").setLevel(logging.ERROR)
     a, b = ARM / RUNS[fit_on], ARM / RUNS[apply_to]
     rc = kambara(["calibrate", "--truth", str(a / "poses.csv"), "--can", str(a / "can.log"), "--lever-arm", "0,0,0",
                   "--out", str(tmp_path), "--no-plots"])

@@ -11,7 +11,6 @@ within 5 of its reported standard errors.
 from __future__ import annotations
 
 import json
-import logging
 
 import numpy as np
 import pytest
@@ -29,7 +28,6 @@ TOL = {"sensitivity": 1e-3, "gyro_bias_0c": 4e-3, "gyro_bias_mid": 1.5e-3, "acce
 
 @pytest.fixture(scope="module")
 def rig(tmp_path_factory):
-    logging.getLogger("drivers").setLevel(logging.ERROR)
     d = tmp_path_factory.mktemp("arm_rig")
     out = arm_rig.simulate(load_config(), seed=1, duration_s=60.0)
     arm_rig.write_outputs(out, d)

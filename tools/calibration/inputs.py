@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import logging
 import math
 import sys
 from dataclasses import dataclass
@@ -137,6 +138,12 @@ def read_motionpak(path, cfg: Config, *, apply_config_calibration: bool = False,
     samples = []
     last_t = -math.inf
     bar = _progress(n_lines, f"decoding {path.name}", progress)
+    # The decoder logs each gap and restart as a live driver would; here they are counted in
+    # the report (decoder_counters), so only errors are let through unless -v.
+    drivers_log = logging.getLogger("drivers")
+    level = drivers_log.level
+    if not logging.getLogger().isEnabledFor(logging.DEBUG):
+        drivers_log.setLevel(logging.ERROR)
     try:
         for i, msg in enumerate(read_can_log(path)):
             if msg.timestamp < last_t:
@@ -150,6 +157,7 @@ def read_motionpak(path, cfg: Config, *, apply_config_calibration: bool = False,
         raise InputError(str(e)) from None
     finally:
         bar.close()
+        drivers_log.setLevel(level)
     rejected = {"partial": 0, "invalid": 0, "clipped": 0}
     keep = []
     for s in samples:

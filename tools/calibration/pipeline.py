@@ -114,10 +114,20 @@ def calibrate(truth_path, can_path, cfg: Config, opt: Options | None = None, tcm
     imu = read_motionpak(can_path, cfg, progress=opt.progress)
     tcm2 = read_tcm2(tcm2_path, cfg) if tcm2_path else None
     cutoff = opt.cutoff_hz or align.auto_cutoff_hz(poses, imu)
+    sparse_hz = min(poses.rate_hz, imu.rate_hz)
+    if cutoff >= 0.5 * sparse_hz:
+        raise InputError(f"--cutoff-hz {cutoff:g} is not below half the sparser stream's rate ({sparse_hz:.1f} Hz): "
+                         "above it there is no truth to compare with")
     try:
         diff = Differentiator(opt.method, cutoff)
-    except ValueError as e:
-        raise InputError(str(e)) from None
+        return _calibrate(poses, imu, tcm2, diff, cfg, opt, truth_path, can_path, tcm2_path)
+    except (ValueError, np.linalg.LinAlgError) as e:
+        if isinstance(e, InputError):
+            raise
+        raise InputError(f"calibration failed: {e}") from e
+
+
+def _calibrate(poses, imu, tcm2, diff, cfg, opt, truth_path, can_path, tcm2_path) -> Result:
     # Lag: the rate magnitudes first (calibration-blind), then, after a first fit, the
     # calibrated rate vectors (sharper, free of the scale and bias errors).
     lag_est, lag_corr = align.estimate_lag_s(poses, imu, diff)
