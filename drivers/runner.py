@@ -16,7 +16,9 @@ TCM2: opens ``port`` (default ``cfg.sensors.tcm2.port``) at ``cfg.sensors.tcm2.b
 8N1, sends the ICD start-up sequence (drivers.icd.tcm2_startup_commands) one command at a
 time, each reply checked (``:`` expected; ``:E<err>`` or no reply within
 ``restart_silence_s`` fails the attempt), and sends it again after ``restart_silence_s``
-without a word. Lines are stamped at the arrival of their LF. When the port goes away
+without a word. Lines are stamped at the arrival of their LF. The first line after opening
+or flushing the port that starts with neither ``$`` nor ``:`` is the tail of a word that was
+in flight: counted as ``leading_fragments``, not as a reject. When the port goes away
 (read or write raises, e.g. the pty master closed) the driver reports ``connected=False``
 and retries every ``reconnect_interval_s`` until it opens again, then restarts the module.
 """
@@ -142,6 +144,11 @@ class _LineReader:
     def __init__(self, ser: serial.Serial, c: Counters):
         self.ser, self.c = ser, c
         self.buf = bytearray()
+        self.fresh = True   # the next line may be the tail of a word already in flight
+
+    def restart(self) -> None:
+        self.buf.clear()
+        self.fresh = True
 
     def poll(self) -> list[tuple[float, str]]:
         data = self.ser.read(max(1, self.ser.in_waiting))  # blocks up to the port timeout
@@ -156,6 +163,12 @@ class _LineReader:
                 break
             line = bytes(self.buf[:i]).rstrip(b"\r")
             del self.buf[:i + 1]
+            if self.fresh:
+                self.fresh = False
+                if not line.startswith((b"$", b":")):
+                    # Opened (or flushed) in the middle of a word: its tail, not a corrupt line.
+                    self.c.inc("leading_fragments")
+                    continue
             out.append((t, line.decode("latin-1")))
         if len(self.buf) > _MAX_LINE:
             self.c.reject("overlong_line", f"{len(self.buf)} bytes without LF")
@@ -185,7 +198,7 @@ class _Tcm2Link:
         self.st["state"] = "starting"
         self.cmd_i = 0
         self.ser.reset_input_buffer()
-        self.reader.buf.clear()
+        self.reader.restart()
         self.send(self.commands[0])
 
     def fail(self, reason: str, detail: str) -> None:
