@@ -57,7 +57,8 @@ def main() -> int:
             tr = transfer(res, out / "calibration.toml", db / "poses.csv", db / "can.log", cfg)
             print(f"\nfit on {a} ({RUNS[a]}), applied to {b}: residual RMS vs robot-derived truth "
                   f"(low-passed at {res.report['differentiator']['cutoff_hz']:.2f} Hz, at the report times); "
-                  f"calibrate took {t_cli:.1f} s")
+                  f"calibrate took {t_cli:.1f} s for {res.imu.t_s[-1] - res.imu.t_s[0]:.0f} s of data "
+                  f"({(res.imu.t_s[-1] - res.imu.t_s[0]) / t_cli:.0f}x real time{'' if args.plots else ', no plots'})")
             print(f"  {'':6s} {'nominal':>10s} {'per-axis':>10s} {'full 3x3':>10s} {'cut':>7s} {'per-axis cut':>13s} target")
             for kind, unit in (("gyro", "rad/s"), ("accel", "m/s2")):
                 r = tr[kind]
