@@ -29,7 +29,7 @@ import numpy as np
 
 from drivers.icd import G
 from ekf.filter import (KambaraEKF, attitude_from_gravity_and_field, tilt_compensated_heading, NE)
-from gateway.config import Config
+from gateway.config import Config, ConfigError
 from gateway.schema import (DepthSample, EstimatorHealth, MotionPakSample, Tcm2Sample, ThrustSample,
                             VehicleState)
 
@@ -86,6 +86,8 @@ class Estimator:
         self._rest = deque(maxlen=max(2, int(round(est.rest_window_s * cfg.sensors.motionpak.rate_hz))))
         self._prior_due = -math.inf
         self.at_rest = False
+        if est.tcm2_fusion not in ("vector", "euler"):
+            raise ConfigError(f"estimator.tcm2_fusion = {est.tcm2_fusion!r}: expected 'vector' or 'euler'")
         self.fusion = est.tcm2_fusion
         self.decl = math.radians(cfg.site.declination_deg)
         self.row: tuple | None = None

@@ -21,6 +21,7 @@ import json
 import os
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 from typing import Callable, Iterable
 
@@ -42,21 +43,23 @@ class Replay:
         self.est = Estimator(cfg, on_state=on_row if on_row is not None else self.rows.append)
         self.can = CanDecoder(cfg)
         self.tcm2 = Tcm2Parser(cfg)
-        self.t_first = None
-        self.t_last = None
+        self.pushed: Counter = Counter()   # samples handed to the estimator, by kind
 
     def feed_can(self, msg) -> None:
         push = self.est.push
         for s in self.can.feed(msg):
+            self.pushed[type(s).__name__] += 1
             push(s)
 
     def feed_tcm2(self, t_s: float, text: str) -> None:
         s = self.tcm2.feed(t_s, text)
         if s is not None:
+            self.pushed["Tcm2Sample"] += 1
             self.est.push(s)
 
     def finish(self) -> None:
         for s in self.can.flush():
+            self.pushed[type(s).__name__] += 1
             self.est.push(s)
         self.est.flush()
 
@@ -81,6 +84,7 @@ class Replay:
                      "rejected_words": sum(tc.rejects.values()), "rejected": dict(tc.rejects),
                      "counts": dict(tc.counts)},
             "estimator": est,
+            "samples": dict(self.pushed),
         }
 
 

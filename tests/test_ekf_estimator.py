@@ -1,0 +1,205 @@
+"""The estimator on short simulated captures (tools/sim) and on hand-made sample streams:
+errors vs truth, gating counters vs injected spikes, the reorder buffer and late drops,
+the NaN guard, and mode switching when the thrust goes away."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from ekf.estimator import Estimator
+from ekf.quat import euler_from_quat
+from gateway.config import load_config
+from gateway.schema import DepthSample, MotionPakSample, Tcm2Sample, ThrustSample
+from tools.faults import Fault
+from tools.replay import Replay
+from tools.sim.run import simulate
+
+G = 9.80665
+
+
+def _errors(rows, truth, t0, after_s):
+    """Per-quantity errors (truth - estimate) and the estimate's sds, matched by sample index."""
+    R = np.array(rows)
+    T = np.array(truth)
+    kt = np.round((T[:, 0] - t0) * 100).astype(int)
+    pos = {k: i for i, k in enumerate(np.round((R[:, 0] - t0) * 100).astype(int))}
+    pairs = [(i, pos[k]) for i, k in enumerate(kt) if k in pos and T[i, 0] - t0 >= after_s]
+    T = T[[a for a, _ in pairs]]
+    R = R[[b for _, b in pairs]]
+    eul = np.degrees(np.array([euler_from_quat(q) for q in T[:, 4:8]]))
+    e = {}
+    for j, n in enumerate(("roll", "pitch", "yaw")):
+        e[n] = (((eul[:, j] - R[:, 8 + j] + 180.0) % 360.0) - 180.0, R[:, 21 + j])
+    e["depth"] = (T[:, 3] - R[:, 3], R[:, 20])
+    for j, n in enumerate("uvw"):
+        e[n] = (T[:, 8 + j] - R[:, 11 + j], R[:, 24 + j])
+    return e
+
+
+def _rms(a):
+    return float(np.sqrt(np.mean(np.square(a))))
+
+
+@pytest.fixture(scope="module")
+def survey():
+    """60 s of the survey scenario (dive and the start of the first leg), replayed once."""
+    out = simulate("survey", seed=3, duration_s=60.0)
+    rep = Replay(load_config())
+    rep.run_events(out.events)
+    return out, rep
+
+
+def test_filter_tracks_truth_on_a_short_survey(survey):
+    out, rep = survey
+    e = _errors(rep.rows, out.truth, out.t0_s, after_s=20.0)
+    # Stated bounds for a 60 s run (the bench's full-length targets are tighter).
+    assert _rms(e["roll"][0]) < 0.2 and _rms(e["pitch"][0]) < 0.2
+    assert _rms(e["depth"][0]) < 0.02
+    for n in "uvw":
+        assert _rms(e[n][0]) < 0.15, n   # model-limited in the first minute (docs/estimator.md)
+    # Heading before the first turn is limited by the unknown hard iron: within its sd.
+    yaw, sd = e["yaw"]
+    assert _rms(yaw) < 4.0
+    assert np.mean(np.abs(yaw) <= 2 * sd) > 0.8
+    s = rep.est.summary()
+    assert s["resets"] == 0 and s["late_dropped"] == 0
+    assert s["time_in_mode_s"]["model"] > 50.0
+
+
+def test_rows_are_finite_and_one_per_conversion(survey):
+    out, rep = survey
+    R = np.array(rep.rows)
+    assert np.isfinite(R).all()
+    assert len(R) == rep.est.counts.conversions == rep.pushed["MotionPakSample"]
+    q = R[:, 4:8]
+    assert np.allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-9)
+    assert np.all(np.diff(R[:, 0]) > 0)
+
+
+def test_depth_spikes_are_gated_and_counted():
+    spikes = [Fault("depth_spike", 25.0, 0.0, {"magnitude_m": 2.0}),
+              Fault("depth_spike", 31.0, 0.0, {"magnitude_m": -1.5}),
+              Fault("depth_spike", 37.0, 0.0, {"magnitude_m": 3.0})]
+    out = simulate("survey", seed=4, duration_s=45.0, faults=spikes)
+    rep = Replay(load_config())
+    rep.run_events(out.events)
+    injected = sum(1 for f in out.fault_log if f["kind"] == "depth_spike" and f["event"] != "scheduled")
+    assert injected == 3
+    assert rep.est.counts.rejected["depth"] == 3
+    e = _errors(rep.rows, out.truth, out.t0_s, after_s=20.0)
+    assert np.max(np.abs(e["depth"][0])) < 0.05   # the spikes never pulled the state
+
+
+# ---------------------------------------------------------------------- synthetic streams
+
+def _imu(t, seq, rate=(0.0, 0.0, 0.0), f=(0.0, 0.0, -G)):
+    return MotionPakSample(t_s=t, seq=seq % 256, rate_body_rad_s=list(rate), specific_force_body_m_s2=list(f),
+                           temperature_c=20.0, vref_v=2.5, gyro_clipped=[False] * 3, accel_clipped=[False] * 3,
+                           valid=True, partial=False)
+
+
+def _tcm2(t, cfg):
+    b = cfg.site.field_ned_ut   # level, heading north: the body reads the NED field
+    return Tcm2Sample(t_s=t, heading_mag_deg=0.0, pitch_deg=0.0, roll_deg=0.0, field_body_ut=list(b),
+                      temperature_c=20.0)
+
+
+def _depth(t, seq, d=1.0):
+    return DepthSample(t_s=t, seq=seq, depth_m=d, pressure_pa=0.0, excitation_v=2.5, valid=True)
+
+
+def test_reorder_buffer_fuses_in_sensor_time_and_drops_late():
+    cfg = load_config()
+    est = Estimator(cfg)
+    times = []
+    orig = est._process
+
+    def spy(s):
+        times.append(s.t_s)
+        orig(s)
+    est._process = spy
+    # IMU at 100 Hz; TCM2 samples pushed 55 ms after their sample time (as they arrive).
+    for k in range(300):
+        t = 100.0 + 0.01 * k
+        est.push(_imu(t, k))
+        if k % 10 == 6:
+            est.push(_tcm2(t - 0.055, cfg))
+        if k % 5 == 0:
+            est.push(_depth(t + 0.0005, k))
+    est.push(_depth(100.5, 0))          # 2.5 s late: older than the window
+    est.flush()
+    assert est.counts.late_dropped == 1
+    kept = [t for t in times if t != 100.5]
+    assert kept == sorted(kept)            # everything else went in sensor-time order
+    assert est.counts.fused["magnetometer"] > 20 and est.counts.fused["depth"] > 50
+
+
+def test_nan_guard_resets_reports_and_recovers():
+    cfg = load_config()
+    rows = []
+    est = Estimator(cfg, on_state=rows.append)
+    k = 0
+    for k in range(200):
+        t = 10.0 + 0.01 * k
+        est.push(_imu(t, k))
+        if k % 10 == 0:
+            est.push(_tcm2(t, cfg))
+    est.ekf.P[3, 3] = math.nan        # something upstream went wrong
+    for k in range(200, 600):
+        t = 10.0 + 0.01 * k
+        est.push(_imu(t, k))
+        if k % 10 == 0:
+            est.push(_tcm2(t, cfg))
+    est.flush()
+    assert est.counts.resets == 1
+    assert "non-finite" in est.counts.last_reset_reason
+    R = np.array(rows)
+    assert np.isfinite(R).all()                      # nothing non-finite was published
+    assert abs(R[-1, 8]) < 0.5 and abs(R[-1, 9]) < 0.5   # level again
+    assert min(abs(R[-1, 10]), 360 - R[-1, 10]) < 2.0    # heading north again
+    assert est.health(0.0).resets == 1
+
+
+def test_mode_follows_the_thrust_command():
+    """Thrusters disabled for a window, then THRUST_CMD silent: kinematic mode both times."""
+    out = simulate("survey", seed=5, duration_s=40.0,
+                   faults=[Fault("thrusters_disabled", 15.0, 5.0)])
+    cfg = load_config()
+    rep = Replay(cfg)
+    modes = []
+    est = rep.est
+    orig = est._emit
+
+    def emit(t):
+        orig(t)
+        modes.append((t - out.t0_s, est.mode))
+    est._emit = emit
+    silent_from = out.t0_s + 30.0
+    events = [e for e in out.events if not (e[0] == "can" and e[2].arbitration_id == 0x210 and e[1] > silent_from)]
+    rep.run_events(events)
+    m = dict((round(t, 2), mo) for t, mo in modes)
+    assert m[10.0] == "model"
+    assert m[17.0] == "kinematic"          # disabled
+    assert m[25.0] == "model"              # enabled again
+    assert m[35.0] == "kinematic"          # silent longer than thrust_stale_s
+    assert est.counts.mode_changes >= 4
+    assert est.health(0.0).mode == "kinematic"
+    R = np.array(rep.rows)
+    assert np.isfinite(R).all()
+    e = _errors(rep.rows, out.truth, out.t0_s, after_s=20.0)
+    assert _rms(e["roll"][0]) < 0.3 and _rms(e["pitch"][0]) < 0.3 and _rms(e["depth"][0]) < 0.03
+
+
+def test_tcm2_euler_option_runs():
+    import dataclasses
+    cfg = load_config()
+    cfg = cfg.replace(estimator=dataclasses.replace(cfg.estimator, tcm2_fusion="euler"))
+    out = simulate("survey", seed=6, duration_s=30.0)
+    rep = Replay(cfg)
+    rep.run_events(out.events)
+    assert rep.est.counts.fused["euler"] > 200
+    assert "magnetometer" not in rep.est.counts.fused
+    e = _errors(rep.rows, out.truth, out.t0_s, after_s=15.0)
+    assert _rms(e["roll"][0]) < 0.5 and _rms(e["pitch"][0]) < 0.5
