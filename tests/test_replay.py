@@ -1,0 +1,90 @@
+"""``kambara replay``: the CSV contract, bad captures, corrupt lines counted, and the BROAD
+real-data trials (a slice, to stay fast) against the anchors."""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ekf.estimator import STATE_COLUMNS
+from gateway.cli import main
+from tools.captures import write_can_log, write_serial_log
+from tools.faults import Fault
+from tools.sim.run import simulate
+
+HEADER = ("t,x,y,z,qw,qx,qy,qz,roll_deg,pitch_deg,yaw_deg,u,v,w,p,q,r,temp_c,"
+          "sd_x,sd_y,sd_z,sd_roll_deg,sd_pitch_deg,sd_yaw_deg,sd_u,sd_v,sd_w")
+REPO = Path(__file__).resolve().parents[1]
+BROAD = REPO.parent / "shared" / "data" / "broad"
+
+
+@pytest.fixture(scope="module")
+def captures(tmp_path_factory):
+    d = tmp_path_factory.mktemp("caps")
+    faults = [Fault("serial_corrupt", 8.0, 6.0, {"p_corrupt": 0.3, "p_truncate": 0.1}),
+              Fault("can_drop", 12.0, 3.0, {"p": 0.05})]
+    out = simulate("survey", seed=7, duration_s=20.0, faults=faults)
+    write_can_log(d / "can.log", out.can_messages())
+    write_serial_log(d / "tcm2.log", out.tcm2_lines())
+    return d, out
+
+
+def test_replay_writes_the_state_csv(captures, capsys):
+    d, out = captures
+    rc = main(["replay", "--can", str(d / "can.log"), "--tcm2", str(d / "tcm2.log"), "--out", str(d / "state.csv"),
+               "--summary", str(d / "summary.json"), "--no-progress"])
+    assert rc == 0
+    text = (d / "state.csv").read_text().splitlines()
+    assert text[0] == HEADER == ",".join(STATE_COLUMNS)
+    s = json.loads((d / "summary.json").read_text())
+    # one row per MotionPak conversion the decoder produced
+    assert len(text) - 1 == s["rows_written"] == s["samples"]["MotionPakSample"]
+    a = np.loadtxt(d / "state.csv", delimiter=",", skiprows=1)
+    assert a.shape[1] == 27 and np.isfinite(a).all()
+    assert np.all(np.diff(a[:, 0]) > 0)
+    assert abs(a[0, 1]) < 0.01 and abs(a[0, 2]) < 0.01     # x, y start at the start position
+    # corrupt lines still replay, and what the faults did is in the summary
+    inj = out.counts
+    assert s["tcm2"]["rejected_words"] == inj["tcm2"]["lines_corrupted"] + inj["tcm2"]["lines_truncated"]
+    assert s["can"]["lost_conversions"] == inj["adc"]["conversions_fully_lost"]
+    printed = capsys.readouterr().out
+    assert "rows" in printed and "lost conversions" in printed and "gated" in printed
+
+
+def test_missing_capture_is_a_clear_error(tmp_path, capsys):
+    rc = main(["replay", "--can", str(tmp_path / "nope.log"), "--tcm2", str(tmp_path / "t.log"),
+               "--out", str(tmp_path / "s.csv"), "--no-progress"])
+    assert rc == 1
+    assert "nope.log" in capsys.readouterr().err
+
+
+def test_bad_line_names_file_and_line(captures, tmp_path, capsys):
+    d, _ = captures
+    lines = (d / "can.log").read_text().splitlines()
+    lines[41] = "(garbage line"
+    bad = tmp_path / "bad.log"
+    bad.write_text("\n".join(lines) + "\n")
+    rc = main(["replay", "--can", str(bad), "--tcm2", str(d / "tcm2.log"), "--out", str(tmp_path / "s.csv"),
+               "--no-progress"])
+    assert rc == 1
+    err = capsys.readouterr().err
+    assert "bad.log" in err and "42" in err
+
+
+@pytest.mark.skipif(not BROAD.is_dir(), reason="../shared/data/broad not present")
+@pytest.mark.parametrize("prefix,until_s", [("05", 105.0), ("14", 80.0)])
+def test_broad_slice_beats_the_best_anchor(prefix, until_s, tmp_path):
+    """The first movement intervals of each trial (with the opening rest), scored as the full
+    trial is; the bench (bench/score_broad.py) scores the whole trials."""
+    sys.path.insert(0, str(REPO / "bench"))
+    from score_broad import replay_trial, trials
+    trial = next(t for t in trials() if t.name.startswith(prefix))
+    sc, summary = replay_trial(trial, until_s=until_s, out_dir=tmp_path)
+    anchors = json.loads((trial / "anchors.json").read_text())
+    best = min(v["total_rmse_deg"] for v in anchors.values())
+    assert sc["samples"] > 2000
+    assert sc["total_rmse_deg"] < best, (sc, best)
+    assert summary["estimator"]["resets"] == 0
