@@ -37,6 +37,8 @@ NMT_NAMES = {icd.NMT_BOOT_UP: "boot_up", icd.NMT_OPERATIONAL: "operational",
              icd.NMT_PRE_OPERATIONAL: "pre_operational"}
 _MP_SIGNALS = {icd.MP_GYRO: ("gyro_x", "gyro_y", "gyro_z"), icd.MP_ACCEL: ("accel_x", "accel_y", "accel_z"),
                icd.MP_AUX: ("temperature", "vref")}
+_FRAME_KEY = {fid: f"frames_0x{fid:03X}" for fid in
+              (icd.MP_GYRO, icd.MP_ACCEL, icd.MP_AUX, icd.DEPTH, icd.THRUST_CMD, icd.ADC1_HEARTBEAT)}
 
 
 class CanDecoder:
@@ -94,11 +96,12 @@ class CanDecoder:
             return self._after(t, [])
         if self._first_t is None:
             self._first_t = t
-        c.inc(f"frames_0x{fid:03X}")
+        c.inc(_FRAME_KEY[fid])
         out: list[Message] = []
         if fid in _MP_SIGNALS:
             counts = tuple(int(sig[s]) for s in _MP_SIGNALS[fid])
             out += self.motionpak.add(fid, int(sig["seq"]), counts, int(sig["status"]), t)
+            return self._after(t, out, released=True)
         elif fid == icd.DEPTH:
             seq, status = int(sig["seq"]), int(sig["status"])
             conv = self.motionpak.conversion(seq, t)
@@ -167,9 +170,11 @@ class CanDecoder:
             return self.motionpak.boot_up()
         return []
 
-    def _after(self, t: float, out: list[Message]) -> list[Message]:
-        self._now = max(self._now, t)
-        out += self.motionpak.tick(self._now)
+    def _after(self, t: float, out: list[Message], released: bool = False) -> list[Message]:
+        if t > self._now:
+            self._now = t
+        if not released:  # a MotionPak frame has just released what it could
+            out += self.motionpak.tick(self._now)
         ref = self._hb_last_t if self._hb_last_t is not None else self._first_t
         if ref is not None and not self.node_lost and self._now - ref > self.hb_timeout_s:
             self.node_lost = True

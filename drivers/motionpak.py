@@ -76,14 +76,34 @@ class ImuCalibration:
         self.gyro_dep = np.abs(self.gyro_Sinv) > 1e-12
         self.accel_dep = np.abs(self.accel_Sinv) > 1e-12
 
+        self._identity = {
+            "gyro": bool(np.array_equal(self.gyro_Sinv, eye) and not self.gyro_k.any() and not self.gyro_b.any()),
+            "accel": bool(np.array_equal(self.accel_Sinv, eye) and not self.accel_k.any() and not self.accel_b.any())}
+        self._needs_t = {"gyro": bool(self.gyro_k.any()), "accel": bool(self.accel_k.any())}
+
     def needs_temperature(self, which: str) -> bool:
-        return bool(np.any(self.gyro_k if which == "gyro" else self.accel_k))
+        return self._needs_t[which]
 
-    def gyro(self, w_m: np.ndarray, temp_c: float | None) -> np.ndarray:
-        return self.gyro_Sinv @ (w_m - self.gyro_k * (temp_c or 0.0) - self.gyro_b)
+    def correct(self, which: str, reading: list[float], temp_c: float | None) -> list[float]:
+        """true = S^-1 (reading - k T - b); the nominal unit (identity, zeros) passes through."""
+        if self._identity[which]:
+            return reading
+        if which == "gyro":
+            Sinv, k, b = self.gyro_Sinv, self.gyro_k, self.gyro_b
+        else:
+            Sinv, k, b = self.accel_Sinv, self.accel_k, self.accel_b
+        return (Sinv @ (np.array(reading) - k * (temp_c or 0.0) - b)).tolist()
 
-    def accel(self, a_m: np.ndarray, temp_c: float | None) -> np.ndarray:
-        return self.accel_Sinv @ (a_m - self.accel_k * (temp_c or 0.0) - self.accel_b)
+    def gyro(self, w_m, temp_c: float | None) -> np.ndarray:
+        return np.asarray(self.correct("gyro", list(map(float, w_m)), temp_c))
+
+    def accel(self, a_m, temp_c: float | None) -> np.ndarray:
+        return np.asarray(self.correct("accel", list(map(float, a_m)), temp_c))
+
+
+def _rail(count: int) -> bool:
+    """At full scale: +/-32767 or -32768 (drivers.icd.at_full_scale, for one int)."""
+    return count >= icd.COUNT_MAX or count <= -icd.COUNT_MAX
 
 
 class _Conv:
@@ -114,6 +134,13 @@ class MotionPakAssembler:
         # How many conversions back a frame may still belong to (reordering within the timeout).
         self.window = max(2, math.ceil(self.timeout_s / self.period_s) + 1)
         self.cal = ImuCalibration(cfg, apply_calibration)
+        # The nominal transfers of drivers.icd are linear (affine for temperature): their
+        # slopes once here, so a conversion costs a few multiplications.
+        self._k_gyro = float(icd.gyro_counts_to_rad_s(1, cfg.icd))
+        self._k_accel = float(icd.accel_counts_to_m_s2(1, cfg.icd))
+        self._k_volt = float(icd.counts_to_volts(1, cfg.icd))
+        self._t0_c = icd.temperature_counts_to_c(0, cfg.icd)
+        self._k_temp = icd.temperature_counts_to_c(1, cfg.icd) - self._t0_c
         self.c = counters
         self._pending: dict[int, _Conv] = {}
         self._missing: dict[int, float] = {}            # index -> receive time it was found missing
@@ -285,12 +312,12 @@ class MotionPakAssembler:
         temp_ok = False
         if x is not None:
             (tc, vc), status = x[0][:2], x[1]
-            vref_v = float(icd.counts_to_volts(vc, icd_cfg))
-            temp_c = icd.temperature_counts_to_c(tc, icd_cfg)
-            rail = icd.at_full_scale([tc, vc])
-            if status & icd.STATUS_CLIPPED and not rail.any():
+            vref_v = vc * self._k_volt
+            temp_c = self._t0_c + tc * self._k_temp
+            rail = [_rail(tc), _rail(vc)]
+            if status & icd.STATUS_CLIPPED and not any(rail):
                 c.inc("mp_status_clip_inconsistent")
-                rail[:] = True
+                rail = [True, True]
             if not icd.vref_ok(vref_v, icd_cfg):
                 valid = False
                 c.inc("mp_vref_faults")
@@ -302,23 +329,26 @@ class MotionPakAssembler:
                 self.last_temperature_c = temp_c
         temp_for_cal = temp_c if temp_ok else self.last_temperature_c
 
-        def triad(frame, to_si, correct, dep, which):
+        def triad(frame, scale, dep, which):
             nonlocal valid
             if frame is None:
                 return None, [False, False, False]
             counts, status = frame
-            raw_clip = icd.at_full_scale(counts)
-            if status & icd.STATUS_CLIPPED and not raw_clip.any():
+            raw_clip = [_rail(n) for n in counts]
+            if status & icd.STATUS_CLIPPED and not any(raw_clip):
                 c.inc("mp_status_clip_inconsistent")
-                raw_clip = np.ones(3, dtype=bool)
+                raw_clip = [True, True, True]
             if cal.needs_temperature(which) and temp_for_cal is None:
                 valid = False  # cannot compensate without a temperature
-            value = correct(to_si(counts, icd_cfg), temp_for_cal)
-            clipped = (dep & raw_clip[None, :]).any(axis=1)
-            return [float(v) for v in value], [bool(b) for b in clipped]
+            value = cal.correct(which, [n * scale for n in counts], temp_for_cal)
+            if any(raw_clip):
+                clipped = [bool(b) for b in (dep & np.array(raw_clip)[None, :]).any(axis=1)]
+            else:
+                clipped = [False, False, False]
+            return value, clipped
 
-        rate, gclip = triad(g, icd.gyro_counts_to_rad_s, cal.gyro, cal.gyro_dep, "gyro")
-        force, aclip = triad(a, icd.accel_counts_to_m_s2, cal.accel, cal.accel_dep, "accel")
+        rate, gclip = triad(g, self._k_gyro, cal.gyro_dep, "gyro")
+        force, aclip = triad(a, self._k_accel, cal.accel_dep, "accel")
         if any(gclip):
             c.inc("mp_gyro_clipped_conversions")
         if any(aclip):
