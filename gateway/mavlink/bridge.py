@@ -40,6 +40,7 @@ STATUSTEXT_PER_S = 5          # at most this many STATUSTEXT a second; the rest 
 HEALTH_PERIOD_S = 1.0         # health/mavlink, like every driver's DriverHealth
 CHECK_PERIOD_S = 0.1          # World silence checks (sensor lost), well below sensor_lost_s
 MAX_WAIT_S = 0.05             # longest select() wait: link upkeep and stop checks
+INBOX_MAX = 10_000            # Zenoh messages queued for the loop (about 30 s of every input)
 
 
 class Tlog:
@@ -144,6 +145,9 @@ class Bridge:
 
     def _subscribe(self) -> None:
         def queue(msg) -> None:
+            if len(self.inbox) >= INBOX_MAX:   # the loop is stalled: drop, count, keep memory flat
+                self.counts["inbox_dropped"] += 1
+                return
             self.inbox.append((self.clock(), msg))
             try:
                 os.write(self._wake_w, b"x")
@@ -308,12 +312,16 @@ class Bridge:
     # ------------------------------------------------------------------ Zenoh inputs
 
     def _drain_inbox(self) -> None:
+        """Everything queued by Zenoh goes into the World; the messages it drives are sent once
+        per batch, from the newest input (under overload older states are only counted, so
+        the bridge degrades to "latest state at the rates asked" instead of falling behind)."""
         w = self.world
+        triggers = set()
         while self.inbox:
             rx, msg = self.inbox.popleft()
             if isinstance(msg, VehicleState):
                 w.on_state(msg, rx)
-                self._send_due("state", self.clock())
+                triggers.add("state")
             elif isinstance(msg, EstimatorHealth):
                 w.on_estimator(msg, rx)
             elif isinstance(msg, DriverHealth):
@@ -322,9 +330,11 @@ class Bridge:
             else:
                 w.on_sample(msg, rx)
                 if isinstance(msg, MotionPakSample):
-                    self._send_due("motionpak", self.clock())
+                    triggers.add("motionpak")
                 elif isinstance(msg, DepthSample):
-                    self._send_due("depth", self.clock())
+                    triggers.add("depth")
+        for trigger in triggers:
+            self._send_due(trigger, self.clock())
 
     def _send_due(self, trigger: str, now: float) -> None:
         for msgid in self.sched.messages(trigger):
@@ -415,7 +425,8 @@ class Bridge:
     def health(self) -> DriverHealth:
         rejects = dict(self.security.refused)
         rejects.update({f"param_{k}": v for k, v in self.params.rejects.items()})
-        for k in ("bad_data", "handler_error", "tx_error", "zenoh_undecodable", "statustext_suppressed"):
+        for k in ("bad_data", "handler_error", "tx_error", "zenoh_undecodable", "statustext_suppressed",
+                  "inbox_dropped"):
             if self.counts[k]:
                 rejects[k] = self.counts[k]
         links = {link.endpoint: {"peers": len(link.peers()), "rx_bytes": link.stats.rx_bytes,

@@ -111,6 +111,7 @@ class Telemetry:
         self.load_pct = 0.0          # bridge loop busy fraction, set by the bridge
         self.comm_errors = 0         # corrupt packets received, set by the bridge
         self.comm_total = 0
+        self._vned: tuple[object, np.ndarray] = (None, np.zeros(3))
 
     def boot_ms(self, now: float) -> int:
         return int((now - self.boot_s) * 1000.0) & 0xFFFFFFFF
@@ -215,7 +216,10 @@ class Telemetry:
                                                        *st.rate_body_rad_s, [0.0, 0.0, 0.0, 0.0])
 
     def _velocity_ned(self, st) -> np.ndarray:
-        return quat_to_rot(np.asarray(st.quaternion_wxyz)) @ np.asarray(st.velocity_body_m_s)
+        """v_NED = R(q) v_B, once per state (three messages use it)."""
+        if self._vned[0] is not st:
+            self._vned = (st, quat_to_rot(np.asarray(st.quaternion_wxyz)) @ np.asarray(st.velocity_body_m_s))
+        return self._vned[1]
 
     def local_position_ned(self, now: float):
         st = self._state(now)
