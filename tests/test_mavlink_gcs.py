@@ -9,6 +9,7 @@ import threading
 import time
 import tomllib
 
+import numpy as np
 import pytest
 
 from conftest import free_port
@@ -56,15 +57,28 @@ def test_heartbeat_says_submarine_ardupilot_manual(gcs):
     assert hb.get_msgbuf()[0] == 0xFD                              # MAVLink 2 framing
 
 
-EXPECTED_HZ = {"HEARTBEAT": 1, "ATTITUDE": 10, "ATTITUDE_QUATERNION": 10, "VFR_HUD": 10,
-               "GLOBAL_POSITION_INT": 3, "LOCAL_POSITION_NED": 3, "ODOMETRY": 3, "SYS_STATUS": 2,
-               "SCALED_IMU": 2, "SCALED_PRESSURE": 2, "SYSTEM_TIME": 3, "EKF_STATUS_REPORT": 3,
-               "BATTERY_STATUS": 3}
+def expected_hz(cfg) -> dict[str, float]:
+    """What each message's stream group is configured to (ArduSub's defaults in kambara.toml)."""
+    m = cfg.mavlink
+    return {"HEARTBEAT": m.heartbeat_rate_hz, "ATTITUDE": m.attitude_rate_hz, "ATTITUDE_QUATERNION": m.attitude_rate_hz,
+            "VFR_HUD": m.hud_rate_hz, "GLOBAL_POSITION_INT": m.position_rate_hz,
+            "LOCAL_POSITION_NED": m.position_rate_hz, "ODOMETRY": m.position_rate_hz,
+            "SYS_STATUS": m.extended_status_rate_hz, "SCALED_IMU": m.raw_sensors_rate_hz,
+            "SCALED_PRESSURE": m.raw_sensors_rate_hz, "SYSTEM_TIME": m.extra3_rate_hz,
+            "EKF_STATUS_REPORT": m.extra3_rate_hz, "BATTERY_STATUS": m.extra3_rate_hz}
+
+
+def test_default_rates_are_ardusubs():
+    from gateway.config import load_config
+    m = load_config().mavlink
+    # ArduSub's SR0_* defaults (libraries/GCS_MAVLink/GCS_MAVLink_Parameters.cpp)
+    assert (m.raw_sensors_rate_hz, m.extended_status_rate_hz, m.position_rate_hz, m.attitude_rate_hz,
+            m.hud_rate_hz, m.extra3_rate_hz, m.heartbeat_rate_hz) == (2, 2, 3, 10, 10, 3, 1)
 
 
 def test_every_message_at_ardusub_default_rates_and_honest_values(h, gcs):
     got = gcs.collect(3.2)
-    for name, hz in EXPECTED_HZ.items():
+    for name, hz in expected_hz(h.bridge.cfg).items():
         assert GroundStation.rate(got.get(name, [])) == pytest.approx(hz, rel=0.25), name
     assert "HOME_POSITION" not in got                              # only when asked, as ArduPilot
     cfg = h.bridge.cfg
@@ -87,7 +101,7 @@ def test_every_message_at_ardusub_default_rates_and_honest_values(h, gcs):
     assert sp.press_abs == pytest.approx((cfg.mavlink.surface_pressure_pa + sp.press_diff * 100) / 100, rel=1e-6)
     imu = got["SCALED_IMU"][-1][1]
     assert imu.zacc == pytest.approx(-1000, abs=30)                # specific force at near rest: -1 g
-    assert math.hypot(imu.xmag, imu.ymag, imu.zmag) == pytest.approx(570, rel=0.02)  # 57 uT = 570 mgauss
+    assert math.hypot(imu.xmag, imu.ymag, imu.zmag) == pytest.approx(cfg.site.field_ut * 10, rel=0.02)  # mgauss
     hud = got["VFR_HUD"][-1][1]
     assert hud.groundspeed == pytest.approx(0.5, abs=0.01)
 
@@ -121,43 +135,46 @@ def test_rates_change_with_request_data_stream_and_set_message_interval(h, gcs):
 def test_parameter_protocol(h, gcs):
     changes = []
     sub = h.bus.subscribe(ParamChange, changes.append)
+    cfg = h.bridge.cfg
+    noise0 = cfg.sensors.depth.noise_m
+    noise1 = float(np.float32(2 * noise0))
     params = gcs.params()
     assert len(params) == h.bridge.params.count == 32
-    assert params["SR0_EXTRA1"][1] == mav.MAV_PARAM_TYPE_INT16 and params["SR0_EXTRA1"][0] == 10.0
+    assert params["SR0_EXTRA1"][1] == mav.MAV_PARAM_TYPE_INT16 and params["SR0_EXTRA1"][0] == round(cfg.mavlink.attitude_rate_hz)
     assert params["KMB_EST_GATE_P"][1] == mav.MAV_PARAM_TYPE_REAL32
-    assert params["COMPASS_DEC"][0] == pytest.approx(math.radians(12.0))
+    assert params["COMPASS_DEC"][0] == pytest.approx(math.radians(cfg.site.declination_deg))
     assert sorted(v[2] for v in params.values()) == list(range(32))
-    assert gcs.read_param("KMB_DPT_NSE").param_value == pytest.approx(0.005)
+    assert gcs.read_param("KMB_DPT_NSE").param_value == pytest.approx(noise0)
     assert gcs.read_param(index=params["KMB_DPT_NSE"][2]).param_id == "KMB_DPT_NSE"
     R = mav.MAV_PARAM_TYPE_REAL32
     # refused sets answer with the current value and change nothing
-    assert gcs.set_param("KMB_DPT_NSE", float("nan"), R).param_value == pytest.approx(0.005)
-    assert gcs.set_param("KMB_DPT_NSE", 50.0, R).param_value == pytest.approx(0.005)
-    assert gcs.set_param("KMB_DPT_NSE", 0.01, mav.MAV_PARAM_TYPE_INT32).param_value == pytest.approx(0.005)
+    assert gcs.set_param("KMB_DPT_NSE", float("nan"), R).param_value == pytest.approx(noise0)
+    assert gcs.set_param("KMB_DPT_NSE", 50.0, R).param_value == pytest.approx(noise0)
+    assert gcs.set_param("KMB_DPT_NSE", noise1, mav.MAV_PARAM_TYPE_INT32).param_value == pytest.approx(noise0)
     assert gcs.set_param("NOT_A_PARAM", 1.0, R, timeout=0.5) is None
     intruder = GroundStation(f"udpout:127.0.0.1:{h.ports['udpin']}", sysid=42)
     try:
-        assert intruder.set_param("KMB_DPT_NSE", 0.01, R).param_value == pytest.approx(0.005)
+        assert intruder.set_param("KMB_DPT_NSE", noise1, R).param_value == pytest.approx(noise0)
     finally:
         intruder.close()
-    assert h.bridge.cfg.sensors.depth.noise_m == 0.005 and not changes
+    assert h.bridge.cfg.sensors.depth.noise_m == noise0 and not changes
     # an accepted set: the new value to every GCS, live in the bridge, on Zenoh, in the overlay
     tcp = GroundStation(f"tcp:127.0.0.1:{h.ports['tcpin']}")
     try:
         assert tcp.wait("HEARTBEAT") is not None
-        assert gcs.set_param("KMB_DPT_NSE", 0.01, R).param_value == pytest.approx(0.01)
-        assert tcp.wait("PARAM_VALUE", cond=lambda m: m.param_id == "KMB_DPT_NSE").param_value == pytest.approx(0.01)
+        assert gcs.set_param("KMB_DPT_NSE", noise1, R).param_value == pytest.approx(noise1)
+        assert tcp.wait("PARAM_VALUE", cond=lambda m: m.param_id == "KMB_DPT_NSE").param_value == pytest.approx(noise1)
     finally:
         tcp.close()
-    assert h.bridge.cfg.sensors.depth.noise_m == 0.01
+    assert h.bridge.cfg.sensors.depth.noise_m == pytest.approx(noise1)
     deadline = time.monotonic() + 2.0
     while not changes and time.monotonic() < deadline:
         time.sleep(0.02)
     sub.undeclare()
     assert [(c.name, c.key, c.value, c.previous, c.persisted) for c in changes] == \
-        [("KMB_DPT_NSE", "sensors.depth.noise_m", 0.01, 0.005, True)]
+        [("KMB_DPT_NSE", "sensors.depth.noise_m", pytest.approx(noise1), pytest.approx(noise0), True)]
     raw = tomllib.loads(h.bridge.params.overlay.read_text())
-    assert raw["sensors"]["depth"]["noise_m"] == 0.01
+    assert raw["sensors"]["depth"]["noise_m"] == pytest.approx(noise1)
     assert h.bridge.params.rejects["not finite"] == 1 and h.bridge.security.refused["not_gcs"] >= 1
 
 
