@@ -241,6 +241,10 @@ def test_statustext_on_sensor_loss_mode_change_and_reset(h, gcs):
         h.source.last_reset_reason = "innovation divergence"
         h.source.resets += 1
         assert until("Estimator reset: innovation divergence", 2.5) is not None
+        from gateway.supervisor import ServiceEvent
+        h.bus.publish(ServiceEvent(time.time(), mav.MAV_SEVERITY_ERROR, "tcm2", "exited", "tcm2 exited (1), restart 1"))
+        ev = until("tcm2 exited (1), restart 1", 2.0)                 # supervisor events forwarded
+        assert ev is not None and ev.severity == mav.MAV_SEVERITY_ERROR
     finally:
         h.source.silent.clear()
         h.source.mode = "model"

@@ -36,6 +36,13 @@ from .world import World
 
 log = logging.getLogger(__name__)
 
+try:  # the supervisor's operator events (gateway/supervisor.py), forwarded as STATUSTEXT
+    from gateway.supervisor import ServiceEvent
+    EXTRA_KINDS: tuple = (ServiceEvent,)
+except ImportError:  # pragma: no cover - the bridge also runs without the service package
+    ServiceEvent = None
+    EXTRA_KINDS = ()
+
 STATUSTEXT_PER_S = 5          # at most this many STATUSTEXT a second; the rest are counted
 HEALTH_PERIOD_S = 1.0         # health/mavlink, like every driver's DriverHealth
 CHECK_PERIOD_S = 0.1          # World silence checks (sensor lost), well below sensor_lost_s
@@ -160,7 +167,7 @@ class Bridge:
                 log.warning("undecodable sample on %s: %s", key, e)
 
         for kind in (VehicleState, EstimatorHealth, DriverHealth, MotionPakSample, DepthSample,
-                     Tcm2Sample, ThrustSample):
+                     Tcm2Sample, ThrustSample, *EXTRA_KINDS):
             self._subs.append(self.bus.subscribe(kind, queue, on_error=bad))
 
     def close(self) -> None:
@@ -327,6 +334,10 @@ class Bridge:
             elif isinstance(msg, DriverHealth):
                 if msg.driver != "mavlink":
                     w.on_driver(msg, rx)
+            elif ServiceEvent is not None and isinstance(msg, ServiceEvent):
+                # The supervisor's events (component started, crashed, restarted) are written
+                # for STATUSTEXT: MAV_SEVERITY and at most 50 characters.
+                w.events.append((max(0, min(7, int(msg.severity))), msg.text))
             else:
                 w.on_sample(msg, rx)
                 if isinstance(msg, MotionPakSample):

@@ -8,8 +8,8 @@ reset, estimator mode change, thrusters enabled/disabled/emergency stop.
 
 Sensor names are the bus's: motionpak (gyro and accelerometer), depth (the pressure
 transducer), tcm2 (compass, inclinometer, magnetometer). The estimator's per-sensor dictionaries
-(test_ratios, sensors_ok) are matched by name fragments (ALIASES) so that "tcm2_heading" and
-"tcm2" both count for the compass.
+(test_ratios, sensors_ok) are matched by name fragments (ALIASES): the estimator's "imu" counts
+for the MotionPak, "magnetometer", "inclinometer" and "euler" for the TCM2.
 """
 from __future__ import annotations
 
@@ -28,7 +28,7 @@ SENSORS = ("motionpak", "depth", "tcm2")
 ALIASES = {
     "motionpak": ("motionpak", "imu", "gyro", "accel"),
     "depth": ("depth", "pressure"),
-    "tcm2": ("tcm2", "compass", "heading", "mag", "tilt", "inclin"),
+    "tcm2": ("tcm2", "compass", "heading", "mag", "tilt", "inclin", "euler"),
 }
 # DriverHealth is published at 1 Hz (gateway.schema): three missed reports mean the driver is gone.
 HEALTH_PERIOD_S = 1.0
@@ -172,10 +172,10 @@ class World:
         return (SensorStatus(True, base.enabled, gyro_ok), SensorStatus(True, base.enabled, accel_ok))
 
     def ahrs_status(self, now: float) -> SensorStatus:
+        # Healthy: a fresh state whose sensor innovations are inside their gates (the
+        # estimator's pseudo-measurements, zero velocity and the like, do not count).
         fresh = self.state_fresh(now)
-        ratios_ok = True
-        if self.estimator is not None and now - self.estimator_rx <= HEALTH_STALE_S:
-            ratios_ok = all(r < 1.0 for r in self.estimator.test_ratios.values())
+        ratios_ok = all(self.test_ratio(s, now) < 1.0 for s in SENSORS)
         return SensorStatus(True, fresh, fresh and ratios_ok)
 
     def test_ratio(self, sensor: str, now: float) -> float:
