@@ -22,7 +22,7 @@ import heapq
 import itertools
 import logging
 import math
-from collections import Counter, deque
+from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -83,7 +83,12 @@ class Estimator:
         self._good_t = -math.inf
         self.mode = "kinematic"
         self._gyro_clip, self._accel_clip = (False,) * 3, False
-        self._rest = deque(maxlen=max(2, int(round(est.rest_window_s * cfg.sensors.motionpak.rate_hz))))
+        self._rest_n = max(2, int(round(est.rest_window_s * cfg.sensors.motionpak.rate_hz)))
+        self._rest_w2 = est.rest_rate_rad_s ** 2
+        self._rest_lo, self._rest_hi = (G - est.rest_accel_m_s2) ** 2, (G + est.rest_accel_m_s2) ** 2
+        self._still = 0
+        self._check_every = 10
+        self._check_age = 0
         self._prior_due = -math.inf
         self.at_rest = False
         if est.tcm2_fusion not in ("vector", "euler"):
@@ -200,19 +205,19 @@ class Estimator:
         self._emit(s.t_s)
 
     def _rest_aids(self, t: float, gyro: np.ndarray, accel: np.ndarray) -> None:
-        """Zero-velocity / zero-rate updates while the IMU says the body is still."""
-        est = self.cfg.estimator
-        self._rest.append((float(gyro @ gyro), float(accel @ accel)))
-        if len(self._rest) < self._rest.maxlen:
-            self.at_rest = False
-            return
-        w2 = est.rest_rate_rad_s ** 2
-        lo, hi = (G - est.rest_accel_m_s2) ** 2, (G + est.rest_accel_m_s2) ** 2
-        still = all(g2 < w2 and lo < a2 < hi for g2, a2 in self._rest)
-        self.at_rest = still
-        if not still:
+        """Zero-velocity / zero-rate updates while the IMU says the body is still: |gyro| and
+        | |f| - g | under their thresholds for ``rest_window_s`` in a row."""
+        g2 = gyro[0] * gyro[0] + gyro[1] * gyro[1] + gyro[2] * gyro[2]
+        a2 = accel[0] * accel[0] + accel[1] * accel[1] + accel[2] * accel[2]
+        if g2 < self._rest_w2 and self._rest_lo < a2 < self._rest_hi:
+            self._still += 1
+        else:
+            self._still = 0
+        self.at_rest = self._still >= self._rest_n
+        if not self.at_rest:
             return
         ekf = self.ekf
+        est = self.cfg.estimator
         self._count(ekf.update_velocity("zero_velocity", (0.0, 0.0, 0.0), est.zero_velocity_sd_m_s))
         self._count(ekf.update_zero_rate(gyro, ekf.cfg.sensors.motionpak.gyro_noise_density_rad_s_sqrt_hz
                                          * math.sqrt(ekf.rate_hz)))
@@ -335,7 +340,7 @@ class Estimator:
         self.counts.last_reset_reason = reason
         log.warning("estimator reset: %s", reason)
         self.initialised = False
-        self._rest.clear()
+        self._still = 0
 
     # ------------------------------------------------------------------ output
 
@@ -348,7 +353,15 @@ class Estimator:
     def _emit(self, t: float) -> None:
         ekf = self.ekf
         xn, P = ekf.xn, ekf.P
-        why = ekf.healthy()
+        # The full health check (finite, positive diagonal, unit q) every few rows; every row
+        # is checked finite before it leaves (the sum is NaN/Inf if any entry is).
+        self._check_age += 1
+        why = ""
+        if self._check_age >= self._check_every:
+            self._check_age = 0
+            why = ekf.healthy()
+        elif not math.isfinite(float(xn.sum()) + float(P.diagonal().sum())) or P.diagonal().min() <= 0.0:
+            why = ekf.healthy() or "non-finite state"
         if why:
             self.reset(why)
             self.row = None

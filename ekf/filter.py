@@ -39,6 +39,7 @@ import math
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
+from scipy.linalg.lapack import dgesv as _dgesv
 from scipy.stats import chi2
 
 from drivers.icd import G
@@ -60,6 +61,7 @@ NN = 26
 _DIRECT = np.r_[0:9]
 
 MODES = ("model", "kinematic")
+_EYES = {m: np.eye(m) for m in range(1, 8)}
 
 
 def nominal_calibration(cfg: Config) -> Config:
@@ -166,6 +168,43 @@ class KambaraEKF(ExtendedKalmanFilter):
         self.jacobian_every = max(1, int(est.model_jacobian_every))
         self.last_innovation: dict[str, Innovation] = {}
         self._eye = np.eye(NE)
+        # Model-mode A: constant entries once, the rest overwritten per step / relinearisation.
+        self._A_model = np.zeros((NE, NE))
+        self._A_model[0, 19] = self._A_model[1, 20] = self._A_model[2, 21] = 1.0   # d enters dv/dt
+        self._A_model[9, 3] = self._A_model[10, 4] = self._A_model[11, 5] = 1.0    # dth/dt = dw
+        # Constant parts of the model-mode process noise (per second), on the diagonal.
+        qc = np.zeros(NE)
+        qc[0:3] = self.q_model_lin_white
+        qc[3:6] = self.q_model_ang
+        qc[ET] = self.q_temp
+        qc[13:16] = self.q_bg
+        qc[16:19] = self.q_ba
+        qc[22:25] = self.q_bm
+        self._qc_model = qc
+        self._A_kin = np.zeros((NE, NE))
+        for i in range(3):
+            self._A_kin[i, 16 + i] = -1.0     # -db_a
+            self._A_kin[9 + i, 13 + i] = -1.0  # -db_g
+        qk = np.zeros(NE)
+        qk[0:3] = self.q_accel
+        qk[9:12] = self.q_gyro
+        qk[ET] = self.q_temp
+        qk[13:16] = self.q_bg
+        qk[16:19] = self.q_ba
+        qk[22:25] = self.q_bm
+        self._qc_kin = qk
+        self._r_gyro_sample = self.q_gyro * self.rate_hz
+        # IMU measurement: H rows for gyro (w + b_g), accelerometer (filled per update), T.
+        H = np.zeros((7, NE))
+        for i in range(3):
+            H[i, 3 + i] = H[i, 13 + i] = 1.0
+            H[3 + i, 16 + i] = 1.0
+        H[6, ET] = 1.0
+        self._H_imu = H
+        self._R_imu = np.array([self.q_gyro * self.rate_hz] * 3
+                               + [self.q_accel * self.rate_hz + self.q_model_ang * self.rate_hz
+                                  * float(self.r_a @ self.r_a)] * 3
+                               + [mp.temperature_noise_c ** 2])
 
     # ------------------------------------------------------------------ state access
 
@@ -253,44 +292,39 @@ class KambaraEKF(ExtendedKalmanFilter):
         xn[3], xn[4], xn[5] = w0, w1, w2
         _qmul_exp(xn[9:13], w0 * dt, w1 * dt, w2 * dt)
         self.nu_dot[0], self.nu_dot[1], self.nu_dot[2] = a0, a1, a2
-        # Error dynamics, F = I + A dt:
-        #   ddv = -S(w) dv + g S(k) dth - S(v) dbg... (dw = -db_g) - db_a
-        #   ddr = R dv - R S(v) dth;  ddth = -S(w) dth - db_g
-        A = self._A
-        A[:] = 0.0
+        # Error dynamics, F = I + A dt (dw = -db_g in this mode):
+        #   d(dv)/dt = -S(w) dv + g S(k) dth - S(v) db_g - db_a
+        #   d(dr)/dt = R dv - R S(v) dth,   d(dth)/dt = -S(w) dth - db_g
+        A = self._A_kin
         _skew_into(A, 0, 0, w0, w1, w2, -1.0)
         _skew_into(A, 0, 9, k0, k1, k2, G)
         _skew_into(A, 0, 13, v0, v1, v2, -1.0)
-        A[0, 16] = A[1, 17] = A[2, 18] = -1.0
-        Rm = np.array(R).reshape(3, 3)
-        A[6:9, 0:3] = Rm
-        sv = np.array([[0.0, -v2, v1], [v2, 0.0, -v0], [-v1, v0, 0.0]])
-        A[6:9, 9:12] = -Rm @ sv
+        for i in range(3):
+            a, b, c = R[3 * i], R[3 * i + 1], R[3 * i + 2]
+            A[6 + i, 0], A[6 + i, 1], A[6 + i, 2] = a, b, c
+            A[6 + i, 9], A[6 + i, 10], A[6 + i, 11] = c * v1 - b * v2, a * v2 - c * v0, b * v0 - a * v1
         _skew_into(A, 9, 9, w0, w1, w2, -1.0)
-        A[9, 13] = A[10, 14] = A[11, 15] = -1.0
         F = self.F
         np.multiply(A, dt, out=F)
         F += self._eye
         P = F @ self.P @ F.T
-        qg = self.q_gyro * dt
-        qa = self.q_accel * dt
-        idx = np.diag_indices(3)
-        P[0:3, 0:3][idx] += qa * (4.0 if accel_clipped else 1.0) + (self.q_gyro * (v0 * v0 + v1 * v1 + v2 * v2)) * dt
-        th = P[9:12, 9:12]
-        th[idx] += qg
-        self._attitude_scale_noise(P, w0, w1, w2, dt)
+        qd = self._qc_kin * dt
+        qd[0:3] += self.q_gyro * (v0 * v0 + v1 * v1 + v2 * v2) * dt
+        if accel_clipped:
+            qd[0:3] += 3.0 * self.q_accel * dt
+        if self.gyro_scale_sd > 0.0:
+            qd[9:12] += self.gyro_scale_sd ** 2 * (w0 * w0 + w1 * w1 + w2 * w2) * dt
         for i in range(3):
             if clipped[i]:
-                th[i, i] += self.q_clip * dt * dt
-        P[ET, ET] += self.q_temp * dt
-        P[13:16, 13:16][idx] += self.q_bg * dt
-        P[16:19, 16:19][idx] += self.q_ba * dt
-        P[22:25, 22:25][idx] += self.q_bm * dt
+                qd[9 + i] += self.q_clip * dt * dt
+        P.ravel()[::NE + 1] += qd
         # Rate error in this mode is -db_g plus the gyro's white noise over one sample.
         P[3:6, :] = -P[13:16, :]
         P[:, 3:6] = -P[:, 13:16]
         P[3:6, 3:6] = P[13:16, 13:16]
-        P[3:6, 3:6][idx] += self.q_gyro * self.rate_hz
+        P[3, 3] += self._r_gyro_sample
+        P[4, 4] += self._r_gyro_sample
+        P[5, 5] += self._r_gyro_sample
         self.P = P
         self.t = t_s
 
@@ -314,7 +348,13 @@ class KambaraEKF(ExtendedKalmanFilter):
     def predict_model(self, t_s: float, force_cmd_n) -> None:
         """Vehicle-dynamics step to ``t_s`` (MODELS.md 2, the paper's first-order Euler step):
         nu += dt (nu_dot(nu, q, F) + [d; 0]), r += dt R v, q <- q (x) exp(w dt),
-        d <- exp(-dt/tau) d.  Error dynamics from VehicleModel.nu_dot_jacobian."""
+        d <- exp(-dt/tau) d.  Error dynamics, F = I + A dt:
+
+            d(dnu)/dt = J_nu dnu + J_q Xi(q) dth + [dd; 0]      (VehicleModel.nu_dot_jacobian)
+            d(dr)/dt  = R dv - R S(v) dth,   d(dth)/dt = -S(w) dth + dw,   dd: Gauss-Markov
+
+        The model Jacobian (and d's force-scaled spread) is re-linearised every
+        ``model_jacobian_every`` steps: it changes on the vehicle's time scales, not 10 ms."""
         dt = t_s - self.t
         if dt <= 0.0:
             return
@@ -323,18 +363,10 @@ class KambaraEKF(ExtendedKalmanFilter):
         q = xn[9:13]
         nu = xn[0:6]
         nd = self.model.nu_dot(nu, q, self.force_n)
+        A = self._A_model
         if self._jac is None or self._jac_age >= self.jacobian_every:
-            self._jac = self.model.nu_dot_jacobian(nu, q, self.force_n)
-            self._jac_age = 0
-            # The model-error state's spread follows the forces the uncertain parameters
-            # scale (thrust, drag): sd^2 = floor^2 + (rel |F| / m)^2 per linear axis.
-            m = self.model
-            v = nu[0:3]
-            f_abs = np.abs(m.tau_thrusters(self.force_n)[0:3]) + np.abs(np.abs(v) * (m.D_quad[0:3] @ nu)) \
-                + np.abs(m.D_lin[0:3] * v)
-            self._sd_d2 = self.sd_d ** 2 + (self.rel_model * f_abs / self._m_lin) ** 2
+            self._relinearise()
         self._jac_age += 1
-        j_nu, j_q = self._jac
         nd[0:3] += xn[20:23]
         self.nu_dot[:] = nd
         R = _rot(q)
@@ -347,33 +379,43 @@ class KambaraEKF(ExtendedKalmanFilter):
         _qmul_exp(q, w0 * dt, w1 * dt, w2 * dt)
         phi = math.exp(-dt / self.tau_d)
         xn[20:23] *= phi
-        A = self._A
-        A[:] = 0.0
-        A[0:6, 0:6] = j_nu
-        A[0:6, 9:12] = j_q @ quat_tangent(q)
-        A[0, 19] = A[1, 20] = A[2, 21] = 1.0
-        Rm = np.array(R).reshape(3, 3)
-        A[6:9, 0:3] = Rm
-        sv = np.array([[0.0, -v2, v1], [v2, 0.0, -v0], [-v1, v0, 0.0]])
-        A[6:9, 9:12] = -Rm @ sv
+        # kinematic rows, element by element (numpy block ops cost more at this size)
+        for i in range(3):
+            a, b, c = R[3 * i], R[3 * i + 1], R[3 * i + 2]
+            A[6 + i, 0], A[6 + i, 1], A[6 + i, 2] = a, b, c
+            # -(R S(v))_i = -[b v2 - c v1, c v0 - a v2, a v1 - b v0]
+            A[6 + i, 9], A[6 + i, 10], A[6 + i, 11] = c * v1 - b * v2, a * v2 - c * v0, b * v0 - a * v1
         _skew_into(A, 9, 9, w0, w1, w2, -1.0)
-        A[9, 3] = A[10, 4] = A[11, 5] = 1.0
         F = self.F
         np.multiply(A, dt, out=F)
         F += self._eye
         F[19, 19] = F[20, 20] = F[21, 21] = phi
         P = F @ self.P @ F.T
-        idx = np.diag_indices(3)
-        P[0:3, 0:3][idx] += self.q_model_lin_white * dt
-        P[3:6, 3:6][idx] += self.q_model_ang * dt
-        P[ET, ET] += self.q_temp * dt
-        P[13:16, 13:16][idx] += self.q_bg * dt
-        P[16:19, 16:19][idx] += self.q_ba * dt
-        P[19:22, 19:22][idx] += self._sd_d2 * (1.0 - phi * phi)
-        self._attitude_scale_noise(P, w0, w1, w2, dt)
-        P[22:25, 22:25][idx] += self.q_bm * dt
+        qd = self._qc_model * dt
+        qd[19:22] = self._sd_d2 * (1.0 - phi * phi)
+        if self.gyro_scale_sd > 0.0:
+            qd[9:12] += self.gyro_scale_sd ** 2 * (w0 * w0 + w1 * w1 + w2 * w2) * dt
+        P.ravel()[::NE + 1] += qd
         self.P = P
         self.t = t_s
+
+    def _relinearise(self) -> None:
+        """Model Jacobian blocks of A and the model-error spread, at the current state."""
+        xn = self.xn
+        q, nu = xn[9:13], xn[0:6]
+        j_nu, j_q = self.model.nu_dot_jacobian(nu, q, self.force_n)
+        self._jac = (j_nu, j_q)
+        self._jac_age = 0
+        A = self._A_model
+        A[0:6, 0:6] = j_nu
+        A[0:6, 9:12] = j_q @ quat_tangent(q)
+        # The model-error state's spread follows the forces the uncertain parameters
+        # scale (thrust, drag): sd^2 = floor^2 + (rel |F| / m)^2 per linear axis.
+        m = self.model
+        v = nu[0:3]
+        f_abs = np.abs(m.tau_thrusters(self.force_n)[0:3]) + np.abs(np.abs(v) * (m.D_quad[0:3] @ nu)) \
+            + np.abs(m.D_lin[0:3] * v)
+        self._sd_d2 = self.sd_d ** 2 + (self.rel_model * f_abs / self._m_lin) ** 2
 
     def enter_model_mode(self) -> None:
         """Kinematic -> model: the model-error state starts again from zero (its meaning
@@ -408,13 +450,14 @@ class KambaraEKF(ExtendedKalmanFilter):
         P = self.P
         PHt = P @ H.T
         S = H @ PHt
-        S[np.diag_indices(len(y))] += Rdiag
-        if len(y) == 1:
+        m = len(y)
+        S.ravel()[::m + 1] += Rdiag
+        if m == 1:
             s = S[0, 0]
             SI = np.array([[1.0 / s]])
             nis = y[0] * y[0] / s
         else:
-            SI = np.linalg.inv(S)
+            SI = _dgesv(S, _EYES[m])[2]
             nis = float(y @ SI @ y)
         thr = self.gate(len(y)) * gate_scale
         inn = Innovation(sensor, nis, nis / thr, True)
@@ -427,7 +470,8 @@ class KambaraEKF(ExtendedKalmanFilter):
         self.K = K
         dx = K @ y
         P -= K @ PHt.T
-        self.P = 0.5 * (P + P.T)
+        P += P.T
+        P *= 0.5
         self.inject(dx)
         return inn
 
@@ -448,53 +492,42 @@ class KambaraEKF(ExtendedKalmanFilter):
             w_m = w + b_g,   a_m = f(r_a; nu, dnu/dt, q) + b_a,   T_m = T     [4.1, 4.2]
 
         dnu/dt is the process model's (so the accelerometer's Jacobian is chained through
-        d nu_dot/dx, SensorModels.chain); a clipped or missing axis is left out."""
-        x = self.xn[:NX]
+        d nu_dot/dx, SensorModels.chain, and dh/dd = dh/d(dv/dt)); a clipped or missing axis
+        is left out."""
+        xn = self.xn
         sm = self.sensors
-        h_a, Hx_a, Hn_a = sm.accelerometer(x, self.nu_dot)
-        j_nu, j_q = self._jac
-        Hx_a = SensorModels.chain(Hx_a, Hn_a, j_nu, j_q)
-        rows = []
-        z = []
-        h = []
-        R = []
-        rg = self.q_gyro * self.rate_hz
-        ra = self.q_accel * self.rate_hz
-        H = np.zeros((7, NE))
-        n = 0
+        if self._jac is None:
+            self._relinearise()
+        H = self._H_imu
+        z = [0.0] * 7
+        h = [0.0] * 7
         if rate_body_rad_s is not None:
             for i in range(3):
-                if gyro_ok[i]:
-                    H[n, 3 + i] = 1.0
-                    H[n, 13 + i] = 1.0
-                    z.append(rate_body_rad_s[i])
-                    h.append(self.xn[3 + i] + self.xn[14 + i])
-                    R.append(rg)
-                    n += 1
+                z[i] = rate_body_rad_s[i]
+                h[i] = xn[3 + i] + xn[14 + i]
         if specific_force_m_s2 is not None:
-            He = self._to_error(Hx_a)
-            # the model-error state enters through dnu/dt: dh/dd = dh/d(dv/dt)
-            He[:, ED] = Hn_a[:, 0:3]
+            h_a, Hx_a, Hn_a = sm.accelerometer(xn[:NX], self.nu_dot)
+            j_nu, j_q = self._jac
+            Hc = SensorModels.chain(Hx_a, Hn_a, j_nu, j_q)
+            H[3:6, 0:9] = Hc[:, 0:9]
+            H[3:6, 9:12] = Hc[:, 9:13] @ quat_tangent(xn[9:13])
+            H[3:6, 12] = Hc[:, 13]
+            H[3:6, 19:22] = Hn_a[:, 0:3]
             for i in range(3):
-                if accel_ok[i]:
-                    H[n] = He[i]
-                    H[n, 16 + i] = 1.0
-                    z.append(specific_force_m_s2[i])
-                    h.append(h_a[i] + self.xn[17 + i])
-                    # the angular-acceleration uncertainty reaches the accelerometer through r_a
-                    R.append(ra + self.q_model_ang * self.rate_hz * float(self.r_a @ self.r_a))
-                    n += 1
+                z[3 + i] = specific_force_m_s2[i]
+                h[3 + i] = h_a[i] + xn[17 + i]
         if temperature_c is not None:
-            H[n, ET] = 1.0
-            z.append(temperature_c)
-            h.append(self.xn[IT])
-            R.append(self.cfg.sensors.motionpak.temperature_noise_c ** 2)
-            n += 1
-        del rows
-        if n == 0:
+            z[6] = temperature_c
+            h[6] = xn[IT]
+        keep = [i for i, ok in enumerate((*(rate_body_rad_s is not None and g for g in gyro_ok),
+                                          *(specific_force_m_s2 is not None and a for a in accel_ok),
+                                          temperature_c is not None)) if ok]
+        if not keep:
             return Innovation("imu", 0.0, 0.0, True)
-        y = np.array(z) - np.array(h)
-        return self.fuse("imu", y, H[:n], np.array(R), gate_scale=self.cfg.estimator.imu_gate_scale)
+        y = np.subtract(z, h)
+        if len(keep) == 7:
+            return self.fuse("imu", y, H, self._R_imu, gate_scale=self.cfg.estimator.imu_gate_scale)
+        return self.fuse("imu", y[keep], H[keep], self._R_imu[keep], gate_scale=self.cfg.estimator.imu_gate_scale)
 
     def update_temperature(self, temperature_c: float) -> None:
         """Kinematic mode: T is decoupled from the rest, a scalar Kalman update on its own."""
