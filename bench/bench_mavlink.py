@@ -182,20 +182,19 @@ def main(argv=None) -> int:
         c0, t0 = rx.count, time.monotonic()
         k = 0
         while time.monotonic() - t0 < args.seconds / 2:
-            due = t0 + k / rate
-            while (wait := due - time.monotonic()) > 0:
-                if wait > 0.001:
-                    time.sleep(wait - 0.0005)   # sleep (leave the GIL to the receiver thread)
+            wait = t0 + k / rate - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)                # sleeping leaves the GIL to the receiver thread
             bus.publish(_state(k, 0.0))
             k += 1
         t_end = time.monotonic()
-        c_end = rx.count
         last, lag = -1, 0.0
         while rx.count != last:
             last = rx.count
             time.sleep(0.1)
         lag = time.monotonic() - t_end - 0.1
-        sweep.append((k / (t_end - t0), (c_end - c0) / (t_end - t0), lag))
+        # everything the bridge sent for this level, over the time the states were offered
+        sweep.append((k / (t_end - t0), (rx.count - c0) / (t_end - t0), lag))
         if lag > 0.3:
             break
     kept = [s for s in sweep if s[2] <= 0.3]
