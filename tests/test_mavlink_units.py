@@ -198,6 +198,13 @@ def test_every_param_round_trips_its_own_value(tmp_path):
         assert get_key(p.cfg, d.key) == pytest.approx(get_key(cfg, d.key), rel=1e-6, abs=1e-9)
 
 
+def test_no_gcs_configured_is_a_read_only_bridge(tmp_path):
+    cfg = _cfg(tmp_path, gcs_system_ids=())
+    p = Params(cfg)
+    assert p.param_value(p.lookup("SYSID_MYGCS")).param_value == 0.0
+    assert len([p.param_value(i) for i in range(p.count)]) == p.count
+
+
 def test_with_key_runs_the_configuration_checks(tmp_path):
     cfg = _cfg(tmp_path)
     assert with_key(cfg, "estimator.gate_probability", 0.95).estimator.gate_probability == 0.95

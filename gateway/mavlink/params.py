@@ -234,7 +234,10 @@ class Params:
     # ------------------------------------------------------------- values
 
     def value(self, d: ParamDef) -> float:
-        v = float(get_key(self.cfg, d.key)) * d.scale
+        try:
+            v = float(get_key(self.cfg, d.key)) * d.scale
+        except IndexError:  # SYSID_MYGCS with no GCS configured (a read-only bridge)
+            v = 0.0
         return float(round(v)) if d.ptype in INT_LIMITS else v
 
     def param_value(self, index: int):
