@@ -61,7 +61,13 @@ def errors(T, R, t0, after_s=CONVERGE_S):
     T, R = T[m], R[m]
     eul = np.degrees(np.array([euler_from_quat(q) for q in T[:, 4:8]]))
     e = {n: (wrap180(eul[:, j] - R[:, 8 + j]), R[:, 21 + j]) for j, n in enumerate(("roll", "pitch", "yaw"))}
-    e["depth"] = (T[:, 3] - R[:, 3], R[:, 20])
+    # Depth only while the transducer is under water: the simulated vehicle can rise above
+    # the surface (the process model has no free surface), where a gauge reads zero.
+    r_d = np.asarray(load_config().sensors.depth.position_m)
+    k = np.stack([2 * (T[:, 5] * T[:, 7] - T[:, 4] * T[:, 6]), 2 * (T[:, 6] * T[:, 7] + T[:, 4] * T[:, 5]),
+                  1 - 2 * (T[:, 5] ** 2 + T[:, 6] ** 2)], axis=1)
+    wet = T[:, 3] + (k * r_d).sum(axis=1) > 0.02
+    e["depth"] = (T[wet, 3] - R[wet, 3], R[wet, 20])
     for j, n in enumerate("uvw"):
         e[n] = (T[:, 8 + j] - R[:, 11 + j], R[:, 24 + j])
     return e, T
