@@ -88,6 +88,7 @@ class Estimator:
         self._rest_lo, self._rest_hi = (G - est.rest_accel_m_s2) ** 2, (G + est.rest_accel_m_s2) ** 2
         self._still = 0
         self._check_every = 10
+        self._tol = est.fuse_time_tolerance_s
         self._check_age = 0
         self._prior_due = -math.inf
         self.at_rest = False
@@ -140,9 +141,12 @@ class Estimator:
         elif kind is Tcm2Sample:
             self._tcm2(s)
 
-    def _predict_to(self, t: float) -> None:
+    def _predict_to(self, t: float, tolerance_s: float = 0.0) -> None:
+        """Predict to ``t``; a measurement within ``tolerance_s`` of the filter time is fused
+        at the filter time (a DEPTH frame follows its conversion by 0.75 ms: predicting the
+        covariance over that would double the cost for nothing measurable)."""
         ekf = self.ekf
-        if t <= ekf.t:
+        if t <= ekf.t + tolerance_s:
             return
         if self.mode == "model":
             ekf.predict_model(t, self._thrust_force())
@@ -247,7 +251,7 @@ class Estimator:
         if not s.valid or s.clipped:
             self.counts.skipped["depth"] += 1
             return
-        self._predict_to(s.t_s)
+        self._predict_to(s.t_s, self._tol)
         self._last_depth_m = s.depth_m
         ekf = self.ekf
         sd = self.cfg.sensors.depth.noise_m
@@ -263,7 +267,7 @@ class Estimator:
     def _tcm2(self, s: Tcm2Sample) -> None:
         self._last_seen["tcm2"] = s.t_s
         ekf = self.ekf
-        self._predict_to(s.t_s)
+        self._predict_to(s.t_s, self._tol)
         field_ok = s.field_valid and s.field_body_ut is not None
         if field_ok:
             self._field = np.asarray(s.field_body_ut, dtype=float)

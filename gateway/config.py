@@ -213,6 +213,7 @@ class Estimator:
     velocity_prior_sd_m_s: float = param(1e-3, 100.0)
     velocity_prior_interval_s: float = param(0.01, 1e5)
     euler_sd_every: int = param(1, 1000)
+    fuse_time_tolerance_s: float = param(0.0, 0.1)
 
 
 @dataclass(frozen=True)
