@@ -56,14 +56,14 @@ def wrap180(a):
     return (np.asarray(a) + 180.0) % 360.0 - 180.0
 
 
-def errors(T, R, t0, after_s=CONVERGE_S):
+def errors(T, R, t0, r_d, after_s=CONVERGE_S):
     m = (T[:, 0] - t0) >= after_s
     T, R = T[m], R[m]
     eul = np.degrees(np.array([euler_from_quat(q) for q in T[:, 4:8]]))
     e = {n: (wrap180(eul[:, j] - R[:, 8 + j]), R[:, 21 + j]) for j, n in enumerate(("roll", "pitch", "yaw"))}
     # Depth only while the transducer is under water: the simulated vehicle can rise above
     # the surface (the process model has no free surface), where a gauge reads zero.
-    r_d = np.asarray(load_config().sensors.depth.position_m)
+    r_d = np.asarray(r_d, dtype=float)
     k = np.stack([2 * (T[:, 5] * T[:, 7] - T[:, 4] * T[:, 6]), 2 * (T[:, 6] * T[:, 7] + T[:, 4] * T[:, 5]),
                   1 - 2 * (T[:, 5] ** 2 + T[:, 6] ** 2)], axis=1)
     wet = T[:, 3] + (k * r_d).sum(axis=1) > 0.02
@@ -149,7 +149,7 @@ def run_scenario(name, seed, duration_s, cfg):
     est.flush()
     filter_s = time.perf_counter() - t
     T, R = match(rep.rows, out.truth, out.t0_s)
-    e, Tm = errors(T, R, out.t0_s)
+    e, Tm = errors(T, R, out.t0_s, cfg.sensors.depth.position_m)
     res = {"name": name, "span": span, "errors": e, "summary": rep.summary(), "counts": out.counts,
            "speed": {"replay_x": span / replay_s, "decode_x": span / decode_s, "filter_x": span / filter_s,
                      "filter_us_per_conversion": filter_s / max(1, est.counts.conversions) * 1e6,
