@@ -278,6 +278,7 @@ def run_tcm2(cfg: Config, bus, stop: threading.Event, port: str | None = None, n
                     st["connected"], st["state"] = False, "disconnected"
                 c.note("open", f"cannot open {port}: {e}")
                 c.inc("open_failures")
+                c.last_error = f"cannot open {port}: {e}"
                 stop.wait(tc.reconnect_interval_s)
                 continue
             with lock:
