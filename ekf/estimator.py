@@ -87,6 +87,7 @@ class Estimator:
         self._rest_w2 = est.rest_rate_rad_s ** 2
         self._rest_lo, self._rest_hi = (G - est.rest_accel_m_s2) ** 2, (G + est.rest_accel_m_s2) ** 2
         self._still = 0
+        self._depth_rejects = 0
         self._check_every = 10
         self._tol = est.fuse_time_tolerance_s
         self._check_age = 0
@@ -262,7 +263,20 @@ class Estimator:
             if h[0] <= s.depth_m:
                 self.counts.skipped["depth_at_surface"] += 1
                 return
-        self._count(ekf.update_depth(s.depth_m))
+        inn = ekf.update_depth(s.depth_m)
+        if inn.accepted:
+            self._depth_rejects = 0
+        else:
+            # A spike is one sample; a run of rejections means the state has left the
+            # transducer (a lock-out): widen the depth variance to the innovation and fuse.
+            self._depth_rejects += 1
+            if self._depth_rejects >= self.cfg.estimator.depth_gate_recovery_n:
+                h, _ = ekf.sensors.depth(ekf.xn[:14])
+                ekf.P[8, 8] += (s.depth_m - h[0]) ** 2
+                self.counts.fused["depth_gate_recoveries"] += 1
+                self._depth_rejects = 0
+                inn = ekf.update_depth(s.depth_m)
+        self._count(inn)
 
     def _tcm2(self, s: Tcm2Sample) -> None:
         self._last_seen["tcm2"] = s.t_s

@@ -214,6 +214,7 @@ class Estimator:
     velocity_prior_interval_s: float = param(0.01, 1e5)
     euler_sd_every: int = param(1, 1000)
     fuse_time_tolerance_s: float = param(0.0, 0.1)
+    depth_gate_recovery_n: int = param(2, 100000)
 
 
 @dataclass(frozen=True)
