@@ -41,6 +41,18 @@ from gateway.schema import KINDS, Message, SchemaError, json_schema
 log = logging.getLogger(__name__)
 
 _STOP = object()
+# Modules that define message kinds outside gateway/schema.py (registered on import).
+KIND_MODULES = ("gateway.supervisor", "gateway.mavlink.messages")
+
+
+def import_kinds() -> None:
+    """Register every kind the gateway publishes, so it is recorded with its schema."""
+    import importlib
+    for mod in KIND_MODULES:
+        try:
+            importlib.import_module(mod)
+        except Exception as e:  # a recorder must work even without the bridge installed
+            log.debug("kinds of %s not available: %s", mod, e)
 
 
 def zenoh_time_ns(ts) -> int | None:
@@ -63,6 +75,7 @@ class McapRecorder:
 
     def __init__(self, out_dir: str | Path, rc, *, name: str = "kambara", metadata: dict | None = None):
         from mcap.writer import CompressionType
+        import_kinds()
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.rc = rc
@@ -225,6 +238,7 @@ def read_mcap(path: str | Path, kinds: Iterable[type[Message]] | None = None) ->
     """
     from mcap.exceptions import McapError
     from mcap.reader import NonSeekingReader
+    import_kinds()
     wanted = None if kinds is None else {k.schema_name() for k in kinds}
     by_schema = {k.schema_name(): k for k in KINDS.values()}
     for f in _mcap_files(path):

@@ -24,16 +24,6 @@ from gateway.schema import DriverHealth, EstimatorHealth, Message, VehicleState
 log = logging.getLogger(__name__)
 
 
-def _import_kinds() -> None:
-    """Register the kinds defined outside gateway/schema.py (supervisor, MAVLink bridge)."""
-    import importlib
-    for mod in ("gateway.supervisor", "gateway.mavlink.messages"):
-        try:
-            importlib.import_module(mod)
-        except Exception as e:  # a tool must work even if the bridge is not installed
-            log.debug("kinds of %s not available: %s", mod, e)
-
-
 def surface_endpoints(cfg, connect=None) -> list[str]:
     """--connect, else zenoh.connect, else where `run --sim` listens on this machine."""
     return list(connect or cfg.zenoh.connect or cfg.service.sim_listen)
@@ -275,7 +265,8 @@ def add_arguments(p) -> None:
 
 def run(args) -> int:
     from gateway.config import load_config
-    _import_kinds()
+    from gateway.recorder import import_kinds
+    import_kinds()
     cfg = load_config(args.config)
     stop = threading.Event()
     for s in (signal.SIGINT, signal.SIGTERM):

@@ -28,6 +28,7 @@ from pymavlink import mavutil
 
 from conftest import free_port
 from gateway.bus import Bus
+from gateway.mavlink.messages import GcsLink
 from gateway.recorder import read_mcap
 from gateway.schema import VehicleState
 from gateway.supervisor import ServiceEvent, ServiceHealth
@@ -86,6 +87,8 @@ def test_whole_stack_in_sim(tmp_path):
         arrivals: dict[str, list[float]] = defaultdict(list)
         bus.subscribe(ServiceHealth, health.append)
         bus.subscribe(ServiceEvent, events.append)
+        links: list[GcsLink] = []
+        bus.subscribe(GcsLink, links.append)
         bus.subscribe_any("sensors/motionpak", lambda k, m, s: arrivals["motionpak"].append(time.monotonic()))
         # Everything running and the state flowing, then measure the rates for 8 s.
         assert _wait(lambda: health and all(c["state"] == "running" for c in health[-1].components.values())
@@ -93,18 +96,26 @@ def test_whole_stack_in_sim(tmp_path):
         assert _wait(lambda: len(arrivals["motionpak"]) > 100, 20)
         sub = subprocess.run([sys.executable, "-c", SUBSCRIBER, zenoh_ep, "8"], cwd=REPO, capture_output=True,
                              text=True, timeout=40)
+        assert sub.returncode == 0, sub.stderr[-2000:]
         rates = json.loads(sub.stdout)
 
         # The ground station: heartbeats from the vehicle, ATTITUDE at attitude_rate_hz.
-        gcs.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS, mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
         hb = gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=5)
         assert hb is not None and hb.get_srcSystem() == 1 and hb.type == mavutil.mavlink.MAV_TYPE_SUBMARINE
+        # Our heartbeat back (udpin answers the address it heard from): the bridge counts a GCS.
+        gcs.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS, mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        while gcs.recv_match(blocking=False) is not None:   # what queued up since the start
+            pass
         t_end, att = time.monotonic() + 3.0, []
         while time.monotonic() < t_end:
             m = gcs.recv_match(type="ATTITUDE", blocking=True, timeout=0.5)
             if m is not None:
                 att.append(m)
+            if not len(att) % 10:
+                gcs.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS, mavutil.mavlink.MAV_AUTOPILOT_INVALID,
+                                       0, 0, 0)
         assert 8.0 * 3 <= len(att) <= 12.0 * 3
+        assert _wait(lambda: links, 3) and links[0].connected and links[0].system_id == 255
 
         # A surface client through the router.
         rport = free_port()
@@ -127,8 +138,9 @@ def test_whole_stack_in_sim(tmp_path):
         assert _wait(lambda: [t for t in arrivals["motionpak"] if t > t_kill + 0.5], 20)
         resumed = next(t for t in arrivals["motionpak"] if t > t_kill + 0.5) - t_kill
         assert resumed < 8.0
+        assert _wait(lambda: health[-1].components["can"]["pid"] not in (None, pid), 5)
         now = health[-1].components
-        assert now["can"]["restarts"] == 1 and now["can"]["pid"] != pid
+        assert now["can"]["restarts"] == 1 and now["can"]["state"] == "running"
         assert {n: c["pid"] for n, c in now.items() if n != "can"} == others
         bus.close()
     finally:
