@@ -58,6 +58,7 @@ SEVERITY = {"emergency": 0, "alert": 1, "critical": 2, "error": 3, "warning": 4,
 STATUSTEXT_MAX = 50
 
 EXIT_STOPPED, EXIT_RAISED, EXIT_BAD_SPEC, EXIT_RETURNED = 0, 1, 2, 3
+EXIT_SPAWN_FAILED = 127   # (the supervisor's own record: the process never started)
 
 
 # ----------------------------------------------------------------------------- messages
@@ -139,6 +140,7 @@ class _Child:
     restarts: int = 0
     consecutive: int = 0                # crashes without a stable run between them
     next_start: float = 0.0             # monotonic time of the next (re)start
+    wait_deadline: float = 0.0          # waiting for spec.wait_for until then
     last_exit: int | None = None
     state: str = "pending"              # pending | waiting | running | backoff | stopped
 
@@ -197,8 +199,14 @@ class Supervisor:
                 "config": self._tables, "source": self._source, "hub": self._hub,
                 "zenoh_extra": self._child_extra, "log_format": self._log_format,
                 "log_level": logging.getLogger().getEffectiveLevel(), "parent": os.getpid()}
-        proc = subprocess.Popen([sys.executable, "-m", "gateway.supervisor", child.spec.name],
-                                stdin=subprocess.PIPE, env=self._env, process_group=0)
+        try:
+            proc = subprocess.Popen([sys.executable, "-m", "gateway.supervisor", child.spec.name],
+                                    stdin=subprocess.PIPE, env=self._env, process_group=0)
+        except OSError as e:  # out of processes or memory: try again after the back-off
+            log.error("%s: cannot start a process: %s", child.spec.name, e)
+            child.started_mono = time.monotonic()
+            self._on_exit(child, EXIT_SPAWN_FAILED)
+            return
         try:
             proc.stdin.write(json.dumps(spec).encode())
             proc.stdin.close()

@@ -125,3 +125,16 @@ def test_status_command_shows_rates_and_counters(publisher):
     assert 40.0 < rate < 55.0                                             # published at 50 Hz
     assert re.search(r"can\s+up\s+50.0 Hz", last)                        # from health/can counters
     assert "alive: can" in last
+
+
+def test_record_command_writes_what_it_receives(publisher, tmp_path):
+    from gateway.recorder import read_mcap
+    ep, sent = publisher
+    r = _kambara("record", "--out", str(tmp_path), "--connect", ep, "--duration", "2")
+    assert r.returncode == 0, r.stderr
+    recs = list(read_mcap(tmp_path))
+    mp = [x.msg for x in recs if isinstance(x.msg, MotionPakSample)]
+    assert 80 <= len(mp) <= 110                                      # 2 s at 50 Hz
+    by_t = {m.t_s: m for m in sent}
+    assert all(by_t[m.t_s] == m for m in mp)
+    assert any(isinstance(x.msg, DriverHealth) for x in recs)
