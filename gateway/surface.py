@@ -171,7 +171,7 @@ class StatusModel:
                     continue   # shown with the ground-station links
                 rejects = ",".join(f"{k}={v}" for k, v in sorted(d.rejects.items()) if v) or "-"
                 w(f"  {name:<10}{'up' if d.connected else 'DOWN':<5}"
-                  f"{'-' if rate is None else f'{rate:.1f}':>7} Hz  frames {d.frames_seen:<8} "
+                  f"{'-' if rate is None else f'{rate:.1f}':>7} samples/s  frames {d.frames_seen:<8} "
                   f"published {d.published:<8} gaps {d.gaps:<5} rejects {rejects}  "
                   f"({now - t:.1f} s ago){'  ' + d.last_error if d.last_error else ''}")
             w("\nrates (Hz, last 5 s)")
@@ -183,7 +183,7 @@ class StatusModel:
                 w(f"  mode {e.mode}  resets {e.resets}  late dropped {e.late_dropped}"
                   f"  last reset: {e.last_reset_reason or '-'}  ({now - t:.1f} s ago)")
                 for s in sorted(set(e.sensors_ok) | set(e.fused)):
-                    w(f"  {s:<12}{'ok' if e.sensors_ok.get(s) else 'LOST':<6}"
+                    w(f"  {s:<16} {'ok' if e.sensors_ok.get(s) else 'LOST':<5}"
                       f"ratio {e.test_ratios.get(s, float('nan')):6.2f}  fused {e.fused.get(s, 0):<8}"
                       f" rejected {e.rejected.get(s, 0)}")
             else:

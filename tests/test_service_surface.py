@@ -58,8 +58,8 @@ def test_status_model_shows_every_part():
     m.on_alive(f"{P}/alive/tcm2", True)
     m.on_alive(f"{P}/alive/tcm2", False)
     text = m.render(now=12.0)
-    can_line = next(l for l in text.splitlines() if l.strip().startswith("can ") and "Hz" in l)
-    assert "100.0 Hz" in can_line and "frames 600" in can_line and "gaps 2" in can_line
+    can_line = next(l for l in text.splitlines() if l.strip().startswith("can ") and "samples/s" in l)
+    assert "100.0 samples/s" in can_line and "frames 600" in can_line and "gaps 2" in can_line
     assert "late_frame=4" in can_line and "bad_dlc" not in can_line           # zero counters hidden
     assert "sensors/motionpak 100.0" in text
     assert re.search(r"tcm2\s+LOST\s+ratio\s+1.70\s+fused 20\s+rejected 3", text)
@@ -123,7 +123,7 @@ def test_status_command_shows_rates_and_counters(publisher):
     last = r.stdout.split("-" * 78)[-1]
     rate = float(re.search(r"sensors/motionpak ([\d.]+)", last).group(1))
     assert 40.0 < rate < 55.0                                             # published at 50 Hz
-    assert re.search(r"can\s+up\s+50.0 Hz", last)                        # from health/can counters
+    assert re.search(r"can\s+up\s+50.0 samples/s", last)                        # from health/can counters
     assert "alive: can" in last
 
 
