@@ -2,7 +2,9 @@
 
 Pure (no I/O): frames in (``can.Message`` with its receive ``timestamp``), samples out, so
 the live runner, the replay and the calibration tool all decode the same way. Frames are
-decoded through the project's DBC (cantools, drivers.icd.database()), then handed by id to
+decoded through the project's DBC (drivers.icd.database()): its layout is turned into a
+``struct`` format at start-up (:func:`struct_layout`; cantools' own decode for a frame whose
+layout is not plain, or with ``frame_decoder="cantools"``), then handed by id to
 :mod:`drivers.motionpak`, :mod:`drivers.depth` and :mod:`drivers.thrust`; the ADC1
 heartbeat is tracked here.
 
@@ -21,6 +23,8 @@ timestamp, plus the per-device reasons of the device modules.
 from __future__ import annotations
 
 import math
+import operator
+import struct
 
 import can
 import cantools
@@ -35,22 +39,85 @@ from gateway.schema import Message
 
 NMT_NAMES = {icd.NMT_BOOT_UP: "boot_up", icd.NMT_OPERATIONAL: "operational",
              icd.NMT_PRE_OPERATIONAL: "pre_operational"}
-_MP_SIGNALS = {icd.MP_GYRO: ("gyro_x", "gyro_y", "gyro_z"), icd.MP_ACCEL: ("accel_x", "accel_y", "accel_z"),
-               icd.MP_AUX: ("temperature", "vref")}
 _FRAME_KEY = {fid: f"frames_0x{fid:03X}" for fid in
               (icd.MP_GYRO, icd.MP_ACCEL, icd.MP_AUX, icd.DEPTH, icd.THRUST_CMD, icd.ADC1_HEARTBEAT)}
+# The raw signals each frame handler takes, in this order.
+_WANT = {icd.MP_GYRO: ("gyro_x", "gyro_y", "gyro_z", "seq", "status"),
+         icd.MP_ACCEL: ("accel_x", "accel_y", "accel_z", "seq", "status"),
+         icd.MP_AUX: ("temperature", "vref", "seq", "status"),
+         icd.DEPTH: ("seq", "pressure", "excitation", "status"),
+         icd.THRUST_CMD: ("t1", "t2", "t3", "t4", "t5", "seq", "flags"),
+         icd.ADC1_HEARTBEAT: ("nmt_state",)}
+_INT_CODES = {(8, False): "B", (8, True): "b", (16, False): "H", (16, True): "h",
+              (32, False): "I", (32, True): "i", (64, False): "Q", (64, True): "q"}
+
+
+def struct_layout(mdef) -> tuple[struct.Struct, tuple[str, ...]] | None:
+    """The DBC message as a ``struct`` format (and the signal names in its field order), or
+    None if it is not expressible so (a signal not byte-aligned little-endian integer of
+    8/16/32/64 bits). Decoding with it gives the raw values cantools gives with
+    ``scaling=False`` (tests/test_drivers_dbc.py checks on random frames); it costs a tenth."""
+    by_byte = {}
+    for sig in mdef.signals:
+        code = _INT_CODES.get((sig.length, bool(sig.is_signed)))
+        if (code is None or sig.byte_order != "little_endian" or sig.start % 8 or sig.multiplexer_ids
+                or sig.is_multiplexer or sig.start // 8 in by_byte):
+            return None
+        by_byte[sig.start // 8] = (code, sig.length // 8, sig.name)
+    fmt, names, b = "<", [], 0
+    while b < mdef.length:
+        if b in by_byte:
+            code, n, name = by_byte[b]
+            if any(k in by_byte for k in range(b + 1, b + n)):
+                return None  # overlapping signals
+            fmt, b = fmt + code, b + n
+            names.append(name)
+        else:
+            fmt, b = fmt + "x", b + 1
+    if b != mdef.length:
+        return None  # the last signal runs past the frame
+    return struct.Struct(fmt), tuple(names)
+
+
+class _Frame:
+    """One frame id's decoding: the DBC length, and a function bytes -> the raw signals in
+    ``_WANT`` order (struct + reorder, or cantools when the layout is not plain)."""
+    __slots__ = ("length", "values", "key")
+
+    def __init__(self, mdef, want: tuple[str, ...], use_struct: bool):
+        self.length = mdef.length
+        self.key = _FRAME_KEY[mdef.frame_id]
+        layout = struct_layout(mdef) if use_struct else None
+        if layout is not None:
+            st, names = layout
+            pick = operator.itemgetter(*(names.index(n) for n in want))
+            unpack = st.unpack
+            if len(want) == 1:
+                self.values = lambda data: (pick(unpack(data)),)
+            else:
+                self.values = lambda data: pick(unpack(data))
+        else:
+            def values(data, _decode=mdef.decode):
+                sig = _decode(bytes(data), decode_choices=False, scaling=False)
+                return tuple(int(sig[n]) for n in want)
+            self.values = values
 
 
 class CanDecoder:
-    def __init__(self, cfg: Config, apply_calibration: bool = True, name: str = "can"):
+    def __init__(self, cfg: Config, apply_calibration: bool = True, name: str = "can",
+                 frame_decoder: str = "struct"):
+        """``frame_decoder``: "struct" (the DBC's layout as a struct format, derived at start-up)
+        or "cantools" (cantools' own decode of every frame, the slower reference)."""
         self.cfg = cfg
         self.counters = Counters(name)
         self.motionpak = MotionPakAssembler(cfg, self.counters, apply_calibration)
         self.depth = DepthDecoder(cfg, self.counters, apply_calibration)
         self.thrust = ThrustDecoder(cfg, self.counters)
+        if frame_decoder not in ("struct", "cantools"):
+            raise ValueError(f"frame_decoder {frame_decoder!r}: expected 'struct' or 'cantools'")
         db = icd.database()
-        self._defs = {fid: db.get_message_by_frame_id(fid) for fid in
-                      (icd.MP_GYRO, icd.MP_ACCEL, icd.MP_AUX, icd.DEPTH, icd.THRUST_CMD, icd.ADC1_HEARTBEAT)}
+        self._defs = {fid: db.get_message_by_frame_id(fid) for fid in _WANT}
+        self._frames = {fid: _Frame(m, _WANT[fid], frame_decoder == "struct") for fid, m in self._defs.items()}
         self.hb_timeout_s = cfg.icd.heartbeat_timeout_s
         self.node_state = "unknown"
         self.node_lost = False
@@ -62,6 +129,24 @@ class CanDecoder:
 
     def feed(self, msg: can.Message) -> list[Message]:
         """Decode one received frame; returns the samples it completes (maybe none)."""
+        t = msg.timestamp
+        if (msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id or getattr(msg, "is_fd", False)
+                or not isinstance(t, (int, float)) or not math.isfinite(t)):
+            return self._odd(msg)
+        self.counters.counts["frames"] += 1
+        return self._frame(t, msg.arbitration_id, msg.data)
+
+    def feed_frame(self, t: float, frame_id: int, data) -> list[Message]:
+        """:meth:`feed` for a classic data frame with a standard id given as its fields (the
+        replay reads these straight from a capture, tools.captures.read_can_records)."""
+        self.counters.counts["frames"] += 1
+        if not isinstance(t, (int, float)) or not math.isfinite(t):
+            self.counters.reject("bad_timestamp", repr(t))
+            return []
+        return self._frame(t, frame_id, data)
+
+    def _odd(self, msg: can.Message) -> list[Message]:
+        """Frames that are not classic standard-id data frames, and bad timestamps: counted."""
         c = self.counters
         c.inc("frames")
         t = msg.timestamp
@@ -70,51 +155,49 @@ class CanDecoder:
             return []
         if msg.is_error_frame:
             c.reject("error_frame")
-            return self._after(t, [])
-        if msg.is_remote_frame:
+        elif msg.is_remote_frame:
             c.reject("remote_frame", f"0x{msg.arbitration_id:X}")
-            return self._after(t, [])
-        if msg.is_extended_id:
+        elif msg.is_extended_id:
             c.reject("extended_id", f"0x{msg.arbitration_id:08X}")
-            return self._after(t, [])
-        if getattr(msg, "is_fd", False):
+        else:
             c.reject("fd_frame", f"0x{msg.arbitration_id:03X}")
+        return self._after(t, [])
+
+    def _frame(self, t: float, fid: int, data) -> list[Message]:
+        fr = self._frames.get(fid)
+        if fr is None:
+            self.counters.reject("unknown_id", f"0x{fid:03X}")
             return self._after(t, [])
-        fid = msg.arbitration_id
-        mdef = self._defs.get(fid)
-        if mdef is None:
-            c.reject("unknown_id", f"0x{fid:03X}")
-            return self._after(t, [])
-        data = bytes(msg.data)
-        if len(data) != mdef.length:
-            c.reject("bad_dlc", f"0x{fid:03X} with {len(data)} bytes (DBC: {mdef.length})")
+        if len(data) != fr.length:
+            self.counters.reject("bad_dlc", f"0x{fid:03X} with {len(data)} bytes (DBC: {fr.length})")
             return self._after(t, [])
         try:
-            sig = mdef.decode(data, decode_choices=False, scaling=False)
-        except (cantools.database.DecodeError, ValueError, KeyError) as e:  # pragma: no cover - length checked
-            c.reject("undecodable", f"0x{fid:03X}: {e}")
+            v = fr.values(data)
+        except (cantools.database.DecodeError, ValueError, KeyError, struct.error) as e:  # pragma: no cover
+            self.counters.reject("undecodable", f"0x{fid:03X}: {e}")
             return self._after(t, [])
         if self._first_t is None:
             self._first_t = t
-        c.inc(_FRAME_KEY[fid])
-        out: list[Message] = []
-        if fid in _MP_SIGNALS:
-            counts = tuple(int(sig[s]) for s in _MP_SIGNALS[fid])
-            out += self.motionpak.add(fid, int(sig["seq"]), counts, int(sig["status"]), t)
+        self.counters.counts[fr.key] += 1
+        if fid == icd.MP_GYRO or fid == icd.MP_ACCEL:
+            out = self.motionpak.add(fid, v[3], v[:3], v[4], t)
             return self._after(t, out, released=True)
-        elif fid == icd.DEPTH:
-            seq, status = int(sig["seq"]), int(sig["status"])
+        if fid == icd.MP_AUX:
+            out = self.motionpak.add(fid, v[2], v[:2], v[3], t)
+            return self._after(t, out, released=True)
+        out: list[Message] = []
+        if fid == icd.DEPTH:
+            seq = v[0]
             conv = self.motionpak.conversion(seq, t)
-            s = self.depth.add(seq, int(sig["pressure"]), int(sig["excitation"]), status, t,
-                               conv[0] if conv else None, conv[1] if conv else None)
+            s = self.depth.add(seq, v[1], v[2], v[3], t, conv[0] if conv else None, conv[1] if conv else None)
             if s is not None:
                 out.append(s)
         elif fid == icd.THRUST_CMD:
-            s = self.thrust.add([int(sig[f"t{i}"]) for i in range(1, 6)], int(sig["seq"]), int(sig["flags"]), t)
+            s = self.thrust.add(list(v[:5]), v[5], v[6], t)
             if s is not None:
                 out.append(s)
         elif fid == icd.ADC1_HEARTBEAT:
-            out += self._heartbeat(int(sig["nmt_state"]), t)
+            out += self._heartbeat(v[0], t)
         return self._after(t, out)
 
     def tick(self, now: float) -> list[Message]:

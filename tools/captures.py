@@ -1,10 +1,12 @@
 """Readers and writers for the ICD's capture formats (ICD section 4).
 
 - CAN capture: candump ``-l`` text, ``(1700000000.123456) can0 181#2EFB0000FF7F1104``.
-  Read through python-can's ``CanutilsLogReader`` (what ``can.LogReader`` picks for ``.log``);
-  it raises bare ``ValueError``/``IndexError`` on a bad line and silently accepts odd hex
-  digits or more than 8 data bytes, so :func:`read_can_log` tracks the line number, wraps its
-  errors and checks what it lets through. Written here (not with python-can's writer, which
+  Read here, not through python-can's ``CanutilsLogReader`` (what ``can.LogReader`` picks
+  for ``.log``): that one costs ~8 us a line, raises bare ``ValueError``/``IndexError`` on a
+  bad line and silently accepts odd hex digits or more than 8 data bytes. :func:`read_can_log`
+  checks every line against candump's form (one regex over a chunk of lines), names the file
+  and line of a bad one, and makes the same ``can.Message`` python-can would (the test
+  compares them); :func:`read_can_records` skips the ``can.Message`` for the replay. Written here (not with python-can's writer, which
   appends `` R``/`` T`` and clamps decreasing timestamps) so the file is candump's own form.
 - Serial capture: ``(<seconds>) <text>``, the text without its CR LF, every byte outside
   printable ASCII written as ``\\xHH``. The backslash itself is also written ``\\x5C`` so
@@ -22,7 +24,6 @@ from typing import Iterable, Iterator
 
 import can
 import numpy as np
-from can.io.canutils import CanutilsLogReader
 
 TRUTH_COLUMNS = ("t", "x", "y", "z", "qw", "qx", "qy", "qz", "u", "v", "w", "p", "q", "r")
 # Fixed decimals per column: 0.1 ms, 0.1 mm, 1e-7 in q, 10 um/s, 1 urad/s. Deterministic text.
@@ -44,51 +45,89 @@ class CaptureError(ValueError):
 
 # ------------------------------------------------------------------------ CAN (candump -l)
 
-class _CountingLines:
-    """A text file that remembers the number and text of the last line handed out."""
-
-    def __init__(self, f):
-        self._f, self.line_no, self.line = f, 0, ""
-
-    def __iter__(self):
-        for line in self._f:
-            self.line_no += 1
-            self.line = line
-            yield line
-
-    def close(self):
-        self._f.close()
+# One candump -l line: (seconds) interface id#data [R|T]; 3 hex digits for a standard id,
+# 8 for an extended one (CAN_ERR_FLAG marks an error frame), 0-8 data bytes.
+_CAN_LINE_RE = (r"\((\d+(?:\.\d+)?)\) (\S+) ([0-9A-Fa-f]{3}(?:[0-9A-Fa-f]{5})?)#((?:[0-9A-Fa-f]{2}){0,8})"
+                r"(?: ([RT]))?")
+_CAN_LINE = re.compile(_CAN_LINE_RE)
+_CAN_LINES = re.compile("^" + _CAN_LINE_RE + "\r?$", re.MULTILINE)
+_CAN_ERR_FLAG, _CAN_ERR_BUSERROR = 0x20000000, 0x00000080   # linux/can.h, as python-can reads them
+_CHUNK_BYTES = 1 << 20
 
 
-_CAN_LINE = re.compile(r"^\(\d+(\.\d+)?\) \S+ [0-9A-Fa-f]{3}([0-9A-Fa-f]{5})?#([0-9A-Fa-f]{2}){0,8}( [RT])?$")
+def _can_message(t: float, ch: str, ident: str, data: str, rt: str) -> can.Message:
+    """The can.Message python-can's CanutilsLogReader makes of the same line."""
+    can_id = int(ident, 16)
+    if can_id & _CAN_ERR_FLAG and can_id & _CAN_ERR_BUSERROR:
+        return can.Message(timestamp=t, is_error_frame=True)
+    raw = bytearray.fromhex(data)
+    return can.Message(timestamp=t, arbitration_id=can_id & 0x1FFFFFFF, is_extended_id=len(ident) > 3,
+                       is_remote_frame=False, is_rx=rt != "T", dlc=len(raw), data=raw,
+                       channel=int(ch) if ch.isdigit() else ch)
+
+
+def _can_fields(path) -> Iterator[tuple]:
+    """(timestamp string, interface, id hex, data hex, 'R'/'T'/'') per frame line, file order.
+
+    Parsed a chunk of lines at a time with one multi-line regex (the common case: every line
+    matches); a chunk with a blank, odd or non-ASCII line goes line by line, so the frames
+    before a bad line are still yielded and the error names its line (CaptureError).
+    """
+    line_no = 0
+    with open(path, "rb") as f:
+        while True:
+            chunk = f.readlines(_CHUNK_BYTES)
+            if not chunk:
+                return
+            try:
+                text = b"".join(chunk).decode("ascii")
+            except UnicodeDecodeError:
+                text = None
+            if text is not None:
+                found = _CAN_LINES.findall(text)
+                if len(found) == len(chunk):
+                    yield from found
+                    line_no += len(chunk)
+                    continue
+            for raw in chunk:  # the slow path: find what is wrong, and where
+                line_no += 1
+                try:
+                    line = raw.decode("ascii")
+                except UnicodeDecodeError as e:
+                    raise CaptureError(path, line_no, f"not ASCII text ({e.reason})") from e
+                stripped = line.strip()
+                if not stripped:
+                    continue  # blank lines are skipped, as python-can does
+                m = _CAN_LINE.fullmatch(stripped)
+                if m is None:
+                    raise CaptureError(path, line_no,
+                                       "not a candump -l line '(<seconds>) <if> <hex id>#<0-8 hex bytes>'", line)
+                yield m.groups(default="")
 
 
 def read_can_log(path) -> Iterator[can.Message]:
     """The frames of a candump ``-l`` file, in file order, ``timestamp`` = receive time (s).
 
-    A malformed line raises :class:`CaptureError` with the file and line number.
+    The same messages python-can's ``CanutilsLogReader`` makes of the file, but only of lines
+    in candump's own form: a malformed line raises :class:`CaptureError` with the file and
+    line number (the frames before it are yielded first).
     """
-    f = open(path, "r", encoding="ascii", errors="strict", newline=None)
-    lines = _CountingLines(f)
-    reader = CanutilsLogReader(lines)
-    it = iter(reader)
-    while True:
-        try:
-            msg = next(it)
-        except StopIteration:
-            return
-        except UnicodeDecodeError as e:
-            f.close()
-            raise CaptureError(path, lines.line_no + 1, f"not ASCII text ({e.reason})") from e
-        except (ValueError, IndexError) as e:
-            f.close()
-            raise CaptureError(path, lines.line_no, f"not a candump -l line ({e})", lines.line) from e
-        # python-can accepts some lines that are not candump's: check the text itself.
-        if not _CAN_LINE.match(lines.line.strip()):
-            f.close()
-            raise CaptureError(path, lines.line_no,
-                               "not a candump -l line '(<seconds>) <if> <hex id>#<0-8 hex bytes>'", lines.line)
-        yield msg
+    for ts, ch, ident, data, rt in _can_fields(path):
+        yield _can_message(float(ts), ch, ident, data, rt)
+
+
+def read_can_records(path) -> Iterator[tuple]:
+    """The replay's form of :func:`read_can_log`: ``(t_s, frame_id, data, None)`` for a
+    classic standard-id data frame (nearly all of them), ``(t_s, None, None, can.Message)``
+    for anything else (extended id, error frame). No can.Message is built for the former:
+    ``drivers.can_decoder.CanDecoder.feed_frame`` takes the fields directly."""
+    fromhex = bytes.fromhex
+    for ts, ch, ident, data, rt in _can_fields(path):
+        if len(ident) == 3:
+            yield float(ts), int(ident, 16), fromhex(data), None
+        else:
+            t = float(ts)
+            yield t, None, None, _can_message(t, ch, ident, data, rt)
 
 
 def can_log_line(msg: can.Message, channel: str = DEFAULT_CHANNEL) -> str:
