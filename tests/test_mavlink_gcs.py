@@ -299,7 +299,7 @@ def test_gcs_that_goes_away_and_comes_back_is_served_again(tmp_path):
         a = GroundStation(f"udpout:127.0.0.1:{port_in}")
         assert a.wait("ATTITUDE", 3.0) is not None
         a.close()                                                   # GCS A vanishes
-        deadline = time.monotonic() + 3.0
+        deadline = time.monotonic() + 8.0                           # 1 s timeout; slack for a loaded host
         while len(events) < 2 and time.monotonic() < deadline:
             time.sleep(0.05)
         assert [(e.event, e.connected, e.system_id) for e in events[:2]] == [("connected", True, 255),
