@@ -24,7 +24,7 @@ import errno
 import logging
 import socket
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Iterable
 
 log = logging.getLogger(__name__)
