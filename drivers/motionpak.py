@@ -45,6 +45,7 @@ from gateway.schema import MotionPakSample
 
 GYRO, ACCEL, AUX = 0, 1, 2
 FRAME_KIND = {icd.MP_GYRO: GYRO, icd.MP_ACCEL: ACCEL, icd.MP_AUX: AUX}
+_NO_CLIP = (False, False, False)  # shared "no axis clipped" (copied into each sample as a list)
 _RECENT_KEEP = 64  # published conversions remembered (late/duplicate detection, depth cross-check)
 
 
@@ -107,19 +108,16 @@ def _rail(count: int) -> bool:
 
 
 class _Conv:
-    __slots__ = ("index", "seq", "t_first", "frames", "restart")
+    __slots__ = ("index", "seq", "t_first", "frames", "restart", "mask")
 
     def __init__(self, index: int, seq: int, t: float, restart: bool):
         self.index, self.seq, self.t_first, self.restart = index, seq, t, restart
         self.frames: list = [None, None, None]  # (counts tuple, status) per GYRO, ACCEL, AUX
+        self.mask = 0                           # bit k: frames[k] is in
 
     @property
     def complete(self) -> bool:
-        return all(f is not None for f in self.frames)
-
-    @property
-    def mask(self) -> int:
-        return sum(1 << k for k, f in enumerate(self.frames) if f is not None)
+        return self.mask == 7
 
 
 class MotionPakAssembler:
@@ -157,7 +155,8 @@ class MotionPakAssembler:
 
     def add(self, frame_id: int, seq: int, counts: tuple, status: int, t: float) -> list[MotionPakSample]:
         kind = FRAME_KIND[frame_id]
-        self._now = max(self._now, t)
+        if t > self._now:
+            self._now = t
         out: list[MotionPakSample] = []
         idx = self._locate(seq, t)
         first = bool(status & icd.STATUS_FIRST)
@@ -170,7 +169,7 @@ class MotionPakAssembler:
             restart = first or self._booted
             self._booted = False
             self._pending[idx] = _Conv(idx, seq, t, restart)
-            self.c.inc("mp_conversions_started")
+            self.c.counts["mp_conversions_started"] += 1
         elif idx in self._missing:
             del self._missing[idx]
             self.c.inc("mp_conversions_reordered")
@@ -187,8 +186,12 @@ class MotionPakAssembler:
             self.c.reject("duplicate_frame", f"0x{frame_id:03X} seq {seq} twice")
             return out + self._release()
         conv.frames[kind] = (counts, status)
-        conv.t_first = min(conv.t_first, t)
-        return out + self._release()
+        conv.mask |= 1 << kind
+        if t < conv.t_first:
+            conv.t_first = t
+        if out:
+            return out + self._release()
+        return self._release()
 
     def tick(self, now: float) -> list[MotionPakSample]:
         """Advance time without a frame (live: nothing on the bus)."""
@@ -283,31 +286,41 @@ class MotionPakAssembler:
     def _release(self, now: float | None = None) -> list[MotionPakSample]:
         now = self._now if now is None else now
         out = []
-        while self._pending or self._missing:
-            head = min(min(self._pending, default=math.inf), min(self._missing, default=math.inf))
-            if head in self._missing:
-                if now - self._missing[head] > self.timeout_s:
-                    del self._missing[head]
+        pending, missing = self._pending, self._missing
+        while pending or missing:
+            if missing:
+                head = min(missing)
+                if pending:
+                    head_p = min(pending)
+                    if head_p < head:
+                        head = head_p
+            else:
+                head = min(pending)
+            if head in missing:
+                if now - missing[head] > self.timeout_s:
+                    del missing[head]
                     self.c.inc("mp_gaps")
                     self.c.note("gap", f"conversion {head % icd.SEQ_MODULO} lost")
                     continue
                 break
-            conv = self._pending[head]
-            if conv.complete or now - conv.t_first > self.timeout_s:
-                del self._pending[head]
+            conv = pending[head]
+            if conv.mask == 7 or now - conv.t_first > self.timeout_s:
+                del pending[head]
                 out.append(self._sample(conv))
                 continue
             break
         return out
 
     def _sample(self, conv: _Conv) -> MotionPakSample:
-        c, cal, icd_cfg = self.c, self.cal, self.icd
+        c, icd_cfg = self.c, self.icd
+        counts = c.counts
         g, a, x = conv.frames
-        partial = not conv.complete
+        partial = conv.mask != 7
         valid = True
-        if any(f is not None and f[1] & icd.STATUS_REF_FAULT for f in conv.frames):
+        if ((g is not None and g[1] & icd.STATUS_REF_FAULT) or (a is not None and a[1] & icd.STATUS_REF_FAULT)
+                or (x is not None and x[1] & icd.STATUS_REF_FAULT)):
             valid = False
-            c.inc("mp_ref_faults")
+            counts["mp_ref_faults"] += 1
         temp_c = vref_v = None
         temp_ok = False
         if x is not None:
@@ -316,54 +329,59 @@ class MotionPakAssembler:
             temp_c = self._t0_c + tc * self._k_temp
             rail = [_rail(tc), _rail(vc)]
             if status & icd.STATUS_CLIPPED and not any(rail):
-                c.inc("mp_status_clip_inconsistent")
+                counts["mp_status_clip_inconsistent"] += 1
                 rail = [True, True]
             if not icd.vref_ok(vref_v, icd_cfg):
                 valid = False
-                c.inc("mp_vref_faults")
+                counts["mp_vref_faults"] += 1
             if rail[0]:
                 valid = False  # temperature at a rail: a fault, not a temperature
-                c.inc("mp_temperature_clipped")
+                counts["mp_temperature_clipped"] += 1
             else:
                 temp_ok = True
                 self.last_temperature_c = temp_c
         temp_for_cal = temp_c if temp_ok else self.last_temperature_c
-
-        def triad(frame, scale, dep, which):
-            nonlocal valid
-            if frame is None:
-                return None, [False, False, False]
-            counts, status = frame
-            raw_clip = [_rail(n) for n in counts]
-            if status & icd.STATUS_CLIPPED and not any(raw_clip):
-                c.inc("mp_status_clip_inconsistent")
-                raw_clip = [True, True, True]
-            if cal.needs_temperature(which) and temp_for_cal is None:
-                valid = False  # cannot compensate without a temperature
-            value = cal.correct(which, [n * scale for n in counts], temp_for_cal)
-            if any(raw_clip):
-                clipped = [bool(b) for b in (dep & np.array(raw_clip)[None, :]).any(axis=1)]
-            else:
-                clipped = [False, False, False]
-            return value, clipped
-
-        rate, gclip = triad(g, self._k_gyro, cal.gyro_dep, "gyro")
-        force, aclip = triad(a, self._k_accel, cal.accel_dep, "accel")
-        if any(gclip):
-            c.inc("mp_gyro_clipped_conversions")
-        if any(aclip):
-            c.inc("mp_accel_clipped_conversions")
+        rate, gclip, bad_g = self._triad(g, self._k_gyro, "gyro", temp_for_cal)
+        force, aclip, bad_a = self._triad(a, self._k_accel, "accel", temp_for_cal)
+        if bad_g or bad_a:
+            valid = False  # cannot compensate without a temperature
+        if gclip is not _NO_CLIP and any(gclip):
+            counts["mp_gyro_clipped_conversions"] += 1
+        if aclip is not _NO_CLIP and any(aclip):
+            counts["mp_accel_clipped_conversions"] += 1
         if partial:
-            c.inc("mp_partial_conversions")
-            c.inc("mp_frames_missing", 3 - bin(conv.mask).count("1"))
-        c.inc("mp_conversions")
+            counts["mp_partial_conversions"] += 1
+            counts["mp_frames_missing"] += 3 - bin(conv.mask).count("1")
+        counts["mp_conversions"] += 1
         if not valid:
-            c.inc("mp_invalid_conversions")
+            counts["mp_invalid_conversions"] += 1
         self._recent[conv.index] = (conv.seq, conv.mask, conv.t_first, valid, conv.restart)
         while len(self._recent) > _RECENT_KEEP:
             self._recent.popitem(last=False)
         return MotionPakSample(
             t_s=conv.t_first - self.latency_s, seq=conv.seq, rate_body_rad_s=rate,
             specific_force_body_m_s2=force, temperature_c=temp_c, vref_v=vref_v,
-            gyro_clipped=gclip, accel_clipped=aclip, valid=valid, partial=partial,
+            gyro_clipped=list(gclip) if gclip is _NO_CLIP else gclip,
+            accel_clipped=list(aclip) if aclip is _NO_CLIP else aclip, valid=valid, partial=partial,
             restart=conv.restart)
+
+    def _triad(self, frame, scale: float, which: str, temp_c: float | None):
+        """(calibrated value or None, clipped per output axis, "needs a temperature it has not")."""
+        if frame is None:
+            return None, _NO_CLIP, False
+        counts, status = frame
+        n0, n1, n2 = counts
+        cmax = icd.COUNT_MAX
+        raw_clip = None
+        if n0 >= cmax or n0 <= -cmax or n1 >= cmax or n1 <= -cmax or n2 >= cmax or n2 <= -cmax:
+            raw_clip = [_rail(n) for n in counts]
+        elif status & icd.STATUS_CLIPPED:
+            self.c.counts["mp_status_clip_inconsistent"] += 1
+            raw_clip = [True, True, True]
+        cal = self.cal
+        bad = cal.needs_temperature(which) and temp_c is None
+        value = cal.correct(which, [n0 * scale, n1 * scale, n2 * scale], temp_c)
+        if raw_clip is None:
+            return value, _NO_CLIP, bad
+        dep = cal.gyro_dep if which == "gyro" else cal.accel_dep
+        return value, [bool(b) for b in (dep & np.array(raw_clip)[None, :]).any(axis=1)], bad
