@@ -23,7 +23,7 @@ import sys
 import time
 from collections import Counter
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import Callable, Iterable, Iterator
 
 from ekf.estimator import STATE_COLUMNS, Estimator
 from gateway.config import Config, load_config
@@ -50,6 +50,15 @@ class Replay:
         for s in self.can.feed(msg):
             self.pushed[type(s).__name__] += 1
             push(s)
+
+    def feed_can_frame(self, t_s: float, frame_id: int, data) -> None:
+        """:meth:`feed_can` for a classic standard-id data frame given as its fields."""
+        out = self.can.feed_frame(t_s, frame_id, data)
+        if out:
+            push, pushed = self.est.push, self.pushed
+            for s in out:
+                pushed[type(s).__name__] += 1
+                push(s)
 
     def feed_tcm2(self, t_s: float, text: str) -> None:
         s = self.tcm2.feed(t_s, text)
@@ -99,6 +108,25 @@ def merged_captures(can_path, tcm2_path) -> Iterable[tuple]:
     return heapq.merge(*streams, key=lambda e: e[1])
 
 
+def merged_records(can_path, tcm2_path) -> Iterator[tuple]:
+    """The replay's form of :func:`merged_captures`: ``(t, frame_id, data, msg)`` CAN records
+    (tools.captures.read_can_records) and ``(t, None, text, None)`` TCM2 lines, in the same
+    order (heapq.merge's: the smaller receive time first, CAN first on a tie)."""
+    from tools.captures import read_can_records, read_serial_log
+    can_it = read_can_records(can_path) if can_path is not None else iter(())
+    tcm_it = read_serial_log(tcm2_path) if tcm2_path is not None else iter(())
+    nxt = next(tcm_it, None)
+    for rec in can_it:
+        t = rec[0]
+        while nxt is not None and nxt[0] < t:
+            yield nxt[0], None, nxt[1], None
+            nxt = next(tcm_it, None)
+        yield rec
+    while nxt is not None:
+        yield nxt[0], None, nxt[1], None
+        nxt = next(tcm_it, None)
+
+
 def _last_time(path) -> float | None:
     """Timestamp of a capture's last line (for the progress bar's total), or None."""
     try:
@@ -141,17 +169,19 @@ def replay_files(cfg: Config, can_path, tcm2_path, out_path=None, *, progress: b
     wall0 = time.perf_counter()
     t0 = t_last = None
     try:
-        events = merged_captures(can_path, tcm2_path)
-        feed_can, feed_tcm2 = rep.feed_can, rep.feed_tcm2
+        records = merged_records(can_path, tcm2_path)
+        feed_frame, feed_can, feed_tcm2 = rep.feed_can_frame, rep.feed_can, rep.feed_tcm2
         k = 0
-        for ev in events:
-            if ev[0] == "can":
-                feed_can(ev[2])
+        for ev in records:
+            if ev[1] is not None:
+                feed_frame(ev[0], ev[1], ev[2])
+            elif ev[3] is not None:
+                feed_can(ev[3])
             else:
-                feed_tcm2(ev[1], ev[3])
+                feed_tcm2(ev[0], ev[2])
             k += 1
             if k & 4095 == 0:
-                t_last = ev[1]
+                t_last = ev[0]
                 if t0 is None:
                     t0 = t_last
                 if bar is None and t_end is not None:
@@ -161,8 +191,8 @@ def replay_files(cfg: Config, can_path, tcm2_path, out_path=None, *, progress: b
                     bar.n = round(t_last - t0, 1)
                     bar.refresh()
             elif t0 is None:
-                t0 = ev[1]
-            t_last = ev[1]
+                t0 = ev[0]
+            t_last = ev[0]
         rep.finish()
     finally:
         if bar is not None:
