@@ -39,6 +39,7 @@ STATE_COLUMNS = ("t,x,y,z,qw,qx,qy,qz,roll_deg,pitch_deg,yaw_deg,u,v,w,p,q,r,tem
                  "sd_x,sd_y,sd_z,sd_roll_deg,sd_pitch_deg,sd_yaw_deg,sd_u,sd_v,sd_w").split(",")
 SENSORS = ("imu", "depth", "magnetometer", "inclinometer", "euler", "zero_velocity", "zero_rate",
            "velocity_prior")
+_ALL_OK = (True, True, True)
 # Order of simultaneous samples: thrust first (it is an input), then the IMU conversion.
 _PRIORITY = {ThrustSample: 0, MotionPakSample: 1, DepthSample: 2, Tcm2Sample: 3}
 
@@ -194,8 +195,9 @@ class Estimator:
         else:
             self._gyro, self._accel = new_gyro, new_accel
             self._predict_to(s.t_s)
-            gmask = tuple(not c for c in s.gyro_clipped)
-            amask = tuple(not c for c in s.accel_clipped)
+            gc, ac = s.gyro_clipped, s.accel_clipped
+            gmask = _ALL_OK if True not in gc else tuple(not c for c in gc)
+            amask = _ALL_OK if True not in ac else tuple(not c for c in ac)
             inn = ekf.update_imu(s.rate_body_rad_s if gyro_ok else None,
                                  s.specific_force_body_m_s2 if accel_ok else None,
                                  s.temperature_c if ok else None, gyro_ok=gmask, accel_ok=amask)
@@ -375,10 +377,11 @@ class Estimator:
         # is checked finite before it leaves (the sum is NaN/Inf if any entry is).
         self._check_age += 1
         why = ""
+        dP = P.diagonal()
         if self._check_age >= self._check_every:
             self._check_age = 0
             why = ekf.healthy()
-        elif not math.isfinite(float(xn.sum()) + float(P.diagonal().sum())) or P.diagonal().min() <= 0.0:
+        elif not math.isfinite(float(xn.sum()) + float(dP.sum())) or dP.min() <= 0.0:
             why = ekf.healthy() or "non-finite state"
         if why:
             self.reset(why)
@@ -393,11 +396,13 @@ class Estimator:
             self._sd_age = 0
         else:
             deg = ekf.euler_deg()
-        d = P.diagonal()
-        row = (t, xn[6], xn[7], xn[8], xn[9], xn[10], xn[11], xn[12], deg[0], deg[1], deg[2],
-               xn[0], xn[1], xn[2], xn[3], xn[4], xn[5], xn[13],
-               math.sqrt(d[6]), math.sqrt(d[7]), math.sqrt(d[8]), *self._sd_euler,
-               math.sqrt(d[0]), math.sqrt(d[1]), math.sqrt(d[2]))
+        # Plain floats (one tolist each, not 27 numpy scalars): the same values.
+        x = xn[:14].tolist()
+        sq = math.sqrt
+        d0, d1, d2, _, _, _, d6, d7, d8 = dP[:9].tolist()
+        row = (t, x[6], x[7], x[8], x[9], x[10], x[11], x[12], deg[0], deg[1], deg[2],
+               x[0], x[1], x[2], x[3], x[4], x[5], x[13],
+               sq(d6), sq(d7), sq(d8), *self._sd_euler, sq(d0), sq(d1), sq(d2))
         self.row = row
         if self.on_state is not None:
             self.on_state(row)
