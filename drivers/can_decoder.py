@@ -82,20 +82,20 @@ def struct_layout(mdef) -> tuple[struct.Struct, tuple[str, ...]] | None:
 class _Frame:
     """One frame id's decoding: the DBC length, and a function bytes -> the raw signals in
     ``_WANT`` order (struct + reorder, or cantools when the layout is not plain)."""
-    __slots__ = ("length", "values", "key")
+    __slots__ = ("length", "values", "key", "unpack", "pick")
 
     def __init__(self, mdef, want: tuple[str, ...], use_struct: bool):
         self.length = mdef.length
         self.key = _FRAME_KEY[mdef.frame_id]
         layout = struct_layout(mdef) if use_struct else None
+        self.unpack = self.pick = None
         if layout is not None:
             st, names = layout
-            pick = operator.itemgetter(*(names.index(n) for n in want))
-            unpack = st.unpack
-            if len(want) == 1:
-                self.values = lambda data: (pick(unpack(data)),)
-            else:
-                self.values = lambda data: pick(unpack(data))
+            ix = [names.index(n) for n in want]
+            # itemgetter of one index gives a scalar: ask for it twice to keep a tuple.
+            self.pick = pick = operator.itemgetter(*(ix if len(ix) > 1 else ix * 2))
+            self.unpack = unpack = st.unpack
+            self.values = lambda data: pick(unpack(data))
         else:
             def values(data, _decode=mdef.decode):
                 sig = _decode(bytes(data), decode_choices=False, scaling=False)
@@ -172,7 +172,7 @@ class CanDecoder:
             self.counters.reject("bad_dlc", f"0x{fid:03X} with {len(data)} bytes (DBC: {fr.length})")
             return self._after(t, [])
         try:
-            v = fr.values(data)
+            v = fr.pick(fr.unpack(data)) if fr.unpack is not None else fr.values(data)
         except (cantools.database.DecodeError, ValueError, KeyError, struct.error) as e:  # pragma: no cover
             self.counters.reject("undecodable", f"0x{fid:03X}: {e}")
             return self._after(t, [])
@@ -265,5 +265,5 @@ class CanDecoder:
             self.counters.inc("adc1_lost")
             self.counters.note("adc1", f"ADC1 lost: no heartbeat for {self._now - ref:.1f} s")
         if out:
-            self.counters.inc("published", len(out))
+            self.counters.counts["published"] += len(out)
         return out
