@@ -48,6 +48,9 @@ from gateway.config import load_config  # noqa: E402
 from tools import replay as replay_mod  # noqa: E402
 from tools.replay import merged_captures, replay_files  # noqa: E402
 
+# The replay's own record stream where the tree has it (else the can.Message events).
+merged_records = getattr(replay_mod, "merged_records", None)
+
 BROAD = Path(__file__).resolve().parents[2] / "shared" / "data" / "broad" / "05_undisturbed_slow_rotation_with_breaks_B"
 
 
@@ -65,6 +68,7 @@ def best(fn, n):
 
 
 def decode_events(cfg, events, **kw):
+    """Samples of ("can", t, msg) / ("tcm2", t, None, text) events."""
     can, tcm = CanDecoder(cfg, **kw), Tcm2Parser(cfg)
     out = []
     add = out.extend
@@ -74,6 +78,25 @@ def decode_events(cfg, events, **kw):
             add(can.feed(ev[2]))
         else:
             s = tcm.feed(ev[1], ev[3])
+            if s is not None:
+                app(s)
+    return out + can.flush()
+
+
+def decode_records(cfg, records, **kw):
+    """Samples of tools.replay.merged_records records (what the replay feeds)."""
+    can, tcm = CanDecoder(cfg, **kw), Tcm2Parser(cfg)
+    out = []
+    add = out.extend
+    app = out.append
+    ff = can.feed_frame
+    for t, fid, data, msg in records:
+        if fid is not None:
+            add(ff(t, fid, data))
+        elif msg is not None:
+            add(can.feed(msg))
+        else:
+            s = tcm.feed(t, data)
             if s is not None:
                 app(s)
     return out + can.flush()
@@ -140,12 +163,6 @@ def run_estimator(cfg, samples):
 
 
 def write_rows(rows, path):
-    w = getattr(replay_mod, "RowWriter", None)
-    if w is not None:
-        with w(path) as out:
-            for r in rows:
-                out.add(r)
-        return
     fmt = replay_mod.ROW_FORMAT + "\n"
     with open(path, "w", buffering=1 << 20) as f:
         f.write(",".join(replay_mod.STATE_COLUMNS) + "\n")
@@ -166,8 +183,14 @@ def old_reader(can_path, tcm2_path):
 
 def stages(name, cfg, can_path, tcm2_path, repeat):
     logging.disable(logging.WARNING)
-    t_read, events = best(lambda: list(merged_captures(can_path, tcm2_path)), repeat)
-    t_dec, samples = best(lambda: decode_events(cfg, events), repeat)
+    if merged_records is not None:
+        t_read, events = best(lambda: list(merged_records(can_path, tcm2_path)), repeat)
+        t_dec, samples = best(lambda: decode_records(cfg, events), repeat)
+        n_frames = sum(1 for e in events if e[1] is not None or e[3] is not None)
+    else:
+        t_read, events = best(lambda: list(merged_captures(can_path, tcm2_path)), repeat)
+        t_dec, samples = best(lambda: decode_events(cfg, events), repeat)
+        n_frames = sum(1 for e in events if e[0] == "can")
     t_est, rows = best(lambda: run_estimator(cfg, samples), repeat)
     # The filter's share of the estimator's time (both on the wall clock, same run), applied
     # to the estimator's CPU time.
@@ -186,7 +209,7 @@ def stages(name, cfg, can_path, tcm2_path, repeat):
     t_full, summ = best(lambda: replay_files(cfg, can_path, tcm2_path, csv, progress=False), repeat)
     span = summ["capture_span_s"]
     n = max(1, len(rows))
-    res = {"name": name, "span_s": span, "conversions": n, "frames": sum(1 for e in events if e[0] == "can"),
+    res = {"name": name, "span_s": span, "conversions": n, "frames": n_frames,
            "read": t_read, "decode": t_dec, "estimator_loop": max(0.0, t_est - t_filter), "filter": t_filter,
            "write": t_write, "full": t_full}
     # Baselines: python-can's reader; the cantools per-frame decode (when the tree keeps it).
@@ -194,7 +217,8 @@ def stages(name, cfg, can_path, tcm2_path, repeat):
     res["read_baseline"] = t_old_read
     try:
         CanDecoder(cfg, frame_decoder="cantools")
-        t_old_dec, old_samples = best(lambda: decode_events(cfg, events, frame_decoder="cantools"), repeat)
+        msgs = list(merged_captures(can_path, tcm2_path))
+        t_old_dec, old_samples = best(lambda: decode_events(cfg, msgs, frame_decoder="cantools"), repeat)
         res["decode_baseline"] = t_old_dec
         res["decode_same"] = [s.to_dict() for s in old_samples] == [s.to_dict() for s in samples]
     except TypeError:
@@ -218,8 +242,9 @@ def report(r):
         print(f"  baseline python-can reader: {r['read_baseline'] / n * 1e6:.1f} us/conversion "
               f"(fast reader {r['read_baseline'] / r['read']:.1f}x faster)")
     if "decode_baseline" in r:
-        print(f"  baseline cantools frame decode: {r['decode_baseline'] / n * 1e6:.1f} us/conversion "
-              f"(struct decode {r['decode_baseline'] / r['decode']:.1f}x faster; same samples: {r['decode_same']})")
+        print(f"  baseline can.Message + cantools frame decode: {r['decode_baseline'] / n * 1e6:.1f} us/conversion "
+              f"(records + struct decode {r['decode_baseline'] / r['decode']:.1f}x faster; "
+              f"same samples: {r['decode_same']})")
 
 
 def main() -> int:
