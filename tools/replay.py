@@ -2,6 +2,7 @@
 formats (ICD 4), as fast as the CPU allows, to a state CSV.
 
     kambara replay --can can.log --tcm2 tcm2.log [--config FILE] --out state.csv [--summary s.json]
+    kambara replay --mcap RECORDING [--config FILE] --out state.csv   # a `kambara record` file or dir
 
 The CAN and serial captures are merged on their receive timestamps and fed, in that order,
 to the same pure decoders the live drivers use (drivers.can_decoder.CanDecoder,
@@ -143,24 +144,34 @@ def _last_time(path) -> float | None:
     return None
 
 
+class _CsvOut:
+    """The state CSV (header :data:`STATE_COLUMNS`), written row by row; None: count only."""
+
+    def __init__(self, out_path):
+        self.rows = 0
+        self._f = open(out_path, "w", buffering=1 << 20) if out_path is not None else None
+        if self._f is not None:
+            self._f.write(",".join(STATE_COLUMNS) + "\n")
+        self._write, self._fmt = (self._f.write if self._f else None), ROW_FORMAT + "\n"
+
+    def __call__(self, row) -> None:
+        self.rows += 1
+        if self._write is not None:
+            self._write(self._fmt % row)
+
+    def close(self) -> None:
+        if self._f is not None:
+            self._f.close()
+
+
 def replay_files(cfg: Config, can_path, tcm2_path, out_path=None, *, progress: bool | None = None) -> dict:
     """Replay two capture files; write the CSV (if ``out_path``) and return the summary."""
     from tqdm import tqdm
     for p in (can_path, tcm2_path):
         if p is not None and not Path(p).is_file():
             raise FileNotFoundError(f"capture not found: {p}")
-    out = open(out_path, "w", buffering=1 << 20) if out_path is not None else None
-    fmt = ROW_FORMAT + "\n"
-    write = out.write if out is not None else None
-    if out is not None:
-        out.write(",".join(STATE_COLUMNS) + "\n")
-    n_rows = [0]
-
-    def on_row(row):
-        n_rows[0] += 1
-        if write is not None:
-            write(fmt % row)
-
+    out = _CsvOut(out_path)
+    on_row = out
     rep = Replay(cfg, on_row=on_row)
     ends = [t for t in (_last_time(can_path) if can_path else None, _last_time(tcm2_path) if tcm2_path else None)
             if t is not None]
@@ -197,15 +208,48 @@ def replay_files(cfg: Config, can_path, tcm2_path, out_path=None, *, progress: b
     finally:
         if bar is not None:
             bar.close()
-        if out is not None:
-            out.close()
+        out.close()
     wall = time.perf_counter() - wall0
     s = rep.summary()
     span = (t_last - t0) if t0 is not None and t_last is not None else 0.0
-    s["rows_written"] = n_rows[0]
+    s["rows_written"] = out.rows
     s["capture_span_s"] = round(span, 3)
     s["wall_s"] = round(wall, 3)
     s["speed_x_real_time"] = round(span / wall, 1) if wall > 0 else None
+    return s
+
+
+def replay_mcap(cfg: Config, mcap_path, out_path=None) -> dict:
+    """Replay a ``kambara record`` MCAP recording (a file or a directory of rotated files).
+
+    The recorded samples are already the drivers' output, so only the estimator runs again
+    (with ``cfg``, which may differ from the configuration the vehicle ran): the same
+    Estimator the service runs, fed in recorded (arrival) order through its reorder buffer.
+    """
+    from gateway.recorder import read_mcap
+    from gateway.schema import DepthSample, MotionPakSample, Tcm2Sample, ThrustSample
+    if not Path(mcap_path).exists():
+        raise FileNotFoundError(f"recording not found: {mcap_path}")
+    out = _CsvOut(out_path)
+    rep = Replay(cfg, on_row=out)
+    wall0 = time.perf_counter()
+    times = []
+    try:
+        for r in read_mcap(mcap_path, kinds=(MotionPakSample, DepthSample, Tcm2Sample, ThrustSample)):
+            if r.msg is None:
+                rep.pushed["undecodable"] += 1
+                continue
+            rep.pushed[type(r.msg).__name__] += 1
+            times.append(r.msg.t_s)
+            rep.est.push(r.msg)
+        rep.est.flush()
+    finally:
+        out.close()
+    wall = time.perf_counter() - wall0
+    s = rep.summary()
+    span = (max(times) - min(times)) if times else 0.0
+    s.update(rows_written=out.rows, capture_span_s=round(span, 3), wall_s=round(wall, 3),
+             speed_x_real_time=round(span / wall, 1) if wall > 0 else None)
     return s
 
 
@@ -230,8 +274,9 @@ def format_summary(s: dict) -> str:
 # ---------------------------------------------------------------------- CLI
 
 def add_arguments(p) -> None:
-    p.add_argument("--can", required=True, help="CAN capture, candump -l text (ICD 4)")
-    p.add_argument("--tcm2", required=True, help="TCM2 serial capture, '(t) text' lines (ICD 4)")
+    p.add_argument("--can", help="CAN capture, candump -l text (ICD 4)")
+    p.add_argument("--tcm2", help="TCM2 serial capture, '(t) text' lines (ICD 4)")
+    p.add_argument("--mcap", help="instead of --can/--tcm2: a `kambara record` MCAP file or directory")
     p.add_argument("--config", default=None, help="vehicle configuration TOML (default: the nominal Kambara)")
     p.add_argument("--out", required=True, help="state CSV to write")
     p.add_argument("--summary", default=None, help="also write the summary as JSON here")
@@ -240,9 +285,15 @@ def add_arguments(p) -> None:
 
 def run(args) -> int:
     from tools.captures import CaptureError
+    if (args.mcap is None) == (args.can is None and args.tcm2 is None) or (args.mcap is None and not args.can):
+        print("kambara replay: give --can (and --tcm2), or --mcap", file=sys.stderr)
+        return 2
     cfg = load_config(args.config)
     try:
-        s = replay_files(cfg, args.can, args.tcm2, args.out, progress=False if args.no_progress else None)
+        if args.mcap is not None:
+            s = replay_mcap(cfg, args.mcap, args.out)
+        else:
+            s = replay_files(cfg, args.can, args.tcm2, args.out, progress=False if args.no_progress else None)
     except (FileNotFoundError, IsADirectoryError, PermissionError) as e:
         print(f"kambara replay: {e}", file=sys.stderr)
         return 1
