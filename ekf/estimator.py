@@ -353,6 +353,18 @@ class Estimator:
             self.ekf.P[8, 8] = est.initial_depth_sd_m ** 2
         self._emit(s.t_s)
 
+    def retune(self, cfg: Config) -> list[str]:
+        """Take a new configuration live (a MAVLink parameter set), keeping the state,
+        covariance and counters: see ekf/retune.py. Returns what changed."""
+        from ekf.retune import transfer_derived
+        old_cfg = self.cfg
+        changed = transfer_derived(self.ekf, KambaraEKF(old_cfg), KambaraEKF(cfg))
+        self.ekf._gate = {}  # chi-square thresholds cached per dimension for the old gate
+        changed += transfer_derived(self, Estimator(old_cfg), Estimator(cfg),
+                                    keep=("ekf", "counts", "on_state"))
+        self.cfg = self.ekf.cfg = cfg
+        return changed
+
     def reset(self, reason: str) -> None:
         """The guard: the filter is re-initialised from the next IMU conversion (attitude from
         gravity, heading from the next field, biases and horizontal position kept)."""

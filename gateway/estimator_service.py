@@ -13,6 +13,9 @@ runs), and publishes
   clock): innovation test ratios per sensor (1 = at the gate), fused and gated counts,
   late drops, resets with the last reason, per-sensor freshness, mode.
 
+It also subscribes to ``<prefix>/params`` (ParamChange, from the MAVLink bridge) and applies
+each change live with ``Estimator.retune`` (state and covariance kept).
+
 Zenoh callbacks only enqueue; one worker (this function's thread) runs the filter, so
 samples are never processed concurrently and a slow step cannot block Zenoh. A sample that
 makes the estimator raise is counted and logged (rate-limited), never fatal.
@@ -26,6 +29,8 @@ import time
 
 from ekf.estimator import Estimator
 from gateway.config import Config
+from gateway.mavlink.messages import ParamChange
+from gateway.mavlink.params import apply_change
 from gateway.schema import DepthSample, MotionPakSample, Tcm2Sample, ThrustSample
 
 log = logging.getLogger(__name__)
@@ -42,11 +47,27 @@ class EstimatorService:
         self.est = Estimator(cfg, on_state=self._on_row)
         self.published = 0
         self.errors = 0
+        self.params_applied = 0
         self._last_err_log = 0.0
 
     def subscribe(self) -> None:
         for kind in INPUTS:
             self.bus.subscribe(kind, self.inbox.put)
+        # Parameters set over MAVLink arrive as ParamChange; the worker applies them between
+        # samples (never concurrently with a filter step).
+        self.bus.subscribe(ParamChange, self.inbox.put)
+
+    def apply_param(self, change) -> None:
+        try:
+            cfg = apply_change(self.cfg, change)
+        except Exception as e:  # the bridge validated it; a stale or foreign key is logged only
+            self._error(f"parameter {change.name} ({change.key}) = {change.value} not applied: {e}")
+            return
+        changed = self.est.retune(cfg)
+        self.cfg = cfg
+        self.params_applied += 1
+        log.info("parameter %s (%s) = %s applied live (%d filter values changed)",
+                 change.name, change.key, change.value, len(changed))
 
     def _on_row(self, row) -> None:
         msg = self.est.vehicle_state()
@@ -66,6 +87,9 @@ class EstimatorService:
             log.warning("estimator service: %s (%d errors so far)", text, self.errors)
 
     def handle(self, sample) -> None:
+        if isinstance(sample, ParamChange):
+            self.apply_param(sample)
+            return
         try:
             self.est.push(sample)
         except Exception as e:  # never crash the loop on one bad sample

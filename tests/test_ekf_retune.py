@@ -1,0 +1,61 @@
+"""A parameter set over MAVLink reaches the running estimator and applies live: the filter
+takes the new value, keeps its state and covariance, and the gate behaves by the new value."""
+import math
+import time
+
+import numpy as np
+
+from conftest import FIXTURES
+from gateway.estimator_service import EstimatorService
+from gateway.mavlink.messages import ParamChange
+from gateway.mavlink.params import apply_change
+from tools.replay import Replay
+from tools.captures import read_can_log, read_serial_log
+
+
+def _run_fixture(rep, fixture):
+    events = [("can", m.timestamp, m) for m in read_can_log(fixture / "can.log")]
+    events += [("tcm2", t, None, text) for t, text in read_serial_log(fixture / "tcm2.log")]
+    events.sort(key=lambda e: e[1])
+    rep.run_events(events)
+
+
+def _change(key, value, name="KMB_TEST"):
+    return ParamChange(t_s=time.time(), name=name, key=key, value=value, previous=0.0, source="test",
+                       persisted=False)
+
+
+def test_retune_keeps_state_and_changes_what_the_key_drives(cfg):
+    rep = Replay(cfg)
+    _run_fixture(rep, FIXTURES / "survey_15s")
+    est = rep.est
+    x, P, counts = est.ekf.xn.copy(), est.ekf.P.copy(), est.counts
+    gate_before = est.ekf.gate_p
+    changed = est.retune(apply_change(cfg, _change("estimator.gate_probability", 0.99)))
+    assert "gate_p" in changed and est.ekf.gate_p == 0.99 != gate_before
+    assert np.array_equal(est.ekf.xn, x) and np.array_equal(est.ekf.P, P) and est.counts is counts
+    # The declination drives the estimator's heading output, nothing in the filter state.
+    changed = est.retune(apply_change(est.cfg, _change("site.declination_deg", 5.0)))
+    assert math.isclose(est.decl, math.radians(5.0)) and "decl" in changed
+    assert np.array_equal(est.ekf.xn, x)
+    # Noise densities reach the process noise.
+    q_before = est.ekf.q_gyro
+    est.retune(apply_change(est.cfg, _change("sensors.motionpak.gyro_noise_density_rad_s_sqrt_hz", 0.001)))
+    assert math.isclose(est.ekf.q_gyro, q_before * 4.0)
+
+
+def test_param_change_on_zenoh_is_applied_by_the_service(cfg, zenoh_pair):
+    a, b, _ = zenoh_pair
+    svc = EstimatorService(cfg, b)
+    svc.subscribe()
+    time.sleep(0.3)
+    a.publish(_change("estimator.gate_probability", 0.995, "KMB_EST_GATE_P"))
+    a.publish(_change("estimator.no_such_key", 1.0))  # refused, counted, not fatal
+    deadline = time.time() + 5.0
+    while svc.params_applied + svc.errors < 2 and time.time() < deadline:
+        try:
+            svc.handle(svc.inbox.get(timeout=0.1))
+        except Exception:
+            pass
+    assert svc.params_applied == 1 and svc.errors == 1
+    assert svc.est.ekf.gate_p == 0.995 and svc.cfg.estimator.gate_probability == 0.995
