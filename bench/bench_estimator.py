@@ -206,47 +206,58 @@ def print_faults(r):
 # ---------------------------------------------------------------------- textbook EKF
 
 class TextbookEKF:
-    """filterpy's ExtendedKalmanFilter over the full 26-number state [v, w, r, q, T, b_g, b_a,
-    d, b_m] (q as four numbers), the same process and sensor models and noises, Jacobians by
-    central finite differences, filterpy's own predict/update. Model mode only."""
+    """filterpy's ExtendedKalmanFilter over the full nominal state [v, w, r, q, T, b_g, b_a,
+    d, b_m, d_w, b_n, g_1..5, z_0] (36 numbers, q as four), the same process and sensor models and
+    noises, Jacobians by central finite differences, filterpy's own predict/update. Model
+    mode only."""
 
     def __init__(self, cfg, ekf_fast):
         from filterpy.kalman import ExtendedKalmanFilter
-        from ekf.filter import NE
+        from ekf.filter import NE, NN
         from ekf.quat import quat_tangent
         self.f = ekf_fast          # for the models and the noise values only
-        self.kf = ExtendedKalmanFilter(dim_x=26, dim_z=7)
-        x = np.zeros(26)
-        x[0:14] = ekf_fast.xn[0:14]
-        x[14:26] = ekf_fast.xn[14:26]
+        self.kf = ExtendedKalmanFilter(dim_x=NN, dim_z=7)
+        x = ekf_fast.xn.copy()
         self.kf.x = x.reshape(-1, 1)
         G = self._G(x, quat_tangent)
-        self.kf.P = G @ ekf_fast.P @ G.T + np.diag([0.0] * 9 + [1e-12] * 4 + [0.0] * 13)
+        self.kf.P = G @ ekf_fast.P @ G.T + np.diag([0.0] * 9 + [1e-12] * 4 + [0.0] * (NN - 13))
         self.force = ekf_fast.force_n.copy()
         self.t = ekf_fast.t
         self.tangent = quat_tangent
-        assert NE == 25
+        self.NE, self.NN = NE, NN
 
     @staticmethod
     def _G(x, quat_tangent):
-        G = np.zeros((26, 25))
+        from ekf.filter import NE, NN
+        G = np.zeros((NN, NE))
         G[0:9, 0:9] = np.eye(9)
         G[9:13, 9:12] = quat_tangent(x[9:13])
-        G[13:26, 12:25] = np.eye(13)
+        G[13:NN, 12:NE] = np.eye(NN - 13)
         return G
+
+    def nu_dot(self, x, q, force):
+        """The filter's dnu/dt: the model plus d, d_w, b_n k / m and the thrust gains."""
+        from ekf.filter import ND, NDW, NB, NTG
+        f = self.f
+        nd = f.model.nu_dot(x[0:6], q, force * (1.0 + x[NTG]))
+        k = np.array([2 * (q[1] * q[3] - q[0] * q[2]), 2 * (q[2] * q[3] + q[0] * q[1]),
+                      1 - 2 * (q[1] ** 2 + q[2] ** 2)])
+        nd[0:3] += x[ND] + x[NB] * k / f._m_lin
+        nd[3:6] += x[NDW]
+        return nd
 
     def fx(self, x, dt, force):
         f = self.f
         out = x.copy()
         q = x[9:13] / np.linalg.norm(x[9:13])
-        nd = f.model.nu_dot(x[0:6], q, force)
-        nd[0:3] += x[20:23]
+        nd = self.nu_dot(x, q, force)
         d14 = f.model.f(np.r_[x[0:9], q, x[13]], force)
         out[0:6] = x[0:6] + dt * nd
         out[6:9] = x[6:9] + dt * d14[6:9]
         qn = q + dt * d14[9:13]
         out[9:13] = qn / np.linalg.norm(qn)
         out[20:23] = x[20:23] * math.exp(-dt / f.tau_d)
+        out[26:29] = x[26:29] * math.exp(-dt / f.tau_dw)
         return out
 
     def jac(self, fun, x, *a, eps=1e-6):
@@ -269,7 +280,7 @@ class TextbookEKF:
         f = self.f
         q = x[9:13] / np.linalg.norm(x[9:13])
         # process noise: the fast filter's Q (error state) mapped through the same G
-        Qe = np.zeros((25, 25))
+        Qe = np.zeros((self.NE, self.NE))
         i3 = np.diag_indices(3)
         Qe[0:3, 0:3][i3] = f.q_model_lin_white * dt
         Qe[3:6, 3:6][i3] = f.q_model_ang * dt
@@ -281,6 +292,8 @@ class TextbookEKF:
         phi = math.exp(-dt / f.tau_d)
         Qe[19:22, 19:22][i3] = f._sd_d2 * (1 - phi * phi)
         Qe[22:25, 22:25][i3] = f.q_bm * dt
+        phw = math.exp(-dt / f.tau_dw)
+        Qe[25:28, 25:28][i3] = f._sd_dw2 * (1 - phw * phw)
         G = self._G(np.r_[x[0:9], q, x[13:]], self.tangent)
         self.kf.Q = G @ Qe @ G.T
         self._force_dt = dt
@@ -308,8 +321,7 @@ class TextbookEKF:
         def h(x):
             q = x[9:13] / np.linalg.norm(x[9:13])
             x14 = np.r_[x[0:9], q, x[13]]
-            nd = f.model.nu_dot(x[0:6], q, self.force)
-            nd[0:3] += x[20:23]
+            nd = self.nu_dot(x, q, self.force)
             a = sm.accelerometer(x14, nd)[0] + x[17:20]
             return np.r_[x[3:6] + x[14:17], a, x[13]]
         z = np.r_[s.rate_body_rad_s, s.specific_force_body_m_s2, s.temperature_c]
@@ -322,7 +334,7 @@ class TextbookEKF:
 
         def h(x):
             q = x[9:13] / np.linalg.norm(x[9:13])
-            return sm.depth(np.r_[x[0:9], q, x[13]])[0]
+            return sm.depth(np.r_[x[0:9], q, x[13]])[0] + x[35]   # + z_0
         self._update([s.depth_m], h, np.array([[self.f.cfg.sensors.depth.noise_m ** 2]]))
 
     def mag(self, s):
@@ -339,8 +351,7 @@ class TextbookEKF:
 
         def h(x):
             q = x[9:13] / np.linalg.norm(x[9:13])
-            nd = f.model.nu_dot(x[0:6], q, self.force)
-            nd[0:3] += x[20:23]
+            nd = self.nu_dot(x, q, self.force)
             return sm.tcm2_inclinometer(np.r_[x[0:9], q, x[13]], nd)[0]
         sd = math.radians(f.cfg.sensors.tcm2.tilt_noise_deg)
         self._update([math.radians(s.pitch_deg), math.radians(s.roll_deg)], h, np.eye(2) * sd * sd)

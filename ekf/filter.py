@@ -13,7 +13,34 @@ three additions (docs/estimator.md says why each pays):
   Gauss-Markov process. It is the part of the vehicle's acceleration that the (uncertain)
   parameters get wrong; the accelerometer sees it, so it is estimated, not assumed white.
 
-Covariance: error state [dv, dw, dr, dtheta, dT, db_g, db_a, dd, db_m] (25 numbers), the
+- d_w, the model's angular acceleration error (rad/s^2, {B}): dw/dt = model + d_w, the same
+  Gauss-Markov form with a shorter correlation time (the moments the uncertain parameters
+  get wrong - buoyancy righting moment, thrust, drag - change with every roll or thrust
+  step). The gyro sees it at once; without it the accelerometer's lever-arm term
+  dw/dt x r_a carries the model's error into tilt and, through d, into velocity.
+
+- b_n, the error of the net weight m g - rho g V (N): a constant parameter whose force acts
+  along the body's down axis k = R^T e_z, so dv/dt gains b_n k / m_lin. The trim of a
+  vehicle is a small difference of two large numbers (weight, buoyancy), each uncertain; its
+  error turns into a sway or surge force whenever the vehicle rolls or pitches. The
+  accelerometer sees it and, since k moves with the attitude, it is separable from b_a.
+
+- g_f, g_r, the relative errors of the forward and reverse static thrust (F_fwd, F_rev of
+  ICD 1): each thruster's force is F_i (1 + g_f) when it pushes forward, F_i (1 + g_r) in
+  reverse, so dnu/dt gains M^-1 B_thr (F+ g_f + F- g_r). A thrust error is a gain: as
+  d or d_w (additive) it would be wrong after every thrust step, and the accelerometer's
+  view of it leaks into velocity (the manoeuvre's roll steps). Constant parameters.
+
+- z_0: the depth reading's zero offset (m), depth_m = h + z_0. Not observable (there is no
+  other depth reference): a state so that the depth's sd includes what the depth sensor
+  cannot tell, the error of the surface zero, a mean of ``surface_zero_samples`` readings
+  (sd noise / sqrt(n)); without it the depth is over-confident (the 3 mm sd of the
+  averaged readings against a zero that is itself uncertain by 1 mm). A scale state (water
+  density) was tried: the model's heave velocity makes it observable in name only, and it
+  absorbs model errors (survey depth RMS 3.5 -> 7 mm).
+
+Covariance: error state [dv, dw, dr, dtheta, dT, db_g, db_a, dd, db_m, dd_w, db_n, dg_1..5,
+dz_0] (35 numbers), the
 attitude as a rotation vector in {B}, q = q_hat (x) exp(dtheta) (ekf/quat.quat_tangent).
 After each update the error is injected into the nominal state and q renormalised.
 
@@ -53,10 +80,18 @@ from gateway.config import Calibration, Config
 EV, EW, ER, ETH = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12)
 ET = 12
 EBG, EBA, ED, EBM = slice(13, 16), slice(16, 19), slice(19, 22), slice(22, 25)
-NE = 25
-# Nominal layout: the 14 of ekf/state.py, then b_g, b_a, d, b_m.
+EDW = slice(25, 28)
+EB = 28
+ETG = slice(29, 34)
+EZ0 = 34
+NE = 35
+# Nominal layout: the 14 of ekf/state.py, then b_g, b_a, d, b_m, d_w.
 NBG, NBA, ND, NBM = slice(14, 17), slice(17, 20), slice(20, 23), slice(23, 26)
-NN = 26
+NDW = slice(26, 29)
+NB = 29
+NTG = slice(30, 35)
+NZ0 = 35
+NN = 36
 # 14-state Jacobian columns that map one to one onto the error state (all but q).
 _DIRECT = np.r_[0:9]
 
@@ -151,13 +186,25 @@ class KambaraEKF(ExtendedKalmanFilter):
         self.q_model_lin_white = est.model_accel_noise_m_s2_sqrt_hz ** 2 * scale
         self.tau_d = est.model_accel_error_tau_s
         self.sd_d = est.model_accel_error_sd_m_s2
+        self.tau_dw = est.model_angular_accel_error_tau_s
+        self.sd_dw = est.model_angular_accel_error_sd_rad_s2
+        self.sd_bn = est.net_buoyancy_sd_n
+        self.sd_tg = est.thrust_gain_sd
+        self._minv_b_t = self.model._minv_b.T.copy()
+        self._tg_rows = np.zeros((5, 6))   # d nu_dot / d g_i at the current thrust, as rows
         self.q_clip = est.clipped_rate_sd_rad_s ** 2
         self.gyro_scale_sd = est.gyro_scale_sd
         self.rel_model = est.model_relative_error
         self.r_mag = cfg.sensors.tcm2.field_noise_ut ** 2 + est.mag_model_error_ut ** 2
         self._sd_d2 = np.full(3, self.sd_d ** 2)
+        self._sd_dw2 = np.full(3, self.sd_dw ** 2)
         self._m_lin = np.diagonal(self.model.M)[0:3].copy()
+        self._m_ang = np.diagonal(self.model.M)[3:6].copy()
+        self._inv_m_lin = 1.0 / self._m_lin
+        self._kb = np.zeros(3)       # d(dv/dt)/d b_n = k / m_lin at the current attitude
         self.gate_p = est.gate_probability
+        dep = cfg.sensors.depth
+        self._depth_zero_var = dep.noise_m ** 2 / max(1, dep.surface_zero_samples)
         self._gate = {}
         self.rate_hz = mp.rate_hz
         self.t = None               # filter (sensor) time of the state
@@ -171,6 +218,7 @@ class KambaraEKF(ExtendedKalmanFilter):
         # Model-mode A: constant entries once, the rest overwritten per step / relinearisation.
         self._A_model = np.zeros((NE, NE))
         self._A_model[0, 19] = self._A_model[1, 20] = self._A_model[2, 21] = 1.0   # d enters dv/dt
+        self._A_model[3, 25] = self._A_model[4, 26] = self._A_model[5, 27] = 1.0   # d_w enters dw/dt
         self._A_model[9, 3] = self._A_model[10, 4] = self._A_model[11, 5] = 1.0    # dth/dt = dw
         # Constant parts of the model-mode process noise (per second), on the diagonal.
         qc = np.zeros(NE)
@@ -230,17 +278,25 @@ class KambaraEKF(ExtendedKalmanFilter):
         self.xn[8] = depth_m
         self.xn[IT] = temperature_c
         if biases is not None:
-            self.xn[NBG], self.xn[NBA], self.xn[NBM] = biases
+            self.xn[NBG], self.xn[NBA], self.xn[NBM] = biases[:3]
+            if len(biases) > 3:
+                self.xn[NB] = biases[3]
+                self.xn[NTG] = biases[4]
+                self.xn[NZ0] = biases[5]
         s = dict(v=est.initial_velocity_sd_m_s, w=0.05, r=0.0, z=est.initial_depth_sd_m,
                  tilt=math.radians(est.initial_tilt_sd_deg), yaw=math.pi,
                  T=1.0, bg=est.gyro_bias_sd_rad_s, ba=est.accel_bias_sd_m_s2, d=self.sd_d,
-                 bm=est.mag_bias_sd_ut)
+                 bm=est.mag_bias_sd_ut, dw=self.sd_dw, bn=self.sd_bn, tg=self.sd_tg)
         s.update(sd or {})
         P = np.zeros((NE, NE))
         d = np.diagonal(P).copy()
         d[EV], d[EW], d[6:8], d[8] = s["v"] ** 2, s["w"] ** 2, max(s["r"], 1e-3) ** 2, s["z"] ** 2
         d[ET], d[EBG], d[EBA], d[ED] = s["T"] ** 2, s["bg"] ** 2, s["ba"] ** 2, s["d"] ** 2
         d[EBM] = s["bm"] ** 2
+        d[EDW] = s["dw"] ** 2
+        d[EB] = s["bn"] ** 2
+        d[ETG] = s["tg"] ** 2
+        d[EZ0] = self._depth_zero_var
         P[np.diag_indices(NE)] = d
         # Attitude: tilt and heading sds given in NED axes, mapped into the {B} rotation vector.
         R = np.array(_rot(self.xn[9:13])).reshape(3, 3)
@@ -363,13 +419,27 @@ class KambaraEKF(ExtendedKalmanFilter):
         q = xn[9:13]
         nu = xn[0:6]
         nd = self.model.nu_dot(nu, q, self.force_n)
+        # thrust gains: M^-1 B_thr F+ and M^-1 B_thr F- (columns of A and of the chained H)
+        f = self.force_n
+        rows = self._tg_rows
+        np.multiply(self._minv_b_t, f[:, None], out=rows)
+        nd += xn[NTG] @ rows
         A = self._A_model
         if self._jac is None or self._jac_age >= self.jacobian_every:
             self._relinearise()
         self._jac_age += 1
-        nd[0:3] += xn[20:23]
-        self.nu_dot[:] = nd
         R = _rot(q)
+        kb = self._kb
+        im = self._inv_m_lin
+        bn = xn[NB]
+        kb[0], kb[1], kb[2] = R[6] * im[0], R[7] * im[1], R[8] * im[2]
+        nd[0] += xn[20] + bn * kb[0]
+        nd[1] += xn[21] + bn * kb[1]
+        nd[2] += xn[22] + bn * kb[2]
+        nd[3:6] += xn[26:29]
+        self.nu_dot[:] = nd
+        A[0, EB], A[1, EB], A[2, EB] = kb[0], kb[1], kb[2]
+        A[0:6, ETG] = rows.T
         v0, v1, v2 = xn[0], xn[1], xn[2]
         w0, w1, w2 = xn[3], xn[4], xn[5]
         xn[6] += (R[0] * v0 + R[1] * v1 + R[2] * v2) * dt
@@ -379,6 +449,8 @@ class KambaraEKF(ExtendedKalmanFilter):
         _qmul_exp(q, w0 * dt, w1 * dt, w2 * dt)
         phi = math.exp(-dt / self.tau_d)
         xn[20:23] *= phi
+        phw = math.exp(-dt / self.tau_dw)
+        xn[26:29] *= phw
         # kinematic rows, element by element (numpy block ops cost more at this size)
         for i in range(3):
             a, b, c = R[3 * i], R[3 * i + 1], R[3 * i + 2]
@@ -390,9 +462,11 @@ class KambaraEKF(ExtendedKalmanFilter):
         np.multiply(A, dt, out=F)
         F += self._eye
         F[19, 19] = F[20, 20] = F[21, 21] = phi
+        F[25, 25] = F[26, 26] = F[27, 27] = phw
         P = F @ self.P @ F.T
         qd = self._qc_model * dt
         qd[19:22] = self._sd_d2 * (1.0 - phi * phi)
+        qd[25:28] = self._sd_dw2 * (1.0 - phw * phw)
         if self.gyro_scale_sd > 0.0:
             qd[9:12] += self.gyro_scale_sd ** 2 * (w0 * w0 + w1 * w1 + w2 * w2) * dt
         P.ravel()[::NE + 1] += qd
@@ -416,14 +490,21 @@ class KambaraEKF(ExtendedKalmanFilter):
         f_abs = np.abs(m.tau_thrusters(self.force_n)[0:3]) + np.abs(np.abs(v) * (m.D_quad[0:3] @ nu)) \
             + np.abs(m.D_lin[0:3] * v)
         self._sd_d2 = self.sd_d ** 2 + (self.rel_model * f_abs / self._m_lin) ** 2
+        # d_w likewise from the moments: thrust, drag and the buoyancy righting moment.
+        w = nu[3:6]
+        k = _rot(q)[6:9]
+        m_abs = np.abs(m.tau_thrusters(self.force_n)[3:6]) + np.abs(np.abs(w) * (m.D_quad[3:6] @ nu)) \
+            + np.abs(m.D_lin[3:6] * w) + np.abs(m.G_k[3:6] @ k)
+        self._sd_dw2 = self.sd_dw ** 2 + (self.rel_model * m_abs / self._m_ang) ** 2
 
     def enter_model_mode(self) -> None:
-        """Kinematic -> model: the model-error state starts again from zero (its meaning
+        """Kinematic -> model: the model-error states start again from zero (its meaning
         changed while the thrust was unknown) and the cached Jacobian is dropped."""
-        self.xn[ND] = 0.0
-        self.P[ED, :] = 0.0
-        self.P[:, ED] = 0.0
-        self.P[ED, ED] = np.eye(3) * self.sd_d ** 2
+        for nom, err, sd in ((ND, ED, self.sd_d), (NDW, EDW, self.sd_dw)):
+            self.xn[nom] = 0.0
+            self.P[err, :] = 0.0
+            self.P[:, err] = 0.0
+            self.P[err, err] = np.eye(3) * sd ** 2
         self._jac = None
         self.mode = "model"
 
@@ -481,7 +562,7 @@ class KambaraEKF(ExtendedKalmanFilter):
         xn[0:9] += dx[0:9]
         _qmul_exp(xn[9:13], dx[9], dx[10], dx[11])
         xn[IT] += dx[ET]
-        xn[14:26] += dx[13:25]
+        xn[14:36] += dx[13:35]
 
     # ------------------------------------------------------------------ measurements
 
@@ -513,6 +594,9 @@ class KambaraEKF(ExtendedKalmanFilter):
             H[3:6, 9:12] = Hc[:, 9:13] @ quat_tangent(xn[9:13])
             H[3:6, 12] = Hc[:, 13]
             H[3:6, 19:22] = Hn_a[:, 0:3]
+            H[3:6, 25:28] = Hn_a[:, 3:6]
+            H[3:6, EB] = Hn_a[:, 0:3] @ self._kb
+            H[3:6, ETG] = Hn_a @ self._tg_rows.T
             for i in range(3):
                 z[3 + i] = specific_force_m_s2[i]
                 h[3 + i] = h_a[i] + xn[17 + i]
@@ -541,10 +625,11 @@ class KambaraEKF(ExtendedKalmanFilter):
         P[ET, ET] = p * r / (p + r)
 
     def update_depth(self, depth_m: float) -> Innovation:
-        """depth_m = r_z + [R(q) r_d]_z (ekf/sensors.py depth)."""
+        """depth_m = r_z + [R(q) r_d]_z + z_0 (ekf/sensors.py depth)."""
         h, H14 = self.sensors.depth(self.xn[:NX])
         H = self._to_error(H14)
-        return self.fuse("depth", np.array([depth_m - h[0]]), H,
+        H[0, EZ0] = 1.0
+        return self.fuse("depth", np.array([depth_m - h[0] - self.xn[NZ0]]), H,
                          np.array([self.cfg.sensors.depth.noise_m ** 2]))
 
     def update_magnetometer(self, field_body_ut) -> Innovation:
@@ -562,6 +647,9 @@ class KambaraEKF(ExtendedKalmanFilter):
         j_nu, j_q = self._jac
         H = self._to_error(SensorModels.chain(Hx, Hn, j_nu, j_q))
         H[:, ED] = Hn[:, 0:3]
+        H[:, EDW] = Hn[:, 3:6]
+        H[:, EB] = Hn[:, 0:3] @ self._kb
+        H[:, ETG] = Hn @ self._tg_rows.T
         y = wrap_pi(np.array([pitch_rad, roll_rad]) - h)
         sd = math.radians(self.cfg.sensors.tcm2.tilt_noise_deg)
         return self.fuse("inclinometer", y, H, np.full(2, sd * sd))
