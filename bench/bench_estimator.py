@@ -207,7 +207,7 @@ def print_faults(r):
 
 class TextbookEKF:
     """filterpy's ExtendedKalmanFilter over the full nominal state [v, w, r, q, T, b_g, b_a,
-    d, b_m, d_w, b_n, g_1..5, z_0] (36 numbers, q as four), the same process and sensor models and
+    d, b_m, d_w, g_1..5, z_0, e_si] (41 numbers, q as four), the same process and sensor models and
     noises, Jacobians by central finite differences, filterpy's own predict/update. Model
     mode only."""
 
@@ -236,13 +236,10 @@ class TextbookEKF:
         return G
 
     def nu_dot(self, x, q, force):
-        """The filter's dnu/dt: the model plus d, d_w, b_n k / m and the thrust gains."""
-        from ekf.filter import ND, NDW, NB, NTG
-        f = self.f
-        nd = f.model.nu_dot(x[0:6], q, force * (1.0 + x[NTG]))
-        k = np.array([2 * (q[1] * q[3] - q[0] * q[2]), 2 * (q[2] * q[3] + q[0] * q[1]),
-                      1 - 2 * (q[1] ** 2 + q[2] ** 2)])
-        nd[0:3] += x[ND] + x[NB] * k / f._m_lin
+        """The filter's dnu/dt: the model with the thrust gains, plus d and d_w."""
+        from ekf.filter import ND, NDW, NTG
+        nd = self.f.model.nu_dot(x[0:6], q, force * (1.0 + x[NTG]))
+        nd[0:3] += x[ND]
         nd[3:6] += x[NDW]
         return nd
 
@@ -334,7 +331,7 @@ class TextbookEKF:
 
         def h(x):
             q = x[9:13] / np.linalg.norm(x[9:13])
-            return sm.depth(np.r_[x[0:9], q, x[13]])[0] + x[35]   # + z_0
+            return sm.depth(np.r_[x[0:9], q, x[13]])[0] + x[34]   # + z_0
         self._update([s.depth_m], h, np.array([[self.f.cfg.sensors.depth.noise_m ** 2]]))
 
     def mag(self, s):
@@ -342,7 +339,9 @@ class TextbookEKF:
 
         def h(x):
             q = x[9:13] / np.linalg.norm(x[9:13])
-            return sm.magnetometer(np.r_[x[0:9], q, x[13]])[0] + x[23:26]
+            e = x[35:41]
+            S = np.eye(3) + np.array([[e[0], e[3], e[4]], [e[3], e[1], e[5]], [e[4], e[5], e[2]]])
+            return S @ sm.magnetometer(np.r_[x[0:9], q, x[13]])[0] + x[23:26]
         self._update(s.field_body_ut, h, np.eye(3) * self.f.r_mag)
 
     def incl(self, s):

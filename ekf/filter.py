@@ -19,18 +19,17 @@ three additions (docs/estimator.md says why each pays):
   step). The gyro sees it at once; without it the accelerometer's lever-arm term
   dw/dt x r_a carries the model's error into tilt and, through d, into velocity.
 
-- b_n, the error of the net weight m g - rho g V (N): a constant parameter whose force acts
-  along the body's down axis k = R^T e_z, so dv/dt gains b_n k / m_lin. The trim of a
-  vehicle is a small difference of two large numbers (weight, buoyancy), each uncertain; its
-  error turns into a sway or surge force whenever the vehicle rolls or pitches. The
-  accelerometer sees it and, since k moves with the attitude, it is separable from b_a.
+- g_1..g_5, each thruster's relative static-thrust error (F_fwd, F_rev of ICD 1 and the
+  unit's own): its force is F_i (1 + g_i), so dnu/dt gains M^-1 B_thr diag(F) g. A thrust
+  error is a gain: as d or d_w (additive) it would be wrong after every thrust step, and
+  the accelerometer's view of it leaks into velocity (the manoeuvre's roll steps, where
+  port and starboard vertical thrusters differ by a few per cent). Constant parameters.
 
-- g_f, g_r, the relative errors of the forward and reverse static thrust (F_fwd, F_rev of
-  ICD 1): each thruster's force is F_i (1 + g_f) when it pushes forward, F_i (1 + g_r) in
-  reverse, so dnu/dt gains M^-1 B_thr (F+ g_f + F- g_r). A thrust error is a gain: as
-  d or d_w (additive) it would be wrong after every thrust step, and the accelerometer's
-  view of it leaks into velocity (the manoeuvre's roll steps). Constant parameters.
-
+- e_si: the residual soft iron, a symmetric 3x3 E (six numbers: xx, yy, zz, xy, xz, yz),
+  B_m = (I + E) R^T B_I + b_m. A few per cent of a 57 uT field is about 1 uT that changes
+  with the attitude: as white magnetometer noise it would have to be large (slow heading
+  and hard-iron learning), and what it leaves is correlated, so the hard iron converges to
+  a wrong value with a confident sd. Constants, observable as the vehicle turns and tilts.
 - z_0: the depth reading's zero offset (m), depth_m = h + z_0. Not observable (there is no
   other depth reference): a state so that the depth's sd includes what the depth sensor
   cannot tell, the error of the surface zero, a mean of ``surface_zero_samples`` readings
@@ -39,8 +38,8 @@ three additions (docs/estimator.md says why each pays):
   density) was tried: the model's heave velocity makes it observable in name only, and it
   absorbs model errors (survey depth RMS 3.5 -> 7 mm).
 
-Covariance: error state [dv, dw, dr, dtheta, dT, db_g, db_a, dd, db_m, dd_w, db_n, dg_1..5,
-dz_0] (35 numbers), the
+Covariance: error state [dv, dw, dr, dtheta, dT, db_g, db_a, dd, db_m, dd_w, dg_1..5,
+dz_0, de_si] (40 numbers), the
 attitude as a rotation vector in {B}, q = q_hat (x) exp(dtheta) (ekf/quat.quat_tangent).
 After each update the error is injected into the nominal state and q renormalised.
 
@@ -81,17 +80,17 @@ EV, EW, ER, ETH = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12)
 ET = 12
 EBG, EBA, ED, EBM = slice(13, 16), slice(16, 19), slice(19, 22), slice(22, 25)
 EDW = slice(25, 28)
-EB = 28
-ETG = slice(29, 34)
-EZ0 = 34
-NE = 35
+ETG = slice(28, 33)
+EZ0 = 33
+ESI = slice(34, 40)
+NE = 40
 # Nominal layout: the 14 of ekf/state.py, then b_g, b_a, d, b_m, d_w.
 NBG, NBA, ND, NBM = slice(14, 17), slice(17, 20), slice(20, 23), slice(23, 26)
 NDW = slice(26, 29)
-NB = 29
-NTG = slice(30, 35)
-NZ0 = 35
-NN = 36
+NTG = slice(29, 34)
+NZ0 = 34
+NSI = slice(35, 41)
+NN = 41
 # 14-state Jacobian columns that map one to one onto the error state (all but q).
 _DIRECT = np.r_[0:9]
 
@@ -188,8 +187,8 @@ class KambaraEKF(ExtendedKalmanFilter):
         self.sd_d = est.model_accel_error_sd_m_s2
         self.tau_dw = est.model_angular_accel_error_tau_s
         self.sd_dw = est.model_angular_accel_error_sd_rad_s2
-        self.sd_bn = est.net_buoyancy_sd_n
         self.sd_tg = est.thrust_gain_sd
+        self.sd_si = est.mag_soft_iron_sd
         self._minv_b_t = self.model._minv_b.T.copy()
         self._tg_rows = np.zeros((5, 6))   # d nu_dot / d g_i at the current thrust, as rows
         self.q_clip = est.clipped_rate_sd_rad_s ** 2
@@ -200,8 +199,6 @@ class KambaraEKF(ExtendedKalmanFilter):
         self._sd_dw2 = np.full(3, self.sd_dw ** 2)
         self._m_lin = np.diagonal(self.model.M)[0:3].copy()
         self._m_ang = np.diagonal(self.model.M)[3:6].copy()
-        self._inv_m_lin = 1.0 / self._m_lin
-        self._kb = np.zeros(3)       # d(dv/dt)/d b_n = k / m_lin at the current attitude
         self.gate_p = est.gate_probability
         dep = cfg.sensors.depth
         self._depth_zero_var = dep.noise_m ** 2 / max(1, dep.surface_zero_samples)
@@ -280,13 +277,11 @@ class KambaraEKF(ExtendedKalmanFilter):
         if biases is not None:
             self.xn[NBG], self.xn[NBA], self.xn[NBM] = biases[:3]
             if len(biases) > 3:
-                self.xn[NB] = biases[3]
-                self.xn[NTG] = biases[4]
-                self.xn[NZ0] = biases[5]
+                self.xn[NTG], self.xn[NZ0], self.xn[NSI] = biases[3:6]
         s = dict(v=est.initial_velocity_sd_m_s, w=0.05, r=0.0, z=est.initial_depth_sd_m,
                  tilt=math.radians(est.initial_tilt_sd_deg), yaw=math.pi,
                  T=1.0, bg=est.gyro_bias_sd_rad_s, ba=est.accel_bias_sd_m_s2, d=self.sd_d,
-                 bm=est.mag_bias_sd_ut, dw=self.sd_dw, bn=self.sd_bn, tg=self.sd_tg)
+                 bm=est.mag_bias_sd_ut, dw=self.sd_dw, tg=self.sd_tg, si=self.sd_si)
         s.update(sd or {})
         P = np.zeros((NE, NE))
         d = np.diagonal(P).copy()
@@ -294,9 +289,9 @@ class KambaraEKF(ExtendedKalmanFilter):
         d[ET], d[EBG], d[EBA], d[ED] = s["T"] ** 2, s["bg"] ** 2, s["ba"] ** 2, s["d"] ** 2
         d[EBM] = s["bm"] ** 2
         d[EDW] = s["dw"] ** 2
-        d[EB] = s["bn"] ** 2
         d[ETG] = s["tg"] ** 2
         d[EZ0] = self._depth_zero_var
+        d[ESI] = s["si"] ** 2
         P[np.diag_indices(NE)] = d
         # Attitude: tilt and heading sds given in NED axes, mapped into the {B} rotation vector.
         R = np.array(_rot(self.xn[9:13])).reshape(3, 3)
@@ -428,17 +423,10 @@ class KambaraEKF(ExtendedKalmanFilter):
         if self._jac is None or self._jac_age >= self.jacobian_every:
             self._relinearise()
         self._jac_age += 1
-        R = _rot(q)
-        kb = self._kb
-        im = self._inv_m_lin
-        bn = xn[NB]
-        kb[0], kb[1], kb[2] = R[6] * im[0], R[7] * im[1], R[8] * im[2]
-        nd[0] += xn[20] + bn * kb[0]
-        nd[1] += xn[21] + bn * kb[1]
-        nd[2] += xn[22] + bn * kb[2]
+        nd[0:3] += xn[20:23]
         nd[3:6] += xn[26:29]
         self.nu_dot[:] = nd
-        A[0, EB], A[1, EB], A[2, EB] = kb[0], kb[1], kb[2]
+        R = _rot(q)
         A[0:6, ETG] = rows.T
         v0, v1, v2 = xn[0], xn[1], xn[2]
         w0, w1, w2 = xn[3], xn[4], xn[5]
@@ -562,7 +550,7 @@ class KambaraEKF(ExtendedKalmanFilter):
         xn[0:9] += dx[0:9]
         _qmul_exp(xn[9:13], dx[9], dx[10], dx[11])
         xn[IT] += dx[ET]
-        xn[14:36] += dx[13:35]
+        xn[14:41] += dx[13:40]
 
     # ------------------------------------------------------------------ measurements
 
@@ -595,7 +583,6 @@ class KambaraEKF(ExtendedKalmanFilter):
             H[3:6, 12] = Hc[:, 13]
             H[3:6, 19:22] = Hn_a[:, 0:3]
             H[3:6, 25:28] = Hn_a[:, 3:6]
-            H[3:6, EB] = Hn_a[:, 0:3] @ self._kb
             H[3:6, ETG] = Hn_a @ self._tg_rows.T
             for i in range(3):
                 z[3 + i] = specific_force_m_s2[i]
@@ -633,11 +620,19 @@ class KambaraEKF(ExtendedKalmanFilter):
                          np.array([self.cfg.sensors.depth.noise_m ** 2]))
 
     def update_magnetometer(self, field_body_ut) -> Innovation:
-        """B_m = R(q)^T B_I (site field, declination included), uT: the vector form."""
-        h, H14 = self.sensors.magnetometer(self.xn[:NX])
+        """B_m = (I + E) R(q)^T B_I + b_m (site field, declination included), uT: the vector
+        form, with the residual soft iron E and hard iron b_m states."""
+        xn = self.xn
+        b, H14 = self.sensors.magnetometer(xn[:NX])   # nominal calibration: b = R^T B_I
         H = self._to_error(H14)
+        exx, eyy, ezz, exy, exz, eyz = xn[35:41]
+        S = np.array([[1.0 + exx, exy, exz], [exy, 1.0 + eyy, eyz], [exz, eyz, 1.0 + ezz]])
+        H[:, ETH] = S @ H[:, ETH]
         H[0, 22] = H[1, 23] = H[2, 24] = 1.0
-        y = np.asarray(field_body_ut, dtype=float) - h - self.xn[NBM]
+        b0, b1, b2 = b[0], b[1], b[2]
+        # d(E b)/d(exx, eyy, ezz, exy, exz, eyz)
+        H[:, ESI] = ((b0, 0.0, 0.0, b1, b2, 0.0), (0.0, b1, 0.0, b0, 0.0, b2), (0.0, 0.0, b2, 0.0, b0, b1))
+        y = np.asarray(field_body_ut, dtype=float) - S @ b - xn[NBM]
         return self.fuse("magnetometer", y, H, np.full(3, self.r_mag))
 
     def update_inclinometer(self, pitch_rad: float, roll_rad: float) -> Innovation:
@@ -648,7 +643,6 @@ class KambaraEKF(ExtendedKalmanFilter):
         H = self._to_error(SensorModels.chain(Hx, Hn, j_nu, j_q))
         H[:, ED] = Hn[:, 0:3]
         H[:, EDW] = Hn[:, 3:6]
-        H[:, EB] = Hn[:, 0:3] @ self._kb
         H[:, ETG] = Hn @ self._tg_rows.T
         y = wrap_pi(np.array([pitch_rad, roll_rad]) - h)
         sd = math.radians(self.cfg.sensors.tcm2.tilt_noise_deg)
