@@ -84,6 +84,7 @@ ETG = slice(28, 33)
 EZ0 = 33
 ESI = slice(34, 40)
 NE = 40
+_ND = 12   # error states whose rows of F are not diagonal (v, w, r, theta): the rest of F is fixed
 # Nominal layout: the 14 of ekf/state.py, then b_g, b_a, d, b_m, d_w.
 NBG, NBA, ND, NBM = slice(14, 17), slice(17, 20), slice(20, 23), slice(23, 26)
 NDW = slice(26, 29)
@@ -356,8 +357,9 @@ class KambaraEKF(ExtendedKalmanFilter):
             A[6 + i, 9], A[6 + i, 10], A[6 + i, 11] = c * v1 - b * v2, a * v2 - c * v0, b * v0 - a * v1
         _skew_into(A, 9, 9, w0, w1, w2, -1.0)
         F = self.F
-        np.multiply(A, dt, out=F)
-        F += self._eye
+        np.multiply(A[:_ND], dt, out=F[:_ND])
+        F[:_ND] += self._eye[:_ND]
+        F[19, 19] = F[20, 20] = F[21, 21] = F[25, 25] = F[26, 26] = F[27, 27] = 1.0   # d, d_w held
         P = F @ self.P @ F.T
         qd = self._qc_kin * dt
         qd[0:3] += self.q_gyro * (v0 * v0 + v1 * v1 + v2 * v2) * dt
@@ -447,11 +449,11 @@ class KambaraEKF(ExtendedKalmanFilter):
             A[6 + i, 9], A[6 + i, 10], A[6 + i, 11] = c * v1 - b * v2, a * v2 - c * v0, b * v0 - a * v1
         _skew_into(A, 9, 9, w0, w1, w2, -1.0)
         F = self.F
-        np.multiply(A, dt, out=F)
-        F += self._eye
+        np.multiply(A[:_ND], dt, out=F[:_ND])
+        F[:_ND] += self._eye[:_ND]
         F[19, 19] = F[20, 20] = F[21, 21] = phi
         F[25, 25] = F[26, 26] = F[27, 27] = phw
-        P = F @ self.P @ F.T
+        P = F @ self.P @ F.T   # dense: BLAS at 40x40 (7 us) beats a block form in numpy (8 us)
         qd = self._qc_model * dt
         qd[19:22] = self._sd_d2 * (1.0 - phi * phi)
         qd[25:28] = self._sd_dw2 * (1.0 - phw * phw)
