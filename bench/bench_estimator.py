@@ -157,6 +157,13 @@ def run_scenario(name, seed, duration_s, cfg):
            "gyro_deg_min": gyro_integration(samples, np.asarray(out.truth), out.t0_s),
            "tcm2": tcm2_own(samples, np.asarray(out.truth), out.t0_s, cfg.site.declination_deg),
            "samples": samples, "out": out, "sim_s": sim_s}
+    # The heading target's "at worst through a 15 uT disturbance": the largest heading error
+    # inside each mag_disturbance window of the scenario's fault plan (and 10 s after it).
+    from tools.sim.scenarios import make
+    tt = Tm[:, 0] - out.t0_s
+    res["disturbance_yaw_max"] = [
+        (f.t_s, f.duration_s, float(np.max(np.abs(e["yaw"][0][(tt >= f.t_s) & (tt <= f.t_s + f.duration_s + 10.0)]))))
+        for f in make(name, cfg, seed, duration_s).faults if f.kind == "mag_disturbance"]
     return res
 
 
@@ -174,6 +181,9 @@ def print_scenario(r, factor=1.0):
     for g, ks in GROUPS.items():
         inside = np.concatenate([np.abs(e[k][0]) <= 2 * e[k][1] for k in ks])
         print(f"consistency {g:9s}: {inside.mean():.3f} of samples inside +/-2 sd (target >= 0.90)")
+    for t_s, d_s, mx in r.get("disturbance_yaw_max", []):
+        print(f"heading through the magnetic disturbance at {t_s:.0f}-{t_s + d_s:.0f} s (+10 s): max {mx:.2f} deg"
+              f" (target <= 3) {'ok' if mx <= 3.0 else 'MISS'}")
     beats = all(rms(e[k][0]) < r["tcm2"][k][0] for k in ("roll", "pitch") if k in r["tcm2"])
     print(f"roll/pitch better than the TCM2's own inclinometer on every axis: {'yes' if beats else 'NO'}")
     print(f"plain gyro integration from the true start (paper 5.5): {r['gyro_deg_min']:.2f} deg/min")

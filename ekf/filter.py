@@ -2,7 +2,7 @@
 ekf/sensors.py) in an extended Kalman filter built on filterpy's ExtendedKalmanFilter.
 
 Nominal state (what is published): x = [v, w, r, q, T] of MODELS.md 1 (ekf/state.py), plus
-three additions (docs/estimator.md says why each pays):
+these additions (docs/estimator.md says why each pays):
 
 - b_g, gyro bias (rad/s) and b_a, accelerometer bias (m/s^2): the residual after the
   drivers' calibration, random walks with the configured densities. Readings are
@@ -158,7 +158,7 @@ class Innovation:
 
 
 class KambaraEKF(ExtendedKalmanFilter):
-    """Error-state EKF over [v, w, r, q, T] (+ b_g, b_a, d). See the module docstring."""
+    """Error-state EKF over [v, w, r, q, T] and the additions of the module docstring."""
 
     def __init__(self, cfg: Config):
         super().__init__(dim_x=NE, dim_z=7)
