@@ -29,7 +29,6 @@ import json
 import logging
 import os
 import queue
-import signal
 import threading
 import time
 from dataclasses import dataclass
@@ -305,17 +304,9 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from gateway.config import load_config
-    from gateway.surface import open_surface_bus
-    cfg = load_config(args.config)
-    stop = threading.Event()
-    for s in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(s, lambda *_: stop.set())
-    bus = open_surface_bus(cfg, args.connect)
-    if bus is None:
-        return 1
-    try:
+    from gateway.surface import run_surface_client
+
+    def body(cfg, bus, stop) -> int:
         stats = record(cfg, bus, stop, args.out, args.key, args.duration)
-    finally:
-        bus.close()
-    return 0 if stats.errors == 0 else 1
+        return 0 if stats.errors == 0 else 1
+    return run_surface_client(args, body)

@@ -43,6 +43,23 @@ def open_surface_bus(cfg, connect=None):
         return None
 
 
+def run_surface_client(args, body) -> int:
+    """Load --config, connect a surface client (--connect), stop on SIGINT/SIGTERM, and run
+    ``body(cfg, bus, stop) -> exit code``; the bus is closed however body ends."""
+    from gateway.config import load_config
+    cfg = load_config(args.config)
+    stop = threading.Event()
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, lambda *_: stop.set())
+    bus = open_surface_bus(cfg, args.connect)
+    if bus is None:
+        return 1
+    try:
+        return body(cfg, bus, stop)
+    finally:
+        bus.close()
+
+
 def _relative(prefix: str, key: str) -> str:
     return key[len(prefix) + 1:] if key.startswith(prefix + "/") else key
 
@@ -264,17 +281,7 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from gateway.config import load_config
     from gateway.recorder import import_kinds
     import_kinds()
-    cfg = load_config(args.config)
-    stop = threading.Event()
-    for s in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(s, lambda *_: stop.set())
-    bus = open_surface_bus(cfg, args.connect)
-    if bus is None:
-        return 1
-    try:
-        return (echo if args.command == "echo" else status)(args, bus, stop)
-    finally:
-        bus.close()
+    view = echo if args.command == "echo" else status
+    return run_surface_client(args, lambda cfg, bus, stop: view(args, bus, stop))
