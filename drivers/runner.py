@@ -24,6 +24,7 @@ and retries every ``reconnect_interval_s`` until it opens again, then restarts t
 """
 from __future__ import annotations
 
+import termios
 import threading
 import time
 
@@ -39,6 +40,9 @@ from gateway.config import Config
 DEPTH_ZERO_KEY = "cmd/depth/zero"
 _POLL_S = 0.02          # how long a read waits before the loop looks at time and stop
 _MAX_LINE = 256         # a TCM2 line longer than this has lost its LF
+# What a port that went away raises: pyserial's own errors and OSError, but tcflush
+# (reset_input_buffer, at every start-up) raises a bare termios.error, not an OSError.
+_PORT_ERRORS = (serial.SerialException, OSError, termios.error)
 
 
 def _publish(bus, c: Counters, samples) -> int:
@@ -292,14 +296,14 @@ def run_tcm2(cfg: Config, bus, stop: threading.Event, port: str | None = None, n
                 while not stop.is_set():
                     try:
                         n = link.step(bus)  # blocks up to _POLL_S in the read
-                    except (serial.SerialException, OSError):
+                    except _PORT_ERRORS:
                         raise
                     except Exception as e:  # a parser bug must not end the driver
                         c.reject("internal_error", repr(e))
                         n = 0
                     with lock:
                         st["published"] += n
-            except (serial.SerialException, OSError) as e:
+            except _PORT_ERRORS as e:
                 c.reject("port_lost", f"{port}: {e}")
                 c.inc("disconnects")
             finally:

@@ -195,3 +195,27 @@ def test_adc1_node_going_quiet_is_reported_and_recovers(cfg):
     # What went missing while muted is counted as gaps, exactly what the node dropped.
     assert h.gaps == h.extra["mp_gaps"] > 90            # ~1.2 s of conversions
     assert len(mp) + h.gaps == n_conv                   # published + lost = what the node made
+
+
+def test_port_lost_during_start_up_flush_reconnects(cfg, tcm2_events, monkeypatch):
+    """tcflush on a port that just went away raises termios.error (not an OSError): the driver
+    must treat it as a lost port and reconnect, not end its thread."""
+    import termios
+    real = serial.Serial.reset_input_buffer
+    calls = []
+
+    def flaky(self):
+        calls.append(1)
+        if len(calls) == 1:
+            raise termios.error(5, "Input/output error")
+        return real(self)
+
+    monkeypatch.setattr(serial.Serial, "reset_input_buffer", flaky)
+    rig = Rig(cfg, tcm2_events)
+    try:
+        assert _wait(lambda: len(rig.words) >= 3, timeout=8)
+        assert rig.thread.is_alive()
+        assert _wait(lambda: rig.last() is not None and rig.last().extra.get("connects") == 2)
+        assert rig.last().rejects.get("port_lost") == 1
+    finally:
+        rig.close()
