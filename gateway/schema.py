@@ -58,9 +58,15 @@ class Message:
         if encoding is not None and encoding != cls.encoding():
             raise SchemaError(f"expected encoding {cls.encoding()}, got {encoding}")
         try:
-            return cls.from_dict(json.loads(payload))
+            # parse_constant: Python's json reads NaN/Infinity by default; a foreign or buggy
+            # publisher's NaN must be refused here, as to_bytes refuses to write one.
+            return cls.from_dict(json.loads(payload, parse_constant=_non_finite))
         except (json.JSONDecodeError, UnicodeDecodeError, TypeError) as e:
             raise SchemaError(f"{cls.schema_name()}: {e}") from None
+
+
+def _non_finite(name: str):
+    raise SchemaError(f"non-finite number {name} in a message")
 
 
 def _required(cls: type, name: str) -> bool:

@@ -252,3 +252,15 @@ def test_ftp_open_is_nak_file_not_found_and_reset_is_ack(tmp_path):
     assert (seq, op, size, req_op) == (8, 128, 0, 2)
     assert CAPABILITIES & mav.MAV_PROTOCOL_CAPABILITY_FTP == 0
     assert CAPABILITIES & mav.MAV_PROTOCOL_CAPABILITY_MISSION_INT == 0
+
+
+def test_a_non_finite_number_on_the_bus_is_refused_at_decode():
+    # Python's json reads NaN/Infinity; a NaN state must not reach the bridge's builders.
+    from gateway.schema import SchemaError, VehicleState
+    st = StateSource(load_config(), bus=None, trajectory=Trajectory()).state(1.0)
+    good = st.to_bytes()
+    assert VehicleState.from_bytes(good).euler_deg == pytest.approx(st.euler_deg)
+    for bad in (b"NaN", b"Infinity", b"-Infinity"):
+        payload = good.replace(b'"temperature_c":', b'"temperature_c":' + bad + b',"x":', 1)
+        with pytest.raises(SchemaError, match="non-finite"):
+            VehicleState.from_bytes(payload)
