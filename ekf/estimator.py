@@ -239,11 +239,7 @@ class Estimator:
             log.info("estimator mode %s -> %s at t=%.3f", self.mode, want, t)
             self.mode = want
             if want == "model":
-                self.ekf.enter_model_mode()
-                # The model needs dnu/dt and its Jacobian at the current state before the
-                # first accelerometer update: one zero-length prediction provides them.
-                self.ekf._jac = self.ekf.model.nu_dot_jacobian(self.ekf.xn[0:6], self.ekf.xn[9:13],
-                                                               self.ekf.force_n)
+                self.ekf.enter_model_mode()   # re-linearises: the first update needs the Jacobian
             else:
                 self.ekf.enter_kinematic_mode()
 

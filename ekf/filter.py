@@ -489,13 +489,15 @@ class KambaraEKF(ExtendedKalmanFilter):
 
     def enter_model_mode(self) -> None:
         """Kinematic -> model: the model-error states start again from zero (its meaning
-        changed while the thrust was unknown) and the cached Jacobian is dropped."""
+        changed while the thrust was unknown) and the model is re-linearised at the current
+        state: A's model blocks, the cached Jacobian (the first accelerometer update needs
+        it) and the model-error spread, all from now, not from the last model-mode stint."""
         for nom, err, sd in ((ND, ED, self.sd_d), (NDW, EDW, self.sd_dw)):
             self.xn[nom] = 0.0
             self.P[err, :] = 0.0
             self.P[:, err] = 0.0
             self.P[err, err] = np.eye(3) * sd ** 2
-        self._jac = None
+        self._relinearise()
         self.mode = "model"
 
     def enter_kinematic_mode(self) -> None:

@@ -203,3 +203,25 @@ def test_tcm2_euler_option_runs():
     assert "magnetometer" not in rep.est.counts.fused
     e = _errors(rep.rows, out.truth, out.t0_s, after_s=15.0)
     assert _rms(e["roll"][0]) < 0.5 and _rms(e["pitch"][0]) < 0.5
+
+
+
+def test_entering_model_mode_linearises_the_model_at_the_current_state():
+    """The first model-mode steps propagate P with the model Jacobian of now: before the fix
+    the estimator set only the cached Jacobian, so A's model blocks stayed zero (or those of
+    the last model-mode stint) until the scheduled re-linearisation, model_jacobian_every
+    steps later."""
+    cfg = load_config()
+    est = Estimator(cfg)
+    ekf = est.ekf
+    ekf.initialise(0.0, np.array([1.0, 0.0, 0.0, 0.0]))
+    est.initialised = True
+    ekf.xn[0] = 1.0   # surging at 1 m/s: quadratic drag gives a non-zero d nu_dot / d v
+    est._thrust = ThrustSample(t_s=0.0, seq=0, demand_pct=[0] * 5, force_n=[0.0] * 5, enabled=True,
+                               emergency_stop=False)
+    est._update_mode(0.0)
+    assert est.mode == "model" and cfg.estimator.model_jacobian_every > 1
+    ekf.predict_model(0.01, (0.0,) * 5)
+    j_nu, _ = ekf.model.nu_dot_jacobian(np.r_[1.0, np.zeros(5)], np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(5))
+    assert j_nu[0, 0] < -1.0
+    np.testing.assert_allclose(ekf._A_model[0:6, 0:6], j_nu, rtol=1e-12, atol=1e-12)
