@@ -218,27 +218,14 @@ class KambaraEKF(ExtendedKalmanFilter):
         self._A_model[0, 19] = self._A_model[1, 20] = self._A_model[2, 21] = 1.0   # d enters dv/dt
         self._A_model[3, 25] = self._A_model[4, 26] = self._A_model[5, 27] = 1.0   # d_w enters dw/dt
         self._A_model[9, 3] = self._A_model[10, 4] = self._A_model[11, 5] = 1.0    # dth/dt = dw
-        # Constant parts of the model-mode process noise (per second), on the diagonal.
-        qc = np.zeros(NE)
-        qc[0:3] = self.q_model_lin_white
-        qc[3:6] = self.q_model_ang
-        qc[ET] = self.q_temp
-        qc[13:16] = self.q_bg
-        qc[16:19] = self.q_ba
-        qc[22:25] = self.q_bm
-        self._qc_model = qc
+        # Model mode: the model's white acceleration errors drive v and w.
+        self._qc_model = self._constant_noise_diagonal((EV, self.q_model_lin_white), (EW, self.q_model_ang))
         self._A_kin = np.zeros((NE, NE))
         for i in range(3):
             self._A_kin[i, 16 + i] = -1.0     # -db_a
             self._A_kin[9 + i, 13 + i] = -1.0  # -db_g
-        qk = np.zeros(NE)
-        qk[0:3] = self.q_accel
-        qk[9:12] = self.q_gyro
-        qk[ET] = self.q_temp
-        qk[13:16] = self.q_bg
-        qk[16:19] = self.q_ba
-        qk[22:25] = self.q_bm
-        self._qc_kin = qk
+        # Kinematic mode: the IMU's white noise drives v (accelerometer) and theta (gyro).
+        self._qc_kin = self._constant_noise_diagonal((EV, self.q_accel), (ETH, self.q_gyro))
         self._r_gyro_sample = self.q_gyro * self.rate_hz
         # IMU measurement: H rows for gyro (w + b_g), accelerometer (filled per update), T.
         H = np.zeros((7, NE))
@@ -251,6 +238,17 @@ class KambaraEKF(ExtendedKalmanFilter):
                                + [self.q_accel * self.rate_hz + self.q_model_ang * self.rate_hz
                                   * float(self.r_a @ self.r_a)] * 3
                                + [mp.temperature_noise_c ** 2])
+
+    def _constant_noise_diagonal(self, *driven: tuple[slice, float]) -> np.ndarray:
+        """The constant part of a mode's process noise, continuous densities (per second) on
+        the error-state diagonal: the random walks both modes share (T, b_g, b_a, b_m) and the
+        mode's ``driven`` (block, density) pairs. Discretised per step as q dt; the state-
+        dependent parts (d, d_w, rate-proportional terms) are added in the predicts."""
+        q = np.zeros(NE)
+        q[ET], q[EBG], q[EBA], q[EBM] = self.q_temp, self.q_bg, self.q_ba, self.q_bm
+        for block, density in driven:
+            q[block] = density
+        return q
 
     # ------------------------------------------------------------------ state access
 
