@@ -264,3 +264,23 @@ def test_a_non_finite_number_on_the_bus_is_refused_at_decode():
         payload = good.replace(b'"temperature_c":', b'"temperature_c":' + bad + b',"x":', 1)
         with pytest.raises(SchemaError, match="non-finite"):
             VehicleState.from_bytes(payload)
+
+
+def test_a_malformed_state_is_counted_and_the_bridge_keeps_serving(tmp_path):
+    # The schema checks that fields are there, not their lengths: a 2-element euler_deg
+    # used to raise out of the loop (a bridge crash per state, restart after restart).
+    import json
+
+    from gateway.mavlink.bridge import Bridge
+    from gateway.schema import VehicleState
+    cfg = _cfg(tmp_path, endpoints=(), tlog_file="")
+    d = StateSource(cfg, bus=None, trajectory=Trajectory()).state(1.0).to_dict()
+    d["euler_deg"] = [0.0, 0.0]
+    bad = VehicleState.from_bytes(json.dumps(d).encode())
+    b = Bridge(cfg)
+    b.inbox.append((b.clock(), bad))
+    b.step(0.0)
+    assert b.counts["build_error"] >= 1
+    assert b.health().rejects["build_error"] == b.counts["build_error"]
+    assert b.counts["tx"] >= 1                  # HEARTBEAT and the rest still go out
+    b.close()

@@ -350,7 +350,15 @@ class Bridge:
     def _send_due(self, trigger: str, now: float) -> None:
         for msgid in self.sched.messages(trigger):
             if self.sched.due(msgid, now):
-                out = self.tel.build(msgid, now)
+                try:
+                    out = self.tel.build(msgid, now)
+                except Exception as e:  # noqa: BLE001 - a malformed bus message must not stop the loop
+                    # The schema checks fields are present, not their types or lengths.
+                    self.counts["build_error"] += 1
+                    if self.counts["build_error"] <= 10 or self.counts["build_error"] % 1000 == 0:
+                        log.warning("cannot build message %d (%d so far): %r", msgid,
+                                    self.counts["build_error"], e)
+                    continue
                 if out is not None:
                     self.send(out)
 
@@ -436,8 +444,8 @@ class Bridge:
     def health(self) -> DriverHealth:
         rejects = dict(self.security.refused)
         rejects.update({f"param_{k}": v for k, v in self.params.rejects.items()})
-        for k in ("bad_data", "handler_error", "tx_error", "zenoh_undecodable", "statustext_suppressed",
-                  "inbox_dropped"):
+        for k in ("bad_data", "handler_error", "tx_error", "build_error", "zenoh_undecodable",
+                  "statustext_suppressed", "inbox_dropped"):
             if self.counts[k]:
                 rejects[k] = self.counts[k]
         links = {link.endpoint: {"peers": len(link.peers()), "rx_bytes": link.stats.rx_bytes,
