@@ -149,10 +149,12 @@ class _LineReader:
         self.ser, self.c = ser, c
         self.buf = bytearray()
         self.fresh = True   # the next line may be the tail of a word already in flight
+        self.dropping = False  # an overlong line was cut: its rest, up to the LF, is dropped too
 
     def restart(self) -> None:
         self.buf.clear()
         self.fresh = True
+        self.dropping = False
 
     def poll(self) -> list[tuple[float, str]]:
         data = self.ser.read(max(1, self.ser.in_waiting))  # blocks up to the port timeout
@@ -167,6 +169,9 @@ class _LineReader:
                 break
             line = bytes(self.buf[:i]).rstrip(b"\r")
             del self.buf[:i + 1]
+            if self.dropping:
+                self.dropping = False  # the rest of the overlong line: already counted
+                continue
             if self.fresh:
                 self.fresh = False
                 if not line.startswith((b"$", b":")):
@@ -177,6 +182,7 @@ class _LineReader:
         if len(self.buf) > _MAX_LINE:
             self.c.reject("overlong_line", f"{len(self.buf)} bytes without LF")
             self.buf.clear()
+            self.dropping = True
         return out
 
 

@@ -121,3 +121,29 @@ def test_bad_lines_counted_by_reason(cfg):
     for text in ("", "garbage", "$C1.0*", "\x00\xff$C1.0*00", "C1.0*31", "$C400.0*" + icd.tcm2_checksum("C400.0")):
         assert p.feed(0.0, text) is None
     assert dict(p.counters.rejects) == {"empty": 1, "framing": 3, "non_ascii": 1, "out_of_range": 1}
+
+
+def test_overlong_line_is_one_reject(cfg):
+    """A line that lost its LF is cut at _MAX_LINE and counted once; its rest up to the next LF
+    is not parsed as another (framing) reject, and the next word comes through."""
+    from drivers.base import Counters
+    from drivers.runner import _MAX_LINE, _LineReader
+
+    class _Port:
+        def __init__(self, chunks):
+            self.chunks = list(chunks)
+
+        @property
+        def in_waiting(self):
+            return len(self.chunks[0]) if self.chunks else 0
+
+        def read(self, n):
+            return self.chunks.pop(0) if self.chunks else b""
+
+    word = icd.tcm2_format_word({"C": 12.3, "P": 1.0, "R": -2.0})
+    c = Counters("tcm2-test")
+    r = _LineReader(_Port([b"$" + b"1" * (_MAX_LINE + 10), b"111*00\r\n" + word.encode() + b"\r\n"]), c)
+    r.fresh = False
+    lines = [text for _t, text in r.poll() + r.poll()]
+    assert lines == [word]
+    assert dict(c.rejects) == {"overlong_line": 1}
