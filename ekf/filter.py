@@ -85,16 +85,13 @@ EZ0 = 33
 ESI = slice(34, 40)
 NE = 40
 _ND = 12   # error states whose rows of F are not diagonal (v, w, r, theta): the rest of F is fixed
-# Nominal layout: the 14 of ekf/state.py, then b_g, b_a, d, b_m, d_w.
+# Nominal layout: the 14 of ekf/state.py, then b_g, b_a, d, b_m, d_w, g_1..5, z_0, e_si.
 NBG, NBA, ND, NBM = slice(14, 17), slice(17, 20), slice(20, 23), slice(23, 26)
 NDW = slice(26, 29)
 NTG = slice(29, 34)
 NZ0 = 34
 NSI = slice(35, 41)
 NN = 41
-# 14-state Jacobian columns that map one to one onto the error state (all but q).
-_DIRECT = np.r_[0:9]
-
 MODES = ("model", "kinematic")
 _EYES = {m: np.eye(m) for m in range(1, 8)}
 
@@ -171,7 +168,6 @@ class KambaraEKF(ExtendedKalmanFilter):
         self.xn[9] = 1.0
         self.P = np.eye(NE)
         self.F = np.eye(NE)
-        self._A = np.zeros((NE, NE))
         self.mode = "kinematic"
         scale = est.process_noise_scale
         # Continuous process-noise densities (squared), MODELS.md 3's sensor noise and the
@@ -379,16 +375,6 @@ class KambaraEKF(ExtendedKalmanFilter):
         self.P = P
         self.t = t_s
 
-    def _attitude_scale_noise(self, P, w0, w1, w2, dt) -> None:
-        """The gyro's residual scale and misalignment errors (not states) as rate-proportional
-        attitude noise: q_theta_i += (gyro_scale_sd |w|)^2 dt (rad^2/s, 1 s correlation)."""
-        k = self.gyro_scale_sd
-        if k > 0.0:
-            q = k * k * (w0 * w0 + w1 * w1 + w2 * w2) * dt
-            P[9, 9] += q
-            P[10, 10] += q
-            P[11, 11] += q
-
     def set_thrust(self, force_cmd_n, dt: float) -> None:
         """First-order thruster lag (ICD 1, time constant): the model's input follows the
         static thrust of THRUST_CMD as F <- F + (1 - exp(-dt/tau)) (F_cmd - F)."""
@@ -398,10 +384,11 @@ class KambaraEKF(ExtendedKalmanFilter):
 
     def predict_model(self, t_s: float, force_cmd_n) -> None:
         """Vehicle-dynamics step to ``t_s`` (MODELS.md 2, the paper's first-order Euler step):
-        nu += dt (nu_dot(nu, q, F) + [d; 0]), r += dt R v, q <- q (x) exp(w dt),
-        d <- exp(-dt/tau) d.  Error dynamics, F = I + A dt:
+        nu += dt (nu_dot(nu, q, F (1 + g)) + [d; d_w]), r += dt R v, q <- q (x) exp(w dt),
+        d <- exp(-dt/tau_d) d, d_w <- exp(-dt/tau_dw) d_w.  Error dynamics, F = I + A dt:
 
-            d(dnu)/dt = J_nu dnu + J_q Xi(q) dth + [dd; 0]      (VehicleModel.nu_dot_jacobian)
+            d(dnu)/dt = J_nu dnu + J_q Xi(q) dth + [dd; dd_w] + M^-1 B_thr diag(F) dg
+                                                                (VehicleModel.nu_dot_jacobian)
             d(dr)/dt  = R dv - R S(v) dth,   d(dth)/dt = -S(w) dth + dw,   dd: Gauss-Markov
 
         The model Jacobian (and d's force-scaled spread) is re-linearised every
@@ -742,8 +729,9 @@ class KambaraEKF(ExtendedKalmanFilter):
         return math.degrees(roll), math.degrees(pitch), math.degrees(yaw) % 360.0
 
     def healthy(self) -> str:
-        """'' if the state and covariance are finite, the covariance symmetric with a positive
-        diagonal and q unit; else the reason (the estimator then resets)."""
+        """'' if the state and covariance are finite, the covariance has a positive diagonal
+        and q is unit; else the reason (the estimator then resets). Symmetry is not checked
+        here: fuse() re-symmetrises P after every update."""
         xn, P = self.xn, self.P
         if not np.isfinite(xn).all():
             return "non-finite state"
