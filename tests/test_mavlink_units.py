@@ -284,3 +284,19 @@ def test_a_malformed_state_is_counted_and_the_bridge_keeps_serving(tmp_path):
     assert b.health().rejects["build_error"] == b.counts["build_error"]
     assert b.counts["tx"] >= 1                  # HEARTBEAT and the rest still go out
     b.close()
+
+
+def test_an_input_with_fields_of_the_wrong_type_is_counted_not_fatal(tmp_path):
+    from gateway.mavlink.bridge import Bridge
+    from gateway.supervisor import ServiceEvent
+    cfg = _cfg(tmp_path, endpoints=(), tlog_file="")
+    b = Bridge(cfg)
+    sent = []
+    b.statustext = lambda severity, text, now: sent.append((severity, text))
+    b.inbox.append((b.clock(), ServiceEvent(0.0, "loud", "x", "started", "bad severity")))
+    b.inbox.append((b.clock(), ServiceEvent(0.0, 4, "x", "started", "good one")))
+    b.step(0.0)
+    assert b.counts["input_error"] == 1
+    assert b.health().rejects["input_error"] == 1
+    assert sent == [(4, "good one")]            # the next input is still served
+    b.close()

@@ -322,30 +322,40 @@ class Bridge:
         """Everything queued by Zenoh goes into the World; the messages it drives are sent once
         per batch, from the newest input (under overload older states are only counted, so
         the bridge degrades to "latest state at the rates asked" instead of falling behind)."""
-        w = self.world
-        triggers = set()
+        triggers: set[str] = set()
         while self.inbox:
             rx, msg = self.inbox.popleft()
-            if isinstance(msg, VehicleState):
-                w.on_state(msg, rx)
-                triggers.add("state")
-            elif isinstance(msg, EstimatorHealth):
-                w.on_estimator(msg, rx)
-            elif isinstance(msg, DriverHealth):
-                if msg.driver != "mavlink":
-                    w.on_driver(msg, rx)
-            elif ServiceEvent is not None and isinstance(msg, ServiceEvent):
-                # The supervisor's events (component started, crashed, restarted) are written
-                # for STATUSTEXT: MAV_SEVERITY and at most 50 characters.
-                w.events.append((max(0, min(7, int(msg.severity))), msg.text))
-            else:
-                w.on_sample(msg, rx)
-                if isinstance(msg, MotionPakSample):
-                    triggers.add("motionpak")
-                elif isinstance(msg, DepthSample):
-                    triggers.add("depth")
+            try:
+                self._take(msg, rx, triggers)
+            except Exception as e:  # noqa: BLE001 - fields of the wrong type: skip, count
+                self.counts["input_error"] += 1
+                if self.counts["input_error"] <= 10 or self.counts["input_error"] % 1000 == 0:
+                    log.warning("cannot use a %s (%d so far): %r", type(msg).__name__,
+                                self.counts["input_error"], e)
         for trigger in triggers:
             self._send_due(trigger, self.clock())
+
+    def _take(self, msg, rx: float, triggers: set[str]) -> None:
+        """One Zenoh input into the World; adds the triggers it drives."""
+        w = self.world
+        if isinstance(msg, VehicleState):
+            w.on_state(msg, rx)
+            triggers.add("state")
+        elif isinstance(msg, EstimatorHealth):
+            w.on_estimator(msg, rx)
+        elif isinstance(msg, DriverHealth):
+            if msg.driver != "mavlink":
+                w.on_driver(msg, rx)
+        elif ServiceEvent is not None and isinstance(msg, ServiceEvent):
+            # The supervisor's events (component started, crashed, restarted) are written
+            # for STATUSTEXT: MAV_SEVERITY and at most 50 characters.
+            w.events.append((max(0, min(7, int(msg.severity))), msg.text))
+        else:
+            w.on_sample(msg, rx)
+            if isinstance(msg, MotionPakSample):
+                triggers.add("motionpak")
+            elif isinstance(msg, DepthSample):
+                triggers.add("depth")
 
     def _send_due(self, trigger: str, now: float) -> None:
         for msgid in self.sched.messages(trigger):
@@ -444,8 +454,8 @@ class Bridge:
     def health(self) -> DriverHealth:
         rejects = dict(self.security.refused)
         rejects.update({f"param_{k}": v for k, v in self.params.rejects.items()})
-        for k in ("bad_data", "handler_error", "tx_error", "build_error", "zenoh_undecodable",
-                  "statustext_suppressed", "inbox_dropped"):
+        for k in ("bad_data", "handler_error", "tx_error", "build_error", "input_error",
+                  "zenoh_undecodable", "statustext_suppressed", "inbox_dropped"):
             if self.counts[k]:
                 rejects[k] = self.counts[k]
         links = {link.endpoint: {"peers": len(link.peers()), "rx_bytes": link.stats.rx_bytes,
