@@ -222,7 +222,7 @@ class KambaraEKF(ExtendedKalmanFilter):
             self._A_kin[9 + i, 13 + i] = -1.0  # -db_g
         # Kinematic mode: the IMU's white noise drives v (accelerometer) and theta (gyro).
         self._qc_kin = self._constant_noise_diagonal((EV, self.q_accel), (ETH, self.q_gyro))
-        self._r_gyro_sample = self.q_gyro * self.rate_hz
+        self._r_gyro_sample = self.q_gyro * self.rate_hz   # kinematic mode: w's white part, one sample
         # IMU measurement: H rows for gyro (w + b_g), accelerometer (filled per update), T.
         H = np.zeros((7, NE))
         for i in range(3):
@@ -230,6 +230,9 @@ class KambaraEKF(ExtendedKalmanFilter):
             H[3 + i, 16 + i] = 1.0
         H[6, ET] = 1.0
         self._H_imu = H
+        # R of one conversion: a white density N (per sqrt Hz) sampled at rate f has variance
+        # N^2 f. The accelerometer adds the model's white angular-acceleration error seen at the
+        # lever arm (dw/dt x r_a [4.1]), which the process noise puts on w, not on dnu/dt.
         self._R_imu = np.array([self.q_gyro * self.rate_hz] * 3
                                + [self.q_accel * self.rate_hz + self.q_model_ang * self.rate_hz
                                   * float(self.r_a @ self.r_a)] * 3
