@@ -147,6 +147,22 @@ def test_scheduler_rates_groups_and_overrides(tmp_path):
     assert all(s.interval_s(m) is None for m, sp in SPECS.items() if sp.group is not None)
 
 
+def test_a_gcs_cannot_ask_for_more_than_the_configured_rate_range(tmp_path):
+    # SET_MESSAGE_INTERVAL 1 us or REQUEST_DATA_STREAM 65535 Hz: held to the SR0_* range
+    # (mavlink.attitude_rate_hz <= 200 Hz), not a busy loop flooding the radio.
+    cfg = _cfg(tmp_path)
+    s = Scheduler(cfg)
+    att, hb = mav.MAVLINK_MSG_ID_ATTITUDE, mav.MAVLINK_MSG_ID_HEARTBEAT
+    hi = key_range("mavlink.attitude_rate_hz")[1]
+    assert s.set_interval(att, 1) and s.interval_s(att) == pytest.approx(1 / hi)
+    assert s.set_interval(hb, 1) and s.interval_s(hb) == pytest.approx(1 / key_range("mavlink.heartbeat_rate_hz")[1])
+    s.set_interval(att, 0)
+    s.set_group_rate(mav.MAV_DATA_STREAM_EXTRA1, 65535)
+    assert s.interval_s(att) == pytest.approx(1 / hi)
+    sent = sum(s.due(att, k * 1e-4) for k in range(10_000))     # a loop pass every 0.1 ms for 1 s
+    assert sent == pytest.approx(hi, abs=1)
+
+
 def test_params_validate_apply_persist_and_restore(tmp_path):
     cfg = _cfg(tmp_path)
     changes = []

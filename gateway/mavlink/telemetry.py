@@ -22,6 +22,7 @@ SCALED_IMU follows the MotionPak samples and SCALED_PRESSURE the depth samples t
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -29,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ekf.quat import quat_to_rot
-from gateway.config import Config
+from gateway.config import Config, Mavlink
 from gateway.schema import DepthSample, MotionPakSample, Tcm2Sample
 
 from . import mavlink as mav
@@ -324,6 +325,12 @@ class Scheduler:
     def __init__(self, cfg: Config):
         m = cfg.mavlink
         self.group_hz = {g: float(getattr(m, key)) for g, key in GROUPS.items()}
+        # A GCS's REQUEST_DATA_STREAM / SET_MESSAGE_INTERVAL is held to the rate range the
+        # configuration allows for the same group (SR0_*): a 1 us interval would otherwise
+        # turn the bridge loop into a busy loop flooding the link.
+        ranges = {f.name: f.metadata.get("range", (0.0, math.inf)) for f in dataclasses.fields(Mavlink)}
+        self.max_group_hz = {g: ranges[key][1] for g, key in GROUPS.items()}
+        self.max_own_hz = ranges["heartbeat_rate_hz"][1]   # messages without a group
         self.heartbeat_hz = m.heartbeat_rate_hz
         self.override_s: dict[int, float | None] = {}   # msgid -> interval s, None = disabled
         self.next_due: dict[int, float] = {}
@@ -344,7 +351,7 @@ class Scheduler:
         groups = list(GROUPS) if group == mav.MAV_DATA_STREAM_ALL else [group]
         for g in groups:
             if g in self.group_hz:
-                self.group_hz[g] = max(0.0, float(hz))
+                self.group_hz[g] = min(self.max_group_hz[g], max(0.0, float(hz)))
                 for msgid, spec in SPECS.items():
                     if spec.group == g:
                         self.next_due.pop(msgid, None)
@@ -358,7 +365,9 @@ class Scheduler:
         elif interval_us < 0:
             self.override_s[msgid] = None
         else:
-            self.override_s[msgid] = interval_us / 1e6
+            group = SPECS[msgid].group
+            max_hz = self.max_own_hz if group is None else self.max_group_hz[group]
+            self.override_s[msgid] = max(interval_us / 1e6, 1.0 / max_hz)
         self.next_due.pop(msgid, None)
         return True
 
