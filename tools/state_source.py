@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ekf.quat import quat_from_euler, quat_to_rot
+from tools.emulators.background import BackgroundThread
 from gateway.config import Config
 from gateway.schema import (DepthSample, DriverHealth, EstimatorHealth, MotionPakSample, Tcm2Sample,
                             ThrustSample, VehicleState)
@@ -71,7 +72,7 @@ class Trajectory:
                 "v_ned": v_ned, "rates": rates, "f_body": R.T @ (a_ned - np.array([0.0, 0.0, G0]))}
 
 
-class StateSource:
+class StateSource(BackgroundThread):
     """Publishes the trajectory on a Bus from its own thread (start/stop), or step by step."""
 
     def __init__(self, cfg: Config, bus, *, rate_hz: float = 100.0, samples: bool = True,
@@ -83,8 +84,7 @@ class StateSource:
         self.last_reset_reason = ""
         self.published = 0
         self.t0 = time.time()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        self._init_thread("state-source")
         self._n = 0
         self.silent: set[str] = set()   # sensors to stop publishing (tests of "sensor lost")
 
@@ -159,15 +159,8 @@ class StateSource:
                 log.warning("state source: %s", e)
             k += 1
 
-    def start(self) -> "StateSource":
-        self._thread = threading.Thread(target=self.run, args=(self._stop,), name="state-source", daemon=True)
-        self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
+    def _run(self) -> None:  # start()/stop(): tools.emulators.background
+        self.run(self._stop)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -17,8 +17,10 @@ from typing import Iterable
 
 import can
 
+from tools.emulators.background import BackgroundThread
 
-class Adc1Node:
+
+class Adc1Node(BackgroundThread):
     def __init__(self, can_bus: can.BusABC, events: Iterable, speed: float = 1.0):
         if speed <= 0:
             raise ValueError(f"speed must be positive, got {speed}")
@@ -27,19 +29,8 @@ class Adc1Node:
         self.dropped = 0
         self.errors = 0
         self.done = threading.Event()
-        self._stop = threading.Event()
         self._mute_until = 0.0
-        self._thread: threading.Thread | None = None
-
-    def start(self) -> "Adc1Node":
-        self._thread = threading.Thread(target=self._run, name="adc1-node", daemon=True)
-        self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
+        self._init_thread("adc1-node")
 
     def wait(self, timeout: float | None = None) -> bool:
         """Until every event was sent (or stop); True if done."""

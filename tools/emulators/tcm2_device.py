@@ -37,13 +37,14 @@ from pathlib import Path
 from typing import Iterable
 
 from drivers import icd
+from tools.emulators.background import BackgroundThread
 from tools.emulators.frames import Tcm2Reading, tcm2_line
 
 _LC_REPLY = ":lc=H9V9M0.8"   # a plausible last-calibration score
 _ON_OFF = {"e": True, "d": False}
 
 
-class Tcm2Device:
+class Tcm2Device(BackgroundThread):
     def __init__(self, cfg, events: Iterable | None = None, speed: float = 1.0, *, streaming: bool = True,
                  hold_until_go: bool = False):
         t = cfg.sensors.tcm2
@@ -58,8 +59,7 @@ class Tcm2Device:
         self._reset_state(streaming)
         self._master = self._slave = None
         self._lock = threading.Lock()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        self._init_thread("tcm2-device")
         self._mute_until = 0.0
         self.commands: list[str] = []     # every command received, in order
         self.words_sent = 0
@@ -105,15 +105,8 @@ class Tcm2Device:
 
     # ------------------------------------------------------------------ control
 
-    def start(self) -> "Tcm2Device":
-        self._thread = threading.Thread(target=self._run, name="tcm2-device", daemon=True)
-        self._thread.start()
-        return self
-
     def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
+        super().stop()
         with self._lock:
             self._close_pty()
         for p in (self.port, self.port + ".new"):
