@@ -196,6 +196,7 @@ TCM2_CMD_END = "\r"                       # every command ends with CR
 TCM2_REPLY_OK = ":"                       # success; ":<param>=<value>" to a query
 TCM2_ERR_INVALID_COMMAND = 0x010          # E code digit 2 bit0
 TCM2_ERR_INVALID_PARAMETER = 0x040        # E code digit 2 bit2
+TCM2_ERR_MAGNETIC_DISTORTION = 0x001      # E code digit 3 bit0, the one ed=d (alarm off) clears
 TCM2_FIELD_COMMANDS = {"C": "ec", "P": "ep", "R": "er", "X": "ex", "Y": "ey", "Z": "ez", "T": "et"}
 TCM2_CLOCK_MIN_HZ, TCM2_CLOCK_MAX_HZ = 1, 30  # clock=N accepted range (emulator; the ICD sets 10)
 

@@ -26,6 +26,7 @@ pty slave, so it survives unplug/replug) for the driver to open; ``start()`` / `
 """
 from __future__ import annotations
 
+import dataclasses
 import errno
 import os
 import select
@@ -210,9 +211,9 @@ class Tcm2Device(BackgroundThread):
     def _word(self, reading: Tcm2Reading, text: str | None) -> str:
         if text is not None and self._standard():
             return text
-        if not self.distortion_alarm and reading.error_code & 0x001:
-            reading = Tcm2Reading(reading.t_s, reading.heading_deg, reading.pitch_deg, reading.roll_deg,
-                                  reading.field_ut, reading.temperature_c, reading.error_code & ~0x001)
+        if not self.distortion_alarm and reading.error_code & icd.TCM2_ERR_MAGNETIC_DISTORTION:
+            reading = dataclasses.replace(reading,
+                                          error_code=reading.error_code & ~icd.TCM2_ERR_MAGNETIC_DISTORTION)
         fields = "".join(k for k in icd.TCM2_FIELDS if k in self.fields)
         return tcm2_line(reading, fields=fields, sdo=self.sdo)
 
