@@ -147,3 +147,19 @@ def test_overlong_line_is_one_reject(cfg):
     lines = [text for _t, text in r.poll() + r.poll()]
     assert lines == [word]
     assert dict(c.rejects) == {"overlong_line": 1}
+
+
+def test_emulator_distortion_alarm_off_clears_only_e001(cfg):
+    """ed=d: the module leaves the distortion bit out of E; other error bits stay."""
+    from tools.emulators.tcm2_device import Tcm2Device
+    dev = Tcm2Device(cfg, streaming=False)
+    try:
+        dev._command("ed=d")
+        r = Tcm2Reading(0.0, 10.0, 1.0, 2.0, np.array([20.0, 0.0, 40.0]), 20.0, error_code=0x005)
+        word = dev._word(r, None)
+        assert word == tcm2_line(dataclasses.replace(r, error_code=0x004))
+        assert dev._word(dataclasses.replace(r, error_code=0x001), None) == tcm2_line(
+            dataclasses.replace(r, error_code=0))
+        assert r.error_code == 0x005   # the reading itself is not changed
+    finally:
+        dev.stop()
