@@ -24,6 +24,7 @@ and retries every ``reconnect_interval_s`` until it opens again, then restarts t
 """
 from __future__ import annotations
 
+import math
 import termios
 import threading
 import time
@@ -111,7 +112,9 @@ def run_can(cfg: Config, bus, stop: threading.Event, can_bus: can.BusABC | None 
                         dec.zero_depth()
                     if msg is not None:
                         samples = dec.feed(msg)
-                        last_ts, last_mono = msg.timestamp, time.monotonic()
+                        if isinstance(msg.timestamp, (int, float)) and math.isfinite(msg.timestamp):
+                            # A frame with a bad stamp (rejected) must not stop the quiet-bus clock.
+                            last_ts, last_mono = msg.timestamp, time.monotonic()
                     elif last_ts is not None:
                         samples = dec.tick(last_ts + (time.monotonic() - last_mono))
                     else:

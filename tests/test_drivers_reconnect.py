@@ -219,3 +219,46 @@ def test_port_lost_during_start_up_flush_reconnects(cfg, tcm2_events, monkeypatc
         assert rig.last().rejects.get("port_lost") == 1
     finally:
         rig.close()
+
+
+def test_frame_with_bad_timestamp_does_not_stop_the_quiet_bus_clock(cfg):
+    """After a rejected NaN-stamped frame the decoder's clock still runs on a quiet bus: a
+    partial conversion is published live after group_timeout_s, not only at shutdown."""
+    from tools.emulators.frames import AdcConversion, encode_conversion
+
+    class _Bus:  # the Zenoh side, in-process
+        prefix = "test"
+        def __init__(self):
+            self.msgs = []
+        def publish(self, msg, **_):
+            self.msgs.append(msg)
+        def liveliness_token(self, _name):
+            return None
+
+    gyro = encode_conversion(AdcConversion(time.time(), 3, syn.conversion_counts(cfg, 0.0)),
+                             cfg.sensors.motionpak.latency_s)[0]
+    bad = can.Message(timestamp=float("nan"), arbitration_id=icd.MP_ACCEL, data=bytes(8), is_extended_id=False)
+
+    class _Can(can.BusABC):
+        def __init__(self):
+            self.queue = [gyro, bad]
+            super().__init__(channel="fake")
+        def _recv_internal(self, timeout):
+            if self.queue:
+                return self.queue.pop(0), False
+            time.sleep(timeout or 0)
+            return None, False
+        def send(self, msg, timeout=None):
+            pass
+
+    zbus, stop = _Bus(), threading.Event()
+    th = threading.Thread(target=run_can, args=(cfg, zbus, stop, _Can()), daemon=True)
+    th.start()
+    try:
+        assert _wait(lambda: any(isinstance(m, MotionPakSample) for m in zbus.msgs),
+                     timeout=cfg.sensors.motionpak.group_timeout_s + 2.0)
+    finally:
+        stop.set()
+        th.join(timeout=5)
+    (s,) = [m for m in zbus.msgs if isinstance(m, MotionPakSample)]
+    assert s.partial and s.specific_force_body_m_s2 is None
