@@ -110,6 +110,11 @@ class McapRecorder:
         self._thread.start()
         return self
 
+    @property
+    def alive(self) -> bool:
+        """The writer thread is running (False after close() or a write failure)."""
+        return self._thread.is_alive()
+
     def close(self, timeout_s: float = 1.0) -> None:
         """Write what is queued (within timeout_s), finish the file (summary, index)."""
         try:
@@ -203,8 +208,15 @@ class McapRecorder:
                         if self._file.tell() >= rotate_bytes or now - self._opened >= self.rc.rotate_s:
                             self._finish()
                     next_flush = now + flush_every
+        except Exception as e:  # disk full, file system gone: counted, and `alive` says so
+            self.stats.errors += 1
+            log.error("recorder: the writer stopped: %r", e)
         finally:
-            self._finish()
+            try:
+                self._finish()
+            except Exception as e:  # the same disk: at least the chunks already flushed remain
+                self.stats.errors += 1
+                log.error("recorder: cannot finish %s: %r", self.paths[-1] if self.paths else "-", e)
 
 
 # ----------------------------------------------------------------------------- reading
@@ -276,6 +288,11 @@ def record(cfg, bus, stop: threading.Event, out_dir: str, key_expr: str | None =
     try:
         while not stop.wait(0.2):
             if deadline is not None and time.monotonic() >= deadline:
+                break
+            if not rec.alive:
+                # Return: `kambara record` exits 1 (stats.errors), the `run --record`
+                # component is restarted by the supervisor into a new file.
+                log.error("recorder: the writer thread stopped; recording ends")
                 break
             if time.monotonic() - last >= 10.0:
                 last = time.monotonic()

@@ -134,3 +134,52 @@ def test_offer_never_blocks_the_data_path(cfg, tmp_path):
         worst = max(worst, time.perf_counter() - t)
     assert rec.stats.received == 2000 and rec.stats.dropped == 1990
     assert worst < 0.005
+
+
+def test_a_writer_that_fails_is_counted_and_ends_the_recording(cfg, tmp_path):
+    # Disk full when the file opens: the writer thread used to die with errors == 0 and
+    # record() went on "recording" nothing, so `run --record` never restarted it.
+    import errno
+    import threading
+
+    from gateway import recorder as recorder_mod
+
+    def no_space(self):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    class _Sub:
+        def undeclare(self):
+            pass
+
+    class _Session:
+        def declare_subscriber(self, key, handler):
+            handler_box.append(handler)
+            return _Sub()
+
+    class _Bus:
+        prefix = "kambara/test"
+        session = _Session()
+
+    handler_box: list = []
+    orig_open = McapRecorder._open
+    McapRecorder._open = no_space
+    try:
+        stop = threading.Event()
+        threading.Timer(0.3, lambda: handler_box[0](_Sample())).start()
+        t0 = time.monotonic()
+        stats = recorder_mod.record(cfg, _Bus(), stop, str(tmp_path), duration_s=10.0)
+    finally:
+        McapRecorder._open = orig_open
+    assert stats.errors == 1 and stats.written == 0
+    assert time.monotonic() - t0 < 3.0 and not stop.is_set()
+
+
+class _Sample:
+    key_expr = "kambara/test/state"
+    encoding = "application/json"
+    timestamp = None
+
+    class payload:
+        @staticmethod
+        def to_bytes():
+            return b"{}"
