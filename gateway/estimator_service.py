@@ -63,7 +63,11 @@ class EstimatorService:
         except Exception as e:  # the bridge validated it; a stale or foreign key is logged only
             self._error(f"parameter {change.name} ({change.key}) = {change.value} not applied: {e}")
             return
-        changed = self.est.retune(cfg)
+        try:
+            changed = self.est.retune(cfg)
+        except Exception as e:  # the worker must outlive it: a restart would lose the state
+            self._error(f"parameter {change.name} ({change.key}) = {change.value}: retune failed: {e!r}")
+            return
         self.cfg = cfg
         self.params_applied += 1
         log.info("parameter %s (%s) = %s applied live (%d filter values changed)",

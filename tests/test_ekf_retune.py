@@ -59,3 +59,21 @@ def test_param_change_on_zenoh_is_applied_by_the_service(cfg, zenoh_pair):
             pass
     assert svc.params_applied == 1 and svc.errors == 1
     assert svc.est.ekf.gate_p == 0.995 and svc.cfg.estimator.gate_probability == 0.995
+
+
+def test_a_retune_that_raises_is_counted_and_the_service_keeps_its_config(cfg):
+    from gateway.mavlink.messages import ParamChange
+
+    class _NoBus:
+        def publish(self, msg, **names):
+            pass
+
+    svc = EstimatorService(cfg, _NoBus())
+
+    def broken(new_cfg):
+        raise RuntimeError("retune bug")
+    svc.est.retune = broken
+    before = cfg.estimator.process_noise_scale
+    svc.handle(ParamChange(0.0, "KMB_EST_Q_SCALE", "estimator.process_noise_scale", before * 2, before, "t", False))
+    assert svc.errors == 1 and svc.params_applied == 0
+    assert svc.cfg.estimator.process_noise_scale == before
