@@ -38,11 +38,12 @@ def test_service_publishes_state_and_health(cfg, zenoh_pair):
     th = threading.Thread(target=estimator_service.run, args=(cfg, svc_bus, stop), daemon=True)
     th.start()
     time.sleep(0.5)
-    # Paced at 5x real time: Zenoh keeps order per key, not across keys, so a burst would
-    # mix the sensors by more than the reorder window (live data comes at 1x).
+    # Paced at 2x real time: Zenoh keeps order per key, not across keys, so a burst (or a
+    # publisher falling behind on a loaded machine and catching up) would mix the sensors by
+    # more than the reorder window (live data comes at 1x).
     wall0, t0 = time.monotonic(), samples[0].t_s
     for s in samples:
-        lag = (s.t_s - t0) / 5.0 - (time.monotonic() - wall0)
+        lag = (s.t_s - t0) / 2.0 - (time.monotonic() - wall0)
         if lag > 0:
             time.sleep(lag)
         drv_bus.publish(s)
