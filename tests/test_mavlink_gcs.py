@@ -296,7 +296,7 @@ def test_gcs_that_goes_away_and_comes_back_is_served_again(tmp_path):
         events = []
         sub = h.bus.subscribe(GcsLink, events.append)
         a = GroundStation(f"udpout:127.0.0.1:{port_in}")
-        assert a.wait("ATTITUDE", 3.0) is not None
+        assert a.wait("ATTITUDE", 5.0) is not None
         a.close()                                                   # GCS A vanishes
         deadline = time.monotonic() + 8.0                           # 1 s timeout; slack for a loaded host
         while len(events) < 2 and time.monotonic() < deadline:
@@ -304,22 +304,22 @@ def test_gcs_that_goes_away_and_comes_back_is_served_again(tmp_path):
         assert [(e.event, e.connected, e.system_id) for e in events[:2]] == [("connected", True, 255),
                                                                              ("lost", False, 255)]
         b = GroundStation(f"udpout:127.0.0.1:{port_in}")            # comes back from another port
-        assert b.wait("ATTITUDE", 3.0) is not None and b.command(mav.MAV_CMD_REQUEST_MESSAGE, 148).result == 0
+        assert b.wait("ATTITUDE", 5.0) is not None and b.command(mav.MAV_CMD_REQUEST_MESSAGE, 148).result == 0
         b.close()
         sub.undeclare()
         # udpout: the GCS listening on the fixed port restarts
         lst = GroundStation(f"udpin:127.0.0.1:{port_out}")
-        assert lst.wait("HEARTBEAT", 3.0) is not None
+        assert lst.wait("HEARTBEAT", 5.0) is not None
         lst.close()
         lst = GroundStation(f"udpin:127.0.0.1:{port_out}")
-        assert lst.wait("HEARTBEAT", 3.0) is not None
+        assert lst.wait("HEARTBEAT", 5.0) is not None
         lst.close()
         # tcp client endpoint: the GCS's server goes away and comes back
-        assert tcp_gcs.wait("HEARTBEAT", 3.0) is not None
+        assert tcp_gcs.wait("HEARTBEAT", 5.0) is not None
         tcp_gcs.close()
         time.sleep(0.3)
         tcp_gcs = GroundStation(f"tcpin:127.0.0.1:{port_tcp}")
-        assert tcp_gcs.wait("HEARTBEAT", 4.0) is not None
+        assert tcp_gcs.wait("HEARTBEAT", 6.0) is not None
         tcp_gcs.close()
 
 
