@@ -28,13 +28,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from drivers.can_decoder import CanDecoder  # noqa: E402
-from drivers.tcm2 import Tcm2Parser  # noqa: E402
 from ekf.estimator import Estimator  # noqa: E402
 from ekf.quat import euler_from_quat, quat_exp, quat_mult  # noqa: E402
 from gateway.config import load_config  # noqa: E402
 from gateway.schema import MotionPakSample, Tcm2Sample  # noqa: E402
-from tools.replay import Replay  # noqa: E402
+from tools.replay import Replay, decode_events  # noqa: E402
 from tools.sim.run import simulate  # noqa: E402
 
 TARGETS = {"roll": 0.2, "pitch": 0.2, "yaw": 1.0, "depth": 0.02, "u": 0.05, "v": 0.05, "w": 0.05}
@@ -118,16 +116,7 @@ def tcm2_own(samples, T, t0, decl_deg, after_s=CONVERGE_S):
 
 
 def decode(cfg, events):
-    can, tcm = CanDecoder(cfg), Tcm2Parser(cfg)
-    s = []
-    for ev in events:
-        if ev[0] == "can":
-            s += can.feed(ev[2])
-        else:
-            x = tcm.feed(ev[1], ev[3])
-            if x is not None:
-                s.append(x)
-    return s + can.flush()
+    return decode_events(cfg, events)
 
 
 def run_scenario(name, seed, duration_s, cfg):

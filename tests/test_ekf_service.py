@@ -7,25 +7,14 @@ import time
 
 import numpy as np
 
-from drivers.can_decoder import CanDecoder
-from drivers.tcm2 import Tcm2Parser
 from gateway import estimator_service
 from gateway.schema import EstimatorHealth, MotionPakSample, VehicleState
+from tools.replay import decode_events
 from tools.sim.run import simulate
 
 
 def _samples(cfg, duration_s):
-    out = simulate("survey", seed=8, duration_s=duration_s)
-    can, tcm = CanDecoder(cfg), Tcm2Parser(cfg)
-    s = []
-    for ev in out.events:
-        if ev[0] == "can":
-            s += can.feed(ev[2])
-        else:
-            x = tcm.feed(ev[1], ev[3])
-            if x is not None:
-                s.append(x)
-    return s + can.flush()
+    return decode_events(cfg, simulate("survey", seed=8, duration_s=duration_s).events)
 
 
 def test_service_publishes_state_and_health(cfg, zenoh_pair):

@@ -98,6 +98,23 @@ class Replay:
         }
 
 
+def decode_events(cfg: Config, events: Iterable[tuple]) -> list:
+    """Simulator-style events through the drivers' decoders: the samples, in decode order
+    (what the drivers would publish), without the estimator."""
+    from drivers.can_decoder import CanDecoder
+    from drivers.tcm2 import Tcm2Parser
+    can, tcm = CanDecoder(cfg), Tcm2Parser(cfg)
+    out: list = []
+    for ev in events:
+        if ev[0] == "can":
+            out += can.feed(ev[2])
+        else:
+            x = tcm.feed(ev[1], ev[3])
+            if x is not None:
+                out.append(x)
+    return out + can.flush()
+
+
 def merged_captures(can_path, tcm2_path) -> Iterable[tuple]:
     """The two captures as one receive-time-ordered stream of ("can", t, msg) / ("tcm2", t, None, text)."""
     from tools.captures import read_can_log, read_serial_log
