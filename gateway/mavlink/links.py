@@ -97,7 +97,21 @@ class Link:
 
 # ----------------------------------------------------------------------------- UDP
 
-class UdpOut(Link):
+class _UdpLink(Link):
+    """What the UDP links share: one non-blocking datagram socket (``self.sock``)."""
+
+    sock: socket.socket | None = None
+
+    def close(self) -> None:
+        if self.sock:
+            self.sock.close()
+            self.sock = None
+
+    def fds(self) -> list:
+        return [self.sock] if self.sock else []
+
+
+class UdpOut(_UdpLink):
     """Send to a fixed address; read the replies on the same socket."""
 
     def __init__(self, endpoint: str, host: str, port: int):
@@ -113,14 +127,6 @@ class UdpOut(Link):
             self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
         # An ephemeral local port: the GCS learns it from our packets and answers there.
         self.sock.bind(("0.0.0.0", 0))
-
-    def close(self) -> None:
-        if self.sock:
-            self.sock.close()
-            self.sock = None
-
-    def fds(self) -> list:
-        return [self.sock] if self.sock else []
 
     def read(self, fd) -> list[tuple[str, bytes]]:
         out = []
@@ -153,7 +159,7 @@ class UdpOut(Link):
         return [self.peer]
 
 
-class UdpIn(Link):
+class UdpIn(_UdpLink):
     """Listen; serve every sender until it has been silent for ``peer_timeout_s``."""
 
     def __init__(self, endpoint: str, host: str, port: int, peer_timeout_s: float):
@@ -172,14 +178,6 @@ class UdpIn(Link):
     @property
     def port(self) -> int:
         return self.sock.getsockname()[1]
-
-    def close(self) -> None:
-        if self.sock:
-            self.sock.close()
-            self.sock = None
-
-    def fds(self) -> list:
-        return [self.sock] if self.sock else []
 
     def read(self, fd) -> list[tuple[str, bytes]]:
         out, now = [], time.monotonic()
