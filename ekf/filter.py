@@ -118,6 +118,19 @@ def _skew_into(M: np.ndarray, r0: int, c0: int, a0: float, a1: float, a2: float,
     M[r0 + 2, c0 + 1] = s * a0
 
 
+def _position_attitude_rows(A: np.ndarray, R, v0: float, v1: float, v2: float,
+                            w0: float, w1: float, w2: float) -> None:
+    """The error rows both modes share: d(dr)/dt = R dv - R S(v) dth and d(dth)/dt = -S(w) dth
+    (their bias and model-error columns are constant and set once). Element by element:
+    numpy block ops cost more at this size."""
+    for i in range(3):
+        a, b, c = R[3 * i], R[3 * i + 1], R[3 * i + 2]
+        A[6 + i, 0], A[6 + i, 1], A[6 + i, 2] = a, b, c
+        # -(R S(v))_i = -[b v2 - c v1, c v0 - a v2, a v1 - b v0]
+        A[6 + i, 9], A[6 + i, 10], A[6 + i, 11] = c * v1 - b * v2, a * v2 - c * v0, b * v0 - a * v1
+    _skew_into(A, 9, 9, w0, w1, w2, -1.0)
+
+
 def _qmul_exp(q: np.ndarray, r0: float, r1: float, r2: float) -> None:
     """q <- q (x) exp(r) in place (exp of a rotation vector, ekf.quat.quat_exp), renormalised."""
     a = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
@@ -348,11 +361,7 @@ class KambaraEKF(ExtendedKalmanFilter):
         _skew_into(A, 0, 0, w0, w1, w2, -1.0)
         _skew_into(A, 0, 9, k0, k1, k2, G)
         _skew_into(A, 0, 13, v0, v1, v2, -1.0)
-        for i in range(3):
-            a, b, c = R[3 * i], R[3 * i + 1], R[3 * i + 2]
-            A[6 + i, 0], A[6 + i, 1], A[6 + i, 2] = a, b, c
-            A[6 + i, 9], A[6 + i, 10], A[6 + i, 11] = c * v1 - b * v2, a * v2 - c * v0, b * v0 - a * v1
-        _skew_into(A, 9, 9, w0, w1, w2, -1.0)
+        _position_attitude_rows(A, R, v0, v1, v2, w0, w1, w2)
         F = self.F
         np.multiply(A[:_ND], dt, out=F[:_ND])
         F[:_ND] += self._eye[:_ND]
@@ -429,13 +438,7 @@ class KambaraEKF(ExtendedKalmanFilter):
         xn[20:23] *= phi
         phw = math.exp(-dt / self.tau_dw)
         xn[26:29] *= phw
-        # kinematic rows, element by element (numpy block ops cost more at this size)
-        for i in range(3):
-            a, b, c = R[3 * i], R[3 * i + 1], R[3 * i + 2]
-            A[6 + i, 0], A[6 + i, 1], A[6 + i, 2] = a, b, c
-            # -(R S(v))_i = -[b v2 - c v1, c v0 - a v2, a v1 - b v0]
-            A[6 + i, 9], A[6 + i, 10], A[6 + i, 11] = c * v1 - b * v2, a * v2 - c * v0, b * v0 - a * v1
-        _skew_into(A, 9, 9, w0, w1, w2, -1.0)
+        _position_attitude_rows(A, R, v0, v1, v2, w0, w1, w2)
         F = self.F
         np.multiply(A[:_ND], dt, out=F[:_ND])
         F[:_ND] += self._eye[:_ND]
