@@ -144,6 +144,19 @@ def percentiles(lat_s: list[float]) -> tuple[float, float]:
     return float(np.percentile(a, 50)), float(np.percentile(a, 99))
 
 
+def _publish_paced(bus, n: int, rate_hz: float = 100.0) -> dict[int, float]:
+    """Publish n states at rate_hz, roll i * 1 mrad tagging state i; returns i -> send time."""
+    sent: dict[int, float] = {}
+    start = time.monotonic()
+    for i in range(n):
+        due = start + i / rate_hz
+        while time.monotonic() < due:
+            time.sleep(max(0.0, due - time.monotonic()) / 2)
+        sent[i] = time.monotonic()
+        bus.publish(_state(i, i * 0.001))
+    return sent
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=5.0)
@@ -202,15 +215,8 @@ def main(argv=None) -> int:
 
     # latency: 100 Hz, sequence number in the roll
     rx.keep = True
-    sent: dict[int, float] = {}
     n = int(args.seconds * 100)
-    start = time.monotonic()
-    for i in range(n):
-        due = start + i / 100.0
-        while time.monotonic() < due:
-            time.sleep(max(0.0, due - time.monotonic()) / 2)
-        sent[i] = time.monotonic()
-        bus.publish(_state(i, i * 0.001))
+    sent = _publish_paced(bus, n)
     time.sleep(0.5)
     rx.keep = False
     lat = []
@@ -236,14 +242,7 @@ def main(argv=None) -> int:
     ready.wait(20)
     bus = Bus.open(cfg.zenoh, connect=[zenoh_ep])
     time.sleep(0.5)
-    sent = {}
-    start = time.monotonic()
-    for i in range(n):
-        due = start + i / 100.0
-        while time.monotonic() < due:
-            time.sleep(max(0.0, due - time.monotonic()) / 2)
-        sent[i] = time.monotonic()
-        bus.publish(_state(i, i * 0.001))
+    sent = _publish_paced(bus, n)
     time.sleep(0.5)
     blat = []
     for t, data in erx.arrivals:
