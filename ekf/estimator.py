@@ -23,12 +23,11 @@ import math
 from collections import Counter
 from dataclasses import dataclass, field
 
-import numba
 import numpy as np
 
-from drivers.icd import G
-from ekf import kernels
-from ekf.filter import (KambaraEKF, attitude_from_gravity_and_field, tilt_compensated_heading)
+from ekf import conversion as cv
+from ekf.filter import (_HEALTH, Innovation, _mask3, KambaraEKF, attitude_from_gravity_and_field,
+                        tilt_compensated_heading)
 from gateway.config import Config, ConfigError
 from gateway.schema import (DepthSample, EstimatorHealth, MotionPakSample, Tcm2Sample, ThrustSample,
                             VehicleState)
@@ -39,10 +38,8 @@ STATE_COLUMNS = ("t,x,y,z,qw,qx,qy,qz,roll_deg,pitch_deg,yaw_deg,u,v,w,p,q,r,tem
                  "sd_x,sd_y,sd_z,sd_roll_deg,sd_pitch_deg,sd_yaw_deg,sd_u,sd_v,sd_w").split(",")
 SENSORS = ("imu", "depth", "magnetometer", "inclinometer", "euler", "zero_velocity", "zero_rate",
            "velocity_prior")
-_ALL_OK = (True, True, True)
-_ALL_CLIPPED = (True, True, True)
-_NONE_CLIPPED = (False, False, False)
 _ZERO3 = (0.0, 0.0, 0.0)
+_ZERO5 = (0.0,) * 5
 # Order of simultaneous samples: thrust first (it is an input), then the IMU conversion.
 _PRIORITY = {ThrustSample: 0, MotionPakSample: 1, DepthSample: 2, Tcm2Sample: 3}
 
@@ -51,37 +48,6 @@ def _not_finite_or_pd(xn: np.ndarray, dP: np.ndarray) -> bool:
     """The per-row guard: a non-finite state or covariance diagonal (their sum is not
     finite: it also trips if a sum of huge entries overflows), or a diagonal entry <= 0."""
     return not math.isfinite(float(xn.sum()) + float(dP.sum())) or dP.min() <= 0.0
-
-
-@numba.njit(cache=True)
-def _row_values(block, i, t, sd_euler_deg, xn, P):
-    """A :data:`STATE_COLUMNS` row into ``block[i]``: t, the state's position, q, Euler angles
-    (KambaraEKF.euler_deg's kernel), nu, T, their sds and the Euler sds given. True when the
-    state might fail the guard :func:`_not_finite_or_pd` (an entry non-finite or over 1e300,
-    which a sum can overflow from, or a diagonal entry <= 0), which then decides. One
-    compiled pass: the guard's numpy reductions alone cost ~4 us a row from Python."""
-    suspect = False
-    for k in range(xn.shape[0]):
-        if not abs(xn[k]) <= 1e300:
-            suspect = True
-    for k in range(P.shape[0]):
-        if not 0.0 < P[k, k] <= 1e300:
-            suspect = True
-    row = block[i]
-    row[0] = t
-    for k in range(3):                                   # x y z, the position (NED)
-        row[1 + k] = xn[kernels.X_R + k]
-        row[18 + k] = math.sqrt(P[kernels.E_R + k, kernels.E_R + k])
-    for k in range(4):                                   # qw qx qy qz
-        row[4 + k] = xn[kernels.X_Q + k]
-    row[8], row[9], row[10] = kernels.euler_deg(xn)
-    for k in range(6):                                   # u v w p q r, nu
-        row[11 + k] = xn[kernels.X_V + k]
-    row[17] = xn[kernels.X_T]
-    row[21], row[22], row[23] = sd_euler_deg
-    for k in range(3):                                   # sd_u sd_v sd_w
-        row[24 + k] = math.sqrt(P[kernels.E_V + k, kernels.E_V + k])
-    return suspect
 
 
 class StateRows:
@@ -141,7 +107,12 @@ class Estimator:
         self.on_state = on_state
         self.rows = rows
         self.window_s = est.reorder_window_s
-        self.counts = Counts()
+        self._counts = Counts()
+        # The 100 Hz path's configuration and state, in the arrays its compiled step works on
+        # (ekf/conversion.py: the last reading, its clipping, the rest and prior bookkeeping,
+        # the row guard's ages, the state kept for a reset, counters to fold into _counts).
+        self._ec = cv.config_vector(cfg, self.ekf.rate_hz)
+        self._es = cv.state_vector()
         # Samples not yet fused, in release order: sensor time, then _PRIORITY, then arrival
         # (a heap's order on (t, priority, arrival); a sorted list is cheaper, as nearly all
         # arrive in order: an append). A list also keeps retune from replacing it.
@@ -150,42 +121,20 @@ class Estimator:
         self._newest = -math.inf
         self.initialised = False
         self.heading_known = False
-        self._last_imu: MotionPakSample | None = None
-        # The last IMU reading (held when a frame is missing), the sample's own sequences: the
-        # trapezoid and rest arithmetic on 3 floats is cheaper than numpy's per-call cost.
-        self._gyro = (0.0, 0.0, 0.0)
-        self._accel = (0.0, 0.0, -G)
         self._field: np.ndarray | None = None
         self._thrust: ThrustSample | None = None
         self._last_seen: dict[str, float] = {}
         self._last_depth_m: float | None = None
-        self._good = None               # last healthy nominal state (for a reset)
-        self._good_t = -math.inf
         self.mode = "kinematic"
-        self._gyro_clip, self._accel_clip = (False,) * 3, False
-        self._rest_n = max(2, int(round(est.rest_window_s * cfg.sensors.motionpak.rate_hz)))
-        self._rest_w2 = est.rest_rate_rad_s ** 2
-        self._rest_lo, self._rest_hi = (G - est.rest_accel_m_s2) ** 2, (G + est.rest_accel_m_s2) ** 2
-        self._still = 0
         self._depth_rejects = 0
-        self._check_every = 10
         self._tol = est.fuse_time_tolerance_s
-        self._check_age = 0
-        self._prior_due = -math.inf
-        self._prior_interval_s = est.velocity_prior_interval_s
-        self._prior_sd_m_s = est.velocity_prior_sd_m_s
-        self._zero_velocity_sd_m_s = est.zero_velocity_sd_m_s
-        self._zero_rate_sd_rad_s = cfg.sensors.motionpak.gyro_noise_density_rad_s_sqrt_hz * math.sqrt(self.ekf.rate_hz)
         self._thrust_stale_s = est.thrust_stale_s
-        self.at_rest = False
         if est.tcm2_fusion not in ("vector", "euler"):
             raise ConfigError(f"estimator.tcm2_fusion = {est.tcm2_fusion!r}: expected 'vector' or 'euler'")
         self.fusion = est.tcm2_fusion
         self.decl = math.radians(cfg.site.declination_deg)
         self.row: tuple | None = None
-        self._sd_euler = (0.0, 0.0, 0.0)
-        self._sd_every = max(1, int(est.euler_sd_every))
-        self._sd_age = self._sd_every
+        self._es[cv.S_SD_AGE] = self._ec[cv.C_SD_EVERY]   # the first row computes the Euler sds
         self._row_buf = np.zeros((1, len(STATE_COLUMNS)))   # the row of on_state, before its tuple
 
     # ------------------------------------------------------------------ input
@@ -237,7 +186,7 @@ class Estimator:
     def _process(self, s) -> None:
         ekf = self.ekf
         if self.initialised and s.t_s < ekf.t - 1e-9:
-            self.counts.late_dropped += 1
+            self._counts.late_dropped += 1
             return
         kind = type(s)
         if kind is MotionPakSample:
@@ -245,6 +194,7 @@ class Estimator:
         elif kind is ThrustSample:
             self._thrust = s
             self._last_seen["thrust"] = s.t_s
+            self._es[cv.S_FORCE_CMD:cv.S_FORCE_CMD + 5] = self._thrust_force()
         elif not self.initialised:
             if kind is Tcm2Sample and s.field_valid and s.field_body_ut is not None:
                 self._field = np.asarray(s.field_body_ut, dtype=float)
@@ -263,107 +213,75 @@ class Estimator:
             return
         if self.mode == "model":
             ekf.predict_model(t, self._thrust_force())
-        else:
-            ekf.predict_kinematic(t, self._gyro, self._accel, self._gyro_clip, self._accel_clip)
+        else:   # on the last reading, as ekf/conversion.py holds it
+            es = self._es
+            clip = int(es[cv.S_GCLIP])
+            ekf.predict_kinematic(t, es[cv.S_GYRO:cv.S_GYRO + 3].tolist(), es[cv.S_ACCEL:cv.S_ACCEL + 3].tolist(),
+                                  (bool(clip & 1), bool(clip & 2), bool(clip & 4)), bool(es[cv.S_ACLIP]))
 
     def _thrust_force(self):
         th = self._thrust
         if th is None or not th.enabled or th.emergency_stop:
-            return (0.0,) * 5
+            return _ZERO5
         return th.force_n
 
     # ------------------------------------------------------------------ MotionPak
 
     def _imu(self, s: MotionPakSample) -> None:
+        """A conversion: the mode, then ekf/conversion.py's compiled step (predict, the IMU
+        update, the rest aids, the row and its guard)."""
         t = s.t_s
-        counts = self.counts
-        counts.conversions += 1
         self._last_seen["imu"] = t
-        ok = s.valid
-        if ok:
-            gyro, accel = s.rate_body_rad_s, s.specific_force_body_m_s2
-        else:
-            counts.skipped["imu"] += 1
-            gyro = accel = None
         if not self.initialised:
-            if gyro is not None and accel is not None:
+            self._counts.conversions += 1
+            if not s.valid:
+                self._counts.skipped["imu"] += 1
+            elif s.rate_body_rad_s is not None and s.specific_force_body_m_s2 is not None:
                 self._initialise(s)
             return
-        complete = gyro is not None and accel is not None
-        # A missing frame holds the last reading (and counts as clipped for the noise).
-        prev_gyro, prev_accel = self._gyro, self._accel
-        if gyro is None:
-            self._gyro_clip, gyro = _ALL_CLIPPED, prev_gyro
-        else:
-            gc = s.gyro_clipped
-            self._gyro_clip = _NONE_CLIPPED if True not in gc else tuple(gc)
-        if accel is None:
-            self._accel_clip, accel = True, prev_accel
-        else:
-            self._accel_clip = True in s.accel_clipped
-        self._gyro, self._accel = gyro, accel
         self._update_mode(t)
-        dt = t - self.ekf.t
-        kinematic = self.mode == "kinematic"
-        if kinematic:
-            self._kinematic_step(s, t, prev_gyro, prev_accel)
+        flags = cv.F_MODEL if self.mode == "model" else 0
+        if s.valid:
+            flags |= cv.F_VALID
+        g, a, temp = s.rate_body_rad_s, s.specific_force_body_m_s2, s.temperature_c
+        if g is None:
+            g = _ZERO3
         else:
-            self._model_step(s, t)
-        counts.time_in_mode_s[self.mode] += 0.0 if 0.0 > dt else dt   # max(dt, 0.0), NaN kept
-        if complete:
-            self._rest_aids(gyro, accel)
-        if kinematic and t >= self._prior_due and not self.at_rest:
-            self._prior_due = t + self._prior_interval_s
-            self._count(self.ekf.update_velocity("velocity_prior", _ZERO3, self._prior_sd_m_s, gate=False))
-        self._emit(t)
-
-    def _kinematic_step(self, s: MotionPakSample, t: float, prev_gyro, prev_accel) -> None:
-        """IMU-driven predict with trapezoidal inputs (the mean of the last and this
-        conversion), then the temperature."""
-        ekf = self.ekf
-        if not t <= ekf.t:
-            g0, g1, g2 = prev_gyro
-            h0, h1, h2 = self._gyro
-            a0, a1, a2 = prev_accel
-            b0, b1, b2 = self._accel
-            ekf.predict_kinematic(t, (0.5 * (g0 + h0), 0.5 * (g1 + h1), 0.5 * (g2 + h2)),
-                                  (0.5 * (a0 + b0), 0.5 * (a1 + b1), 0.5 * (a2 + b2)),
-                                  self._gyro_clip, self._accel_clip)
-        if s.valid and s.temperature_c is not None:
-            ekf.update_temperature(s.temperature_c)
-
-    def _model_step(self, s: MotionPakSample, t: float) -> None:
-        """Model predict, then the conversion as a measurement (clipped axes left out)."""
-        self._predict_to(t)
-        ok = s.valid
-        gc, ac = s.gyro_clipped, s.accel_clipped
-        gmask = _ALL_OK if True not in gc else tuple(not c for c in gc)
-        amask = _ALL_OK if True not in ac else tuple(not c for c in ac)
-        self._count(self.ekf.update_imu(s.rate_body_rad_s if ok else None, s.specific_force_body_m_s2 if ok else None,
-                                        s.temperature_c if ok else None, gyro_ok=gmask, accel_ok=amask))
-
-    def _rest_aids(self, gyro: tuple, accel: tuple) -> None:
-        """Zero-velocity / zero-rate updates while the IMU says the body is still: |gyro| and
-        | |f| - g | under their thresholds for ``rest_window_s`` in a row."""
-        g0, g1, g2 = gyro
-        a0, a1, a2 = accel
-        if g0 * g0 + g1 * g1 + g2 * g2 < self._rest_w2 and self._rest_lo < a0 * a0 + a1 * a1 + a2 * a2 < self._rest_hi:
-            self._still += 1
+            flags |= cv.F_GYRO
+            gc = s.gyro_clipped
+            if True in gc:
+                flags |= _mask3(gc) << cv.F_GCLIP_SHIFT
+        if a is None:
+            a = _ZERO3
         else:
-            self._still = 0
-        self.at_rest = self._still >= self._rest_n
-        if not self.at_rest:
-            return
+            flags |= cv.F_ACCEL
+            ac = s.accel_clipped
+            if True in ac:
+                flags |= _mask3(ac) << cv.F_ACLIP_SHIFT
+        if temp is None:
+            temp = 0.0
+        else:
+            flags |= cv.F_TEMP
+        sink = self.rows
+        if sink is None:
+            block, i = self._row_buf, 0
+        else:
+            block, i = sink.block, sink.n
+            if i == len(block):
+                block = sink.grow()
         ekf = self.ekf
-        self._count(ekf.update_velocity("zero_velocity", _ZERO3, self._zero_velocity_sd_m_s))
-        self._count(ekf.update_zero_rate(gyro, self._zero_rate_sd_rad_s))
+        g0, g1, g2 = g
+        a0, a1, a2 = a
+        status, ekf.t = cv.conversion(ekf.par, ekf._mem, self._ec, self._es, block, i, t, ekf.t, flags,
+                                      g0, g1, g2, a0, a1, a2, temp)
+        self._emitted(status, t, block, i)
 
     def _update_mode(self, t: float) -> None:
         th = self._thrust
         fresh = th is not None and t - th.t_s <= self._thrust_stale_s and th.enabled and not th.emergency_stop
         want = "model" if fresh else "kinematic"
         if want != self.mode:
-            self.counts.mode_changes += 1
+            self._counts.mode_changes += 1
             log.info("estimator mode %s -> %s at t=%.3f", self.mode, want, t)
             self.mode = want
             if want == "model":
@@ -376,7 +294,7 @@ class Estimator:
     def _depth(self, s: DepthSample) -> None:
         self._last_seen["depth"] = s.t_s
         if not s.valid or s.clipped:
-            self.counts.skipped["depth"] += 1
+            self._counts.skipped["depth"] += 1
             return
         self._predict_to(s.t_s, self._tol)
         self._last_depth_m = s.depth_m
@@ -387,7 +305,7 @@ class Estimator:
             # reading says "depth <= 0", so it corrects the state only if the state is deeper.
             h, _ = ekf.sensors.depth(ekf.xn[:14])
             if h[0] <= s.depth_m:
-                self.counts.skipped["depth_at_surface"] += 1
+                self._counts.skipped["depth_at_surface"] += 1
                 return
         inn = ekf.update_depth(s.depth_m)
         if inn.accepted:
@@ -399,7 +317,7 @@ class Estimator:
             if self._depth_rejects >= self.cfg.estimator.depth_gate_recovery_n:
                 h, _ = ekf.sensors.depth(ekf.xn[:14])
                 ekf.P[8, 8] += (s.depth_m - h[0]) ** 2
-                self.counts.fused["depth_gate_recoveries"] += 1
+                self._counts.fused["depth_gate_recoveries"] += 1
                 self._depth_rejects = 0
                 inn = ekf.update_depth(s.depth_m)
         self._count(inn)
@@ -418,7 +336,7 @@ class Estimator:
             h = math.radians(s.heading_mag_deg) if s.heading_valid and s.heading_mag_deg is not None else None
             tilt = s.tilt_valid and s.pitch_deg is not None and s.roll_deg is not None
             if h is None and not tilt:
-                self.counts.skipped["euler"] += 1
+                self._counts.skipped["euler"] += 1
                 return
             self._count(ekf.update_euler(h, math.radians(s.pitch_deg) if tilt else None,
                                          math.radians(s.roll_deg) if tilt else None))
@@ -426,14 +344,14 @@ class Estimator:
         if field_ok:
             self._count(ekf.update_magnetometer(self._field))
         else:
-            self.counts.skipped["magnetometer"] += 1
+            self._counts.skipped["magnetometer"] += 1
         if self.mode == "model":
             # In kinematic mode the "modelled" specific force is the accelerometer's own, so
             # the compensated inclinometer would say nothing about attitude: skipped there.
             if s.tilt_valid and s.pitch_deg is not None and s.roll_deg is not None:
                 self._count(ekf.update_inclinometer(math.radians(s.pitch_deg), math.radians(s.roll_deg)))
             else:
-                self.counts.skipped["inclinometer"] += 1
+                self._counts.skipped["inclinometer"] += 1
 
     def _seed_heading(self, s: Tcm2Sample, field_ok: bool) -> None:
         """First heading (start or after a reset): tilt-compensated from the field with the
@@ -453,18 +371,19 @@ class Estimator:
 
     def _initialise(self, s: MotionPakSample, reason: str = "") -> None:
         est = self.cfg.estimator
+        es = self._es
         a = np.asarray(s.specific_force_body_m_s2, dtype=float)
         q = attitude_from_gravity_and_field(a, None, self.decl)
-        good = self._good
+        good = es[cv.S_GOOD:cv.S_GOOD + len(self.ekf.xn)] if es[cv.S_GOOD_T] > -math.inf else None
         biases = (good[14:17].copy(), good[17:20].copy(), good[23:26].copy()) if good is not None else None
         self.ekf.initialise(s.t_s, q, depth_m=self._last_depth_m or 0.0,
                             temperature_c=s.temperature_c if s.temperature_c is not None else 20.0,
                             biases=biases, sd={"yaw": math.pi})
         if good is not None:
             self.ekf.xn[6:8] = good[6:8]
-        self._gyro = tuple(s.rate_body_rad_s)
-        self._accel = tuple(s.specific_force_body_m_s2)
-        self._gyro_clip, self._accel_clip = (False,) * 3, False
+        es[cv.S_GYRO:cv.S_GYRO + 3] = s.rate_body_rad_s
+        es[cv.S_ACCEL:cv.S_ACCEL + 3] = s.specific_force_body_m_s2
+        es[cv.S_GCLIP] = es[cv.S_ACLIP] = 0.0
         self.initialised = True
         self.heading_known = False
         self.mode = "kinematic"
@@ -485,30 +404,58 @@ class Estimator:
         changed = transfer_derived(self.ekf, KambaraEKF(old_cfg), KambaraEKF(cfg))
         self.ekf._gate = {}  # chi-square thresholds cached per dimension for the old gate
         changed += transfer_derived(self, Estimator(old_cfg), Estimator(cfg),
-                                    keep=("ekf", "counts", "on_state", "rows"))
+                                    keep=("ekf", "_counts", "_es", "on_state", "rows"))
         self.cfg = self.ekf.cfg = cfg
         return changed
 
     def reset(self, reason: str) -> None:
         """The guard: the filter is re-initialised from the next IMU conversion (attitude from
         gravity, heading from the next field, biases and horizontal position kept)."""
-        self.counts.resets += 1
-        self.counts.last_reset_reason = reason
+        self._counts.resets += 1
+        self._counts.last_reset_reason = reason
         log.warning("estimator reset: %s", reason)
         self.initialised = False
-        self._still = 0
+        self._es[cv.S_STILL] = 0.0
 
     # ------------------------------------------------------------------ output
 
+    @property
+    def counts(self) -> Counts:
+        """The counters, with the compiled step's folded in (ekf/conversion.py K_*)."""
+        es, c = self._es, self._counts
+        if es[cv.K_CONVERSIONS] or es[cv.K_SKIPPED_IMU]:
+            c.conversions += int(es[cv.K_CONVERSIONS])
+            if es[cv.K_SKIPPED_IMU]:
+                c.skipped["imu"] += int(es[cv.K_SKIPPED_IMU])
+            for j, name in enumerate(cv.L_SENSORS):
+                for book, k in ((c.fused, cv.K_FUSED + j), (c.rejected, cv.K_REJECTED + j)):
+                    if es[k]:
+                        book[name] += int(es[k])
+            es[cv.K_CONVERSIONS:cv.K_REJECTED + len(cv.L_SENSORS)] = 0.0
+        modes = ("model", "kinematic")
+        first = int(es[cv.K_TIME_FIRST])
+        for j in ((first - 1, 2 - first) if first else ()):
+            if es[cv.K_TIME_SEEN + j]:
+                c.time_in_mode_s[modes[j]] = float(es[cv.K_TIME_MODEL + j])
+        return c
+
+    def _sync_innovations(self) -> None:
+        """The compiled step's last outcomes onto the filter's last_innovation."""
+        es, last = self._es, self.ekf.last_innovation
+        for j, name in enumerate(cv.L_SENSORS):
+            if es[cv.L_FRESH + j]:
+                last[name] = Innovation(name, float(es[cv.L_NIS + j]), float(es[cv.L_RATIO + j]),
+                                        bool(es[cv.L_OK + j]))
+                es[cv.L_FRESH + j] = 0.0
+
     def _count(self, inn) -> None:
         if inn.accepted:
-            self.counts.fused[inn.sensor] += 1
+            self._counts.fused[inn.sensor] += 1
         else:
-            self.counts.rejected[inn.sensor] += 1
+            self._counts.rejected[inn.sensor] += 1
 
     def _emit(self, t: float) -> None:
-        ekf = self.ekf
-        xn = ekf.xn
+        """The row of time t (ekf/conversion.py emit) outside the compiled step: after a start."""
         sink = self.rows
         if sink is None:
             block, i = self._row_buf, 0
@@ -516,40 +463,27 @@ class Estimator:
             block, i = sink.block, sink.n
             if i == len(block):
                 block = sink.grow()
-        # The full health check (finite, positive diagonal, unit q) every few rows; every row
-        # is checked finite before it leaves (the sum is NaN/Inf if any entry is), the cheap
-        # screen of _row_values first.
-        suspect = _row_values(block, i, t, self._sd_euler, xn, ekf.P)
-        self._check_age += 1
-        why = ""
-        if self._check_age >= self._check_every:
-            self._check_age = 0
-            why = ekf.healthy()
-        elif suspect and _not_finite_or_pd(xn, ekf.P.diagonal()):
-            why = ekf.healthy() or "non-finite state"
-        if why:
+        self._emitted(cv.emit(self._ec, self._es, self.ekf._mem, block, i, t, False), t, block, i)
+
+    def _emitted(self, status: int, t: float, block: np.ndarray, i: int) -> None:
+        """A row written to block[i] with the guard's ``status`` (ekf/conversion.py OK, SUSPECT,
+        BAD): out to the sink or ``on_state``, or a reset. The compiled screen flags a row whose
+        entries might not sum finite; the numpy sum then decides (and the full check names why)."""
+        if status == cv.SUSPECT:
+            ekf = self.ekf
+            why = (ekf.healthy() or "non-finite state") if _not_finite_or_pd(ekf.xn, ekf.P.diagonal()) else ""
+            status = cv.emit(self._ec, self._es, ekf._mem, block, i, t, True) if not why else -1
+        elif status >= cv.BAD:
+            why = _HEALTH[status - cv.BAD]
+        if status:
             self.reset(why)
             self.row = None
             return
-        if t - self._good_t >= 1.0:
-            self._good, self._good_t = xn.copy(), t
-        self._sd_age += 1
-        deg = None
-        if self._sd_age >= self._sd_every:
-            deg, sd = ekf.euler_deg_and_sd()
-            self._sd_euler = (float(sd[0]), float(sd[1]), float(sd[2]))
-            self._sd_age = 0
-            block[i, 21:24] = self._sd_euler
-        if sink is not None:      # the block has the angles already (_row_values)
+        sink = self.rows
+        if sink is not None:
             sink.n = i + 1
             return
-        if deg is None:
-            deg = ekf.euler_deg()
-        row = block.tolist()[0]   # plain floats (one tolist, not 27 numpy scalars): the same values
-        row[0] = t
-        row[8:11] = deg
-        row[21:24] = self._sd_euler
-        row = self.row = tuple(row)
+        row = self.row = tuple(block[0].tolist())   # plain floats (one tolist, not 27 numpy scalars)
         if self.on_state is not None:
             self.on_state(row)
 
@@ -575,6 +509,7 @@ class Estimator:
 
     def health(self, t_s: float) -> EstimatorHealth:
         c = self.counts
+        self._sync_innovations()
         now = self.ekf.t if self.ekf.t is not None else t_s
         return EstimatorHealth(
             t_s=t_s, mode=self.mode,

@@ -141,12 +141,10 @@ def _floats(v):
 
 
 def _record(ekf: KambaraEKF, sensor: str, m: int, nis: float, thr: float, accepted: bool) -> Innovation:
-    """A kernel's update on record: last_innovation, and its rows and outcome for filterpy's
-    y, S, SI and K (read from the work array). A function, not a method: it runs after every
-    update."""
+    """A kernel's update on last_innovation (its rows and outcome, for filterpy's y, S, SI and
+    K, the kernel keeps: MS_LAST_M). A function, not a method: it runs after every update."""
     inn = Innovation(sensor, nis, nis / thr, accepted)
     ekf.last_innovation[sensor] = inn
-    ekf._m, ekf._fused = m, accepted
     return inn
 
 
@@ -154,7 +152,6 @@ class KambaraEKF(ExtendedKalmanFilter):
     """Error-state EKF over [v, w, r, q, T] and the additions of the module docstring."""
 
     def __init__(self, cfg: Config):
-        self._m, self._fused = 0, False   # rows of the last update, and whether it was fused
         super().__init__(dim_x=NE, dim_z=7)
         self.cfg = cfg
         est, mp = cfg.estimator, cfg.sensors.motionpak
@@ -413,6 +410,15 @@ class KambaraEKF(ExtendedKalmanFilter):
                 w[kn.W_S:kn.W_S + m * m].reshape(m, m), w[kn.W_L:kn.W_L + m * m].reshape(m, m),
                 w[kn.W_W:kn.W_W + m * NE].reshape(m, NE))
         return v
+
+    @property
+    def _m(self) -> int:
+        """Rows of the last update (0: none yet); the kernel keeps it (ekf/kernels.py MS_LAST_M)."""
+        return int(self._ms[kn.MS_LAST_M])
+
+    @property
+    def _fused(self) -> bool:
+        return bool(self._ms[kn.MS_LAST_FUSED])
 
     # filterpy's y, S, S^-1 and gain of the last update, read from the work array the kernel
     # left them in (S^-1 and K computed when read: no 100 Hz code needs them). filterpy's

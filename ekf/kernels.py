@@ -143,6 +143,8 @@ MS_JQ = _s(24)           # cached d nu_dot / d q (6x4)
 MS_SD_D2 = _s(3)         # d's variance per axis (force-scaled)
 MS_SD_DW2 = _s(3)        # d_w's variance per axis
 MS_AGE = _s()            # steps since the last re-linearisation; inf: none yet
+MS_LAST_M = _s()         # rows of the last update (0: none yet), for filterpy's y, S, K
+MS_LAST_FUSED = _s()     # and whether it was fused (0/1)
 N_MS = _s.size
 
 # ---------------------------------------------------------------- work array
@@ -1165,6 +1167,8 @@ def update(kind, par, mem, z0, z1, z2, z3, z4, z5, z6, mask, flag):
     else:
         m, gate, scale = mask, flag, z0
     nis, thr, ok = fuse(par, xn, P, work, m, gate, scale)
+    ms[MS_LAST_M] = m
+    ms[MS_LAST_FUSED] = 1.0 if ok else 0.0
     return m, nis, thr, ok
 
 

@@ -170,12 +170,12 @@ def test_mode_follows_the_thrust_command():
     rep = Replay(cfg)
     modes = []
     est = rep.est
-    orig = est._emit
+    orig = est._emitted
 
-    def emit(t):
-        orig(t)
+    def emitted(status, t, block, i):   # every row goes through here
+        orig(status, t, block, i)
         modes.append((t - out.t0_s, est.mode))
-    est._emit = emit
+    est._emitted = emitted
     silent_from = out.t0_s + 30.0
     events = [e for e in out.events if not (e[0] == "can" and e[2].arbitration_id == 0x210 and e[1] > silent_from)]
     rep.run_events(events)

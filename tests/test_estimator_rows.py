@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from conftest import FIXTURES
+from ekf import conversion
 from ekf import estimator as est_mod
 from ekf.estimator import Estimator, StateRows
 from gateway.config import load_config
@@ -53,7 +54,7 @@ def _emitting_estimator():
     est = Estimator(cfg, on_state=lambda r: None)
     est.ekf.initialise(0.0, np.array([1.0, 0.0, 0.0, 0.0]))
     est.initialised = True
-    est._check_age = 0          # a row between the periodic full checks
+    est._es[conversion.S_CHECK_AGE] = 0   # a row between the periodic full checks
     return est
 
 
