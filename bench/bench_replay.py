@@ -6,11 +6,15 @@ Stages, each in us per conversion (best of ``--repeat``):
 - read: both captures parsed and merged on receive time (tools.captures.read_capture: frame
   arrays with the serial lines placed among them; in older trees tools.replay.merged_records
   or merged_captures);
-- decode: the merged captures through CanDecoder / Tcm2Parser, samples collected
-  (drivers.can_decoder.decode_capture: the compiled decoder over whole chunks; in older
-  trees a frame at a time);
-- estimator loop: Estimator.push/flush over those samples minus the time inside the filter;
-- filter: the time inside KambaraEKF's methods (ekf/filter.py, timed by wrapping them);
+- decode: the merged captures through CanDecoder / Tcm2Parser (drivers.can_decoder
+  decode_capture_arrays: the compiled decoder over whole chunks, the CAN samples as rows,
+  ekf/sample_loop.py rows_from_decoder; in older trees sample objects, decode_capture, or a
+  frame at a time);
+- estimator loop: what of the estimator is not in the filter: the Python around the
+  compiled loop (its stops: TCM2 words, starts, mode changes) and, in older trees, the Python
+  per sample;
+- filter: the compiled sample loop (ekf/sample_loop.py run: reorder buffer, predicts,
+  updates, rows) plus KambaraEKF's methods called from Python, each timed by wrapping them;
 - write: the rows to a CSV the way ``kambara replay`` writes them;
 - full: ``replay_files`` end to end (what ``kambara replay`` does), and its x real time.
 
@@ -60,6 +64,11 @@ from tools import captures as captures_mod  # noqa: E402
 from drivers import can_decoder as can_decoder_mod  # noqa: E402
 read_capture = getattr(captures_mod, "read_capture", None)
 decode_capture = getattr(can_decoder_mod, "decode_capture", None)
+decode_capture_arrays = getattr(can_decoder_mod, "decode_capture_arrays", None)
+try:   # the compiled sample loop, where the tree has it
+    from ekf import sample_loop  # noqa: E402
+except ImportError:
+    sample_loop = None
 
 BROAD = Path(__file__).resolve().parents[2] / "shared" / "data" / "broad" / "05_undisturbed_slow_rotation_with_breaks_B"
 
@@ -113,11 +122,17 @@ def decode_records(cfg, records, **kw):
 
 
 def decode_chunks(cfg, chunks):
-    """Samples of tools.captures.read_capture chunks through decode_capture (the batch path)."""
+    """Samples of tools.captures.read_capture chunks through decode_capture (the batch path);
+    where the tree has it, as the replay pushes them: per chunk (CAN rows, TCM2 samples, their
+    places), and the flush's samples."""
     can, tcm = CanDecoder(cfg), Tcm2Parser(cfg)
     out = []
     for ch in chunks:
-        out += decode_capture(can, tcm, ch)
+        if decode_capture_arrays is not None:
+            (O, OF), words, before = decode_capture_arrays(can, tcm, ch)
+            out.append((sample_loop.rows_from_decoder(O, OF), words, before))
+        else:
+            out += decode_capture(can, tcm, ch)
     return out + can.flush()
 
 
@@ -151,13 +166,16 @@ class FilterTimer:
         K = ekf_filter.KambaraEKF
         for name, v in list(vars(K).items()):
             if callable(v) and not name.startswith("__") and name not in ("q", "state14"):
-                self._saved[name] = v
+                self._saved[(K, name)] = v
                 setattr(K, name, self._wrap(v))
+        if sample_loop is not None:
+            self._saved[(sample_loop, "run")] = sample_loop.run
+            sample_loop.run = self._wrap(sample_loop.run)
         return self
 
     def __exit__(self, *exc):
-        for name, v in self._saved.items():
-            setattr(ekf_filter.KambaraEKF, name, v)
+        for (owner, name), v in self._saved.items():
+            setattr(owner, name, v)
 
     @staticmethod
     def overhead_s() -> float:
@@ -178,7 +196,15 @@ def run_estimator(cfg, samples):
         est = Estimator(cfg, rows=rows)
     else:
         est = Estimator(cfg, on_state=rows.append)
-    if hasattr(est, "push_many"):          # as the replay pushes its decoded chunks
+    if hasattr(est, "push_decoded"):       # as the replay pushes its decoded chunks
+        tail = []
+        for item in samples:
+            if isinstance(item, tuple):
+                est.push_decoded(*item)
+            else:
+                tail.append(item)
+        est.push_many(tail)
+    elif hasattr(est, "push_many"):
         est.push_many(samples)
     else:
         push = est.push
@@ -252,7 +278,12 @@ def stages(name, cfg, can_path, tcm2_path, repeat):
         msgs = list(merged_captures(can_path, tcm2_path))
         t_old_dec, old_samples = best(lambda: decode_events(cfg, msgs, frame_decoder="cantools"), repeat)
         res["decode_baseline"] = t_old_dec
-        res["decode_same"] = [s.to_dict() for s in old_samples] == [s.to_dict() for s in samples]
+        if read_capture is not None and decode_capture is not None:   # the same decoder, as objects
+            can, tcm = CanDecoder(cfg), Tcm2Parser(cfg)
+            objects = [s for ch in chunks for s in decode_capture(can, tcm, ch)] + can.flush()
+        else:
+            objects = samples
+        res["decode_same"] = [s.to_dict() for s in old_samples] == [s.to_dict() for s in objects]
     except TypeError:
         pass
     logging.disable(logging.NOTSET)
@@ -263,10 +294,11 @@ def report(r):
     n, span = r["conversions"], r["span_s"]
     us = {k: r[k] / n * 1e6 for k in ("read", "decode", "estimator_loop", "filter", "write", "full")}
     print(f"\n== {r['name']}: {span:.1f} s, {n} conversions, {r['frames']} CAN frames ==")
+    label = {"estimator_loop": "estimator (Py)", "filter": "loop + filter"}
     for k in ("read", "decode", "estimator_loop", "filter", "write"):
-        print(f"  {k:15s} {us[k]:8.1f} us/conversion  {span / r[k] if r[k] else float('inf'):8.0f}x real time")
+        print(f"  {label.get(k, k):15s} {us[k]:8.1f} us/conversion  {span / r[k] if r[k] else float('inf'):8.0f}x real time")
     mine = us["read"] + us["decode"] + us["estimator_loop"] + us["write"]
-    print(f"  {'sum excl filter':15s} {mine:8.1f} us/conversion  {1e6 / RATE_HZ / mine:8.0f}x real time")
+    print(f"  {'sum excl loop':15s} {mine:8.1f} us/conversion  {1e6 / RATE_HZ / mine:8.0f}x real time")
     x = span / r["full"]
     print(f"  {'full replay':15s} {us['full']:8.1f} us/conversion  {x:8.0f}x real time "
           f"(target {TARGET_X:.0f}x: ratio {x / TARGET_X:.2f})")

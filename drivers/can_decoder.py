@@ -206,11 +206,13 @@ class CanDecoder:
         return self._one(t, frame_id, ck.K_DATA, data)
 
     def feed_frames(self, t: np.ndarray, frame_id: np.ndarray, kind: np.ndarray, dlc: np.ndarray,
-                    data: np.ndarray) -> tuple[list[Message], np.ndarray]:
+                    data: np.ndarray, arrays: bool = False) -> tuple[list[Message], np.ndarray]:
         """Many frames at once (a capture, tools.captures.read_can_frames): receive times,
         ids, kinds (drivers.can_kernel K_*: data, error, remote, extended, FD, bad timestamp),
         DLCs and the bytes (N x 8). Returns the samples, in the order :meth:`feed` one frame at
-        a time would have given them, and for each the index of the frame that released it."""
+        a time would have given them, and for each the index of the frame that released it.
+        ``arrays``: the samples as the kernel's output rows instead, (O, OF) calibrated
+        (drivers/can_kernel.py O_*; what the sample objects are built from)."""
         n = len(t)
         FT = np.require(t, np.float64, "CW")
         FID, FK, FDLC = (np.require(a, np.int64, "CW") for a in (frame_id, kind, dlc))
@@ -228,7 +230,7 @@ class CanDecoder:
                 break
             self._grow()
         with gc_paused():
-            return self._drain(frames=True)
+            return self._drain(frames=True, arrays=arrays)
 
     def tick(self, now: float) -> list[Message]:
         """Advance the frame clock without a frame: expire partial conversions, detect node loss."""
@@ -341,8 +343,9 @@ class CanDecoder:
                 rows = max(2 * B[j].shape[0], int(m))
                 B[j], B[j + 1] = _grown(B[j], rows), _grown(B[j + 1], rows)
 
-    def _drain(self, frames: bool = False):
-        """Counters, events and samples out of the kernel's arrays (which the next call empties)."""
+    def _drain(self, frames: bool = False, arrays: bool = False):
+        """Counters, events and samples out of the kernel's arrays (which the next call empties).
+        ``arrays``: the samples as output rows (O, OF), copies."""
         B = self._B
         S = B[0]
         n_touched, n, n_ev = S[ck.S_NORD:ck.S_NEV + 1].tolist()
@@ -355,10 +358,14 @@ class CanDecoder:
         if n_ev:
             self._events(n_ev)
         if n == 0:
+            if arrays:
+                return (B[8][:0].copy(), B[9][:0].copy()), np.zeros(0, dtype=np.int64)
             return ([], np.zeros(0, dtype=np.int64)) if frames else []
         O, OF = B[8][:n], B[9][:n]
         if self._calibrate:
             motionpak.calibrate(O, OF, self._cal)
+        if arrays:
+            return (O.copy(), OF.copy()), O[:, ck.O_FRAME].copy()
         kinds = O[:, ck.O_KIND]
         if n < _ROWS_MAX:  # a few (the live driver): a row at a time
             out = [_SAMPLE[o[0]](o, f) for o, f in zip(O.tolist(), OF.tolist())]
@@ -458,22 +465,41 @@ def decode_capture(can_dec: CanDecoder, tcm2, chunk) -> list[Message]:
         for s in can.flush():
             estimator.push(s)
     """
-    fr = chunk.frames
     with gc_paused():
-        can_out, at = can_dec.feed_frames(fr.t, fr.fid, fr.kind, fr.dlc, fr.data) if len(fr.t) else ([], None)
-        if not chunk.tcm2_t:
+        can_out, words, cut = _decode(can_dec, tcm2, chunk, arrays=False)
+        if not words:
             return can_out
-        words = [(p, s) for p, s in zip(chunk.tcm2_pos.tolist(), tcm2.feed_many(chunk.tcm2_t, chunk.tcm2_text))
-                 if s is not None]
-        if not can_out:
-            return [s for _, s in words]
-        # Line j was received before frame pos[j]: its sample goes before the first CAN sample
-        # that frame (or a later one) released.
-        cut = np.searchsorted(at, [p for p, _ in words], side="left").tolist() if words else []
         out, k0 = [], 0
-        for c, (_, s) in zip(cut, words):
+        for c, s in zip(cut, words):
             out += can_out[k0:c]
             out.append(s)
             k0 = c
         out += can_out[k0:]
         return out
+
+
+def decode_capture_arrays(can_dec: CanDecoder, tcm2, chunk) -> tuple[tuple[np.ndarray, np.ndarray], list, list]:
+    """:func:`decode_capture` with the CAN samples left as the kernel's output rows: ((O, OF),
+    the TCM2 samples, and for each the CAN row it goes before). For a consumer of columns
+    (ekf/sample_loop.py rows_from_decoder): no sample object per CAN sample."""
+    with gc_paused():
+        return _decode(can_dec, tcm2, chunk, arrays=True)
+
+
+def _decode(can_dec: CanDecoder, tcm2, chunk, arrays: bool):
+    """The CAN samples (objects, or (O, OF) given ``arrays``), the TCM2 samples, and the CAN
+    sample index each TCM2 one goes before."""
+    fr = chunk.frames
+    if len(fr.t):
+        can_out, at = can_dec.feed_frames(fr.t, fr.fid, fr.kind, fr.dlc, fr.data, arrays=arrays)
+    else:
+        can_out = (np.zeros((0, ck.O_WIDTH), np.int64), np.zeros((0, ck.OF_WIDTH))) if arrays else []
+        at = np.zeros(0, dtype=np.int64)
+    if not chunk.tcm2_t:
+        return can_out, [], []
+    words = [(p, s) for p, s in zip(chunk.tcm2_pos.tolist(), tcm2.feed_many(chunk.tcm2_t, chunk.tcm2_text))
+             if s is not None]
+    # Line j was received before frame pos[j]: its sample goes before the first CAN sample
+    # that frame (or a later one) released.
+    cut = np.searchsorted(at, [p for p, _ in words], side="left").tolist() if words else []
+    return can_out, [s for _, s in words], cut

@@ -39,6 +39,11 @@ C_ZV_SD = _c()            # zero-velocity update sd, m/s
 C_ZR_SD = _c()            # zero-rate update sd, rad/s
 C_CHECK_EVERY = _c()      # the full health check every this many rows
 C_SD_EVERY = _c()         # the Euler sds every this many rows
+C_WINDOW = _c()           # reorder window, s (ekf/sample_loop.py)
+C_TOL = _c()              # depth/TCM2 this close after the filter time: fused without a predict, s
+C_STALE = _c()            # a THRUST_CMD older than this: kinematic mode, s
+C_DEPTH_SURFACE = _c()    # a depth reading under this (3 sd) may be the surface's zero, m
+C_DEPTH_RECOVERY_N = _c() # this many depth readings gated in a row: the gate re-opens
 N_EC = _c.size
 
 # ---------------------------------------------------------------- state (es)
@@ -56,11 +61,29 @@ S_SD_EULER = _e(3)        # the Euler sds the rows carry, deg
 S_FORCE_CMD = _e(5)       # the thrust command the model takes (zero: disabled, stopped), N
 S_GOOD_T = _e()           # sensor time of the last healthy state kept; -inf: none
 S_GOOD = _e(kn.NN)        # that state (a reset keeps its biases)
+# The sample loop's (ekf/sample_loop.py): the reorder buffer's clocks and extent, the last
+# THRUST_CMD, when each CAN sensor was last seen, the last depth reading.
+S_TAIL_T = _e()           # sensor time of the last sample appended in order; -inf: none
+S_NEWEST = _e()           # the newest sensor time pushed; -inf: none
+S_HEAD = _e()             # the buffer's first row in rb
+S_COUNT = _e()            # rows buffered
+S_HAVE_TH = _e()          # a THRUST_CMD was seen (0/1)
+S_TH_T = _e()             # its sensor time, s
+S_TH_ON = _e()            # enabled and not emergency-stopped (0/1)
+S_SEEN_IMU = _e()         # sensor time each was last seen; -inf: never
+S_SEEN_DEPTH = _e()
+S_HAVE_DEPTH = _e()       # a usable depth reading was seen (0/1)
+S_LAST_DEPTH = _e()       # and its value, m
+S_DEPTH_REJECTS = _e()    # depth readings gated in a row
+S_OUT_STATUS = _e()       # a stop's details for Python: the row's guard status,
+S_OUT = _e(11)            # the sample row (ekf/sample_loop.py R_*)
 # Counters the kernel adds to; the estimator folds them into Counts and zeroes them.
 K_CONVERSIONS = _e()
 K_SKIPPED_IMU = _e()
-K_FUSED = _e(4)           # per L_SENSORS
-K_REJECTED = _e(4)
+K_SKIPPED_DEPTH = _e()
+K_LATE = _e()
+K_FUSED = _e(5)           # per L_SENSORS
+K_REJECTED = _e(5)
 # Totals (never zeroed): time in each mode, and which mode was counted first (1 model, 2 kinematic).
 K_TIME_MODEL = _e()
 K_TIME_KIN = _e()
@@ -68,12 +91,12 @@ K_TIME_FIRST = _e()
 K_TIME_SEEN = _e(2)
 # The last outcome of each update the kernel runs: nis, nis / threshold, accepted, fresh (not
 # yet on the filter's last_innovation).
-L_SENSORS = ("imu", "zero_velocity", "zero_rate", "velocity_prior")
-L_IMU, L_ZV, L_ZR, L_VP = range(4)
-L_NIS = _e(4)
-L_RATIO = _e(4)
-L_OK = _e(4)
-L_FRESH = _e(4)
+L_SENSORS = ("imu", "zero_velocity", "zero_rate", "velocity_prior", "depth")
+L_IMU, L_ZV, L_ZR, L_VP, L_DEPTH = range(5)
+L_NIS = _e(5)
+L_RATIO = _e(5)
+L_OK = _e(5)
+L_FRESH = _e(5)
 N_ES = _e.size
 
 # ---------------------------------------------------------------- flags of a conversion
@@ -104,6 +127,11 @@ def config_vector(cfg, rate_hz: float) -> np.ndarray:
     ec[C_ZR_SD] = cfg.sensors.motionpak.gyro_noise_density_rad_s_sqrt_hz * math.sqrt(rate_hz)
     ec[C_CHECK_EVERY] = 10
     ec[C_SD_EVERY] = max(1, int(est.euler_sd_every))
+    ec[C_WINDOW] = est.reorder_window_s
+    ec[C_TOL] = est.fuse_time_tolerance_s
+    ec[C_STALE] = est.thrust_stale_s
+    ec[C_DEPTH_SURFACE] = 3.0 * cfg.sensors.depth.noise_m
+    ec[C_DEPTH_RECOVERY_N] = est.depth_gate_recovery_n
     return ec
 
 
@@ -111,13 +139,13 @@ def state_vector() -> np.ndarray:
     """A fresh ``es``: nothing held, no prior due yet, no healthy state kept."""
     es = np.zeros(N_ES)
     es[S_ACCEL + 2] = -G
-    es[S_PRIOR_DUE] = -math.inf
-    es[S_GOOD_T] = -math.inf
+    for k in (S_PRIOR_DUE, S_GOOD_T, S_TAIL_T, S_NEWEST, S_TH_T, S_SEEN_IMU, S_SEEN_DEPTH):
+        es[k] = -math.inf
     return es
 
 
 @jit
-def _record(es, l, m, nis, thr, ok):
+def record(es, l, m, nis, thr, ok):
     """An update's outcome (kernels.update's) on record: counted, and kept for the health."""
     if ok:
         es[K_FUSED + l] += 1.0
@@ -252,7 +280,7 @@ def conversion(par, mem, ec, es, block, i, t, tf, flags, g0, g1, g2, a0, a1, a2,
         if m < 0:   # no model Jacobian since the initialisation
             kn.relinearise_mem(par, mem)
             m, nis, thr, ok = kn.update(kn.U_IMU, par, mem, g0, g1, g2, a0, a1, a2, temp, mask, False)
-        _record(es, L_IMU, m, nis, thr, ok)
+        record(es, L_IMU, m, nis, thr, ok)
     k = 0 if model else 1
     if es[K_TIME_SEEN + k] == 0.0:
         es[K_TIME_SEEN + k] = 1.0
@@ -269,13 +297,13 @@ def conversion(par, mem, ec, es, block, i, t, tf, flags, g0, g1, g2, a0, a1, a2,
         if es[S_AT_REST] != 0.0:
             m, nis, thr, ok = kn.update(kn.U_VELOCITY, par, mem, 0.0, 0.0, 0.0, ec[C_ZV_SD], 0.0, 0.0, 0.0,
                                         0, True)
-            _record(es, L_ZV, m, nis, thr, ok)
+            record(es, L_ZV, m, nis, thr, ok)
             m, nis, thr, ok = kn.update(kn.U_ZERO_RATE, par, mem, g0, g1, g2, ec[C_ZR_SD], 0.0, 0.0, 0.0,
                                         0, model)
-            _record(es, L_ZR, m, nis, thr, ok)
+            record(es, L_ZR, m, nis, thr, ok)
     if not model and t >= es[S_PRIOR_DUE] and es[S_AT_REST] == 0.0:
         es[S_PRIOR_DUE] = t + ec[C_PRIOR_INTERVAL]
         m, nis, thr, ok = kn.update(kn.U_VELOCITY, par, mem, 0.0, 0.0, 0.0, ec[C_PRIOR_SD], 0.0, 0.0, 0.0,
                                     0, False)
-        _record(es, L_VP, m, nis, thr, ok)
+        record(es, L_VP, m, nis, thr, ok)
     return emit(ec, es, mem, block, i, t, False), tf

@@ -2,6 +2,10 @@
 NaN/PD guard and the bookkeeping that health reports. The same object runs live
 (gateway/estimator_service.py) and offline (tools/replay.py).
 
+Its per-sample work is compiled (ekf/sample_loop.py: the reorder buffer, THRUST_CMD, depth;
+ekf/conversion.py: a MotionPak conversion); this class drives that loop and does what it
+stops for: the TCM2 words, the start and resets, mode changes, the guard's second opinion.
+
 Timing. Samples are pushed in arrival order; a buffer ordered on sensor time releases them
 once the newest sensor time seen is ``reorder_window_s`` ahead (so a TCM2 word, whose sample time
 is ~55 ms before its last byte arrives, still goes in before the IMU samples after it). The
@@ -26,6 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ekf import conversion as cv
+from ekf import sample_loop as sl
 from ekf.filter import (_HEALTH, Innovation, _mask3, KambaraEKF, attitude_from_gravity_and_field,
                         tilt_compensated_heading)
 from gateway.config import Config, ConfigError
@@ -38,10 +43,7 @@ STATE_COLUMNS = ("t,x,y,z,qw,qx,qy,qz,roll_deg,pitch_deg,yaw_deg,u,v,w,p,q,r,tem
                  "sd_x,sd_y,sd_z,sd_roll_deg,sd_pitch_deg,sd_yaw_deg,sd_u,sd_v,sd_w").split(",")
 SENSORS = ("imu", "depth", "magnetometer", "inclinometer", "euler", "zero_velocity", "zero_rate",
            "velocity_prior")
-_ZERO3 = (0.0, 0.0, 0.0)
-_ZERO5 = (0.0,) * 5
-# Order of simultaneous samples: thrust first (it is an input), then the IMU conversion.
-_PRIORITY = {ThrustSample: 0, MotionPakSample: 1, DepthSample: 2, Tcm2Sample: 3}
+_NO_ROWS = np.zeros((0, sl.RW))
 
 
 def _not_finite_or_pd(xn: np.ndarray, dP: np.ndarray) -> bool:
@@ -106,29 +108,21 @@ class Estimator:
         self.ekf = KambaraEKF(cfg)
         self.on_state = on_state
         self.rows = rows
-        self.window_s = est.reorder_window_s
         self._counts = Counts()
-        # The 100 Hz path's configuration and state, in the arrays its compiled step works on
-        # (ekf/conversion.py: the last reading, its clipping, the rest and prior bookkeeping,
-        # the row guard's ages, the state kept for a reset, counters to fold into _counts).
+        # The compiled sample loop's configuration and state (ekf/conversion.py C_* and S_*:
+        # the reorder buffer's clocks, the last reading and THRUST_CMD, the rest and prior
+        # bookkeeping, the row guard's ages, the state kept for a reset, counters to fold into
+        # _counts) and its reorder buffer: rows of ekf/sample_loop.py R_*, in release order.
         self._ec = cv.config_vector(cfg, self.ekf.rate_hz)
         self._es = cv.state_vector()
-        # Samples not yet fused, in release order: sensor time, then _PRIORITY, then arrival
-        # (a heap's order on (t, priority, arrival); a sorted list is cheaper, as nearly all
-        # arrive in order: an append). A list also keeps retune from replacing it.
-        self._buffer: list = []
-        self._tail_t = -math.inf
-        self._newest = -math.inf
+        self._rb = np.zeros((256, sl.RW))
+        self._objects: dict[int, Tcm2Sample] = {}   # the TCM2 samples buffered, by their rows' R_REF
+        self._next_ref = 0
         self.initialised = False
         self.heading_known = False
         self._field: np.ndarray | None = None
-        self._thrust: ThrustSample | None = None
-        self._last_seen: dict[str, float] = {}
-        self._last_depth_m: float | None = None
+        self._tcm2_seen = -math.inf
         self.mode = "kinematic"
-        self._depth_rejects = 0
-        self._tol = est.fuse_time_tolerance_s
-        self._thrust_stale_s = est.thrust_stale_s
         if est.tcm2_fusion not in ("vector", "euler"):
             raise ConfigError(f"estimator.tcm2_fusion = {est.tcm2_fusion!r}: expected 'vector' or 'euler'")
         self.fusion = est.tcm2_fusion
@@ -141,144 +135,133 @@ class Estimator:
 
     def push(self, sample) -> None:
         """A driver sample in arrival order; fuses whatever the reorder window releases."""
-        self.push_many((sample,))
+        self._run(self._row_of(sample)[None, :])
 
     def push_many(self, samples) -> None:
-        """:meth:`push` each of ``samples`` (in arrival order), the buffer's state in locals
-        (the replay pushes a chunk at a time)."""
-        buf, process, window_s = self._buffer, self._process, self.window_s
-        tail_t, newest = self._tail_t, self._newest
-        try:
-            for sample in samples:
-                t = sample.t_s
-                priority = _PRIORITY[sample.__class__]   # KeyError: not a kind the estimator takes
-                if not buf or t > tail_t:
-                    buf.append(sample)
-                    tail_t = t
-                elif t == tail_t and priority >= _PRIORITY[buf[-1].__class__]:
-                    buf.append(sample)
-                else:
-                    self._insert((t, priority), sample)
-                if t > newest:
-                    newest = t
-                limit = newest - window_s
-                while buf and buf[0].t_s <= limit:
-                    process(buf.pop(0))
-        finally:   # a sample that raises (counted by the service) leaves the buffer consistent
-            self._tail_t, self._newest = tail_t, newest
+        """:meth:`push` each of ``samples`` (in arrival order) in one pass."""
+        if samples:
+            self._run(np.array([self._row_of(s) for s in samples]))
+
+    def push_decoded(self, can_rows: np.ndarray, tcm2_samples=(), before=()) -> None:
+        """:meth:`push_many` of a replay chunk as the decoders left it: ``can_rows`` the CAN
+        samples as rows (ekf/sample_loop.py rows_from_decoder), TCM2 sample k arriving before
+        CAN row ``before[k]``. No sample objects for the 95 % of samples that are CAN."""
+        if len(tcm2_samples):
+            extra = np.array([self._row_of(s) for s in tcm2_samples])
+            can_rows = np.insert(can_rows, np.asarray(before, dtype=np.int64), extra, axis=0)
+        if len(can_rows):
+            self._run(can_rows)
 
     def flush(self) -> None:
         """Fuse everything still buffered (end of a replay)."""
-        buf = self._buffer
-        while buf:
-            self._process(buf.pop(0))
+        self._run(_NO_ROWS, flush=True)
 
-    def _insert(self, key: tuple, sample) -> None:
-        """A sample that arrived out of order: after every buffered one with a key <= its own."""
-        buf = self._buffer
-        i = len(buf)
-        while i and (buf[i - 1].t_s, _PRIORITY[buf[i - 1].__class__]) > key:
-            i -= 1
-        buf.insert(i, sample)
-
-    # ------------------------------------------------------------------ dispatch
-
-    def _process(self, s) -> None:
-        ekf = self.ekf
-        if self.initialised and s.t_s < ekf.t - 1e-9:
-            self._counts.late_dropped += 1
-            return
+    def _row_of(self, s) -> np.ndarray:
+        """A sample as a row of ekf/sample_loop.py R_* (a TCM2 sample is kept aside, by R_REF)."""
         kind = type(s)
+        row = np.zeros(sl.RW)
+        row[sl.R_T] = s.t_s
         if kind is MotionPakSample:
-            self._imu(s)
-        elif kind is ThrustSample:
-            self._thrust = s
-            self._last_seen["thrust"] = s.t_s
-            self._es[cv.S_FORCE_CMD:cv.S_FORCE_CMD + 5] = self._thrust_force()
-        elif not self.initialised:
-            if kind is Tcm2Sample and s.field_valid and s.field_body_ut is not None:
-                self._field = np.asarray(s.field_body_ut, dtype=float)
-            return
+            flags = cv.F_VALID if s.valid else 0
+            g, a, temp = s.rate_body_rad_s, s.specific_force_body_m_s2, s.temperature_c
+            if g is not None:
+                flags |= cv.F_GYRO | _mask3(s.gyro_clipped) << cv.F_GCLIP_SHIFT
+                row[sl.R_V:sl.R_V + 3] = g
+            if a is not None:
+                flags |= cv.F_ACCEL | _mask3(s.accel_clipped) << cv.F_ACLIP_SHIFT
+                row[sl.R_V + 3:sl.R_V + 6] = a
+            if temp is not None:
+                flags |= cv.F_TEMP
+                row[sl.R_V + 6] = temp
+            row[sl.R_KIND], row[sl.R_FLAGS] = sl.K_IMU, flags
         elif kind is DepthSample:
-            self._depth(s)
+            row[sl.R_KIND] = sl.K_DEPTH
+            row[sl.R_FLAGS] = (sl.D_VALID if s.valid else 0) | (sl.D_CLIPPED if s.clipped else 0)
+            row[sl.R_V] = s.depth_m
+        elif kind is ThrustSample:
+            row[sl.R_KIND] = sl.K_THRUST
+            row[sl.R_FLAGS] = 1 if s.enabled and not s.emergency_stop else 0
+            row[sl.R_V:sl.R_V + 5] = s.force_n
         elif kind is Tcm2Sample:
-            self._tcm2(s)
+            row[sl.R_KIND] = sl.K_TCM2
+            row[sl.R_REF] = ref = self._next_ref
+            self._next_ref += 1
+            self._objects[ref] = s
+        else:
+            raise KeyError(kind)   # not a kind the estimator takes
+        return row
+
+    def _run(self, rows: np.ndarray, flush: bool = False) -> None:
+        """ekf/sample_loop.py run over ``rows``, handling its stops, until done."""
+        ekf, es, sink = self.ekf, self._es, self.rows
+        j = 0
+        while True:
+            if sink is None:
+                block, n = self._row_buf, 0
+            else:
+                need = sink.n + len(rows) - j + int(es[cv.S_COUNT]) + 2
+                while len(sink.block) < need:
+                    sink.grow()
+                block, n = sink.block, sink.n
+            flags = ((sl.RUN_INITIALISED if self.initialised else 0) | (sl.RUN_MODEL if self.mode == "model" else 0)
+                     | (sl.RUN_LIVE if sink is None else 0) | (sl.RUN_FLUSH if flush else 0))
+            tf = ekf.t if ekf.t is not None else -math.inf
+            code, j, n, tf = sl.run(ekf.par, ekf._mem, self._ec, es, self._rb, rows, j, block, n, tf, flags)
+            if self.initialised:
+                ekf.t = tf
+            if sink is not None:
+                sink.n = n
+            if code == sl.DONE:
+                return
+            self._stop(code, block, n)
+
+    def _stop(self, code: int, block: np.ndarray, n: int) -> None:
+        """What the compiled loop left to Python (ekf/sample_loop.py STOP_*)."""
+        es = self._es
+        out = es[cv.S_OUT:cv.S_OUT + sl.RW]
+        t = float(out[sl.R_T])
+        if code == sl.STOP_ROW:
+            self._emitted(cv.OK, t, block, 0)
+        elif code == sl.STOP_STATUS:
+            self._emitted(int(es[cv.S_OUT_STATUS]), t, block, n)
+        elif code == sl.STOP_TCM2:
+            s = self._objects.pop(int(out[sl.R_REF]))
+            if self.initialised:
+                self._tcm2(s)
+            elif s.field_valid and s.field_body_ut is not None:
+                self._field = np.asarray(s.field_body_ut, dtype=float)
+        elif code == sl.STOP_MODE:
+            self._update_mode(t)
+        elif code == sl.STOP_IMU:
+            self._imu_start(t, int(out[sl.R_FLAGS]), out[sl.R_V:sl.R_V + 7].tolist())
+        elif code == sl.STOP_DEPTH_SURFACE:
+            self._depth_at_surface(float(out[sl.R_V]))
+        elif code == sl.STOP_DEPTH_RECOVER:
+            self._depth_recover(float(out[sl.R_V]))
+        elif code == sl.STOP_FULL:
+            self._rb = np.concatenate([self._rb, np.zeros_like(self._rb)])
+        else:
+            raise RuntimeError(f"sample loop: unknown stop {code}")
 
     def _predict_to(self, t: float, tolerance_s: float = 0.0) -> None:
-        """Predict to ``t``; a measurement within ``tolerance_s`` of the filter time is fused
-        at the filter time (a DEPTH frame follows its conversion by 0.75 ms: predicting the
-        covariance over that would double the cost for nothing measurable)."""
+        """Predict to ``t`` (ekf/sample_loop.py predict_to: the TCM2's, as the loop's own)."""
         ekf = self.ekf
-        if t <= ekf.t + tolerance_s:
-            return
-        if self.mode == "model":
-            ekf.predict_model(t, self._thrust_force())
-        else:   # on the last reading, as ekf/conversion.py holds it
-            es = self._es
-            clip = int(es[cv.S_GCLIP])
-            ekf.predict_kinematic(t, es[cv.S_GYRO:cv.S_GYRO + 3].tolist(), es[cv.S_ACCEL:cv.S_ACCEL + 3].tolist(),
-                                  (bool(clip & 1), bool(clip & 2), bool(clip & 4)), bool(es[cv.S_ACLIP]))
-
-    def _thrust_force(self):
-        th = self._thrust
-        if th is None or not th.enabled or th.emergency_stop:
-            return _ZERO5
-        return th.force_n
+        ekf.t = sl.predict_to(ekf.par, ekf._mem, self._es, t, ekf.t, tolerance_s, self.mode == "model")
 
     # ------------------------------------------------------------------ MotionPak
 
-    def _imu(self, s: MotionPakSample) -> None:
-        """A conversion: the mode, then ekf/conversion.py's compiled step (predict, the IMU
-        update, the rest aids, the row and its guard)."""
-        t = s.t_s
-        self._last_seen["imu"] = t
-        if not self.initialised:
-            self._counts.conversions += 1
-            if not s.valid:
-                self._counts.skipped["imu"] += 1
-            elif s.rate_body_rad_s is not None and s.specific_force_body_m_s2 is not None:
-                self._initialise(s)
-            return
-        self._update_mode(t)
-        flags = cv.F_MODEL if self.mode == "model" else 0
-        if s.valid:
-            flags |= cv.F_VALID
-        g, a, temp = s.rate_body_rad_s, s.specific_force_body_m_s2, s.temperature_c
-        if g is None:
-            g = _ZERO3
-        else:
-            flags |= cv.F_GYRO
-            gc = s.gyro_clipped
-            if True in gc:
-                flags |= _mask3(gc) << cv.F_GCLIP_SHIFT
-        if a is None:
-            a = _ZERO3
-        else:
-            flags |= cv.F_ACCEL
-            ac = s.accel_clipped
-            if True in ac:
-                flags |= _mask3(ac) << cv.F_ACLIP_SHIFT
-        if temp is None:
-            temp = 0.0
-        else:
-            flags |= cv.F_TEMP
-        sink = self.rows
-        if sink is None:
-            block, i = self._row_buf, 0
-        else:
-            block, i = sink.block, sink.n
-            if i == len(block):
-                block = sink.grow()
-        ekf = self.ekf
-        g0, g1, g2 = g
-        a0, a1, a2 = a
-        status, ekf.t = cv.conversion(ekf.par, ekf._mem, self._ec, self._es, block, i, t, ekf.t, flags,
-                                      g0, g1, g2, a0, a1, a2, temp)
-        self._emitted(status, t, block, i)
+    def _imu_start(self, t: float, flags: int, values: list) -> None:
+        """A conversion while not initialised: the start from it when it is complete."""
+        self._es[cv.S_SEEN_IMU] = t
+        self._counts.conversions += 1
+        if not flags & cv.F_VALID:
+            self._counts.skipped["imu"] += 1
+        elif flags & cv.F_GYRO and flags & cv.F_ACCEL:
+            self._initialise(t, values[0:3], values[3:6], values[6] if flags & cv.F_TEMP else None)
 
     def _update_mode(self, t: float) -> None:
-        th = self._thrust
-        fresh = th is not None and t - th.t_s <= self._thrust_stale_s and th.enabled and not th.emergency_stop
+        es = self._es
+        fresh = es[cv.S_HAVE_TH] != 0.0 and t - es[cv.S_TH_T] <= self._ec[cv.C_STALE] and es[cv.S_TH_ON] != 0.0
         want = "model" if fresh else "kinematic"
         if want != self.mode:
             self._counts.mode_changes += 1
@@ -291,41 +274,42 @@ class Estimator:
 
     # ------------------------------------------------------------------ depth, TCM2
 
-    def _depth(self, s: DepthSample) -> None:
-        self._last_seen["depth"] = s.t_s
-        if not s.valid or s.clipped:
-            self._counts.skipped["depth"] += 1
-            return
-        self._predict_to(s.t_s, self._tol)
-        self._last_depth_m = s.depth_m
+    def _depth_at_surface(self, depth_m: float) -> None:
+        """A depth reading near zero (the loop predicted to it): at the surface a gauge
+        transducer reads (about) zero however high it is, so the reading says "depth <= 0"
+        and corrects the state only if the state is deeper."""
         ekf = self.ekf
-        sd = self.cfg.sensors.depth.noise_m
-        if s.depth_m <= 3.0 * sd:
-            # At the surface a gauge transducer reads (about) zero however high it is: the
-            # reading says "depth <= 0", so it corrects the state only if the state is deeper.
-            h, _ = ekf.sensors.depth(ekf.xn[:14])
-            if h[0] <= s.depth_m:
-                self._counts.skipped["depth_at_surface"] += 1
-                return
-        inn = ekf.update_depth(s.depth_m)
+        h, _ = ekf.sensors.depth(ekf.xn[:14])
+        if h[0] <= depth_m:
+            self._counts.skipped["depth_at_surface"] += 1
+            return
+        self._sync_innovations()      # the loop's last depth outcome goes before this one
+        inn = ekf.update_depth(depth_m)
+        es = self._es
         if inn.accepted:
-            self._depth_rejects = 0
+            es[cv.S_DEPTH_REJECTS] = 0.0
         else:
-            # A spike is one sample; a run of rejections means the state has left the
-            # transducer (a lock-out): widen the depth variance to the innovation and fuse.
-            self._depth_rejects += 1
-            if self._depth_rejects >= self.cfg.estimator.depth_gate_recovery_n:
-                h, _ = ekf.sensors.depth(ekf.xn[:14])
-                ekf.P[8, 8] += (s.depth_m - h[0]) ** 2
-                self._counts.fused["depth_gate_recoveries"] += 1
-                self._depth_rejects = 0
-                inn = ekf.update_depth(s.depth_m)
+            es[cv.S_DEPTH_REJECTS] += 1.0
+            if es[cv.S_DEPTH_REJECTS] >= self._ec[cv.C_DEPTH_RECOVERY_N]:
+                self._depth_recover(depth_m)
+                return
         self._count(inn)
 
-    def _tcm2(self, s: Tcm2Sample) -> None:
-        self._last_seen["tcm2"] = s.t_s
+    def _depth_recover(self, depth_m: float) -> None:
+        """A spike is one sample; a run of rejections means the state has left the transducer
+        (a lock-out): widen the depth variance to the innovation and fuse."""
         ekf = self.ekf
-        self._predict_to(s.t_s, self._tol)
+        self._sync_innovations()
+        h, _ = ekf.sensors.depth(ekf.xn[:14])
+        ekf.P[8, 8] += (depth_m - h[0]) ** 2
+        self._counts.fused["depth_gate_recoveries"] += 1
+        self._es[cv.S_DEPTH_REJECTS] = 0.0
+        self._count(ekf.update_depth(depth_m))
+
+    def _tcm2(self, s: Tcm2Sample) -> None:
+        self._tcm2_seen = s.t_s
+        ekf = self.ekf
+        self._predict_to(s.t_s, self._ec[cv.C_TOL])
         field_ok = s.field_valid and s.field_body_ut is not None
         if field_ok:
             self._field = np.asarray(s.field_body_ut, dtype=float)
@@ -369,32 +353,35 @@ class Estimator:
 
     # ------------------------------------------------------------------ start, reset
 
-    def _initialise(self, s: MotionPakSample, reason: str = "") -> None:
+    def _initialise(self, t: float, rate_body_rad_s, specific_force_body_m_s2, temperature_c) -> None:
+        """Start (or restart after a reset) from a complete conversion at sensor time t:
+        attitude from gravity, heading from the last field, biases and the horizontal
+        position from the last healthy state when there is one."""
         est = self.cfg.estimator
         es = self._es
-        a = np.asarray(s.specific_force_body_m_s2, dtype=float)
+        a = np.asarray(specific_force_body_m_s2, dtype=float)
         q = attitude_from_gravity_and_field(a, None, self.decl)
         good = es[cv.S_GOOD:cv.S_GOOD + len(self.ekf.xn)] if es[cv.S_GOOD_T] > -math.inf else None
         biases = (good[14:17].copy(), good[17:20].copy(), good[23:26].copy()) if good is not None else None
-        self.ekf.initialise(s.t_s, q, depth_m=self._last_depth_m or 0.0,
-                            temperature_c=s.temperature_c if s.temperature_c is not None else 20.0,
+        depth_m = float(es[cv.S_LAST_DEPTH]) if es[cv.S_HAVE_DEPTH] else 0.0
+        self.ekf.initialise(t, q, depth_m=depth_m, temperature_c=temperature_c if temperature_c is not None else 20.0,
                             biases=biases, sd={"yaw": math.pi})
         if good is not None:
             self.ekf.xn[6:8] = good[6:8]
-        es[cv.S_GYRO:cv.S_GYRO + 3] = s.rate_body_rad_s
-        es[cv.S_ACCEL:cv.S_ACCEL + 3] = s.specific_force_body_m_s2
+        es[cv.S_GYRO:cv.S_GYRO + 3] = rate_body_rad_s
+        es[cv.S_ACCEL:cv.S_ACCEL + 3] = specific_force_body_m_s2
         es[cv.S_GCLIP] = es[cv.S_ACLIP] = 0.0
         self.initialised = True
         self.heading_known = False
         self.mode = "kinematic"
         self.ekf.enter_kinematic_mode()
-        self._update_mode(s.t_s)
-        if self._field is not None and not reason:
-            self._seed_heading(Tcm2Sample(t_s=s.t_s, heading_mag_deg=None, pitch_deg=None, roll_deg=None,
+        self._update_mode(t)
+        if self._field is not None:
+            self._seed_heading(Tcm2Sample(t_s=t, heading_mag_deg=None, pitch_deg=None, roll_deg=None,
                                           field_body_ut=list(self._field), temperature_c=None), True)
-        if self._last_depth_m is None:
+        if not es[cv.S_HAVE_DEPTH]:
             self.ekf.P[8, 8] = est.initial_depth_sd_m ** 2
-        self._emit(s.t_s)
+        self._emit(t)
 
     def retune(self, cfg: Config) -> list[str]:
         """Take a new configuration live (a MAVLink parameter set), keeping the state,
@@ -404,7 +391,7 @@ class Estimator:
         changed = transfer_derived(self.ekf, KambaraEKF(old_cfg), KambaraEKF(cfg))
         self.ekf._gate = {}  # chi-square thresholds cached per dimension for the old gate
         changed += transfer_derived(self, Estimator(old_cfg), Estimator(cfg),
-                                    keep=("ekf", "_counts", "_es", "on_state", "rows"))
+                                    keep=("ekf", "_counts", "_es", "_rb", "_objects", "on_state", "rows"))
         self.cfg = self.ekf.cfg = cfg
         return changed
 
@@ -421,17 +408,18 @@ class Estimator:
 
     @property
     def counts(self) -> Counts:
-        """The counters, with the compiled step's folded in (ekf/conversion.py K_*)."""
+        """The counters, with the compiled loop's folded in (ekf/conversion.py K_*)."""
         es, c = self._es, self._counts
-        if es[cv.K_CONVERSIONS] or es[cv.K_SKIPPED_IMU]:
-            c.conversions += int(es[cv.K_CONVERSIONS])
-            if es[cv.K_SKIPPED_IMU]:
-                c.skipped["imu"] += int(es[cv.K_SKIPPED_IMU])
-            for j, name in enumerate(cv.L_SENSORS):
-                for book, k in ((c.fused, cv.K_FUSED + j), (c.rejected, cv.K_REJECTED + j)):
-                    if es[k]:
-                        book[name] += int(es[k])
-            es[cv.K_CONVERSIONS:cv.K_REJECTED + len(cv.L_SENSORS)] = 0.0
+        c.conversions += int(es[cv.K_CONVERSIONS])
+        c.late_dropped += int(es[cv.K_LATE])
+        for book, name, k in ((c.skipped, "imu", cv.K_SKIPPED_IMU), (c.skipped, "depth", cv.K_SKIPPED_DEPTH)):
+            if es[k]:
+                book[name] += int(es[k])
+        for j, name in enumerate(cv.L_SENSORS):
+            for book, k in ((c.fused, cv.K_FUSED + j), (c.rejected, cv.K_REJECTED + j)):
+                if es[k]:
+                    book[name] += int(es[k])
+        es[cv.K_CONVERSIONS:cv.K_REJECTED + len(cv.L_SENSORS)] = 0.0
         modes = ("model", "kinematic")
         first = int(es[cv.K_TIME_FIRST])
         for j in ((first - 1, 2 - first) if first else ()):
@@ -504,8 +492,9 @@ class Estimator:
 
     def sensors_ok(self, t: float) -> dict[str, bool]:
         lost = self.cfg.estimator.sensor_lost_s
-        return {k: (k in self._last_seen and t - self._last_seen[k] <= lost) for k in ("imu", "depth", "tcm2")} | \
-            {"thrust": self.mode == "model"}
+        es = self._es
+        seen = {"imu": es[cv.S_SEEN_IMU], "depth": es[cv.S_SEEN_DEPTH], "tcm2": self._tcm2_seen}
+        return {k: bool(t - seen[k] <= lost) for k in ("imu", "depth", "tcm2")} | {"thrust": self.mode == "model"}
 
     def health(self, t_s: float) -> EstimatorHealth:
         c = self.counts

@@ -112,14 +112,14 @@ def _depth(t, seq, d=1.0):
 
 def test_reorder_buffer_fuses_in_sensor_time_and_drops_late():
     cfg = load_config()
-    est = Estimator(cfg)
-    times = []
-    orig = est._process
+    fused = []                             # (sensor time, filter time before it) of each row and TCM2 word
+    est = Estimator(cfg, on_state=lambda row: fused.append((row[0], row[0])))
+    orig = est._tcm2
 
     def spy(s):
-        times.append(s.t_s)
+        fused.append((s.t_s, est.ekf.t))
         orig(s)
-    est._process = spy
+    est._tcm2 = spy
     # IMU at 100 Hz; TCM2 samples pushed 55 ms after their sample time (as they arrive).
     for k in range(300):
         t = 100.0 + 0.01 * k
@@ -131,8 +131,10 @@ def test_reorder_buffer_fuses_in_sensor_time_and_drops_late():
     est.push(_depth(100.5, 0))          # 2.5 s late: older than the window
     est.flush()
     assert est.counts.late_dropped == 1
-    kept = [t for t in times if t != 100.5]
-    assert kept == sorted(kept)            # everything else went in sensor-time order
+    times = [t for t, _ in fused]
+    assert times == sorted(times)          # rows and TCM2 words went in sensor-time order
+    assert all(before <= t for t, before in fused)   # nothing later was fused before a word
+    assert sum(1 for t, b in fused if b != t) == 30 and len(times) == 300 + 30
     assert est.counts.fused["magnetometer"] > 20 and est.counts.fused["depth"] > 50
 
 
@@ -217,8 +219,9 @@ def test_entering_model_mode_linearises_the_model_at_the_current_state():
     ekf.initialise(0.0, np.array([1.0, 0.0, 0.0, 0.0]))
     est.initialised = True
     ekf.xn[0] = 1.0   # surging at 1 m/s: quadratic drag gives a non-zero d nu_dot / d v
-    est._thrust = ThrustSample(t_s=0.0, seq=0, demand_pct=[0] * 5, force_n=[0.0] * 5, enabled=True,
-                               emergency_stop=False)
+    est.push(ThrustSample(t_s=0.0, seq=0, demand_pct=[0] * 5, force_n=[0.0] * 5, enabled=True,
+                          emergency_stop=False))
+    est.flush()                        # the command taken (ekf/sample_loop.py), nothing else
     est._update_mode(0.0)
     assert est.mode == "model" and cfg.estimator.model_jacobian_every > 1
     ekf.predict_model(0.01, (0.0,) * 5)

@@ -1,61 +1,70 @@
-"""The estimator's reorder buffer releases samples in the order of a heap keyed on (sensor
-time, kind priority, arrival), each once the newest sensor time is the window ahead: random
-arrival jitter, ties in time and priority, samples older than everything already released."""
+"""The estimator's reorder buffer (ekf/sample_loop.py push, releasable, pop: what its compiled
+loop runs) releases samples in the order of a heap keyed on (sensor time, kind priority,
+arrival), each once the newest sensor time is the window ahead: random arrival jitter, ties in
+time and priority, samples older than everything already released, a buffer that has to
+compact and one that fills."""
 from __future__ import annotations
 
 import heapq
 import itertools
 import random
 
-from ekf import estimator as est_mod
-from ekf.estimator import Estimator
+import numpy as np
+
+from ekf import conversion as cv
+from ekf import sample_loop as sl
 from gateway.config import load_config
-from gateway.schema import DepthSample, MotionPakSample, Tcm2Sample, ThrustSample
 
-
-def _sample(kind, t):
-    if kind is MotionPakSample:
-        return MotionPakSample(t_s=t, seq=0, rate_body_rad_s=[0.0] * 3, specific_force_body_m_s2=[0.0, 0.0, -9.8],
-                               temperature_c=20.0, vref_v=2.5, gyro_clipped=[False] * 3,
-                               accel_clipped=[False] * 3, valid=True, partial=False)
-    if kind is DepthSample:
-        return DepthSample(t_s=t, seq=0, depth_m=1.0, pressure_pa=0.0, excitation_v=2.5, valid=True)
-    if kind is Tcm2Sample:
-        return Tcm2Sample(t_s=t, heading_mag_deg=0.0, pitch_deg=0.0, roll_deg=0.0, field_body_ut=[20.0, 0.0, 40.0],
-                          temperature_c=20.0)
-    return ThrustSample(t_s=t, seq=0, demand_pct=[0] * 5, force_n=[0.0] * 5, enabled=False, emergency_stop=False)
+KINDS = (sl.K_THRUST, sl.K_IMU, sl.K_DEPTH, sl.K_TCM2)
 
 
 def _heap_order(samples, window_s):
-    """The reference, the heap the estimator held before: the samples it releases, how many
-    after each push, and the rest in flush order."""
+    """The reference, the heap the estimator once held: the samples (indices) it releases, how
+    many after each push, and the rest in flush order."""
     heap, tick, newest, released, counts = [], itertools.count(), -float("inf"), [], []
-    for s in samples:
-        heapq.heappush(heap, (s.t_s, est_mod._PRIORITY[type(s)], next(tick), s))
-        newest = max(newest, s.t_s)
+    for i, (kind, t) in enumerate(samples):
+        heapq.heappush(heap, (t, kind, next(tick), i))
+        newest = max(newest, t)
         while heap and heap[0][0] <= newest - window_s:
             released.append(heapq.heappop(heap)[3])
         counts.append(len(released))
     return released, counts, [e[3] for e in sorted(heap)]
 
 
+def _buffer_order(samples, ec, capacity):
+    es, rb, out = cv.state_vector(), np.zeros((capacity, sl.RW)), np.zeros(sl.RW)
+    released, counts, full = [], [], 0
+    for i, (kind, t) in enumerate(samples):
+        row = np.zeros(sl.RW)
+        row[sl.R_T], row[sl.R_KIND], row[sl.R_REF] = t, kind, i
+        while not sl.push(es, rb, row):      # as the estimator does on STOP_FULL
+            rb = np.concatenate([rb, np.zeros_like(rb)])
+            full += 1
+        while sl.releasable(ec, es, rb, False):
+            sl.pop(es, rb, out)
+            released.append(int(out[sl.R_REF]))
+        counts.append(len(released))
+    rest = []
+    while sl.releasable(ec, es, rb, True):
+        sl.pop(es, rb, out)
+        rest.append(int(out[sl.R_REF]))
+    return released, counts, rest, full
+
+
 def test_release_order_and_timing_equal_a_heaps():
     rng = random.Random(11)
-    kinds = (MotionPakSample, DepthSample, Tcm2Sample, ThrustSample)
     samples = []
     for k in range(3000):
         t = round(k * 0.004 + rng.choice((0.0, 0.0, 0.0, rng.uniform(-0.3, 0.05))), 3)   # ties on a 1 ms grid
-        samples.append(_sample(rng.choice(kinds), t))
-    est = Estimator(load_config())
-    released = []
-    est._process = released.append            # the order only (the filter is not the point)
-    counts = []
-    for s in samples:
-        est.push(s)
-        counts.append(len(released))
-    ref_released, ref_counts, ref_rest = _heap_order(samples, est.window_s)
-    assert counts == ref_counts
-    assert [id(s) for s in released] == [id(s) for s in ref_released]
-    assert sum(a.t_s > b.t_s for a, b in zip(released, released[1:])) > 100   # late ones did come out late
-    est.flush()
-    assert [id(s) for s in released[len(ref_released):]] == [id(s) for s in ref_rest]
+        samples.append((rng.choice(KINDS), t))
+    cfg = load_config()
+    ec = cv.config_vector(cfg, cfg.sensors.motionpak.rate_hz)
+    ref_released, ref_counts, ref_rest = _heap_order(samples, cfg.estimator.reorder_window_s)
+    for capacity in (16, 4096):            # 16: compacts and grows on the way
+        released, counts, rest, full = _buffer_order(samples, ec, capacity)
+        assert counts == ref_counts
+        assert released == ref_released
+        assert rest == ref_rest
+        assert (full > 0) == (capacity == 16)
+    times = [samples[i][1] for i in released]
+    assert sum(a > b for a, b in zip(times, times[1:])) > 100   # late ones did come out late

@@ -36,6 +36,7 @@ import numba
 import numpy as np
 
 from ekf.estimator import STATE_COLUMNS, Estimator, StateRows
+from ekf.sample_loop import K_DEPTH, K_IMU, K_THRUST, R_KIND, rows_from_decoder
 from gateway.config import Config, load_config
 
 ROW_FORMAT = ",".join(["%.6f"] + ["%.6f"] * 3 + ["%.8f"] * 4 + ["%.4f"] * 3 + ["%.5f"] * 3 + ["%.6f"] * 3
@@ -98,11 +99,30 @@ class Replay:
             self._decoded(out)
 
     def feed_chunk(self, chunk) -> None:
-        """A tools.captures.read_capture chunk, through the compiled decoders (decode_capture),
-        its samples pushed at once."""
-        from drivers.can_decoder import decode_capture
-        self._decoded(decode_capture(self.can, self.tcm2, chunk))
+        """A tools.captures.read_capture chunk, through the compiled decoders, its samples
+        pushed at once: the CAN ones as the decoder's rows, no sample objects
+        (drivers.can_decoder.decode_capture_arrays, ekf/sample_loop.py rows_from_decoder)."""
+        from drivers.can_decoder import decode_capture_arrays
         self.drain()
+        (O, OF), tcm2, before = decode_capture_arrays(self.can, self.tcm2, chunk)
+        rows = rows_from_decoder(O, OF)
+        self._count_kinds(rows[:, R_KIND], tcm2, before)
+        self.est.push_decoded(rows, tcm2, before)
+
+    def _count_kinds(self, kinds: np.ndarray, tcm2: list, before: list) -> None:
+        """:attr:`pushed` of a chunk of rows and TCM2 samples, kinds first seen first (as
+        counting the objects in order would)."""
+        pushed = self.pushed
+        names = {K_IMU: "MotionPakSample", K_DEPTH: "DepthSample", K_THRUST: "ThrustSample"}
+        first = {}
+        for kind in names:
+            hit = np.flatnonzero(kinds == kind)
+            if len(hit):
+                first[names[kind]] = (int(hit[0]), len(hit))
+        if tcm2:
+            first["Tcm2Sample"] = (int(before[0]) - 0.5, len(tcm2))
+        for name, (_, n) in sorted(first.items(), key=lambda kv: kv[1][0]):
+            pushed[name] += n
 
     def feed_tcm2(self, t_s: float, text: str) -> None:
         s = self.tcm2.feed(t_s, text)
