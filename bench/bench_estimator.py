@@ -18,7 +18,6 @@ samples, side by side with agreement figures.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import math
 import sys
 import time
@@ -178,9 +177,12 @@ def print_scenario(r, factor=1.0):
     print(f"roll/pitch better than the TCM2's own inclinometer on every axis: {'yes' if beats else 'NO'}")
     print(f"plain gyro integration from the true start (paper 5.5): {r['gyro_deg_min']:.2f} deg/min")
     sp = r["speed"]
-    print(f"speed: full replay {sp['replay_x']:.0f}x real time ({sp['replay_us_per_conversion']:.0f} us/conversion), "
-          f"decoding alone {sp['decode_x']:.0f}x, filter alone {sp['filter_x']:.0f}x "
-          f"({sp['filter_us_per_conversion']:.0f} us/conversion)")
+    # Wall clock, on the simulator's can.Message events a message at a time (the live
+    # drivers' path), and the estimator pushed a sample object at a time with a row callback
+    # (the live service's path). The file replay's speed is bench/bench_replay.py's.
+    print(f"speed, live paths (wall clock): events through decoders and estimator {sp['replay_x']:.0f}x real time "
+          f"({sp['replay_us_per_conversion']:.0f} us/conversion), decoding alone {sp['decode_x']:.0f}x, "
+          f"estimator alone {sp['filter_x']:.0f}x ({sp['filter_us_per_conversion']:.0f} us/conversion)")
 
 
 def print_faults(r):
@@ -386,7 +388,7 @@ def textbook_comparison(cfg, samples, t_start_s, seconds):
     est.flush()
     fast_s = time.perf_counter() - t
     # textbook
-    thrust = est._thrust
+    thrust = next((s for s in reversed(samples[:i]) if isinstance(s, ThrustSample)), None)   # the estimator's last
     out = []
     t = time.perf_counter()
     for s in seg:

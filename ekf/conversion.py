@@ -82,6 +82,7 @@ K_CONVERSIONS = _e()
 K_SKIPPED_IMU = _e()
 K_SKIPPED_DEPTH = _e()
 K_LATE = _e()
+K_BAD_TIME = _e()         # samples with a non-finite sensor time, dropped
 K_FUSED = _e(5)           # per L_SENSORS
 K_REJECTED = _e(5)
 # Totals (never zeroed): time in each mode, and which mode was counted first (1 model, 2 kinematic).

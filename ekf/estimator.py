@@ -184,9 +184,10 @@ class Estimator:
             row[sl.R_V:sl.R_V + 5] = s.force_n
         elif kind is Tcm2Sample:
             row[sl.R_KIND] = sl.K_TCM2
-            row[sl.R_REF] = ref = self._next_ref
-            self._next_ref += 1
-            self._objects[ref] = s
+            if math.isfinite(s.t_s):   # else the loop drops the row (counted): nothing to keep
+                row[sl.R_REF] = ref = self._next_ref
+                self._next_ref += 1
+                self._objects[ref] = s
         else:
             raise KeyError(kind)   # not a kind the estimator takes
         return row
@@ -412,7 +413,8 @@ class Estimator:
         es, c = self._es, self._counts
         c.conversions += int(es[cv.K_CONVERSIONS])
         c.late_dropped += int(es[cv.K_LATE])
-        for book, name, k in ((c.skipped, "imu", cv.K_SKIPPED_IMU), (c.skipped, "depth", cv.K_SKIPPED_DEPTH)):
+        for book, name, k in ((c.skipped, "imu", cv.K_SKIPPED_IMU), (c.skipped, "depth", cv.K_SKIPPED_DEPTH),
+                              (c.skipped, "bad_time", cv.K_BAD_TIME)):
             if es[k]:
                 book[name] += int(es[k])
         for j, name in enumerate(cv.L_SENSORS):

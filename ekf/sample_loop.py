@@ -4,7 +4,8 @@ that a chunk of a replay (or one live sample) is one call and no Python runs per
 Samples enter as rows of floats (R_*; :func:`rows_from_decoder` builds them from the CAN
 decoder's output arrays, ekf/estimator.py from sample objects). The loop (:func:`run`):
 
-- pushes each row into the buffer, ordered on (sensor time, priority, arrival): thrust first
+- pushes each row into the buffer (one with a non-finite sensor time is counted and dropped:
+  it would hold up the buffer for good), ordered on (sensor time, priority, arrival): thrust first
   (it is an input), then the conversion, the depth, the TCM2 (ekf/estimator.py _PRIORITY);
 - releases the rows the newest sensor time has left ``reorder_window_s`` behind, and on each:
   a row older than the filter time is counted late and dropped; a MotionPak conversion is
@@ -17,6 +18,8 @@ decoder's output arrays, ekf/estimator.py from sample objects). The loop (:func:
   and calls again: the loop resumes where it stopped.
 """
 from __future__ import annotations
+
+import math
 
 import numba
 import numpy as np
@@ -206,7 +209,9 @@ def run(par, mem, ec, es, rb, rows, j, block, n, tf, flags):
                 return STOP_TCM2, j, n, tf
         if j >= rows.shape[0]:
             return DONE, j, n, tf
-        if not push(es, rb, rows[j]):
+        if not math.isfinite(rows[j, R_T]):   # it would never be released, nor what is behind it
+            es[cv.K_BAD_TIME] += 1.0
+        elif not push(es, rb, rows[j]):
             return STOP_FULL, j, n, tf
         j += 1
 

@@ -1,0 +1,75 @@
+"""The compiled sample loop's inputs and its robustness (ekf/sample_loop.py):
+
+- the rows the replay builds from the CAN decoder's arrays (rows_from_decoder) are the rows of
+  the sample objects the same decoder gives (Estimator._row_of), TCM2 words in the same places,
+  on fixtures with lost frames, clipped axes, reference faults and restarts;
+- a sample with a non-finite sensor time is counted and dropped, and the rest is fused as if
+  it had not come (before, it held the reorder buffer up for good).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from conftest import FIXTURES
+from drivers.can_decoder import CanDecoder, decode_capture, decode_capture_arrays
+from drivers.tcm2 import Tcm2Parser
+from ekf import sample_loop as sl
+from ekf.estimator import Estimator, StateRows
+from gateway.config import load_config
+from gateway.schema import Tcm2Sample
+from tools.captures import read_capture
+
+
+@pytest.mark.parametrize("name", ["faults_20s", "manoeuvre_20s"])
+def test_decoder_rows_are_the_sample_objects_rows(name):
+    cfg = load_config()
+    d = FIXTURES / name
+    chunks = list(read_capture(d / "can.log", d / "tcm2.log"))
+    can, tcm2 = CanDecoder(cfg), Tcm2Parser(cfg)
+    objects = [s for ch in chunks for s in decode_capture(can, tcm2, ch)]
+    can, tcm2 = CanDecoder(cfg), Tcm2Parser(cfg)
+    est = Estimator(cfg)
+    from_arrays = []
+    for ch in chunks:
+        (O, OF), words, before = decode_capture_arrays(can, tcm2, ch)
+        rows = sl.rows_from_decoder(O, OF)
+        tcm2_rows = np.array([est._row_of(s) for s in words]).reshape(-1, sl.RW)
+        from_arrays.append(np.insert(rows, np.asarray(before, dtype=np.int64), tcm2_rows, axis=0))
+    got = np.concatenate(from_arrays)
+    ref = Estimator(cfg)
+    want = np.array([ref._row_of(s) for s in objects])
+    kinds = want[:, sl.R_KIND]
+    assert len(got) == len(want) > 2000
+    assert {sl.K_IMU, sl.K_DEPTH, sl.K_THRUST, sl.K_TCM2} <= set(kinds.tolist())
+    np.testing.assert_array_equal(got, want)            # TCM2 refs count up the same way in both
+    if name == "faults_20s":                            # the fixture has lost frames and faults
+        flags = want[kinds == sl.K_IMU, sl.R_FLAGS].astype(int)
+        assert (flags & 1 == 0).sum() > 5 and (flags & 2 == 0).sum() > 0
+
+
+def test_non_finite_sample_time_is_counted_and_dropped():
+    cfg = load_config()
+    d = FIXTURES / "survey_15s"
+    can, tcm2 = CanDecoder(cfg), Tcm2Parser(cfg)
+    samples = [s for ch in read_capture(d / "can.log", d / "tcm2.log") for s in decode_capture(can, tcm2, ch)]
+    samples += can.flush()
+
+    def rows_of(pushed):
+        sink = StateRows()
+        est = Estimator(cfg, rows=sink)
+        for s in pushed:
+            est.push(s)
+        est.flush()
+        return sink.values().copy(), est
+
+    clean, _ = rows_of(samples)
+    bad = [Tcm2Sample(t_s=x, heading_mag_deg=0.0, pitch_deg=0.0, roll_deg=0.0, field_body_ut=[20.0, 0.0, 40.0],
+                      temperature_c=20.0) for x in (math.nan, math.inf)]
+    dirty = samples[:500] + bad[:1] + samples[500:900] + bad[1:] + samples[900:]
+    got, est = rows_of(dirty)
+    assert est.counts.skipped["bad_time"] == 2
+    assert not est._objects                              # nothing kept for the dropped words
+    np.testing.assert_array_equal(got, clean)
