@@ -6,7 +6,7 @@ decoder's output arrays, ekf/estimator.py from sample objects). The loop (:func:
 
 - pushes each row into the buffer (one with a non-finite sensor time is counted and dropped:
   it would hold up the buffer for good), ordered on (sensor time, priority, arrival): thrust first
-  (it is an input), then the conversion, the depth, the TCM2 (ekf/estimator.py _PRIORITY);
+  (it is an input), then the conversion, the depth, the TCM2 (the K_* kinds below);
 - releases the rows the newest sensor time has left ``reorder_window_s`` behind, and on each:
   a row older than the filter time is counted late and dropped; a MotionPak conversion is
   ekf/conversion.py's step; a THRUST_CMD is the model's input from now on; a depth reading is
