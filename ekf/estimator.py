@@ -239,6 +239,8 @@ class Estimator:
             self._depth_at_surface(float(out[sl.R_V]))
         elif code == sl.STOP_DEPTH_RECOVER:
             self._depth_recover(float(out[sl.R_V]))
+        elif code == sl.STOP_TCM2_LATE:
+            del self._objects[int(out[sl.R_REF])]
         elif code == sl.STOP_FULL:
             self._rb = np.concatenate([self._rb, np.zeros_like(self._rb)])
         else:

@@ -50,6 +50,7 @@ STOP_DEPTH_SURFACE = 5    # a depth reading near the surface, predicted to (S_OU
 STOP_DEPTH_RECOVER = 6    # a depth reading gated the N-th time in a row (S_OUT: the row)
 STOP_ROW = 7              # live: a row was written
 STOP_FULL = 8             # the buffer is full: grow rb
+STOP_TCM2_LATE = 9        # a TCM2 word dropped late (counted; S_OUT: its row, R_REF the object's)
 
 
 @jit
@@ -147,6 +148,8 @@ def run(par, mem, ec, es, rb, rows, j, block, n, tf, flags):
             if initialised and t < tf - 1e-9:
                 pop(es, rb, out)
                 es[cv.K_LATE] += 1.0
+                if kind == K_TCM2:     # Python lets go of its object
+                    return STOP_TCM2_LATE, j, n, tf
                 continue
             if kind == K_IMU:
                 if not initialised:

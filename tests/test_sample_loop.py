@@ -4,7 +4,8 @@
   the sample objects the same decoder gives (Estimator._row_of), TCM2 words in the same places,
   on fixtures with lost frames, clipped axes, reference faults and restarts;
 - a sample with a non-finite sensor time is counted and dropped, and the rest is fused as if
-  it had not come (before, it held the reorder buffer up for good).
+  it had not come (before, it held the reorder buffer up for good); a TCM2 word dropped late
+  or for its time leaves nothing behind.
 """
 from __future__ import annotations
 
@@ -67,9 +68,9 @@ def test_non_finite_sample_time_is_counted_and_dropped():
 
     clean, _ = rows_of(samples)
     bad = [Tcm2Sample(t_s=x, heading_mag_deg=0.0, pitch_deg=0.0, roll_deg=0.0, field_body_ut=[20.0, 0.0, 40.0],
-                      temperature_c=20.0) for x in (math.nan, math.inf)]
-    dirty = samples[:500] + bad[:1] + samples[500:900] + bad[1:] + samples[900:]
+                      temperature_c=20.0) for x in (math.nan, math.inf, samples[0].t_s)]
+    dirty = samples[:500] + bad[:1] + samples[500:900] + bad[1:] + samples[900:]   # the last 5 s late
     got, est = rows_of(dirty)
-    assert est.counts.skipped["bad_time"] == 2
+    assert est.counts.skipped["bad_time"] == 2 and est.counts.late_dropped == 1
     assert not est._objects                              # nothing kept for the dropped words
     np.testing.assert_array_equal(got, clean)
