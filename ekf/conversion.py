@@ -222,6 +222,26 @@ def emit(ec, es, mem, block, i, t, screened):
 
 
 @jit
+def predict_to(par, mem, es, t, tf, tol, model):
+    """Predict to t unless it is within ``tol`` after the filter time tf (the depth frame
+    follows its conversion by 0.75 ms): model mode on the thrust command, kinematic mode on the
+    last reading. Returns the filter time."""
+    if t <= tf + tol:
+        return tf
+    dt = t - tf
+    if dt <= 0.0:
+        return tf
+    if model:
+        f = es[S_FORCE_CMD:S_FORCE_CMD + 5]
+        kn.predict_model_mem(par, mem, dt, f[0], f[1], f[2], f[3], f[4])
+    else:
+        kn.predict_kinematic_mem(par, mem, dt, es[S_GYRO], es[S_GYRO + 1], es[S_GYRO + 2],
+                                 es[S_ACCEL], es[S_ACCEL + 1], es[S_ACCEL + 2],
+                                 int(es[S_GCLIP]), es[S_ACLIP] != 0.0)
+    return t
+
+
+@jit
 def conversion(par, mem, ec, es, block, i, t, tf, flags, g0, g1, g2, a0, a1, a2, temp):
     """One conversion at sensor time t (filter time tf) with the reading's F_* ``flags``:
 
@@ -266,10 +286,7 @@ def conversion(par, mem, ec, es, block, i, t, tf, flags, g0, g1, g2, a0, a1, a2,
         if valid and (flags & F_TEMP) != 0:
             kn.update_temperature_mem(par, mem, temp)
     else:
-        if not t <= tf and not dt <= 0.0:
-            f = es[S_FORCE_CMD:S_FORCE_CMD + 5]
-            kn.predict_model_mem(par, mem, dt, f[0], f[1], f[2], f[3], f[4])
-            tf = t
+        tf = predict_to(par, mem, es, t, tf, 0.0, True)
         mask = 0
         if has_g:
             mask = 7 & ~(flags >> F_GCLIP_SHIFT)

@@ -247,9 +247,9 @@ class Estimator:
             raise RuntimeError(f"sample loop: unknown stop {code}")
 
     def _predict_to(self, t: float, tolerance_s: float = 0.0) -> None:
-        """Predict to ``t`` (ekf/sample_loop.py predict_to: the TCM2's, as the loop's own)."""
+        """Predict to ``t`` (ekf/conversion.py predict_to: the TCM2's, as the loop's own)."""
         ekf = self.ekf
-        ekf.t = sl.predict_to(ekf.par, ekf._mem, self._es, t, ekf.t, tolerance_s, self.mode == "model")
+        ekf.t = cv.predict_to(ekf.par, ekf._mem, self._es, t, ekf.t, tolerance_s, self.mode == "model")
 
     # ------------------------------------------------------------------ MotionPak
 

@@ -110,26 +110,6 @@ def releasable(ec, es, rb, flush):
 
 
 @jit
-def predict_to(par, mem, es, t, tf, tol, model):
-    """Predict to t unless it is within ``tol`` after the filter time tf (the depth frame
-    follows its conversion by 0.75 ms): model mode on the thrust command, kinematic mode on the
-    last reading. Returns the filter time."""
-    if t <= tf + tol:
-        return tf
-    dt = t - tf
-    if dt <= 0.0:
-        return tf
-    if model:
-        f = es[cv.S_FORCE_CMD:cv.S_FORCE_CMD + 5]
-        kn.predict_model_mem(par, mem, dt, f[0], f[1], f[2], f[3], f[4])
-    else:
-        kn.predict_kinematic_mem(par, mem, dt, es[cv.S_GYRO], es[cv.S_GYRO + 1], es[cv.S_GYRO + 2],
-                                 es[cv.S_ACCEL], es[cv.S_ACCEL + 1], es[cv.S_ACCEL + 2],
-                                 int(es[cv.S_GCLIP]), es[cv.S_ACLIP] != 0.0)
-    return t
-
-
-@jit
 def run(par, mem, ec, es, rb, rows, j, block, n, tf, flags):
     """Push rows[j:] and process what the buffer releases (module docstring); rows go to
     block[n:]. Returns (DONE or a STOP_*, the next row to push, the rows written, the filter
@@ -188,7 +168,7 @@ def run(par, mem, ec, es, rb, rows, j, block, n, tf, flags):
                 if not fl & D_VALID or fl & D_CLIPPED:
                     es[cv.K_SKIPPED_DEPTH] += 1.0
                     continue
-                tf = predict_to(par, mem, es, t, tf, ec[cv.C_TOL], model)
+                tf = cv.predict_to(par, mem, es, t, tf, ec[cv.C_TOL], model)
                 z = out[R_V]
                 es[cv.S_HAVE_DEPTH] = 1.0
                 es[cv.S_LAST_DEPTH] = z
