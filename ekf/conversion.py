@@ -146,17 +146,23 @@ def state_vector() -> np.ndarray:
 
 
 @jit
+def outcome(es, l, nis, thr, ok):
+    """Update l's (L_*) last outcome, kept for the health message's test ratios."""
+    es[L_NIS + l] = nis
+    es[L_RATIO + l] = nis / thr
+    es[L_OK + l] = 1.0 if ok else 0.0
+    es[L_FRESH + l] = 1.0
+
+
+@jit
 def record(es, l, m, nis, thr, ok):
-    """An update's outcome (kernels.update's) on record: counted, and kept for the health."""
+    """An update's result (kernels.update's) on record: counted, and its outcome kept."""
     if ok:
         es[K_FUSED + l] += 1.0
     else:
         es[K_REJECTED + l] += 1.0
     if m > 0:
-        es[L_NIS + l] = nis
-        es[L_RATIO + l] = nis / thr
-        es[L_OK + l] = 1.0 if ok else 0.0
-        es[L_FRESH + l] = 1.0
+        outcome(es, l, nis, thr, ok)
 
 
 @jit

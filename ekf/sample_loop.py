@@ -110,6 +110,33 @@ def releasable(ec, es, rb, flush):
 
 
 @jit
+def depth(par, mem, ec, es, t, flags, z, tf, model):
+    """A depth reading z (m) at sensor time t, initialised: skipped if flagged invalid or
+    clipped; else predicted to (within the tolerance: at the filter time), gated and fused.
+    Returns (DONE, or the stop whose rest Python does: near the surface, or the gate's
+    recovery after C_DEPTH_RECOVERY_N rejections in a row; the filter time)."""
+    es[cv.S_SEEN_DEPTH] = t
+    if not flags & D_VALID or flags & D_CLIPPED:
+        es[cv.K_SKIPPED_DEPTH] += 1.0
+        return DONE, tf
+    tf = cv.predict_to(par, mem, es, t, tf, ec[cv.C_TOL], model)
+    es[cv.S_HAVE_DEPTH] = 1.0
+    es[cv.S_LAST_DEPTH] = z
+    if z <= ec[cv.C_DEPTH_SURFACE]:
+        return STOP_DEPTH_SURFACE, tf
+    m, nis, thr, ok = kn.update(kn.U_DEPTH, par, mem, z, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0, False)
+    if ok:
+        es[cv.S_DEPTH_REJECTS] = 0.0
+    else:
+        es[cv.S_DEPTH_REJECTS] += 1.0
+        if es[cv.S_DEPTH_REJECTS] >= ec[cv.C_DEPTH_RECOVERY_N]:   # not counted: Python fuses again
+            cv.outcome(es, cv.L_DEPTH, nis, thr, False)
+            return STOP_DEPTH_RECOVER, tf
+    cv.record(es, cv.L_DEPTH, m, nis, thr, ok)
+    return DONE, tf
+
+
+@jit
 def run(par, mem, ec, es, rb, rows, j, block, n, tf, flags):
     """Push rows[j:] and process what the buffer releases (module docstring); rows go to
     block[n:]. Returns (DONE or a STOP_*, the next row to push, the rows written, the filter
@@ -161,32 +188,10 @@ def run(par, mem, ec, es, rb, rows, j, block, n, tf, flags):
                     es[cv.S_FORCE_CMD + k] = out[R_V + k] if on else 0.0
             elif kind == K_DEPTH:
                 pop(es, rb, out)
-                if not initialised:
-                    continue
-                es[cv.S_SEEN_DEPTH] = t
-                fl = int(out[R_FLAGS])
-                if not fl & D_VALID or fl & D_CLIPPED:
-                    es[cv.K_SKIPPED_DEPTH] += 1.0
-                    continue
-                tf = cv.predict_to(par, mem, es, t, tf, ec[cv.C_TOL], model)
-                z = out[R_V]
-                es[cv.S_HAVE_DEPTH] = 1.0
-                es[cv.S_LAST_DEPTH] = z
-                if z <= ec[cv.C_DEPTH_SURFACE]:
-                    return STOP_DEPTH_SURFACE, j, n, tf
-                m, nis, thr, ok = kn.update(kn.U_DEPTH, par, mem, z, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0, False)
-                if not ok:
-                    es[cv.S_DEPTH_REJECTS] += 1.0
-                    if es[cv.S_DEPTH_REJECTS] >= ec[cv.C_DEPTH_RECOVERY_N]:
-                        # Python widens the variance to the innovation (its depth model) and fuses
-                        es[cv.L_NIS + cv.L_DEPTH] = nis
-                        es[cv.L_RATIO + cv.L_DEPTH] = nis / thr
-                        es[cv.L_OK + cv.L_DEPTH] = 0.0
-                        es[cv.L_FRESH + cv.L_DEPTH] = 1.0
-                        return STOP_DEPTH_RECOVER, j, n, tf
-                else:
-                    es[cv.S_DEPTH_REJECTS] = 0.0
-                cv.record(es, cv.L_DEPTH, m, nis, thr, ok)
+                if initialised:
+                    code, tf = depth(par, mem, ec, es, t, int(out[R_FLAGS]), out[R_V], tf, model)
+                    if code != DONE:
+                        return code, j, n, tf
             else:
                 pop(es, rb, out)
                 return STOP_TCM2, j, n, tf
@@ -197,7 +202,6 @@ def run(par, mem, ec, es, rb, rows, j, block, n, tf, flags):
         elif not push(es, rb, rows[j]):
             return STOP_FULL, j, n, tf
         j += 1
-
 
 
 def rows_from_decoder(O: np.ndarray, OF: np.ndarray) -> np.ndarray:
