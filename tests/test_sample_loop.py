@@ -74,3 +74,31 @@ def test_non_finite_sample_time_is_counted_and_dropped():
     assert est.counts.skipped["bad_time"] == 2 and est.counts.late_dropped == 1
     assert not est._objects                              # nothing kept for the dropped words
     np.testing.assert_array_equal(got, clean)
+
+
+def test_depth_lock_out_reopens_the_gate_after_ten_rejections():
+    """A depth step the gate rejects (the transducer's zero shifted by 2 m): the loop counts
+    each rejection, and the tenth in a row hands the reading to Python, which widens the depth
+    variance to the innovation and fuses it; the state then follows the new readings."""
+    cfg = load_config()
+    d = FIXTURES / "survey_15s"
+    can, tcm2 = CanDecoder(cfg), Tcm2Parser(cfg)
+    samples = [s for ch in read_capture(d / "can.log", d / "tcm2.log") for s in decode_capture(can, tcm2, ch)]
+    samples += can.flush()
+    t_step = samples[0].t_s + 8.0
+    for s in samples:
+        if type(s).__name__ == "DepthSample" and s.t_s > t_step:
+            s.depth_m += 2.0
+    sink = StateRows()
+    est = Estimator(cfg, rows=sink)
+    est.push_many(samples)
+    est.flush()
+    c = est.counts
+    n = cfg.estimator.depth_gate_recovery_n
+    assert c.fused["depth_gate_recoveries"] >= 1
+    # the N-th rejection of a run is not counted as one: it is fused after the recovery
+    assert c.rejected["depth"] == (n - 1) * c.fused["depth_gate_recoveries"]
+    assert est.ekf.last_innovation["depth"].accepted       # the fused reading after the recovery
+    rows = sink.values()
+    before = rows[rows[:, 0] < t_step][-1, 3]
+    assert abs(rows[-1, 3] - (before + 2.0)) < 0.2          # z follows the shifted readings
