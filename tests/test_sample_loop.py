@@ -86,19 +86,23 @@ def test_depth_lock_out_reopens_the_gate_after_ten_rejections():
     samples = [s for ch in read_capture(d / "can.log", d / "tcm2.log") for s in decode_capture(can, tcm2, ch)]
     samples += can.flush()
     t_step = samples[0].t_s + 8.0
+
+    def final_depth(pushed):
+        sink = StateRows()
+        est = Estimator(cfg, rows=sink)
+        est.push_many(pushed)
+        est.flush()
+        return sink.values()[-1, 3], est
+
+    clean_z, _ = final_depth(samples)
     for s in samples:
         if type(s).__name__ == "DepthSample" and s.t_s > t_step:
             s.depth_m += 2.0
-    sink = StateRows()
-    est = Estimator(cfg, rows=sink)
-    est.push_many(samples)
-    est.flush()
+    z, est = final_depth(samples)
     c = est.counts
     n = cfg.estimator.depth_gate_recovery_n
     assert c.fused["depth_gate_recoveries"] >= 1
     # the N-th rejection of a run is not counted as one: it is fused after the recovery
     assert c.rejected["depth"] == (n - 1) * c.fused["depth_gate_recoveries"]
     assert est.ekf.last_innovation["depth"].accepted       # the fused reading after the recovery
-    rows = sink.values()
-    before = rows[rows[:, 0] < t_step][-1, 3]
-    assert abs(rows[-1, 3] - (before + 2.0)) < 0.2          # z follows the shifted readings
+    assert abs(z - clean_z - 2.0) < 0.1                    # z follows the shifted readings
