@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import os
 import socket
+import threading
 import time
 import tomllib
 
@@ -295,9 +296,13 @@ def test_gcs_that_goes_away_and_comes_back_is_served_again(tmp_path):
                        workdir=tmp_path, zenoh_port=free_port(), link_timeout_s=1.0) as h:
         events = []
         sub = h.bus.subscribe(GcsLink, events.append)
-        # The bridge's "connected" is published once: give the new subscription time to reach
-        # the bridge's session before A appears (it is asynchronous; slow on a loaded host).
-        time.sleep(1.0)
+        # The bridge's "connected" is published once, so the subscription must reach the
+        # bridge's session before A appears (declarations are asynchronous). One declared after
+        # it on the same session, the bridge's 1 Hz health, proves it has: wait for one.
+        health = threading.Event()
+        sub_health = h.bus.subscribe(DriverHealth, lambda m: m.driver == "mavlink" and health.set())
+        assert health.wait(10.0)
+        sub_health.undeclare()
         a = GroundStation(f"udpout:127.0.0.1:{port_in}")
         assert a.wait("ATTITUDE", 5.0) is not None
         a.close()                                                   # GCS A vanishes
