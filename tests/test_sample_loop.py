@@ -106,3 +106,28 @@ def test_depth_lock_out_reopens_the_gate_after_ten_rejections():
     assert c.rejected["depth"] == (n - 1) * c.fused["depth_gate_recoveries"]
     assert est.ekf.last_innovation["depth"].accepted       # the fused reading after the recovery
     assert abs(z - clean_z - 2.0) < 0.1                    # z follows the shifted readings
+
+
+@pytest.mark.parametrize("chunk_bytes", [1500, 40_000])
+def test_replay_rows_do_not_depend_on_where_the_chunks_end(chunk_bytes):
+    """The replay's path (Replay.feed_chunk: decoder rows, TCM2 words placed among them, one
+    loop call per chunk) gives the rows of the sample objects pushed one at a time, however
+    small the chunks (a few frames each: the reorder buffer carries across every boundary)."""
+    from tools.replay import Replay
+    cfg = load_config()
+    d = FIXTURES / "faults_20s"
+    sink = StateRows()
+    rep = Replay(cfg, sink=sink)
+    for ch in read_capture(d / "can.log", d / "tcm2.log", chunk_bytes=chunk_bytes):
+        rep.feed_chunk(ch)
+    rep.finish()
+    can, tcm2 = CanDecoder(cfg), Tcm2Parser(cfg)
+    rows = []
+    one = Estimator(cfg, on_state=rows.append)
+    for s in [s for ch in read_capture(d / "can.log", d / "tcm2.log") for s in decode_capture(can, tcm2, ch)] + \
+            can.flush():
+        one.push(s)
+    one.flush()
+    assert len(rows) == len(sink) > 1500
+    np.testing.assert_array_equal(sink.values(), np.array(rows))
+    assert rep.est.summary() == one.summary()
