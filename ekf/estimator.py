@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from drivers.icd import G
 from ekf import conversion as cv
 from ekf import sample_loop as sl
 from ekf.filter import (_HEALTH, Innovation, _mask3, KambaraEKF, attitude_from_gravity_and_field,
@@ -516,3 +517,35 @@ class Estimator:
                 "skipped_invalid": dict(c.skipped), "late_dropped": c.late_dropped, "resets": c.resets,
                 "last_reset_reason": c.last_reset_reason, "mode_changes": c.mode_changes,
                 "time_in_mode_s": {k: round(v, 3) for k, v in c.time_in_mode_s.items()}}
+
+
+def warm_up(cfg: Config) -> None:
+    """Load every kernel the estimator calls into this process before it serves data.
+
+    numba loads a cached kernel on its first call and holds the GIL meanwhile (a fraction of
+    a second for the sample loop): in a live process, samples that arrive then queue on
+    several Zenoh threads and come out of order by more than the reorder window (late drops
+    at start-up). A throwaway estimator through two seconds of a vehicle at rest, thrusters
+    on (start, model mode, every update kind, the rest aids), takes that pause instead."""
+    est = Estimator(cfg, on_state=lambda row: None)
+    samples = [ThrustSample(t_s=0.0, seq=0, demand_pct=[10, 0, 0, 0, 0], force_n=[5.0, 0.0, 0.0, 0.0, 0.0],
+                            enabled=True, emergency_stop=False)]
+    for k in range(200):
+        t = 0.01 * (k + 1)
+        samples.append(MotionPakSample(t_s=t, seq=k % 256, rate_body_rad_s=[0.0, 0.0, 0.0],
+                                       specific_force_body_m_s2=[0.0, 0.0, -G], temperature_c=20.0, vref_v=2.5,
+                                       gyro_clipped=[False] * 3, accel_clipped=[False] * 3, valid=True,
+                                       partial=False))
+        if k % 5 == 0:
+            samples.append(DepthSample(t_s=t + 0.0005, seq=k, depth_m=1.0, pressure_pa=1e4, excitation_v=5.0,
+                                       valid=True))
+        if k % 10 == 5:
+            samples.append(Tcm2Sample(t_s=t - 0.055, heading_mag_deg=0.0, pitch_deg=0.0, roll_deg=0.0,
+                                      field_body_ut=[20.0, 0.0, 40.0], temperature_c=20.0))
+        if k % 50 == 49:
+            samples.append(ThrustSample(t_s=t, seq=k, demand_pct=[10, 0, 0, 0, 0], force_n=[5.0, 0.0, 0.0, 0.0, 0.0],
+                                        enabled=True, emergency_stop=False))
+    for s in samples:
+        est.push(s)
+    est.flush()
+    est.health(0.0)

@@ -27,7 +27,7 @@ import queue
 import threading
 import time
 
-from ekf.estimator import Estimator
+from ekf.estimator import Estimator, warm_up
 from gateway.config import Config
 from gateway.mavlink.messages import ParamChange
 from gateway.mavlink.params import apply_change
@@ -99,6 +99,25 @@ class EstimatorService:
         except Exception as e:  # never crash the loop on one bad sample
             self._error(f"{type(sample).__name__} at t={getattr(sample, 't_s', '?')}: {e!r}")
 
+    def keep_compass(self) -> None:
+        """At stop: the compass calibration this run learned to estimator.compass_file, for
+        the next start (gateway/service.py with_kept_compass), when the run calibrated it."""
+        path = self.cfg.estimator.compass_file
+        if not path:
+            return
+        from tools.calibration import compass
+        try:
+            fit = compass.learned(self.cfg, self.est.ekf, self.est.counts.fused.get("magnetometer", 0))
+            compass.write(fit, path, self.cfg.source or "kambara", by="the live estimator (kambara run)")
+        except compass.CompassCalError as e:
+            log.info("compass calibration not kept: %s", e)
+            return
+        except OSError as e:
+            self._error(f"compass calibration not written to {path}: {e}")
+            return
+        log.info("compass calibration kept in %s: residual hard iron %s uT folded in (sd %s)", path,
+                 [round(float(v), 3) for v in fit.residual_hard_ut], [round(float(v), 3) for v in fit.sd_hard_ut])
+
     def publish_health(self) -> None:
         h = self.est.health(time.time())
         try:
@@ -109,6 +128,7 @@ class EstimatorService:
 
 def run(cfg: Config, bus, stop: threading.Event) -> None:
     """Run the estimator service on ``bus`` until ``stop`` is set."""
+    warm_up(cfg)   # the kernels loaded before the first sample, not while samples queue
     svc = EstimatorService(cfg, bus)
     token = None
     try:
@@ -132,6 +152,7 @@ def run(cfg: Config, bus, stop: threading.Event) -> None:
                 svc.publish_health()
                 next_health += HEALTH_PERIOD_S
     finally:
+        svc.keep_compass()
         if token is not None:
             try:
                 token.undeclare()

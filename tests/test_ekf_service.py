@@ -1,14 +1,18 @@
 """The estimator service on a real Zenoh pair (loopback, explicit endpoints): driver samples
-in, VehicleState at the IMU rate and EstimatorHealth at 1 Hz out."""
+in, VehicleState at the IMU rate and EstimatorHealth at 1 Hz out, and late drops exactly
+where Zenoh delivered a sample later than the reorder window allows."""
 from __future__ import annotations
 
+import heapq
+import itertools
 import threading
 import time
 
 import numpy as np
 
 from gateway import estimator_service
-from gateway.schema import EstimatorHealth, MotionPakSample, VehicleState
+from ekf import sample_loop as sl
+from gateway.schema import DepthSample, EstimatorHealth, MotionPakSample, Tcm2Sample, ThrustSample, VehicleState
 from tools.replay import decode_events
 from tools.sim.run import simulate
 
@@ -17,8 +21,42 @@ def _samples(cfg, duration_s):
     return decode_events(cfg, simulate("survey", seed=8, duration_s=duration_s).events)
 
 
-def test_service_publishes_state_and_health(cfg, zenoh_pair):
+_KIND = {ThrustSample: sl.K_THRUST, MotionPakSample: sl.K_IMU, DepthSample: sl.K_DEPTH, Tcm2Sample: sl.K_TCM2}
+
+
+def _late(arrivals, window_s):
+    """The reference for what the service received (kind, sample time, in its arrival order):
+    released in (time, kind, arrival) order once the newest time is the window ahead (the
+    last window stays buffered: the service does not flush), a sample older than one already
+    released (after the first conversion, the start) is late."""
+    heap, tick, newest, started, last, late = [], itertools.count(), -float("inf"), False, -float("inf"), 0
+
+    def release(entry):
+        nonlocal started, last, late
+        t, kind = entry[0], entry[1]
+        if started and t < last - 1e-9:
+            late += 1
+            return
+        last = max(last, t) if started else t
+        started = started or kind == sl.K_IMU
+    for kind, t in arrivals:
+        heapq.heappush(heap, (t, _KIND[kind], next(tick)))
+        newest = max(newest, t)
+        while heap and heap[0][0] <= newest - window_s:
+            release(heapq.heappop(heap))
+    return late
+
+
+def test_service_publishes_state_and_health(cfg, zenoh_pair, monkeypatch):
     svc_bus, drv_bus, _ = zenoh_pair
+    arrivals, services = [], []    # what the service received, in its order (Zenoh's delivery)
+    handle = estimator_service.EstimatorService.handle
+
+    def spy(self, sample):
+        arrivals.append((type(sample), sample.t_s))
+        services.append(self)
+        handle(self, sample)
+    monkeypatch.setattr(estimator_service.EstimatorService, "handle", spy)
     samples = _samples(cfg, 6.0)
     states, health = [], []
     drv_bus.subscribe(VehicleState, states.append)
@@ -31,11 +69,16 @@ def test_service_publishes_state_and_health(cfg, zenoh_pair):
     # publisher falling behind on a loaded machine and catching up) would mix the sensors by
     # more than the reorder window (live data comes at 1x).
     wall0, t0 = time.monotonic(), samples[0].t_s
+    # and one depth reading again 1 s after it was due: late by any reorder window
+    stale = next(s for s in samples if isinstance(s, DepthSample) and s.t_s > t0 + 2.0)
     for s in samples:
         lag = (s.t_s - t0) / 2.0 - (time.monotonic() - wall0)
         if lag > 0:
             time.sleep(lag)
         drv_bus.publish(s)
+        if stale is not None and s.t_s > stale.t_s + 1.0:
+            drv_bus.publish(stale)
+            stale = None
     n_imu = sum(isinstance(s, MotionPakSample) for s in samples)
     deadline = time.monotonic() + 10.0
     while time.monotonic() < deadline and (len(states) < n_imu - 20 or not health):
@@ -53,7 +96,10 @@ def test_service_publishes_state_and_health(cfg, zenoh_pair):
     ts = [s.t_s for s in states]
     assert ts == sorted(ts)
     h = health[-1]
-    # late drops: none when the publisher keeps pace; one was seen when the host was saturated
-    # (the publisher thread stalled past the 0.1 s window), so a couple are tolerated.
-    assert h.fused.get("imu", 0) > 100 and h.resets == 0 and h.late_dropped <= 2
+    # Late drops: none when the publisher keeps pace; when the host stalls it past the window
+    # (the last reorder window of wall clock is 50 ms at 2x), exactly those Zenoh delivered late.
+    assert h.fused.get("imu", 0) > 100 and h.resets == 0
+    late = services[-1].est.counts.late_dropped
+    assert len(arrivals) == len(samples) + 1 and late >= 1 and late == _late(arrivals, cfg.estimator.reorder_window_s)
+    assert h.late_dropped <= late
     assert set(h.sensors_ok) >= {"imu", "depth", "tcm2"}
