@@ -187,6 +187,7 @@ class Estimator:
     process_noise_scale: float = param(1e-6, 1e6)
     # ekf/filter.py, ekf/estimator.py, docs/estimator.md (H4)
     tcm2_fusion: str                                                # "vector" | "euler"
+    compass_file: str    # "": off; else the compass calibration `kambara run` keeps between runs
     imu_gate_scale: float = param(1.0, 1e6)
     temperature_random_walk_c_sqrt_s: float = param(0.0, 10.0)
     model_accel_noise_m_s2_sqrt_hz: float = param(0.0, 100.0)

@@ -131,10 +131,31 @@ def components(args, rundir: Path) -> list[Component]:
     return comps
 
 
+def with_kept_compass(tables: dict, cfg):
+    """The tables and configuration with the compass calibration an earlier run learned
+    (estimator.compass_file, written by the estimator at its stop), when there is one. A file
+    that is not such an overlay, or fails validation, is logged and left out: the vehicle
+    starts on its configured calibration."""
+    from tools.calibration import compass
+    path = cfg.estimator.compass_file
+    if not path or not Path(os.path.expanduser(path)).is_file():
+        return tables, cfg
+    try:
+        kept = compass.apply_kept(tables, path)
+        new = from_dict(kept, cfg.source)
+    except (OSError, ValueError) as e:   # a TOML syntax error and ConfigError are ValueErrors
+        log.warning("compass calibration %s not applied: %s", path, e)
+        return tables, cfg
+    log.info("compass calibration kept from an earlier run (%s): hard iron %s uT", path,
+             [round(float(v), 3) for v in new.calibration.mag_hard_iron_ut])
+    return kept, new
+
+
 def run(args) -> int:
     tables, source = build_tables(args)
     cfg = from_dict(tables, source)
     configure_logging(args.log_format or cfg.service.log_format, "service")
+    tables, cfg = with_kept_compass(tables, cfg)
     if cfg.zenoh.mode == "client":
         raise ConfigError("zenoh.mode = 'client': the onboard hub routes for its components, "
                           "so kambara run needs peer (or router)")

@@ -119,3 +119,53 @@ def test_a_dive_without_turns_writes_no_calibration(tmp_path, capsys):
         logging.disable(logging.NOTSET)
     assert rc == 1 and "did not turn enough" in capsys.readouterr().err
     assert not (tmp_path / "compass.toml").exists() and (tmp_path / "state.csv").stat().st_size > 0
+
+
+def test_the_live_estimator_keeps_what_it_learned_and_the_next_start_applies_it(tmp_path, zenoh_pair, caplog):
+    """estimator.compass_file: the estimator service, at its stop, writes the calibration its
+    run learned (60 s of the manoeuvre, which turns), and `kambara run` starts the next run
+    with it (gateway/service.py with_kept_compass): the truth vehicle's hard iron, narrower
+    priors, nothing else changed. A run that learned nothing keeps the file as it was; a file
+    that is not a compass overlay is logged and left out."""
+    from gateway.config import load_raw
+    from gateway.estimator_service import EstimatorService
+    from gateway.service import with_kept_compass
+    from tools.replay import decode_events
+    from tools.sim.run import Simulation
+    keep = tmp_path / "state" / "compass.toml"
+    base = load_config()
+    cfg = base.replace(estimator=dataclasses.replace(base.estimator, compass_file=str(keep)))
+    sim = Simulation("manoeuvre", 4, 60.0)
+    svc = EstimatorService(cfg, zenoh_pair[0])
+    logging.disable(logging.WARNING)
+    try:
+        for s in decode_events(cfg, sim.events()):
+            svc.handle(s)
+    finally:
+        logging.disable(logging.NOTSET)
+    assert svc.errors == 0 and svc.published > 5000
+    with caplog.at_level(logging.INFO):
+        svc.keep_compass()
+    assert "compass calibration kept in" in caplog.text
+    fit = compass.learned(cfg, svc.est.ekf, svc.est.counts.fused["magnetometer"])
+    tables = load_raw(load_config().source)
+    tables["estimator"]["compass_file"] = str(keep)
+    _, warm = with_kept_compass(tables, cfg)
+    np.testing.assert_allclose(warm.calibration.mag_hard_iron_ut, fit.hard_iron_ut, atol=1e-6)
+    truth_h = np.asarray(sim.params.cfg.calibration.mag_hard_iron_ut)
+    assert np.abs(truth_h - warm.calibration.mag_hard_iron_ut)[:2].max() < \
+        0.35 * np.abs(truth_h - cfg.calibration.mag_hard_iron_ut)[:2].max()
+    assert warm.estimator.mag_bias_sd_ut < 0.5 * cfg.estimator.mag_bias_sd_ut
+    assert (warm.vehicle.mass_kg, warm.site.field_ut, warm.estimator.gate_probability) == \
+        (cfg.vehicle.mass_kg, cfg.site.field_ut, cfg.estimator.gate_probability)   # nothing else
+    # a run that learned nothing (no magnetometer reading fused) leaves the file alone
+    written = keep.read_text()
+    idle = EstimatorService(cfg, zenoh_pair[0])
+    with caplog.at_level(logging.INFO):
+        idle.keep_compass()
+    assert "compass calibration not kept: no magnetometer" in caplog.text and keep.read_text() == written
+    # not an overlay: logged, the configured calibration stands
+    keep.write_text("[calibration]\nmag_hard_iron_ut = [1.0, 2.0]\n")
+    with caplog.at_level(logging.WARNING):
+        same_tables, same = with_kept_compass(tables, cfg)
+    assert "not applied" in caplog.text and same is cfg and same_tables is tables

@@ -514,15 +514,12 @@ def run(args) -> int:
 def _write_compass(cfg: Config, rep: "Replay", extends: str, path: str) -> int:
     """--compass-out: the learned hard/soft iron as an overlay, or why this dive cannot say."""
     from tools.calibration import compass
-    fit = compass.fit_from_filter(cfg, rep.est.ekf)
     try:
-        compass.check(fit, rep.est.counts.fused.get("magnetometer", 0))
+        fit = compass.learned(cfg, rep.est.ekf, rep.est.counts.fused.get("magnetometer", 0))
     except compass.CompassCalError as e:
         print(f"kambara replay: no compass calibration written: {e}", file=sys.stderr)
         return 1
-    if extends != "kambara":
-        extends = str(Path(extends).resolve())
-    Path(path).write_text(compass.compass_toml(fit, extends))
+    compass.write(fit, path, extends)
     print(f"compass calibration written to {path}: residual hard iron "
           f"{[round(float(v), 3) for v in fit.residual_hard_ut]} uT folded in (sd "
           f"{[round(float(v), 3) for v in fit.sd_hard_ut]})")

@@ -27,7 +27,10 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import math
+import os
+import tomllib
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -100,12 +103,12 @@ def check(fit: CompassFit, fused_magnetometer: int) -> None:
             f"{fit.prior_hard_sd_ut:.2f} uT: the dive did not turn enough to calibrate the compass")
 
 
-def compass_toml(fit: CompassFit, extends: str) -> str:
+def compass_toml(fit: CompassFit, extends: str, by: str = "`kambara replay --compass-out`") -> str:
     """The overlay: [calibration] mag_hard_iron_ut / mag_soft_iron, [estimator] priors."""
     when = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     heading_deg = math.degrees(fit.hard_sd_ut / fit.horizontal_field_ut)
     return "\n".join([
-        f"# Written by `kambara replay --compass-out` ({when}): the residual hard and soft iron the",
+        f"# Written by {by} ({when}): the residual hard and soft iron the",
         "# filter learned in that dive, folded into the calibration (tools/calibration/compass.py).",
         f"# Learned residual b_m = {_vec(fit.residual_hard_ut)} uT, sd {_vec(fit.sd_hard_ut)} uT;",
         f"# soft iron E = {_vec(fit.residual_soft)}, sd {_vec(fit.sd_soft)}.",
@@ -121,3 +124,41 @@ def compass_toml(fit: CompassFit, extends: str) -> str:
         f"mag_soft_iron_sd = {_num(fit.soft_sd)}   # was {_num(fit.prior_soft_sd)}",
         "",
     ])
+
+
+# What a compass overlay may set when the live gateway applies it (apply_kept): nothing else.
+KEPT_KEYS = {"calibration": ("mag_hard_iron_ut", "mag_soft_iron"),
+             "estimator": ("mag_bias_sd_ut", "mag_soft_iron_sd")}
+
+
+def learned(cfg: Config, ekf, fused_magnetometer: int) -> CompassFit:
+    """What a dive that ran with ``cfg`` calibrated, or CompassCalError saying why it did not."""
+    fit = fit_from_filter(cfg, ekf)
+    check(fit, fused_magnetometer)
+    return fit
+
+
+def write(fit: CompassFit, path, extends: str, by: str = "`kambara replay --compass-out`") -> None:
+    """The overlay to ``path``, whole or not at all (a new file renamed over the old one)."""
+    path = Path(os.path.expanduser(str(path)))
+    if extends != "kambara":
+        extends = str(Path(extends).resolve())
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(compass_toml(fit, extends, by))
+    os.replace(tmp, path)
+
+
+def apply_kept(tables: dict, path) -> dict:
+    """``tables`` (gateway.config load_raw) with the calibration a compass overlay at ``path``
+    keeps (KEPT_KEYS only: its ``extends`` and anything else are not read). ValueError if the
+    file is not such an overlay; the caller validates the result (gateway.config from_dict)."""
+    with open(os.path.expanduser(str(path)), "rb") as f:
+        data = tomllib.load(f)
+    out = {k: dict(v) if isinstance(v, dict) else v for k, v in tables.items()}
+    for section, keys in KEPT_KEYS.items():
+        for key in keys:
+            if key not in data.get(section, {}):
+                raise ValueError(f"{path}: no {section}.{key}: not a compass calibration overlay")
+            out[section][key] = data[section][key]
+    return out
