@@ -545,7 +545,11 @@ def warm_up(cfg: Config) -> None:
         if k % 50 == 49:
             samples.append(ThrustSample(t_s=t, seq=k, demand_pct=[10, 0, 0, 0, 0], force_n=[5.0, 0.0, 0.0, 0.0, 0.0],
                                         enabled=True, emergency_stop=False))
-    for s in samples:
-        est.push(s)
-    est.flush()
-    est.health(0.0)
+    quiet, log.disabled = log.disabled, True   # its mode change is not the service's
+    try:
+        for s in samples:
+            est.push(s)
+        est.flush()
+        est.health(0.0)
+    finally:
+        log.disabled = quiet
