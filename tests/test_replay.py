@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import FIXTURES
 from ekf.estimator import STATE_COLUMNS
 from gateway.cli import main
 from tools.captures import write_can_log, write_serial_log
@@ -88,3 +89,26 @@ def test_broad_slice_beats_the_best_anchor(prefix, until_s, tmp_path):
     assert sc["samples"] > 2000
     assert sc["total_rmse_deg"] < best, (sc, best)
     assert summary["estimator"]["resets"] == 0
+
+
+def test_a_bad_line_stops_the_replay_after_the_rows_before_it(tmp_path, capsys):
+    """A CAN log cut off mid-line (a power loss), or with a line that is not candump's: the
+    replay stops with the file and line named, and state.csv keeps every conversion before
+    that line (the reader yields the frames before it, also inside one big chunk)."""
+    import argparse
+    from tools import replay
+    src = FIXTURES / "faults_20s"
+    text = (src / "can.log").read_text().splitlines()
+    bad = tmp_path / "can.log"
+    bad.write_text("\n".join(text[:5000]) + "\n(1700000012.3) can0 18")   # no newline: the cut
+    out = tmp_path / "state.csv"
+    ap = argparse.ArgumentParser()
+    replay.add_arguments(ap)
+    rc = replay.run(ap.parse_args(["--can", str(bad), "--tcm2", str(src / "tcm2.log"), "--out", str(out),
+                                   "--no-progress"]))
+    err = capsys.readouterr().err
+    assert rc == 1 and "can.log:5001: not a candump" in err and "holds the rows before it" in err
+    t_last_frame = float(text[4999].split(")")[0][1:])
+    rows = np.loadtxt(out, delimiter=",", skiprows=1)
+    # every conversion but the reorder window's last 0.1 s (not flushed on an error)
+    assert t_last_frame - 0.15 < rows[-1, 0] <= t_last_frame and len(rows) > 1000

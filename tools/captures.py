@@ -149,7 +149,8 @@ _FRAME_CHUNK_BYTES = 16 << 20
 def read_can_frames(path, chunk_bytes: int = _FRAME_CHUNK_BYTES) -> Iterator[CanFrames]:
     """The frames of a candump ``-l`` file as arrays, a chunk of lines at a time, file order:
     the same frames :func:`read_can_records` yields (the same floats), a malformed line a
-    :class:`CaptureError` naming it (raised before that chunk's frames are given)."""
+    :class:`CaptureError` naming it, raised once the frames before it are given (a log cut
+    off mid-line by a power loss still gives everything up to its last line)."""
     from drivers import can_kernel as ck
     from drivers import capture_kernel as kk
     line_no = 0
@@ -175,12 +176,16 @@ def read_can_frames(path, chunk_bytes: int = _FRAME_CHUNK_BYTES) -> Iterator[Can
             n = kk.parse_candump(np.frombuffer(buf, dtype=np.uint8), kk.POW10, FT, FID, FDLC, DATA, SLOW, LS, LE)
             KIND = np.zeros(n, dtype=np.int64)
             keep = None
+            bad = None
             for r in np.flatnonzero(SLOW[:n]).tolist():  # the rest: candump's regex, as read_can_log
                 raw = buf[LS[r]:LE[r]]
                 try:
                     line = raw.decode("ascii")
                 except UnicodeDecodeError as e:
-                    raise CaptureError(path, line_no + r + 1, f"not ASCII text ({e.reason})") from e
+                    bad = CaptureError(path, line_no + r + 1, f"not ASCII text ({e.reason})")
+                    bad.__cause__ = e
+                    n = r
+                    break
                 stripped = line.strip()
                 if not stripped:  # blank lines are skipped, as python-can does
                     keep = np.ones(n, dtype=bool) if keep is None else keep
@@ -188,8 +193,10 @@ def read_can_frames(path, chunk_bytes: int = _FRAME_CHUNK_BYTES) -> Iterator[Can
                     continue
                 m = _CAN_LINE.fullmatch(stripped)
                 if m is None:
-                    raise CaptureError(path, line_no + r + 1,
+                    bad = CaptureError(path, line_no + r + 1,
                                        "not a candump -l line '(<seconds>) <if> <hex id>#<0-8 hex bytes>'", line)
+                    n = r
+                    break
                 ts, ch, ident, data, rt = m.groups(default="")
                 t = float(ts)
                 if len(ident) == 3:
@@ -205,10 +212,14 @@ def read_can_frames(path, chunk_bytes: int = _FRAME_CHUNK_BYTES) -> Iterator[Can
                 if not math.isfinite(t):
                     KIND[r] = ck.K_BAD_TS
             line_no += n
+            KIND = KIND[:n]
             if keep is None:
                 yield CanFrames(FT[:n], FID[:n], KIND, FDLC[:n], DATA[:n])
             else:
+                keep = keep[:n]
                 yield CanFrames(FT[:n][keep], FID[:n][keep], KIND[keep], FDLC[:n][keep], DATA[:n][keep])
+            if bad is not None:
+                raise bad
             if not block:
                 return
 
@@ -248,13 +259,18 @@ def read_capture(can_path, tcm2_path, chunk_bytes: int = _FRAME_CHUNK_BYTES) -> 
     texts = [x for _, x in lines]
     j = 0
     last = None
-    for fr in (read_can_frames(can_path, chunk_bytes) if can_path is not None else ()):
-        pos = np.zeros(len(lines) - j, dtype=np.int64)
-        j1 = kk.merge_positions(np.ascontiguousarray(fr.t), tcm_t, j, pos)
+    try:
+        for fr in (read_can_frames(can_path, chunk_bytes) if can_path is not None else ()):
+            pos = np.zeros(len(lines) - j, dtype=np.int64)
+            j1 = kk.merge_positions(np.ascontiguousarray(fr.t), tcm_t, j, pos)
+            if last is not None:
+                yield last
+            last = CaptureChunk(fr, tcm_t[j:j1].tolist(), texts[j:j1], pos[:j1 - j])
+            j = j1
+    except CaptureError:   # a bad CAN line: what came before it, then the error
         if last is not None:
             yield last
-        last = CaptureChunk(fr, tcm_t[j:j1].tolist(), texts[j:j1], pos[:j1 - j])
-        j = j1
+        raise
     if last is not None:
         if j < len(lines):  # the lines after the last frame go after it
             n = len(last.frames.t)

@@ -501,7 +501,8 @@ def run(args) -> int:
         print(f"kambara replay: {e}", file=sys.stderr)
         return 1
     except CaptureError as e:
-        print(f"kambara replay: bad capture: {e}", file=sys.stderr)
+        kept = f"; {args.out} holds the rows before it" if args.mcap is None else ""
+        print(f"kambara replay: bad capture: {e}{kept}", file=sys.stderr)
         return 1
     print(format_summary(s))
     if args.summary:
