@@ -13,11 +13,10 @@ the bytes of ``ROW_FORMAT % row``.
 
 Bad input: a missing file or a line that is not in the capture format stops the replay
 with the file and line named (tools.captures.CaptureError), a bad CAN line after the rows
-before it are written (a serial line before any: that capture is read whole first); frames
-and words that are in
-the format but corrupt (checksum, DLC, lost conversions, out-of-range values) are counted
-by the decoders and the estimator and reported in the summary (printed, and written as
-JSON with --summary).
+before it are written (a serial line before any: that capture is read whole first). Frames
+and words that are in the format but corrupt (checksum, DLC, lost conversions, out-of-range
+values) are counted by the decoders and the estimator and reported in the summary (printed,
+and written as JSON with --summary).
 """
 from __future__ import annotations
 
