@@ -112,3 +112,25 @@ def test_a_bad_line_stops_the_replay_after_the_rows_before_it(tmp_path, capsys):
     rows = np.loadtxt(out, delimiter=",", skiprows=1)
     # every conversion but the reorder window's last 0.1 s (not flushed on an error)
     assert t_last_frame - 0.15 < rows[-1, 0] <= t_last_frame and len(rows) > 1000
+
+
+def test_a_bad_serial_line_stops_the_replay_at_the_last_good_one(tmp_path, capsys):
+    """A serial capture line that is not the format's: the replay runs both captures up to the
+    last good serial line (no CAN frame after it, the TCM2 would look lost), then stops with
+    the file and line named."""
+    import argparse
+    from tools import replay
+    src = FIXTURES / "faults_20s"
+    lines = (src / "tcm2.log").read_text().splitlines()
+    bad = tmp_path / "tcm2.log"
+    bad.write_text("\n".join(lines[:99] + ["garbage"] + lines[99:]) + "\n")
+    out = tmp_path / "state.csv"
+    ap = argparse.ArgumentParser()
+    replay.add_arguments(ap)
+    rc = replay.run(ap.parse_args(["--can", str(src / "can.log"), "--tcm2", str(bad), "--out", str(out),
+                                   "--no-progress"]))
+    err = capsys.readouterr().err
+    assert rc == 1 and "tcm2.log:100: not a serial capture line" in err
+    t_last_good = float(lines[98].split(")")[0][1:])
+    rows = np.loadtxt(out, delimiter=",", skiprows=1)
+    assert t_last_good - 0.15 < rows[-1, 0] <= t_last_good and len(rows) > 500

@@ -252,15 +252,26 @@ def read_capture(can_path, tcm2_path, chunk_bytes: int = _FRAME_CHUNK_BYTES) -> 
     """The CAN and serial captures merged on receive time, in chunks (what the replay decodes,
     drivers.can_decoder.decode_capture): the order of tools.replay.merged_records (the smaller
     receive time first, CAN first on a tie), as arrays of frames with the lines placed among
-    them. Either path may be None."""
+    them. Either path may be None. A bad line in either capture: the chunks up to it (a bad
+    serial line: the frames received up to the last line before it), then its CaptureError."""
     from drivers import capture_kernel as kk
-    lines = list(read_serial_log(tcm2_path)) if tcm2_path is not None else []
+    lines, serial_error = [], None
+    try:
+        lines.extend(read_serial_log(tcm2_path) if tcm2_path is not None else ())
+    except CaptureError as e:
+        serial_error = e
+    t_cut = lines[-1][0] if lines else -math.inf   # no frame after it when the serial capture broke
     tcm_t = np.array([t for t, _ in lines], dtype=np.float64)
     texts = [x for _, x in lines]
     j = 0
     last = None
     try:
         for fr in (read_can_frames(can_path, chunk_bytes) if can_path is not None else ()):
+            if serial_error is not None and len(fr.t) and fr.t[-1] > t_cut:
+                k = int(np.searchsorted(fr.t, t_cut, side="right"))
+                fr = CanFrames(*(a[:k] for a in fr))
+                if not len(fr.t):
+                    break
             pos = np.zeros(len(lines) - j, dtype=np.int64)
             j1 = kk.merge_positions(np.ascontiguousarray(fr.t), tcm_t, j, pos)
             if last is not None:
@@ -281,6 +292,8 @@ def read_capture(can_path, tcm2_path, chunk_bytes: int = _FRAME_CHUNK_BYTES) -> 
         empty = CanFrames(np.zeros(0), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64),
                           np.zeros(0, dtype=np.int64), np.zeros((0, 8), dtype=np.uint8))
         yield CaptureChunk(empty, tcm_t.tolist(), texts, np.zeros(len(lines), dtype=np.int64))
+    if serial_error is not None:
+        raise serial_error
 
 
 def can_log_line(msg: can.Message, channel: str = DEFAULT_CHANNEL) -> str:

@@ -12,8 +12,8 @@ service runs (ekf/estimator.py). One row per MotionPak conversion, header
 the bytes of ``ROW_FORMAT % row``.
 
 Bad input: a missing file or a line that is not in the capture format stops the replay
-with the file and line named (tools.captures.CaptureError), a bad CAN line after the rows
-before it are written (a serial line before any: that capture is read whole first). Frames
+with the file and line named (tools.captures.CaptureError), once the rows before it are
+written (a bad serial line: up to the last good one, CAN frames after it left out). Frames
 and words that are in the format but corrupt (checksum, DLC, lost conversions, out-of-range
 values) are counted by the decoders and the estimator and reported in the summary (printed,
 and written as JSON with --summary).
