@@ -236,7 +236,7 @@ def _format_rows(block, decimals, out):
     f * 10**k is one rounding from the true value (error < 10**k * 2**-53 < 2e-8 for k <= 8),
     so away from a tie the correctly rounded decimal of a (what Python prints) is i and
     round(f * 10**k). One flat loop: helpers taking the arrays cost ~2x (reference counts)."""
-    one, two, ten, hundred = U64(1), U64(2), U64(10), U64(100)
+    one, two, hundred = U64(1), U64(2), U64(100)
     pos = 0
     m = block.shape[1]
     for row in range(block.shape[0]):
@@ -265,34 +265,21 @@ def _format_rows(block, decimals, out):
             digits = 1
             while digits < 16 and i >= _UPOW10[digits]:
                 digits += 1
-            pos += digits
-            p = pos - 1
-            while i >= hundred:              # integer digits, two at a time from the right
-                q = i // hundred
-                d = (i - q * hundred) * two
-                out[p] = _PAIRS[d + one]
-                out[p - 1] = _PAIRS[d]
-                p -= 2
-                i = q
-            if i >= ten:
-                out[p] = _PAIRS[i * two + one]
-                out[p - 1] = _PAIRS[i * two]
-            else:
-                out[p] = U64(48) + i
-            out[pos] = 46                    # '.'
-            pos += k + 1
-            p = pos - 1
-            for _ in range(k >> 1):          # k decimals, zero-padded, two at a time
-                q = n // hundred
-                d = (n - q * hundred) * two
-                out[p] = _PAIRS[d + one]
-                out[p - 1] = _PAIRS[d]
-                p -= 2
-                n = q
-            if k & 1:
-                out[p] = U64(48) + n
-            out[pos] = 44 if j < m - 1 else 10   # ',' or '\n'
-            pos += 1
+            for part in range(2):            # the integer digits, '.', the k decimals (zero-padded), ','
+                x, count = (i, digits) if part == 0 else (n, k)
+                pos += count
+                p = pos - 1
+                for _ in range(count >> 1):  # two digits at a time from the right
+                    q = x // hundred
+                    d = (x - q * hundred) * two
+                    out[p] = _PAIRS[d + one]
+                    out[p - 1] = _PAIRS[d]
+                    p -= 2
+                    x = q
+                if count & 1:
+                    out[p] = U64(48) + x
+                out[pos] = 46 if part == 0 else (44 if j < m - 1 else 10)   # '.', then ',' or '\n'
+                pos += 1
     return pos, block.shape[0]
 
 
