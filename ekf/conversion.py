@@ -228,6 +228,13 @@ def emit(ec, es, mem, block, i, t, screened):
 
 
 @jit
+def thrust_fresh(ec, es, t):
+    """Model mode at sensor time t: a THRUST_CMD not older than C_STALE says the thrusters are
+    enabled and not emergency-stopped (else kinematic mode)."""
+    return es[S_HAVE_TH] != 0.0 and t - es[S_TH_T] <= ec[C_STALE] and es[S_TH_ON] != 0.0
+
+
+@jit
 def predict_to(par, mem, es, t, tf, tol, model):
     """Predict to t unless it is within ``tol`` after the filter time tf (the depth frame
     follows its conversion by 0.75 ms): model mode on the thrust command, kinematic mode on the

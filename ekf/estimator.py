@@ -264,9 +264,7 @@ class Estimator:
             self._initialise(t, values[0:3], values[3:6], values[6] if flags & cv.F_TEMP else None)
 
     def _update_mode(self, t: float) -> None:
-        es = self._es
-        fresh = es[cv.S_HAVE_TH] != 0.0 and t - es[cv.S_TH_T] <= self._ec[cv.C_STALE] and es[cv.S_TH_ON] != 0.0
-        want = "model" if fresh else "kinematic"
+        want = "model" if cv.thrust_fresh(self._ec, self._es, t) else "kinematic"
         if want != self.mode:
             self._counts.mode_changes += 1
             log.info("estimator mode %s -> %s at t=%.3f", self.mode, want, t)

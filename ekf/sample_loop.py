@@ -162,8 +162,7 @@ def run(par, mem, ec, es, rb, rows, j, block, n, tf, flags):
                 if not initialised:
                     pop(es, rb, out)
                     return STOP_IMU, j, n, tf
-                fresh = es[cv.S_HAVE_TH] != 0.0 and t - es[cv.S_TH_T] <= ec[cv.C_STALE] and es[cv.S_TH_ON] != 0.0
-                if fresh != model:
+                if cv.thrust_fresh(ec, es, t) != model:
                     out[R_T] = t
                     return STOP_MODE, j, n, tf
                 pop(es, rb, out)
