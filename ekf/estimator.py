@@ -284,18 +284,8 @@ class Estimator:
         h, _ = ekf.sensors.depth(ekf.xn[:14])
         if h[0] <= depth_m:
             self._counts.skipped["depth_at_surface"] += 1
-            return
-        self._sync_innovations()      # the loop's last depth outcome goes before this one
-        inn = ekf.update_depth(depth_m)
-        es = self._es
-        if inn.accepted:
-            es[cv.S_DEPTH_REJECTS] = 0.0
-        else:
-            es[cv.S_DEPTH_REJECTS] += 1.0
-            if es[cv.S_DEPTH_REJECTS] >= self._ec[cv.C_DEPTH_RECOVERY_N]:
-                self._depth_recover(depth_m)
-                return
-        self._count(inn)
+        elif sl.fuse_depth(ekf.par, ekf._mem, self._ec, self._es, depth_m) == sl.STOP_DEPTH_RECOVER:
+            self._depth_recover(depth_m)
 
     def _depth_recover(self, depth_m: float) -> None:
         """A spike is one sample; a run of rejections means the state has left the transducer
@@ -524,7 +514,8 @@ def warm_up(cfg: Config) -> None:
     a second for the sample loop): in a live process, samples that arrive then queue on
     several Zenoh threads and come out of order by more than the reorder window (late drops
     at start-up). A throwaway estimator through two seconds of a vehicle at rest, thrusters
-    on (start, model mode, every update kind, the rest aids), takes that pause instead."""
+    on, that surfaces (start, model mode, every update kind, the rest aids, the surface's depth
+    reading), takes that pause instead."""
     est = Estimator(cfg, on_state=lambda row: None)
     samples = [ThrustSample(t_s=0.0, seq=0, demand_pct=[10, 0, 0, 0, 0], force_n=[5.0, 0.0, 0.0, 0.0, 0.0],
                             enabled=True, emergency_stop=False)]
@@ -535,8 +526,8 @@ def warm_up(cfg: Config) -> None:
                                        gyro_clipped=[False] * 3, accel_clipped=[False] * 3, valid=True,
                                        partial=False))
         if k % 5 == 0:
-            samples.append(DepthSample(t_s=t + 0.0005, seq=k, depth_m=1.0, pressure_pa=1e4, excitation_v=5.0,
-                                       valid=True))
+            samples.append(DepthSample(t_s=t + 0.0005, seq=k, depth_m=1.0 if k < 100 else 0.0,   # then the surface's
+                                       pressure_pa=1e4, excitation_v=5.0, valid=True))
         if k % 10 == 5:
             samples.append(Tcm2Sample(t_s=t - 0.055, heading_mag_deg=0.0, pitch_deg=0.0, roll_deg=0.0,
                                       field_body_ut=[20.0, 0.0, 40.0], temperature_c=20.0))

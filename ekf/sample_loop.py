@@ -124,16 +124,24 @@ def depth(par, mem, ec, es, t, flags, z, tf, model):
     es[cv.S_LAST_DEPTH] = z
     if z <= ec[cv.C_DEPTH_SURFACE]:
         return STOP_DEPTH_SURFACE, tf
+    return fuse_depth(par, mem, ec, es, z), tf
+
+
+@jit
+def fuse_depth(par, mem, ec, es, z):
+    """The depth update (gated), counting the gate's rejections in a row: DONE, or
+    STOP_DEPTH_RECOVER at the C_DEPTH_RECOVERY_N-th (not counted: Python widens the depth
+    variance to the innovation with its depth model, and fuses again)."""
     m, nis, thr, ok = kn.update(kn.U_DEPTH, par, mem, z, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0, False)
     if ok:
         es[cv.S_DEPTH_REJECTS] = 0.0
     else:
         es[cv.S_DEPTH_REJECTS] += 1.0
-        if es[cv.S_DEPTH_REJECTS] >= ec[cv.C_DEPTH_RECOVERY_N]:   # not counted: Python fuses again
+        if es[cv.S_DEPTH_REJECTS] >= ec[cv.C_DEPTH_RECOVERY_N]:
             cv.outcome(es, cv.L_DEPTH, nis, thr, False)
-            return STOP_DEPTH_RECOVER, tf
+            return STOP_DEPTH_RECOVER
     cv.record(es, cv.L_DEPTH, m, nis, thr, ok)
-    return DONE, tf
+    return DONE
 
 
 @jit
