@@ -426,8 +426,8 @@ def textbook_comparison(cfg, samples, t_start_s, seconds):
 
 def carried_compass(cfg, survey, cold):
     """The same manoeuvre run (same vehicle, same samples) starting from the compass
-    calibration the survey dive learned (tools/calibration/compass.py): the manoeuvre turns
-    only after 150 s, so its cold start cannot tell the hard iron from heading until then."""
+    calibration the survey dive learned (tools/calibration/compass.py), as the vehicle runs
+    with ``estimator.compass_file``: its compass swing then starts from a known hard iron."""
     import tempfile
     from tools.calibration import compass
     ekf = survey["replay"].est.ekf

@@ -84,8 +84,8 @@ def _replay_cli(*argv):
 
 
 def test_a_dive_with_turns_learns_the_truth_hard_iron(tmp_path, capsys):
-    """`kambara replay --compass-out` on 60 s of the manoeuvre (its heading steps start at
-    31 s): the learned calibration is the truth vehicle's to a fraction of the +/-2 uT the
+    """`kambara replay --compass-out` on 60 s of the manoeuvre (its heading steps, the
+    compass swing, are its first 10 s after the surface hold): the learned calibration is the truth vehicle's to a fraction of the +/-2 uT the
     simulator draws, and the overlay loads as the next dive's configuration."""
     from tools.sim.cli import write_outputs
     from tools.sim.run import Simulation

@@ -53,7 +53,7 @@ BROAD = SHARED / "data" / "broad"
 GOLDEN = {
     "survey_15s": ("35f61bd6dabfb591b3046c906005a1fbc75ec01dec68ecccb87d241fa8190dcd", 2256),
     "faults_20s": ("5481d64351fd18c448458e9a1a046c4816e15b4f8f042680d147a0fbf13c2564", 2942),
-    "manoeuvre_20s": ("7a15d96b97f3e0960932538b17af10f6305490362219fea0548395339de9bbb9", 3007),
+    "manoeuvre_20s": ("d63e6084e4aa7bd17f28bd2da5661027b64d730cc99cd477ebff7567da1efb60", 3007),
     "broad_05": ("14baa34dd9adae0b8381d0396faf39703fcc19dc08cd24e45d7df3607fbed28e", 27006),
     "broad_14": ("18e20ce99e69c86f769aad77ed68db2de5a51217c987cc03e16a9007564396e0", 25270),
 }

@@ -34,7 +34,7 @@ FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
 GOLDEN = {
     "survey_15s": ("108a62c00930c0c188fc2ada0218c4a353ef963b19408f34ea4668872ca87a90", 2256),
     "faults_20s": ("b3c8ffaa04c6aa32823dc7e369ce738cc80300836aef9e880c6cfcace132d7dd", 2942),
-    "manoeuvre_20s": ("edc247c237d47441a2a5b9d5b1578a6a6b16bc688dbd7cd0ec1c52e1ed1cfba2", 3007),
+    "manoeuvre_20s": ("c075c97a6dcabd739308356310c4a6adb2b5f712cea3bf018e2bf21e73b3ec83", 3007),
 }
 
 

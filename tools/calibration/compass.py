@@ -5,10 +5,10 @@ Why: heading comes from the magnetometer, and a constant residual hard iron b_m 
 cannot be told from a heading error until the vehicle turns (or rolls and pitches enough):
 at Canberra's 23 uT horizontal field, 1 uT of b_m across the field is 2.5 deg of heading.
 The filter estimates b_m and the residual soft iron E (ekf/filter.py), and a dive with turns
-(a survey's legs) pins them to a few hundredths of a uT; a dive that starts without turning
-(the manoeuvre scenario turns only after 150 s) is then right from its first second if it
-starts from what the previous dive learned, as a compass calibration is carried on any
-vehicle.
+(a survey's legs, the manoeuvre's compass swing) pins them to a few hundredths of a uT; a
+dive that starts without turning (a survey's first 90 s leg) is then right from its first
+second if it starts from what the previous dive learned, as a compass calibration is carried
+on any vehicle.
 
 Conventions. The drivers publish B = S^-1 (v - h) (drivers/tcm2.py, S = mag_soft_iron,
 h = mag_hard_iron_ut of [calibration]); the filter models B = (I + E) R^T B_I + b_m. So the

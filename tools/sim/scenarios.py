@@ -9,9 +9,11 @@ The process model has no free surface (the vehicle is always fully submerged), s
 - ``survey``: a lawnmower at 5 m: legs of 90 s at 0.35 m/s joined by 15 s cross legs,
   first leg on a seeded heading (10 minutes is the reference length; shorter runs are the
   start of it).
-- ``manoeuvre``: dive to 3 m, roll steps +/-15 deg, pitch steps +/-10 deg, heading steps
-  +/-90 deg, scripted thrust steps (surge, heave, yaw), then surfacing; the six phases share
-  the run's duration after the surface hold.
+- ``manoeuvre``: heading steps +/-90 deg while diving to 3 m (the compass swing), a level
+  leg, roll steps +/-15 deg, pitch steps +/-10 deg, scripted thrust steps (surge, heave,
+  yaw), then surfacing; the six phases share the run's duration after the surface hold.
+  The swing comes first as on a vehicle: until it turns, the hard iron across the field
+  cannot be told from heading (docs/estimator.md, "The compass swing").
 - ``survey_faults``: the survey (same seed: the same vehicle, noise and path) with every
   fault kind of tools/faults.py once, at fixed fractions of the run after 3 s.
 """
@@ -100,20 +102,20 @@ def manoeuvre(cfg: Config, seed: int, duration_s: float = 300.0) -> Scenario:
         within = s - phase * phase_s
         alt = 1.0 if int(within // step_s) % 2 == 0 else -1.0
         if phase == 0:
-            return SetPoint(depth_m=depth, heading_rad=h0, speed_m_s=0.2)
-        if phase == 1:
-            return SetPoint(depth_m=depth, heading_rad=h0, speed_m_s=0.2, roll_rad=alt * math.radians(15))
-        if phase == 2:
-            return SetPoint(depth_m=depth, heading_rad=h0, speed_m_s=0.2, pitch_rad=alt * math.radians(10))
-        if phase == 3:
             return SetPoint(depth_m=depth, heading_rad=_wrap(h0 + alt * math.pi / 2), speed_m_s=0.2)
+        if phase == 1:
+            return SetPoint(depth_m=depth, heading_rad=h0, speed_m_s=0.2)
+        if phase == 2:
+            return SetPoint(depth_m=depth, heading_rad=h0, speed_m_s=0.2, roll_rad=alt * math.radians(15))
+        if phase == 3:
+            return SetPoint(depth_m=depth, heading_rad=h0, speed_m_s=0.2, pitch_rad=alt * math.radians(10))
         if phase == 4:
             k = int(within // step_s) % len(thrust_steps)
             return SetPoint(depth_m=depth, heading_rad=h0, demand_pct=thrust_steps[k])
         return SetPoint(depth_m=z_surf + 0.1, heading_rad=h0, speed_m_s=0.0)
 
     return Scenario("manoeuvre", seed, duration_s, setpoint, _x0(cfg, h0, z_surf),
-                    description="dive to 3 m; roll, pitch, heading steps; thrust steps; surfacing")
+                    description="heading steps while diving to 3 m; level; roll, pitch steps; thrust steps; surfacing")
 
 
 def survey_faults(cfg: Config, seed: int, duration_s: float = 600.0) -> Scenario:
