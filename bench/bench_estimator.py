@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from ekf.estimator import Estimator  # noqa: E402
 from ekf.quat import euler_from_quat, quat_exp, quat_mult  # noqa: E402
 from gateway.config import load_config  # noqa: E402
-from gateway.schema import MotionPakSample, Tcm2Sample  # noqa: E402
+from gateway.schema import DepthSample, MotionPakSample, Tcm2Sample  # noqa: E402
 from tools.replay import Replay, decode_events  # noqa: E402
 from tools.sim.run import simulate  # noqa: E402
 
@@ -185,9 +185,27 @@ def print_scenario(r, factor=1.0):
           f"estimator alone {sp['filter_x']:.0f}x ({sp['filter_us_per_conversion']:.0f} us/conversion)")
 
 
-def print_faults(r):
+def depth_gated_at(cfg, samples, t_spikes, after_s=0.25):
+    """The depth readings the estimator gated: how many fell on an injected spike (rejected
+    at most ``after_s`` after it: the reorder buffer releases a reading 0.1 s late), how many
+    elsewhere, and the depth readings seen (for the gate's expected false alarms)."""
+    est, last, on, other, n = Estimator(cfg), 0, 0, 0, 0
+    for smp in samples:
+        est.push(smp)
+        if isinstance(smp, DepthSample):
+            n += 1
+            g = est.counts.rejected.get("depth", 0)
+            if g != last:
+                hit = any(0.0 <= smp.t_s - t <= after_s for t in t_spikes)
+                on, other, last = on + hit * (g - last), other + (not hit) * (g - last), g
+    return on, other, n
+
+
+def print_faults(r, cfg):
     s, c = r["summary"], r["counts"]
     est = s["estimator"]
+    spikes = [f["t"] for f in r["out"].fault_log if f["kind"] == "depth_spike" and f["event"] == "at"]
+    on, other, n = depth_gated_at(cfg, r["samples"], spikes)
     print("\nfault scenario: injected (faults.json counts) vs replay summary")
     rows = [
         ("lost conversions", c["adc"]["conversions_fully_lost"], s["can"]["lost_conversions"]),
@@ -202,6 +220,9 @@ def print_faults(r):
     ]
     for name, inj, got in rows:
         print(f"  {name:45s} {inj:>8} {got:>10}")
+    p_false = 1.0 - cfg.estimator.gate_probability
+    print(f"  depth readings gated: {on} on the {len(spikes)} injected spikes, {other} elsewhere"
+          f" (a gate at {cfg.estimator.gate_probability} expects {p_false * n:.1f} false alarms in {n} readings)")
     print(f"  resets {est['resets']}, late dropped {est['late_dropped']}")
 
 
@@ -367,7 +388,7 @@ class TextbookEKF:
 def textbook_comparison(cfg, samples, t_start_s, seconds):
     """Run the fast estimator to t_start, hand its state to the textbook EKF, then run both
     over the next ``seconds`` on the same samples (sensor-time order)."""
-    from gateway.schema import DepthSample, ThrustSample
+    from gateway.schema import ThrustSample
     t0 = samples[0].t_s
     samples = sorted(samples, key=lambda s: s.t_s)
     est = Estimator(cfg)
@@ -461,7 +482,7 @@ def main() -> int:
         r = run_scenario(name, a.seed, a.duration or default[name], cfg)
         print_scenario(r, 2.0 if name == "survey_faults" else 1.0)
         if name == "survey_faults":
-            print_faults(r)
+            print_faults(r, cfg)
         if name == "survey":
             survey = r
         if name == "manoeuvre" and survey is not None:

@@ -75,6 +75,7 @@ S_SEEN_DEPTH = _e()
 S_HAVE_DEPTH = _e()       # a usable depth reading was seen (0/1)
 S_LAST_DEPTH = _e()       # and its value, m
 S_DEPTH_REJECTS = _e()    # depth readings gated in a row
+S_DEPTH_ANCHORED = _e()   # a depth reading was fused since the start (0/1)
 S_OUT_STATUS = _e()       # a stop's details for Python: the row's guard status,
 S_OUT = _e(11)            # the sample row (ekf/sample_loop.py R_*)
 # Counters the kernel adds to; the estimator folds them into Counts and zeroes them.
@@ -83,6 +84,8 @@ K_SKIPPED_IMU = _e()
 K_SKIPPED_DEPTH = _e()
 K_LATE = _e()
 K_BAD_TIME = _e()         # samples with a non-finite sensor time, dropped
+K_SKIPPED_SURFACE = _e()  # depth readings near the surface's zero with the state above them
+K_DEPTH_CENSORED = _e()   # ... with the state below them, fused censored
 K_FUSED = _e(5)           # per L_SENSORS
 K_REJECTED = _e(5)
 # Totals (never zeroed): time in each mode, and which mode was counted first (1 model, 2 kinematic).

@@ -236,8 +236,6 @@ class Estimator:
             self._update_mode(t)
         elif code == sl.STOP_IMU:
             self._imu_start(t, int(out[sl.R_FLAGS]), out[sl.R_V:sl.R_V + 7].tolist())
-        elif code == sl.STOP_DEPTH_SURFACE:
-            self._depth_at_surface(float(out[sl.R_V]))
         elif code == sl.STOP_DEPTH_RECOVER:
             self._depth_recover(float(out[sl.R_V]))
         elif code == sl.STOP_TCM2_LATE:
@@ -276,17 +274,6 @@ class Estimator:
 
     # ------------------------------------------------------------------ depth, TCM2
 
-    def _depth_at_surface(self, depth_m: float) -> None:
-        """A depth reading near zero (the loop predicted to it): at the surface a gauge
-        transducer reads (about) zero however high it is, so the reading says "depth <= 0"
-        and corrects the state only if the state is deeper."""
-        ekf = self.ekf
-        h, _ = ekf.sensors.depth(ekf.xn[:14])
-        if h[0] <= depth_m:
-            self._counts.skipped["depth_at_surface"] += 1
-        elif sl.fuse_depth(ekf.par, ekf._mem, self._ec, self._es, depth_m) == sl.STOP_DEPTH_RECOVER:
-            self._depth_recover(depth_m)
-
     def _depth_recover(self, depth_m: float) -> None:
         """A spike is one sample; a run of rejections means the state has left the transducer
         (a lock-out): widen the depth variance to the innovation and fuse."""
@@ -296,6 +283,7 @@ class Estimator:
         ekf.P[8, 8] += (depth_m - h[0]) ** 2
         self._counts.fused["depth_gate_recoveries"] += 1
         self._es[cv.S_DEPTH_REJECTS] = 0.0
+        self._es[cv.S_DEPTH_ANCHORED] = 1.0
         self._count(ekf.update_depth(depth_m))
 
     def _tcm2(self, s: Tcm2Sample) -> None:
@@ -373,6 +361,7 @@ class Estimator:
                                           field_body_ut=list(self._field), temperature_c=None), True)
         if not es[cv.S_HAVE_DEPTH]:
             self.ekf.P[8, 8] = est.initial_depth_sd_m ** 2
+        es[cv.S_DEPTH_ANCHORED] = 0.0
         self._emit(t)
 
     def retune(self, cfg: Config) -> list[str]:
@@ -405,7 +394,8 @@ class Estimator:
         c.conversions += int(es[cv.K_CONVERSIONS])
         c.late_dropped += int(es[cv.K_LATE])
         for book, name, k in ((c.skipped, "imu", cv.K_SKIPPED_IMU), (c.skipped, "depth", cv.K_SKIPPED_DEPTH),
-                              (c.skipped, "bad_time", cv.K_BAD_TIME)):
+                              (c.skipped, "bad_time", cv.K_BAD_TIME), (c.skipped, "depth_at_surface", cv.K_SKIPPED_SURFACE),
+                              (c.fused, "depth_censored", cv.K_DEPTH_CENSORED)):
             if es[k]:
                 book[name] += int(es[k])
         for j, name in enumerate(cv.L_SENSORS):

@@ -525,6 +525,16 @@ class KambaraEKF(ExtendedKalmanFilter):
         return _record(self, "depth", *kn.update(kn.U_DEPTH, self.par, self._mem,
                                                     float(depth_m), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0, False))
 
+    def update_depth_at_surface(self, depth_m: float) -> Innovation:
+        """A reading near the surface's zero, censored: a gauge reads zero out of the water
+        however high it is (ekf/kernels.py gauge_posterior, depth_surface_rows). Not gated;
+        the Innovation is the reading's own (y = depth_m - mu against S = H P H^T + R)."""
+        mu, s2, r_var = kn.depth_prediction(self.par, self.xn, self._P, self._work, float(depth_m))
+        kn.update(kn.U_DEPTH_SURFACE, self.par, self._mem, float(depth_m), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0, False)
+        nis = (float(depth_m) - mu) ** 2 / (s2 + r_var)
+        inn = self.last_innovation["depth"] = Innovation("depth", nis, nis / self.gate(1), True)
+        return inn
+
     def update_magnetometer(self, field_body_ut) -> Innovation:
         """B_m = (I + E) R(q)^T B_I + b_m (site field, declination included), uT: the vector
         form, with the residual soft iron E and hard iron b_m states, R = r_mag per axis

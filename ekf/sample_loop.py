@@ -46,7 +46,6 @@ STOP_STATUS = 1           # the guard flagged the row just written (S_OUT_STATUS
 STOP_IMU = 2              # a conversion while not initialised (S_OUT: the row)
 STOP_MODE = 3             # the next conversion needs a mode change first (still buffered; S_OUT's t)
 STOP_TCM2 = 4             # a TCM2 word (S_OUT: its row, R_REF the object's)
-STOP_DEPTH_SURFACE = 5    # a depth reading near the surface, predicted to (S_OUT: the row)
 STOP_DEPTH_RECOVER = 6    # a depth reading gated the N-th time in a row (S_OUT: the row)
 STOP_ROW = 7              # live: a row was written
 STOP_FULL = 8             # the buffer is full: grow rb
@@ -122,19 +121,43 @@ def depth(par, mem, ec, es, t, flags, z, tf, model):
     tf = cv.predict_to(par, mem, es, t, tf, ec[cv.C_TOL], model)
     es[cv.S_HAVE_DEPTH] = 1.0
     es[cv.S_LAST_DEPTH] = z
-    if z <= ec[cv.C_DEPTH_SURFACE]:
-        return STOP_DEPTH_SURFACE, tf
     return fuse_depth(par, mem, ec, es, z), tf
 
 
 @jit
 def fuse_depth(par, mem, ec, es, z):
-    """The depth update (gated), counting the gate's rejections in a row: DONE, or
+    """The depth update, counting the gate's rejections in a row: DONE, or
     STOP_DEPTH_RECOVER at the C_DEPTH_RECOVERY_N-th (not counted: Python widens the depth
-    variance to the innovation with its depth model, and fuses again)."""
+    variance to the innovation with its depth model, and fuses again).
+
+    A reading near zero (under C_DEPTH_SURFACE) may be the surface's: a gauge reads zero out
+    of the water however high it is, so it says "here or above". With the state above it,
+    nothing is fused (counted K_SKIPPED_SURFACE): the process model has no free surface, and
+    the censored update's pull upwards would add up while a vehicle floats at the surface.
+    With the state below it, the reading is fused censored (kernels.gauge_posterior; counted
+    K_DEPTH_CENSORED, not gated): a state coming back to the surface with a wide sd moves
+    by that sd's own spread, where the ordinary update pinned it to zero with the reading's
+    sd and gated the readings after it. Unless the ordinary gate rejects the reading (a zero
+    at depth is a fault, not the surface), or it is the first reading since a start: the
+    drivers' surface zero makes the start the surface, so that reading is a depth."""
+    if z <= ec[cv.C_DEPTH_SURFACE] and es[cv.S_DEPTH_ANCHORED]:
+        xn, P, _, _, _, _, work = kn.unpack(mem)
+        mu, s2, r_var = kn.depth_prediction(par, xn, P, work, z)
+        if mu <= z:
+            es[cv.K_SKIPPED_SURFACE] += 1.0
+            return DONE
+        nis = (z - mu) ** 2 / (s2 + r_var)
+        thr = par[kn.P_GATE]
+        if nis <= thr:
+            kn.update(kn.U_DEPTH_SURFACE, par, mem, z, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0, False)
+            es[cv.K_DEPTH_CENSORED] += 1.0
+            es[cv.S_DEPTH_REJECTS] = 0.0
+            cv.outcome(es, cv.L_DEPTH, nis, thr, True)
+            return DONE
     m, nis, thr, ok = kn.update(kn.U_DEPTH, par, mem, z, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0, False)
     if ok:
         es[cv.S_DEPTH_REJECTS] = 0.0
+        es[cv.S_DEPTH_ANCHORED] = 1.0
     else:
         es[cv.S_DEPTH_REJECTS] += 1.0
         if es[cv.S_DEPTH_REJECTS] >= ec[cv.C_DEPTH_RECOVERY_N]:

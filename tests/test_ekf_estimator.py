@@ -92,6 +92,29 @@ def test_depth_spikes_are_gated_and_counted():
     assert np.max(np.abs(e["depth"][0])) < 0.05   # the spikes never pulled the state
 
 
+def test_leaving_the_water_and_coming_back_is_fused_not_gated():
+    """Thrusters disabled for 30 s early in the dive: the buoyant vehicle rises 3.4 m out of
+    the water (the simulator has no free surface), the gauge reads zero, and it dives back in
+    at 42.7 s. The censored update (ekf/kernels.py gauge_posterior) keeps the depth sd as wide
+    as the flight left it, so the readings as it re-enters are fused; pinning the state to zero
+    at the first reading, as before, collapsed the sd and gated the next 10 (a lock-out)."""
+    cfg = load_config()
+    out = simulate("survey", seed=4, duration_s=50.0, faults=[Fault("thrusters_disabled", 4.0, 30.0)])
+    rep = Replay(cfg)
+    rep.run_events(out.events)
+    T = np.array(out.truth)
+    r_d = np.asarray(cfg.sensors.depth.position_m)
+    k = np.stack([2 * (T[:, 5] * T[:, 7] - T[:, 4] * T[:, 6]), 2 * (T[:, 6] * T[:, 7] + T[:, 4] * T[:, 5]),
+                  1 - 2 * (T[:, 5] ** 2 + T[:, 6] ** 2)], axis=1)
+    transducer_m = T[:, 3] + (k * r_d).sum(axis=1)
+    assert transducer_m.min() < -3.0 and transducer_m[-1] > 1.0    # out of the water, and back
+    c = rep.est.counts
+    assert c.rejected["depth"] == 0 and c.fused["depth_gate_recoveries"] == 0
+    assert c.fused["depth_censored"] > 5 and c.skipped["depth_at_surface"] > 300
+    e, sd = _errors(rep.rows, out.truth, out.t0_s, after_s=44.0)["depth"]
+    assert np.max(np.abs(e)) < 0.03
+
+
 # ---------------------------------------------------------------------- synthetic streams
 
 def _imu(t, seq, rate=(0.0, 0.0, 0.0), f=(0.0, 0.0, -G)):

@@ -319,3 +319,25 @@ def test_retune_reaches_the_kernels(cfg):
     assert np.array_equal(ekf.xn, x) and np.array_equal(ekf.P, P)
     assert np.shares_memory(ekf.xn, ekf._mem) and np.shares_memory(ekf.P, ekf._mem)
     assert ekf.par[kn.P_Q_GYRO] == pytest.approx(0.002 ** 2 * cfg.estimator.process_noise_scale)
+
+
+def test_the_censored_depth_update_gives_the_state_the_gauge_posterior(cfg):
+    """KambaraEKF.update_depth_at_surface (kernels.depth_surface_rows): one linear update whose
+    predicted reading then has gauge_posterior's mean and variance, exactly (the depth model is
+    linear in the error state, and a moving filter's P correlates it with the attitude)."""
+    ekf = _moving_filter(cfg)
+    ekf.xn[8] = 0.0
+    mu0, s2_0, r_var = kn.depth_prediction(ekf.par, ekf.xn, ekf._P, ekf._work, 0.0)
+    ekf.xn[8] += 0.009 - mu0                      # the state 9 mm under, P's spread ~0.2 m
+    mu0, s2_0, r_var = kn.depth_prediction(ekf.par, ekf.xn, ekf._P, ekf._work, 0.003)
+    H = ekf._work[kn.W_H:kn.W_H + kn.NE].copy()
+    m, v = kn.gauge_posterior(mu0, s2_0, 0.003, r_var)
+    P0 = ekf.P.copy()
+    inn = ekf.update_depth_at_surface(0.003)
+    assert inn.accepted and inn.nis == pytest.approx((0.003 - mu0) ** 2 / (s2_0 + r_var))
+    assert float(H @ ekf.P @ H) == pytest.approx(v, rel=1e-9)
+    # The mean moved along P H^T by (m - mu0): the linear update's change of H dx
+    dx_along = (m - mu0)
+    mu1, _, _ = kn.depth_prediction(ekf.par, ekf.xn, ekf._P, ekf._work, 0.003)
+    assert mu1 - mu0 == pytest.approx(dx_along, rel=2e-3)
+    assert v < s2_0 and m < mu0 and np.allclose(ekf.P, ekf.P.T) and np.all(np.diag(ekf.P) <= np.diag(P0) + 1e-15)

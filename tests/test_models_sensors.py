@@ -11,6 +11,7 @@ import pytest
 from drivers.icd import G
 from ekf.dynamics import VehicleModel
 from ekf.quat import euler_from_quat, quat_from_euler, quat_mult, quat_to_rot, rot_to_quat
+from ekf.kernels import gauge_posterior, log_ndtr
 from ekf.sensors import SensorModels, wrap_pi
 from ekf.state import IQ, IT, make_state, to_error_jacobians
 
@@ -229,3 +230,38 @@ def test_q_bc_round_trip(cfg):
     sm = SensorModels(rich_config(cfg))
     np.testing.assert_allclose(quat_to_rot(sm.q_BC), sm.R_BC, atol=1e-12)
     np.testing.assert_allclose(rot_to_quat(sm.R_BC), sm.q_BC)
+
+
+@pytest.mark.parametrize("mu, sd, r", [
+    (0.009, 0.286, 0.003),    # crossing the surface with a wide sd (a vehicle coming back in)
+    (-0.5, 0.1, 0.0),         # well above the surface: the reading says nothing
+    (0.05, 0.003, 0.02),      # just under, narrow: close to the ordinary update
+    (0.0, 0.003, -0.01),      # at the surface, a negative reading
+    (0.2, 0.2, 0.03),
+])
+def test_gauge_posterior_is_the_censored_likelihood_times_the_prior(mu, sd, r):
+    """ekf/kernels.py gauge_posterior against the posterior integrated on a grid:
+    prior N(mu, sd^2) times p(r | h) = N(r; max(h, 0), R)."""
+    R = 0.013 ** 2
+    h = np.linspace(mu - 12 * sd, mu + 12 * sd, 400001)
+    w = np.exp(-0.5 * ((h - mu) / sd) ** 2 - 0.5 * (r - np.maximum(h, 0.0)) ** 2 / R)
+    w /= w.sum()
+    mean = float((w * h).sum())
+    var = float((w * (h - mean) ** 2).sum())
+    m, v = gauge_posterior(mu, sd * sd, r, R)
+    assert m == pytest.approx(mean, abs=1e-6 + 1e-4 * sd)
+    assert v == pytest.approx(var, rel=1e-3)
+    assert v <= sd * sd
+
+
+def test_gauge_posterior_far_below_is_the_ordinary_update():
+    mu, s2, r, R = 2.0, 1e-4, 0.01, 0.013 ** 2
+    m, v = gauge_posterior(mu, s2, r, R)
+    assert m == pytest.approx(mu + s2 / (s2 + R) * (r - mu), rel=1e-12)
+    assert v == pytest.approx(s2 * R / (s2 + R), rel=1e-9)
+
+
+def test_log_ndtr_matches_scipy_into_the_far_tail():
+    from scipy.special import log_ndtr as ref
+    for x in (-60.0, -38.0, -25.0, -20.5, -19.5, -8.0, -1.0, 0.0, 0.7, 5.0, 12.0):
+        assert log_ndtr(x) == pytest.approx(float(ref(x)), rel=1e-9, abs=1e-15), x
