@@ -42,6 +42,8 @@ import numpy as np
 from numba import njit
 from numba import types as nt
 
+import gateway.kernel_cache  # noqa: F401  (before any kernel: numba's cache keyed by every kernel source)
+
 # ---------------------------------------------------------------- codes shared with Python
 
 OP_FRAMES, OP_TICK, OP_FLUSH = 0, 1, 2

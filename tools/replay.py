@@ -36,6 +36,7 @@ from typing import Callable, Iterable, Iterator
 import numba
 import numpy as np
 
+import gateway.kernel_cache  # noqa: F401  (before any kernel: numba's cache keyed by every kernel source)
 from ekf.estimator import STATE_COLUMNS, Estimator, StateRows
 from ekf.sample_loop import K_DEPTH, K_IMU, K_THRUST, R_KIND, rows_from_decoder
 from gateway.config import Config, load_config

@@ -4,11 +4,12 @@ gateway start, so that no service process compiles while it should be serving da
     python -m tools.warm_kernels
 
 The kernels (drivers/can_kernel.py, drivers/capture_kernel.py, ekf/kernels.py,
-ekf/conversion.py, ekf/sample_loop.py and the replay's CSV kernel) are cached by numba next to their modules
-(``__pycache__``, ``cache=True``). In a fresh clone nothing is cached: the first use compiles
-for about a minute on this 2-core machine, and a service process doing that at start-up misses
-its first seconds of data (the drivers' start-up test saw it). Later runs load the cache in
-about 2 s. This replays the fault fixture, which passes through every decoder path and both
+ekf/conversion.py, ekf/sample_loop.py and the replay's CSV kernel) are cached by numba in
+``__pycache__/numba-<hash of their sources>`` (gateway/kernel_cache.py: a kernel inlines the
+others, so a change to any of them starts a fresh cache). In a fresh clone nothing is
+cached: the first use compiles for about a minute on this 2-core machine, and a service
+process doing that at start-up misses its first seconds of data (the drivers' start-up test
+saw it). Later runs load the cache in about 2 s. This replays the fault fixture, which passes through every decoder path and both
 estimator modes; ``scripts/test.sh`` and ``scripts/sim.sh`` call it.
 """
 from __future__ import annotations

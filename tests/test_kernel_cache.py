@@ -1,0 +1,43 @@
+"""gateway/kernel_cache.py: numba's cache directory is keyed by every kernel source, so a
+change to a module that another kernel inlines (ekf/conversion.py into the sample loop) can
+never leave stale machine code behind (numba itself checks only a function's own file)."""
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+import numba
+import pytest
+
+from gateway import kernel_cache as kc
+
+
+def _tree(tmp_path: Path) -> Path:
+    for rel in kc.KERNEL_SOURCES:
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(kc.ROOT / rel, tmp_path / rel)
+    return tmp_path
+
+
+def test_any_kernel_source_changes_the_cache_directory(tmp_path):
+    root = _tree(tmp_path)
+    first = kc.cache_dir(root)
+    assert first.is_dir() and first.parent == root / "__pycache__"
+    assert kc.cache_dir(root) == first                       # same sources, same cache
+    for rel in ("ekf/conversion.py", "drivers/can_kernel.py"):
+        with open(root / rel, "a") as f:
+            f.write("\n# an edit\n")
+        new = kc.cache_dir(root)
+        assert new != first and new.is_dir()
+        assert not first.exists()                            # the old one pruned
+        first = new
+
+
+def test_this_process_caches_the_kernels_in_the_keyed_directory():
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        pytest.skip("NUMBA_CACHE_DIR set by the environment: numba uses it as it is")
+    assert numba.config.CACHE_DIR == str(kc.ROOT / "__pycache__" / f"numba-{kc.source_key()}")
+    from ekf.kernels import log_ndtr
+    assert log_ndtr(0.0) == pytest.approx(-0.6931471805599453)
+    assert any(Path(numba.config.CACHE_DIR).rglob("kernels.log_ndtr-*.nbi"))
