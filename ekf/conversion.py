@@ -45,6 +45,7 @@ C_TOL = _c()              # depth/TCM2 this close after the filter time: fused w
 C_STALE = _c()            # a THRUST_CMD older than this: kinematic mode, s
 C_DEPTH_SURFACE = _c()    # a depth reading under this (3 sd) may be the surface's zero, m
 C_DEPTH_RECOVERY_N = _c() # this many depth readings gated in a row: the gate re-opens
+C_DEPTH_SCALE_VAR = _c()  # (relative sd of the water density)^2: sd_z's consider term
 N_EC = _c.size
 
 # ---------------------------------------------------------------- state (es)
@@ -137,6 +138,7 @@ def config_vector(cfg, rate_hz: float) -> np.ndarray:
     ec[C_STALE] = est.thrust_stale_s
     ec[C_DEPTH_SURFACE] = 3.0 * cfg.sensors.depth.noise_m
     ec[C_DEPTH_RECOVERY_N] = est.depth_gate_recovery_n
+    ec[C_DEPTH_SCALE_VAR] = est.depth_scale_sd ** 2
     return ec
 
 
@@ -170,10 +172,13 @@ def record(es, l, m, nis, thr, ok):
 
 
 @jit
-def row_values(block, i, t, es, xn, P):
+def row_values(ec, block, i, t, es, xn, P):
     """A row of ekf/estimator.py STATE_COLUMNS into ``block[i]``: t, the position, q, the
     Euler angles (KambaraEKF.euler_deg's kernel), nu, T, their sds and the Euler sds kept in
-    es. True when the state might fail the guard (an entry non-finite or over 1e300, which a
+    es. sd_z adds the water density's error as a consider term: depth is pressure over the
+    configured density, so a density off by a fraction s puts s times the depth on every
+    reading alike, which no update can see (sd_z^2 = P_zz + (C_DEPTH_SCALE_VAR) depth^2, the
+    last reading's depth). True when the state might fail the guard (an entry non-finite or over 1e300, which a
     sum can overflow from, or a diagonal entry <= 0): the caller's numpy check then decides."""
     suspect = False
     for k in range(xn.shape[0]):
@@ -187,6 +192,8 @@ def row_values(block, i, t, es, xn, P):
     for k in range(3):                                   # x y z, the position (NED)
         row[1 + k] = xn[kn.X_R + k]
         row[18 + k] = math.sqrt(P[kn.E_R + k, kn.E_R + k])
+    d = max(es[S_LAST_DEPTH], 0.0)
+    row[20] = math.sqrt(P[kn.E_R + 2, kn.E_R + 2] + ec[C_DEPTH_SCALE_VAR] * d * d)
     for k in range(4):                                   # qw qx qy qz
         row[4 + k] = xn[kn.X_Q + k]
     row[8], row[9], row[10] = kn.euler_deg(xn)
@@ -208,7 +215,7 @@ def emit(ec, es, mem, block, i, t, screened):
     answer to SUSPECT). Returns OK, SUSPECT or BAD + the health code."""
     xn, P, _, _, _, _, _ = kn.unpack(mem)
     if not screened:
-        suspect = row_values(block, i, t, es, xn, P)
+        suspect = row_values(ec, block, i, t, es, xn, P)
         es[S_CHECK_AGE] += 1.0
         if es[S_CHECK_AGE] >= ec[C_CHECK_EVERY]:
             es[S_CHECK_AGE] = 0.0

@@ -220,6 +220,7 @@ class Estimator:
     euler_sd_every: int = param(1, 1000)
     fuse_time_tolerance_s: float = param(0.0, 0.1)
     depth_gate_recovery_n: int = param(2, 100000)
+    depth_scale_sd: float = param(0.0, 0.1)
 
 
 @dataclass(frozen=True)

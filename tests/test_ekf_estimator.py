@@ -115,6 +115,26 @@ def test_leaving_the_water_and_coming_back_is_fused_not_gated():
     assert np.max(np.abs(e)) < 0.03
 
 
+@pytest.mark.parametrize("scale_sd, inside", [(None, True), (0.0, False)])
+def test_the_depth_sd_carries_the_water_density_error(scale_sd, inside):
+    """Depth is pressure over the configured water density: water 0.1 % lighter than
+    configured (half fresh water's +/-0.2 % over 4-30 degC) reads 0.1 % shallow at every
+    depth, which no update can see. estimator.depth_scale_sd (0.2 %/sqrt(3)) puts it in sd_z
+    as a consider term: at 5 m the error (5 mm, plus the surface zero's) is inside 2 sd;
+    without it (0), sd_z is the surface zero's 3 mm alone and the error is outside."""
+    import dataclasses
+    from tools.sim.truth import Perturbation
+    cfg = load_config()
+    light = cfg.replace(vehicle=dataclasses.replace(cfg.vehicle, water_density_kg_m3=cfg.vehicle.water_density_kg_m3 * 0.999))
+    out = simulate("survey", seed=2, duration_s=60.0, cfg=light, perturbation=Perturbation.none())
+    est_cfg = cfg if scale_sd is None else cfg.replace(estimator=dataclasses.replace(cfg.estimator, depth_scale_sd=scale_sd))
+    rep = Replay(est_cfg)
+    rep.run_events(out.events)
+    e, sd = _errors(rep.rows, out.truth, out.t0_s, after_s=40.0)["depth"]
+    assert 0.004 < np.mean(e) < 0.012                     # 0.1 % of ~5 m, the estimate shallow
+    assert (np.mean(np.abs(e) <= 2 * sd) > 0.9) == inside
+
+
 # ---------------------------------------------------------------------- synthetic streams
 
 def _imu(t, seq, rate=(0.0, 0.0, 0.0), f=(0.0, 0.0, -G)):
