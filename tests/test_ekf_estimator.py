@@ -3,6 +3,7 @@ errors vs truth, gating counters vs injected spikes, the reorder buffer and late
 the NaN guard, and mode switching when the thrust goes away."""
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -15,6 +16,7 @@ from gateway.schema import DepthSample, MotionPakSample, Tcm2Sample, ThrustSampl
 from tools.faults import Fault
 from tools.replay import Replay
 from tools.sim.run import simulate
+from tools.sim.truth import Perturbation
 
 G = 9.80665
 
@@ -97,7 +99,7 @@ def test_leaving_the_water_and_coming_back_is_fused_not_gated():
     the water (the simulator has no free surface), the gauge reads zero, and it dives back in
     at 42.7 s. The censored update (ekf/kernels.py gauge_posterior) keeps the depth sd as wide
     as the flight left it, so the readings as it re-enters are fused; pinning the state to zero
-    at the first reading, as before, collapsed the sd and gated the next 10 (a lock-out)."""
+    at the first reading, as before, collapsed the sd and gated the 9 readings after it."""
     cfg = load_config()
     out = simulate("survey", seed=4, duration_s=50.0, faults=[Fault("thrusters_disabled", 4.0, 30.0)])
     rep = Replay(cfg)
@@ -122,8 +124,6 @@ def test_the_depth_sd_carries_the_water_density_error(scale_sd, inside):
     depth, which no update can see. estimator.depth_scale_sd (0.2 %/sqrt(3)) puts it in sd_z
     as a consider term: at 5 m the error (5 mm, plus the surface zero's) is inside 2 sd;
     without it (0), sd_z is the surface zero's 3 mm alone and the error is outside."""
-    import dataclasses
-    from tools.sim.truth import Perturbation
     cfg = load_config()
     light = cfg.replace(vehicle=dataclasses.replace(cfg.vehicle, water_density_kg_m3=cfg.vehicle.water_density_kg_m3 * 0.999))
     out = simulate("survey", seed=2, duration_s=60.0, cfg=light, perturbation=Perturbation.none())
@@ -238,7 +238,6 @@ def test_mode_follows_the_thrust_command():
 
 
 def test_tcm2_euler_option_runs():
-    import dataclasses
     cfg = load_config()
     cfg = cfg.replace(estimator=dataclasses.replace(cfg.estimator, tcm2_fusion="euler"))
     out = simulate("survey", seed=6, duration_s=30.0)
