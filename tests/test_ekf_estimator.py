@@ -153,6 +153,32 @@ def _depth(t, seq, d=1.0):
     return DepthSample(t_s=t, seq=seq, depth_m=d, pressure_pa=0.0, excitation_v=2.5, valid=True)
 
 
+def test_a_vehicle_floating_at_rest_keeps_its_depth():
+    """60 s at the surface, at rest, thrust zero, the gauge reading zero: the readings say only
+    "here or above" (skipped with the state above them, censored below), and the rest aids keep
+    the model's buoyant rise out of the state: the transducer stays within 1 cm of the surface
+    with a depth sd under 2 cm."""
+    cfg = load_config()
+    rows = []
+    est = Estimator(cfg, on_state=rows.append)
+    for k in range(6000):
+        t = 0.01 * (k + 1)
+        est.push(_imu(t, k))
+        if k % 5 == 0:
+            est.push(_depth(t + 0.0005, k, 0.0))
+        if k % 10 == 5:
+            est.push(_tcm2(t - 0.055, cfg))
+        if k % 10 == 0:
+            est.push(ThrustSample(t_s=t, seq=k, demand_pct=[0] * 5, force_n=[0.0] * 5, enabled=True,
+                                  emergency_stop=False))
+    est.flush()
+    r_d_z = cfg.sensors.depth.position_m[2]     # level: the transducer is r_d_z below the centre of mass
+    last = rows[-1]
+    assert abs(last[3] + r_d_z) < 0.01 and last[20] < 0.02, (last[3], last[20])
+    c = est.counts
+    assert c.skipped["depth_at_surface"] > 1000 and c.rejected["depth"] == 0 and est.mode == "model"
+
+
 def test_reorder_buffer_fuses_in_sensor_time_and_drops_late():
     cfg = load_config()
     fused = []                             # (sensor time, filter time before it) of each row and TCM2 word
