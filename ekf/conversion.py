@@ -177,9 +177,10 @@ def row_values(ec, block, i, t, es, xn, P):
     Euler angles (KambaraEKF.euler_deg's kernel), nu, T, their sds and the Euler sds kept in
     es. sd_z adds the water density's error as a consider term: depth is pressure over the
     configured density, so a density off by a fraction s puts s times the depth on every
-    reading alike, which no update can see (sd_z^2 = P_zz + (C_DEPTH_SCALE_VAR) depth^2, the
-    last reading's depth). True when the state might fail the guard (an entry non-finite or over 1e300, which a
-    sum can overflow from, or a diagonal entry <= 0): the caller's numpy check then decides."""
+    reading alike, which no update can see (sd_z^2 = P_zz + C_DEPTH_SCALE_VAR depth^2, the
+    last reading's depth). True when the state might fail the guard (an entry non-finite or
+    over 1e300, which a sum can overflow from, or a diagonal entry <= 0): the caller's numpy
+    check then decides."""
     suspect = False
     for k in range(xn.shape[0]):
         if not abs(xn[k]) <= 1e300:
@@ -191,7 +192,8 @@ def row_values(ec, block, i, t, es, xn, P):
     row[0] = t
     for k in range(3):                                   # x y z, the position (NED)
         row[1 + k] = xn[kn.X_R + k]
-        row[18 + k] = math.sqrt(P[kn.E_R + k, kn.E_R + k])
+    row[18] = math.sqrt(P[kn.E_R, kn.E_R])
+    row[19] = math.sqrt(P[kn.E_R + 1, kn.E_R + 1])
     d = max(es[S_LAST_DEPTH], 0.0)
     row[20] = math.sqrt(P[kn.E_R + 2, kn.E_R + 2] + ec[C_DEPTH_SCALE_VAR] * d * d)
     for k in range(4):                                   # qw qx qy qz
