@@ -1,14 +1,18 @@
-"""numba's on-disk cache of the compiled kernels, keyed by every kernel source file.
+"""numba's on-disk cache of the compiled kernels, keyed by the kernel sources.
 
 numba caches a compiled function next to its module (``__pycache__``) and checks only that
 module's own file for changes. A kernel that inlines another module's functions (the sample
 loop inlines ekf/conversion.py and ekf/kernels.py) would keep the old machine code when only
 the other file changed: on a developer's tree, or on a vehicle after an update. So the cache
-lives in a directory named by a hash of all the kernel sources, ``__pycache__/numba-<hash>``
-at the repository root (``~/.cache/kambara/`` when that is not writable): any change to any
-of them starts a fresh cache, and older ones there are removed. A NUMBA_CACHE_DIR set in the
-environment is left as it is (then unkeyed). Every kernel module imports this before it
-defines a kernel.
+lives in a directory named by a hash of those sources, ``<base>/numba-<hash>``: any change
+to any of them starts a fresh cache, and the older ones in that base are removed.
+
+The base is NUMBA_CACHE_DIR when the environment sets one (the vehicle's service unit:
+/var/lib/kambara/numba-cache), else ``__pycache__`` at the repository root, else (not
+writable) a directory of this tree's own under ``~/.cache/kambara``, so that one tree's
+pruning never removes another's cache. Every kernel module imports this before it defines a
+kernel (tools/replay.py's CSV kernel calls nothing outside its file, so numba's own check
+covers it and its source is not in the key).
 """
 from __future__ import annotations
 
@@ -22,7 +26,7 @@ import numba
 
 ROOT = Path(__file__).resolve().parents[1]
 KERNEL_SOURCES = ("drivers/can_kernel.py", "drivers/capture_kernel.py", "ekf/kernels.py",
-                  "ekf/conversion.py", "ekf/sample_loop.py", "tools/replay.py")
+                  "ekf/conversion.py", "ekf/sample_loop.py")
 
 
 def source_key(root: Path = ROOT) -> str:
@@ -42,17 +46,24 @@ def _writable(path: Path) -> bool:
         return False
 
 
-def cache_dir(root: Path = ROOT) -> Path:
-    """The keyed cache directory for the sources under ``root`` (created), others pruned."""
+def _bases(root: Path, environ) -> list[Path]:
+    if environ.get("NUMBA_CACHE_DIR"):
+        return [Path(environ["NUMBA_CACHE_DIR"])]
+    user = Path(environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "kambara"
+    return [root / "__pycache__", user / hashlib.sha256(str(root).encode()).hexdigest()[:16]]
+
+
+def cache_dir(root: Path = ROOT, environ=os.environ) -> Path:
+    """The keyed cache directory for the sources under ``root`` (created); the other keys'
+    directories in the same base removed."""
     name = f"numba-{source_key(root)}"
-    for base in (root / "__pycache__", Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "kambara"):
+    for base in _bases(root, environ):
         if _writable(base / name):
             for old in base.glob("numba-*"):
                 if old.name != name:
-                    shutil.rmtree(old, ignore_errors=True)   # a process still on it recompiles in memory
+                    shutil.rmtree(old, ignore_errors=True)
             return base / name
-    raise OSError(f"no writable directory for numba's cache under {root} or the user cache")
+    raise OSError(f"no writable directory for numba's cache: {', '.join(map(str, _bases(root, environ)))}")
 
 
-if not os.environ.get("NUMBA_CACHE_DIR"):
-    numba.config.CACHE_DIR = str(cache_dir())
+numba.config.CACHE_DIR = str(cache_dir())
