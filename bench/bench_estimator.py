@@ -33,6 +33,7 @@ from gateway.config import load_config  # noqa: E402
 from gateway.schema import DepthSample, MotionPakSample, Tcm2Sample  # noqa: E402
 from tools.replay import Replay, decode_events  # noqa: E402
 from tools.sim.run import simulate  # noqa: E402
+from tools.sim.truth import transducer_depth_m  # noqa: E402
 
 TARGETS = {"roll": 0.2, "pitch": 0.2, "yaw": 1.0, "depth": 0.02, "u": 0.05, "v": 0.05, "w": 0.05}
 GROUPS = {"attitude": ("roll", "pitch", "yaw"), "depth": ("depth",), "velocity": ("u", "v", "w")}
@@ -60,10 +61,7 @@ def errors(T, R, t0, r_d, after_s=CONVERGE_S):
     e = {n: (wrap180(eul[:, j] - R[:, 8 + j]), R[:, 21 + j]) for j, n in enumerate(("roll", "pitch", "yaw"))}
     # Depth only while the transducer is under water: the simulated vehicle can rise above
     # the surface (the process model has no free surface), where a gauge reads zero.
-    r_d = np.asarray(r_d, dtype=float)
-    k = np.stack([2 * (T[:, 5] * T[:, 7] - T[:, 4] * T[:, 6]), 2 * (T[:, 6] * T[:, 7] + T[:, 4] * T[:, 5]),
-                  1 - 2 * (T[:, 5] ** 2 + T[:, 6] ** 2)], axis=1)
-    wet = T[:, 3] + (k * r_d).sum(axis=1) > 0.02
+    wet = transducer_depth_m(T, r_d) > 0.02
     e["depth"] = (T[wet, 3] - R[wet, 3], R[wet, 20])
     for j, n in enumerate("uvw"):
         e[n] = (T[:, 8 + j] - R[:, 11 + j], R[:, 24 + j])
@@ -452,8 +450,7 @@ def carried_compass(cfg, survey, cold):
     import tempfile
     from tools.calibration import compass
     ekf = survey["replay"].est.ekf
-    fit = compass.fit_from_filter(cfg, ekf)
-    compass.check(fit, survey["summary"]["estimator"]["fused"].get("magnetometer", 0))
+    fit = compass.learned(cfg, ekf, survey["summary"]["estimator"]["fused"].get("magnetometer", 0))
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "compass.toml"
         path.write_text(compass.compass_toml(fit, "kambara"))

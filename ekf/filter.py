@@ -530,7 +530,8 @@ class KambaraEKF(ExtendedKalmanFilter):
         however high it is (ekf/kernels.py gauge_posterior, depth_surface_rows). Not gated;
         the Innovation is the reading's own (y = depth_m - mu against S = H P H^T + R)."""
         mu, s2, r_var = kn.depth_prediction(self.par, self.xn, self._P, self._work, float(depth_m))
-        kn.update(kn.U_DEPTH_SURFACE, self.par, self._mem, float(depth_m), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0, False)
+        kn.depth_surface_rows(self._work, mu, s2, float(depth_m), r_var)
+        kn.update(kn.U_FUSE, self.par, self._mem, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1, False)
         nis = (float(depth_m) - mu) ** 2 / (s2 + r_var)
         inn = self.last_innovation["depth"] = Innovation("depth", nis, nis / self.gate(1), True)
         return inn

@@ -1091,14 +1091,15 @@ def depth_prediction(par, xn, P, work, depth_m):
 
 
 @jit
-def depth_surface_rows(par, xn, P, work, depth_m):
+def depth_surface_rows(work, mu, s2, depth_m, r_var):
     """A reading near the surface's zero as the one pseudo-measurement that gives the state
-    gauge_posterior's mean m and variance v along H:
+    gauge_posterior's mean m and variance v along H (fused by update's U_FUSE, 1 row, not
+    gated):
 
         R* = s2 v / (s2 - v),   y* = (m - mu) (s2 + R*) / s2
 
-    (prior mu, s2 = H P H^T; v kept under s2: the posterior is never wider)."""
-    mu, s2, r_var = depth_prediction(par, xn, P, work, depth_m)
+    (prior mu, s2 = H P H^T and R from depth_prediction, whose H stays in work; v kept under
+    s2: the posterior is never wider)."""
     m, v = gauge_posterior(mu, s2, depth_m, r_var)
     v = min(v, 0.999 * s2)
     r_star = s2 * v / (s2 - v)
@@ -1200,7 +1201,7 @@ def update_temperature(par, xn, P, temp):
     P[E_T, E_T] = p * r / (p + r)
 
 
-U_IMU, U_DEPTH, U_MAGNETOMETER, U_INCLINOMETER, U_VELOCITY, U_ZERO_RATE, U_FUSE, U_DEPTH_SURFACE = range(8)
+U_IMU, U_DEPTH, U_MAGNETOMETER, U_INCLINOMETER, U_VELOCITY, U_ZERO_RATE, U_FUSE = range(7)
 
 
 @jit
@@ -1211,7 +1212,6 @@ def update(kind, par, mem, z0, z1, z2, z3, z4, z5, z6, mask, flag):
     - U_IMU: gyro z0..z2, accelerometer z3..z5, temperature z6, row ``mask`` (imu_rows),
       gated at P_IMU_GATE_SCALE times the chi-square gate;
     - U_DEPTH: depth z0; U_MAGNETOMETER: field z0..z2; U_INCLINOMETER: pitch z0, roll z1;
-    - U_DEPTH_SURFACE: a depth z0 near the surface's zero, censored (depth_surface_rows), not gated;
     - U_VELOCITY: velocity z0..z2, sd z3, gated if ``flag``;
     - U_ZERO_RATE: gyro z0..z2, sd z3, ``flag``: model mode;
     - U_FUSE: the ``mask`` rows of H, y, R already in work, gated if ``flag``, gate scale z0.
@@ -1234,9 +1234,6 @@ def update(kind, par, mem, z0, z1, z2, z3, z4, z5, z6, mask, flag):
     elif kind == U_DEPTH:
         depth_rows(par, xn, work, z0)
         m = 1
-    elif kind == U_DEPTH_SURFACE:
-        depth_surface_rows(par, xn, P, work, z0)
-        m, gate = 1, False
     elif kind == U_MAGNETOMETER:
         magnetometer_rows(par, xn, work, z0, z1, z2)
         m = 3

@@ -10,10 +10,11 @@ decoder's output arrays, ekf/estimator.py from sample objects). The loop (:func:
 - releases the rows the newest sensor time has left ``reorder_window_s`` behind, and on each:
   a row older than the filter time is counted late and dropped; a MotionPak conversion is
   ekf/conversion.py's step; a THRUST_CMD is the model's input from now on; a depth reading is
-  predicted to and fused (gated; the surface and gate-recovery cases go to Python);
+  predicted to and fused (fuse_depth: gated, or censored near the surface's zero; a gate
+  recovery goes to Python);
 - stops and returns to Python (ekf/estimator.py) where Python decides: a TCM2 word (10 Hz,
   the heading logic), the first conversion after a start or reset, a mode change, a row the
-  guard flags, a depth reading near the surface or gated too often, a full buffer, and in
+  guard flags, a depth reading gated too often, a full buffer, and in
   live use every row (its subscriber reads the filter at that row). Python handles the stop
   and calls again: the loop resumes where it stopped.
 """
@@ -112,9 +113,9 @@ def releasable(ec, es, rb, flush):
 @jit
 def depth(par, mem, ec, es, t, flags, z, tf, model):
     """A depth reading z (m) at sensor time t, initialised: skipped if flagged invalid or
-    clipped; else predicted to (within the tolerance: at the filter time), gated and fused.
-    Returns (DONE, or the stop whose rest Python does: near the surface, or the gate's
-    recovery after C_DEPTH_RECOVERY_N rejections in a row; the filter time)."""
+    clipped; else predicted to (within the tolerance: at the filter time) and fused
+    (fuse_depth). Returns (DONE, or STOP_DEPTH_RECOVER: the gate's recovery after
+    C_DEPTH_RECOVERY_N rejections in a row, which Python does; the filter time)."""
     es[cv.S_SEEN_DEPTH] = t
     if not flags & D_VALID or flags & D_CLIPPED:
         es[cv.K_SKIPPED_DEPTH] += 1.0
@@ -150,7 +151,8 @@ def fuse_depth(par, mem, ec, es, z):
         nis = (z - mu) ** 2 / (s2 + r_var)
         thr = par[kn.P_GATE]
         if nis <= thr:
-            kn.update(kn.U_DEPTH_SURFACE, par, mem, z, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0, False)
+            kn.depth_surface_rows(work, mu, s2, z, r_var)
+            kn.update(kn.U_FUSE, par, mem, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1, False)
             es[cv.K_DEPTH_CENSORED] += 1.0
             es[cv.S_DEPTH_REJECTS] = 0.0
             cv.outcome(es, cv.L_DEPTH, nis, thr, True)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import tomllib
 import typing
 from dataclasses import dataclass, field
@@ -365,6 +366,15 @@ def _value(tp: Any, raw: Any, key: str, meta: Any) -> Any:
             raise ConfigError(f"{key} = {raw!r}: out of range [{lo}, {hi}]")
         return tp(raw)
     raise ConfigError(f"{key}: unsupported type {tp}")  # pragma: no cover - a dataclass bug
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    """``text`` to ``path``, whole or not at all: a new file renamed over the old one (the
+    directory made if missing)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
 
 
 def _merge(base: dict, over: dict) -> dict:

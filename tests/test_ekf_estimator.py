@@ -16,7 +16,8 @@ from gateway.schema import DepthSample, MotionPakSample, Tcm2Sample, ThrustSampl
 from tools.faults import Fault
 from tools.replay import Replay
 from tools.sim.run import simulate
-from tools.sim.truth import Perturbation
+from tools.sim.scenarios import surface_depth_m
+from tools.sim.truth import Perturbation, transducer_depth_m
 
 G = 9.80665
 
@@ -104,11 +105,7 @@ def test_leaving_the_water_and_coming_back_is_fused_not_gated():
     out = simulate("survey", seed=4, duration_s=50.0, faults=[Fault("thrusters_disabled", 4.0, 30.0)])
     rep = Replay(cfg)
     rep.run_events(out.events)
-    T = np.array(out.truth)
-    r_d = np.asarray(cfg.sensors.depth.position_m)
-    k = np.stack([2 * (T[:, 5] * T[:, 7] - T[:, 4] * T[:, 6]), 2 * (T[:, 6] * T[:, 7] + T[:, 4] * T[:, 5]),
-                  1 - 2 * (T[:, 5] ** 2 + T[:, 6] ** 2)], axis=1)
-    transducer_m = T[:, 3] + (k * r_d).sum(axis=1)
+    transducer_m = transducer_depth_m(out.truth, cfg.sensors.depth.position_m)
     assert transducer_m.min() < -3.0 and transducer_m[-1] > 1.0    # out of the water, and back
     c = rep.est.counts
     assert c.rejected["depth"] == 0 and c.fused["depth_gate_recoveries"] == 0
@@ -117,16 +114,22 @@ def test_leaving_the_water_and_coming_back_is_fused_not_gated():
     assert np.max(np.abs(e)) < 0.03
 
 
+@pytest.fixture(scope="module")
+def light_water_survey():
+    """60 s of the survey in water 0.1 % lighter than configured, nothing else perturbed."""
+    cfg = load_config()
+    light = cfg.replace(vehicle=dataclasses.replace(cfg.vehicle, water_density_kg_m3=cfg.vehicle.water_density_kg_m3 * 0.999))
+    return simulate("survey", seed=2, duration_s=60.0, cfg=light, perturbation=Perturbation.none())
+
+
 @pytest.mark.parametrize("scale_sd, inside", [(None, True), (0.0, False)])
-def test_the_depth_sd_carries_the_water_density_error(scale_sd, inside):
+def test_the_depth_sd_carries_the_water_density_error(light_water_survey, scale_sd, inside):
     """Depth is pressure over the configured water density: water 0.1 % lighter than
     configured (half fresh water's +/-0.2 % over 4-30 degC) reads 0.1 % shallow at every
     depth, which no update can see. estimator.depth_scale_sd (0.2 %/sqrt(3)) puts it in sd_z
     as a consider term: at 5 m the error (5 mm, plus the surface zero's) is inside 2 sd;
     without it (0), sd_z is the surface zero's 3 mm alone and the error is outside."""
-    cfg = load_config()
-    light = cfg.replace(vehicle=dataclasses.replace(cfg.vehicle, water_density_kg_m3=cfg.vehicle.water_density_kg_m3 * 0.999))
-    out = simulate("survey", seed=2, duration_s=60.0, cfg=light, perturbation=Perturbation.none())
+    cfg, out = load_config(), light_water_survey
     est_cfg = cfg if scale_sd is None else cfg.replace(estimator=dataclasses.replace(cfg.estimator, depth_scale_sd=scale_sd))
     rep = Replay(est_cfg)
     rep.run_events(out.events)
@@ -149,6 +152,10 @@ def _tcm2(t, cfg):
                       temperature_c=20.0)
 
 
+def _thrust(t, seq, force_n=(0.0,) * 5):
+    return ThrustSample(t_s=t, seq=seq, demand_pct=[0] * 5, force_n=list(force_n), enabled=True, emergency_stop=False)
+
+
 def _depth(t, seq, d=1.0):
     return DepthSample(t_s=t, seq=seq, depth_m=d, pressure_pa=0.0, excitation_v=2.5, valid=True)
 
@@ -169,12 +176,10 @@ def test_a_vehicle_floating_at_rest_keeps_its_depth():
         if k % 10 == 5:
             est.push(_tcm2(t - 0.055, cfg))
         if k % 10 == 0:
-            est.push(ThrustSample(t_s=t, seq=k, demand_pct=[0] * 5, force_n=[0.0] * 5, enabled=True,
-                                  emergency_stop=False))
+            est.push(_thrust(t, k))
     est.flush()
-    r_d_z = cfg.sensors.depth.position_m[2]     # level: the transducer is r_d_z below the centre of mass
     last = rows[-1]
-    assert abs(last[3] + r_d_z) < 0.01 and last[20] < 0.02, (last[3], last[20])
+    assert abs(last[3] - surface_depth_m(cfg)) < 0.01 and last[20] < 0.02, (last[3], last[20])
     c = est.counts
     assert c.skipped["depth_at_surface"] > 1000 and c.rejected["depth"] == 0 and est.mode == "model"
 
@@ -287,8 +292,7 @@ def test_entering_model_mode_linearises_the_model_at_the_current_state():
     ekf.initialise(0.0, np.array([1.0, 0.0, 0.0, 0.0]))
     est.initialised = True
     ekf.xn[0] = 1.0   # surging at 1 m/s: quadratic drag gives a non-zero d nu_dot / d v
-    est.push(ThrustSample(t_s=0.0, seq=0, demand_pct=[0] * 5, force_n=[0.0] * 5, enabled=True,
-                          emergency_stop=False))
+    est.push(_thrust(0.0, 0))
     est.flush()                        # the command taken (ekf/sample_loop.py), nothing else
     est._update_mode(0.0)
     assert est.mode == "model" and cfg.estimator.model_jacobian_every > 1

@@ -300,7 +300,7 @@ def test_gcs_that_goes_away_and_comes_back_is_served_again(tmp_path):
         # bridge's session before A appears (declarations are asynchronous). One declared after
         # it on the same session, the bridge's 1 Hz health, proves it has: wait for one.
         health = threading.Event()
-        sub_health = h.bus.subscribe(DriverHealth, lambda m: m.driver == "mavlink" and health.set())
+        sub_health = h.bus.subscribe(DriverHealth, lambda m: health.set(), name="mavlink")
         assert health.wait(10.0)
         sub_health.undeclare()
         a = GroundStation(f"udpout:127.0.0.1:{port_in}")

@@ -95,17 +95,12 @@ def test_a_bad_line_stops_the_replay_after_the_rows_before_it(tmp_path, capsys):
     """A CAN log cut off mid-line (a power loss), or with a line that is not candump's: the
     replay stops with the file and line named, and state.csv keeps every conversion before
     that line (the reader yields the frames before it, also inside one big chunk)."""
-    import argparse
-    from tools import replay
     src = FIXTURES / "faults_20s"
     text = (src / "can.log").read_text().splitlines()
     bad = tmp_path / "can.log"
     bad.write_text("\n".join(text[:5000]) + "\n(1700000012.3) can0 18")   # no newline: the cut
     out = tmp_path / "state.csv"
-    ap = argparse.ArgumentParser()
-    replay.add_arguments(ap)
-    rc = replay.run(ap.parse_args(["--can", str(bad), "--tcm2", str(src / "tcm2.log"), "--out", str(out),
-                                   "--no-progress"]))
+    rc = main(["replay", "--can", str(bad), "--tcm2", str(src / "tcm2.log"), "--out", str(out), "--no-progress"])
     err = capsys.readouterr().err
     assert rc == 1 and "can.log:5001: not a candump" in err and "holds the rows before it" in err
     t_last_frame = float(text[4999].split(")")[0][1:])
@@ -118,17 +113,12 @@ def test_a_bad_serial_line_stops_the_replay_at_the_last_good_one(tmp_path, capsy
     """A serial capture line that is not the format's: the replay runs both captures up to the
     last good serial line (no CAN frame after it, the TCM2 would look lost), then stops with
     the file and line named."""
-    import argparse
-    from tools import replay
     src = FIXTURES / "faults_20s"
     lines = (src / "tcm2.log").read_text().splitlines()
     bad = tmp_path / "tcm2.log"
     bad.write_text("\n".join(lines[:99] + ["garbage"] + lines[99:]) + "\n")
     out = tmp_path / "state.csv"
-    ap = argparse.ArgumentParser()
-    replay.add_arguments(ap)
-    rc = replay.run(ap.parse_args(["--can", str(src / "can.log"), "--tcm2", str(bad), "--out", str(out),
-                                   "--no-progress"]))
+    rc = main(["replay", "--can", str(src / "can.log"), "--tcm2", str(bad), "--out", str(out), "--no-progress"])
     err = capsys.readouterr().err
     assert rc == 1 and "tcm2.log:100: not a serial capture line" in err
     t_last_good = float(lines[98].split(")")[0][1:])

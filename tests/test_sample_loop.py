@@ -24,6 +24,14 @@ from gateway.schema import Tcm2Sample
 from tools.captures import read_capture
 
 
+def _samples(cfg, name):
+    """A fixture's samples as the batch decoders give them, the CAN decoder flushed."""
+    d = FIXTURES / name
+    can, tcm2 = CanDecoder(cfg), Tcm2Parser(cfg)
+    return [s for ch in read_capture(d / "can.log", d / "tcm2.log") for s in decode_capture(can, tcm2, ch)] + \
+        can.flush()
+
+
 @pytest.mark.parametrize("name", ["faults_20s", "manoeuvre_20s"])
 def test_decoder_rows_are_the_sample_objects_rows(name):
     cfg = load_config()
@@ -53,10 +61,7 @@ def test_decoder_rows_are_the_sample_objects_rows(name):
 
 def test_non_finite_sample_time_is_counted_and_dropped():
     cfg = load_config()
-    d = FIXTURES / "survey_15s"
-    can, tcm2 = CanDecoder(cfg), Tcm2Parser(cfg)
-    samples = [s for ch in read_capture(d / "can.log", d / "tcm2.log") for s in decode_capture(can, tcm2, ch)]
-    samples += can.flush()
+    samples = _samples(cfg, "survey_15s")
 
     def rows_of(pushed):
         sink = StateRows()
@@ -81,10 +86,7 @@ def test_depth_lock_out_reopens_the_gate_after_ten_rejections():
     each rejection, and the tenth in a row hands the reading to Python, which widens the depth
     variance to the innovation and fuses it; the state then follows the new readings."""
     cfg = load_config()
-    d = FIXTURES / "survey_15s"
-    can, tcm2 = CanDecoder(cfg), Tcm2Parser(cfg)
-    samples = [s for ch in read_capture(d / "can.log", d / "tcm2.log") for s in decode_capture(can, tcm2, ch)]
-    samples += can.flush()
+    samples = _samples(cfg, "survey_15s")
     t_step = samples[0].t_s + 8.0
 
     def final_depth(pushed):
@@ -121,11 +123,9 @@ def test_replay_rows_do_not_depend_on_where_the_chunks_end(chunk_bytes):
     for ch in read_capture(d / "can.log", d / "tcm2.log", chunk_bytes=chunk_bytes):
         rep.feed_chunk(ch)
     rep.finish()
-    can, tcm2 = CanDecoder(cfg), Tcm2Parser(cfg)
     rows = []
     one = Estimator(cfg, on_state=rows.append)
-    for s in [s for ch in read_capture(d / "can.log", d / "tcm2.log") for s in decode_capture(can, tcm2, ch)] + \
-            can.flush():
+    for s in _samples(cfg, "faults_20s"):
         one.push(s)
     one.flush()
     assert len(rows) == len(sink) > 1500

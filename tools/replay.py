@@ -413,20 +413,19 @@ def replay_mcap(cfg: Config, mcap_path, out_path=None, *, on_finish: Callable[["
     rep = Replay(cfg, sink=out.sink)
     wall0 = time.perf_counter()
     times = []
-    batch = []
     try:
-        for r in read_mcap(mcap_path, kinds=(MotionPakSample, DepthSample, Tcm2Sample, ThrustSample)):
+        for k, r in enumerate(read_mcap(mcap_path, kinds=(MotionPakSample, DepthSample, Tcm2Sample, ThrustSample))):
+            if k & 4095 == 0:
+                out.flush()
             if r.msg is None:
                 rep.pushed["undecodable"] += 1
                 continue
             rep.pushed[type(r.msg).__name__] += 1
             times.append(r.msg.t_s)
-            batch.append(r.msg)
-            if len(batch) == _PUSH_BATCH:   # pushed together: one pass of the compiled loop
-                rep.est.push_many(batch)
-                batch = []
-                out.flush()
-        rep.est.push_many(batch)
+            rep._queue.append(r.msg)        # pushed _PUSH_BATCH at a time (Replay.drain)
+            if len(rep._queue) >= _PUSH_BATCH:
+                rep.drain()
+        rep.drain()
         rep.est.flush()
         if on_finish is not None:
             on_finish(rep)

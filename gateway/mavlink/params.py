@@ -36,7 +36,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from gateway.config import Config, ConfigError, from_dict
+from gateway.config import Config, ConfigError, from_dict, write_text_atomic
 
 from . import mavlink as mav
 from .messages import ParamChange
@@ -201,10 +201,7 @@ def write_overlay(path: Path, extends: str, values: dict[str, Any]) -> None:
         lines.append(f"[{table}]")
         lines += [f"{name} = {_toml_value(v)}" for name, v in items]
         lines.append("")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text("\n".join(lines))
-    os.replace(tmp, path)
+    write_text_atomic(path, "\n".join(lines))
 
 
 # ----------------------------------------------------------------------------- the table

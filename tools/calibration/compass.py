@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gateway.config import Config
+from gateway.config import Config, _merge, write_text_atomic
 from tools.calibration.output import _num, _toml_value as _vec
 
 # Floors on the carried priors: the hard iron of a vehicle drifts (battery currents,
@@ -143,10 +143,7 @@ def write(fit: CompassFit, path, extends: str, by: str = "`kambara replay --comp
     path = Path(os.path.expanduser(str(path)))
     if extends != "kambara":
         extends = str(Path(extends).resolve())
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(compass_toml(fit, extends, by))
-    os.replace(tmp, path)
+    write_text_atomic(path, compass_toml(fit, extends, by))
 
 
 def apply_kept(tables: dict, path) -> dict:
@@ -155,10 +152,8 @@ def apply_kept(tables: dict, path) -> dict:
     file is not such an overlay; the caller validates the result (gateway.config from_dict)."""
     with open(os.path.expanduser(str(path)), "rb") as f:
         data = tomllib.load(f)
-    out = {k: dict(v) if isinstance(v, dict) else v for k, v in tables.items()}
     for section, keys in KEPT_KEYS.items():
         for key in keys:
             if key not in data.get(section, {}):
                 raise ValueError(f"{path}: no {section}.{key}: not a compass calibration overlay")
-            out[section][key] = data[section][key]
-    return out
+    return _merge(tables, {s: {k: data[s][k] for k in keys} for s, keys in KEPT_KEYS.items()})

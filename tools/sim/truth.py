@@ -103,6 +103,16 @@ class TruthParams:
         }
 
 
+def transducer_depth_m(truth_rows, r_d) -> np.ndarray:
+    """The depth transducer's depth below the surface for truth rows (the ICD's truth columns
+    t,x,y,z,qw,qx,qy,qz,...) and its position r_d in {B}: z + [R(q) r_d]_z, a row at a time
+    vectorised (the model of ekf/sensors.py depth, less the surface zero's offset)."""
+    T = np.asarray(truth_rows, dtype=float)
+    w, x, y, z = T[:, 4], T[:, 5], T[:, 6], T[:, 7]
+    k = np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=1)   # R^T e_z
+    return T[:, 3] + k @ np.asarray(r_d, dtype=float)
+
+
 def _ro(a) -> np.ndarray:
     a = np.array(a, dtype=float)
     a.setflags(write=False)
