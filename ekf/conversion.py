@@ -46,6 +46,7 @@ C_STALE = _c()            # a THRUST_CMD older than this: kinematic mode, s
 C_DEPTH_SURFACE = _c()    # a depth reading under this (3 sd) may be the surface's zero, m
 C_DEPTH_RECOVERY_N = _c() # this many depth readings gated in a row: the gate re-opens
 C_DEPTH_SCALE_VAR = _c()  # (relative sd of the water density)^2: sd_z's consider term
+C_GRAVITY_ON = _c()       # kinematic mode: the accelerometer as gravity reference (0/1)
 N_EC = _c.size
 
 # ---------------------------------------------------------------- state (es)
@@ -88,8 +89,10 @@ K_LATE = _e()
 K_BAD_TIME = _e()         # samples with a non-finite sensor time, dropped
 K_SKIPPED_SURFACE = _e()  # depth readings near the surface's zero with the state above them
 K_DEPTH_CENSORED = _e()   # ... with the state below them, fused censored
-K_FUSED = _e(5)           # per L_SENSORS
-K_REJECTED = _e(5)
+L_SENSORS = ("imu", "zero_velocity", "zero_rate", "velocity_prior", "depth", "gravity")
+L_IMU, L_ZV, L_ZR, L_VP, L_DEPTH, L_GRAVITY = range(6)
+K_FUSED = _e(6)           # per L_SENSORS
+K_REJECTED = _e(6)
 # Totals (never zeroed): time in each mode, and which mode was counted first (1 model, 2 kinematic).
 K_TIME_MODEL = _e()
 K_TIME_KIN = _e()
@@ -97,12 +100,10 @@ K_TIME_FIRST = _e()
 K_TIME_SEEN = _e(2)
 # The last outcome of each update the kernel runs: nis, nis / threshold, accepted, fresh (not
 # yet on the filter's last_innovation).
-L_SENSORS = ("imu", "zero_velocity", "zero_rate", "velocity_prior", "depth")
-L_IMU, L_ZV, L_ZR, L_VP, L_DEPTH = range(5)
-L_NIS = _e(5)
-L_RATIO = _e(5)
-L_OK = _e(5)
-L_FRESH = _e(5)
+L_NIS = _e(6)
+L_RATIO = _e(6)
+L_OK = _e(6)
+L_FRESH = _e(6)
 N_ES = _e.size
 
 # ---------------------------------------------------------------- flags of a conversion
@@ -139,6 +140,7 @@ def config_vector(cfg, rate_hz: float) -> np.ndarray:
     ec[C_DEPTH_SURFACE] = 3.0 * cfg.sensors.depth.noise_m
     ec[C_DEPTH_RECOVERY_N] = est.depth_gate_recovery_n
     ec[C_DEPTH_SCALE_VAR] = est.depth_scale_sd ** 2
+    ec[C_GRAVITY_ON] = 1.0 if est.gravity_reference_sd_m_s2 > 0.0 else 0.0
     return ec
 
 
@@ -273,7 +275,7 @@ def conversion(par, mem, ec, es, block, i, t, tf, flags, g0, g1, g2, a0, a1, a2,
 
     1. a lost frame holds the last reading and counts its axes clipped (the noise widens);
     2. kinematic mode: predict with the trapezoid of the last and this reading, then the
-       temperature on its own; model mode: predict on the thrust command (S_FORCE_CMD), then
+       temperature on its own and the accelerometer as a gravity reference (unless clipped); model mode: predict on the thrust command (S_FORCE_CMD), then
        gyro, accelerometer and temperature as one measurement, clipped or lost axes left out;
     3. at rest (|w| and | |f| - g | under their thresholds for C_REST_N conversions) a
        zero-velocity and a zero-rate update; kinematic mode in motion: the bounded-velocity
@@ -290,7 +292,16 @@ def conversion(par, mem, ec, es, block, i, t, tf, flags, g0, g1, g2, a0, a1, a2,
     p0, p1, p2 = es[S_GYRO], es[S_GYRO + 1], es[S_GYRO + 2]
     q0, q1, q2 = es[S_ACCEL], es[S_ACCEL + 1], es[S_ACCEL + 2]
     if has_g:
-        es[S_GCLIP] = (flags >> F_GCLIP_SHIFT) & 7
+        clip = (flags >> F_GCLIP_SHIFT) & 7
+        es[S_GCLIP] = clip
+        if clip:   # a clipped axis reads its bound: the true rate is beyond it, by this expected
+            ex = par[kn.P_CLIP_EXCESS]
+            if clip & 1:
+                g0 += ex if g0 > 0.0 else -ex
+            if clip & 2:
+                g1 += ex if g1 > 0.0 else -ex
+            if clip & 4:
+                g2 += ex if g2 > 0.0 else -ex
     else:
         es[S_GCLIP] = 7
         g0, g1, g2 = p0, p1, p2
@@ -311,6 +322,9 @@ def conversion(par, mem, ec, es, block, i, t, tf, flags, g0, g1, g2, a0, a1, a2,
             tf = t
         if valid and (flags & F_TEMP) != 0:
             kn.update_temperature_mem(par, mem, temp)
+        if has_a and es[S_ACLIP] == 0.0 and ec[C_GRAVITY_ON] != 0.0:
+            m, nis, thr, ok = kn.update(kn.U_GRAVITY, par, mem, a0, a1, a2, 0.0, 0.0, 0.0, 0.0, 0, False)
+            record(es, L_GRAVITY, m, nis, thr, ok)
     else:
         tf = predict_to(par, mem, es, t, tf, 0.0, True)
         mask = 0

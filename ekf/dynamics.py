@@ -126,10 +126,12 @@ class VehicleModel:
             -bb * (rb0 * k1 - rb1 * k0) - (w0 * p4 - w1 * p3 + v0 * p1 - v1 * p0) - abs(w2) * d5 - l5 * w2,
         ]
 
-    def nu_dot(self, nu, q, force_n) -> np.ndarray:
-        """dnu/dt = M^-1 (tau_thr(u) - C nu - D nu + g(q)), (6,)."""
+    def nu_dot(self, nu, q, force_n, tau_ext=None) -> np.ndarray:
+        """dnu/dt = M^-1 (tau_thr(u) - C nu - D nu + g(q) + tau_ext), (6,); ``tau_ext``: a
+        generalised force no model holds (the simulator's truth only)."""
         nu = np.asarray(nu, dtype=float)
-        return self.M_inv @ self._rest_force(nu.tolist(), q) + self._minv_b @ np.asarray(force_n, dtype=float)
+        out = self.M_inv @ self._rest_force(nu.tolist(), q) + self._minv_b @ np.asarray(force_n, dtype=float)
+        return out if tau_ext is None else out + self.M_inv @ np.asarray(tau_ext, dtype=float)
 
     def nu_dot_jacobian(self, nu, q, force_n=None) -> tuple[np.ndarray, np.ndarray]:
         """(d nu_dot/d nu 6x6, d nu_dot/d q 6x4). (d nu_dot/d u = M^-1 B_thr, constant.)"""
@@ -217,15 +219,22 @@ class VehicleModel:
 
     # ------------------------------------------------------------------ discrete steps
 
-    def step(self, x, force_n, dt: float, method: str = "rk4") -> np.ndarray:
-        """x_{k+1} from x_k with the thruster forces held over dt (zero-order hold)."""
+    def step(self, x, force_n, dt: float, method: str = "rk4", tau_ext=None) -> np.ndarray:
+        """x_{k+1} from x_k with the thruster forces (and ``tau_ext``, a generalised force no
+        model holds, as in :meth:`nu_dot`) held over dt (zero-order hold)."""
         x = np.asarray(x, dtype=float)
         u = np.asarray(force_n, dtype=float)
         q0 = x[IQ] / _quat_norm(x[IQ])
         nu0 = x[:6]
         out = np.empty(NX)
         out[IT] = x[IT]
+        if tau_ext is not None:
+            u_acc = self._minv_b @ u + self.M_inv @ np.asarray(tau_ext, dtype=float)
+        else:
+            u_acc = self._minv_b @ u
         if method == "euler":
+            if tau_ext is not None:
+                raise ValueError("tau_ext needs method 'rk4'")
             d = self.f(np.concatenate([nu0, x[IR], q0, x[IT:]]), u)
             out[:9] = x[:9] + dt * d[:9]
             qn = q0 + dt * d[IQ]
@@ -233,7 +242,7 @@ class VehicleModel:
             return out
         if method != "rk4":
             raise ValueError(f"unknown integration method {method!r}: expected 'rk4' or 'euler'")
-        bu = (self._minv_b @ u).tolist()
+        bu = u_acc.tolist()
         n0 = x[:6].tolist()
         qt = q0.tolist()
         h2, s6 = 0.5 * dt, dt / 6.0

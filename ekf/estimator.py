@@ -31,7 +31,9 @@ import numpy as np
 
 from drivers.icd import G
 from ekf import conversion as cv
+from ekf import kernels as kn
 from ekf import sample_loop as sl
+from ekf.compass import OK, RELEARNING, CompassGuard
 from ekf.filter import (_HEALTH, Innovation, _mask3, KambaraEKF, attitude_from_gravity_and_field,
                         tilt_compensated_heading)
 from gateway.config import Config, ConfigError
@@ -43,7 +45,7 @@ log = logging.getLogger(__name__)
 STATE_COLUMNS = ("t,x,y,z,qw,qx,qy,qz,roll_deg,pitch_deg,yaw_deg,u,v,w,p,q,r,temp_c,"
                  "sd_x,sd_y,sd_z,sd_roll_deg,sd_pitch_deg,sd_yaw_deg,sd_u,sd_v,sd_w").split(",")
 SENSORS = ("imu", "depth", "magnetometer", "inclinometer", "euler", "zero_velocity", "zero_rate",
-           "velocity_prior")
+           "velocity_prior", "gravity")
 _NO_ROWS = np.zeros((0, sl.RW))
 
 
@@ -122,6 +124,7 @@ class Estimator:
         self.initialised = False
         self.heading_known = False
         self._field: np.ndarray | None = None
+        self.compass = CompassGuard(est, self.ekf.par[kn.P_FIELD:kn.P_FIELD + 3].copy())
         self._tcm2_seen = -math.inf
         self.mode = "kinematic"
         if est.tcm2_fusion not in ("vector", "euler"):
@@ -306,7 +309,7 @@ class Estimator:
                                          math.radians(s.roll_deg) if tilt else None))
             return
         if field_ok:
-            self._count(ekf.update_magnetometer(self._field))
+            self._magnetometer(s.t_s, self._field)
         else:
             self._counts.skipped["magnetometer"] += 1
         if self.mode == "model":
@@ -316,6 +319,37 @@ class Estimator:
                 self._count(ekf.update_inclinometer(math.radians(s.pitch_deg), math.radians(s.roll_deg)))
             else:
                 self._counts.skipped["inclinometer"] += 1
+
+    def _magnetometer(self, t: float, field: np.ndarray) -> None:
+        """The field through the compass guard (ekf/compass.py): fused when it looks like the
+        site field, else held out and, when the disturbance lasts, learned as a new hard iron."""
+        ekf, guard = self.ekf, self.compass
+        b_m = ekf.xn[kn.X_BM:kn.X_BM + 3]
+        down = ekf.down_body()
+        learned = guard.learn_start(t, field, b_m, down)
+        if learned is not None:
+            ekf.set_site_field(learned)
+            log.info("site field from the first readings: %.2f uT, dip %.2f deg", guard.norm_ut,
+                     math.degrees(guard.dip_rad))
+        if guard.state == RELEARNING:
+            self._count(ekf.update_magnetometer(field))
+            if guard.relearned(ekf.hard_iron_sd_ut()):
+                log.info("compass: hard iron re-learned, b_m = %s uT", np.round(b_m, 2).tolist())
+            return
+        failed = guard.check(field, b_m, down)
+        if not failed:
+            inn = ekf.update_magnetometer(field)
+            self._count(inn)
+            failed = "" if inn.accepted else "innovation"
+        else:
+            self._counts.rejected["magnetometer"] += 1
+        was = guard.state
+        if guard.outcome(t, failed):
+            ekf.reopen_hard_iron(guard.relearn_sd_ut)
+            log.warning("compass: the field has not matched the site's for %.0f s: re-learning the hard iron",
+                        guard.relearn_after_s)
+        elif failed and was == OK:
+            log.info("compass disturbed (%s): heading on the gyro", failed)
 
     def _seed_heading(self, s: Tcm2Sample, field_ok: bool) -> None:
         """First heading (start or after a reset): tilt-compensated from the field with the
@@ -384,6 +418,7 @@ class Estimator:
         log.warning("estimator reset: %s", reason)
         self.initialised = False
         self._es[cv.S_STILL] = 0.0
+        self.compass.reset()
 
     # ------------------------------------------------------------------ output
 
@@ -487,13 +522,15 @@ class Estimator:
             t_s=t_s, mode=self.mode,
             test_ratios={k: float(v.ratio) for k, v in self.ekf.last_innovation.items() if math.isfinite(v.ratio)},
             fused=dict(c.fused), rejected=dict(c.rejected), late_dropped=c.late_dropped, resets=c.resets,
-            sensors_ok=self.sensors_ok(now), last_reset_reason=c.last_reset_reason)
+            sensors_ok=self.sensors_ok(now), last_reset_reason=c.last_reset_reason,
+            compass=self.compass.state, compass_events=dict(self.compass.counts))
 
     def summary(self) -> dict:
         c = self.counts
         return {"conversions": c.conversions, "fused": dict(c.fused), "gated": dict(c.rejected),
                 "skipped_invalid": dict(c.skipped), "late_dropped": c.late_dropped, "resets": c.resets,
                 "last_reset_reason": c.last_reset_reason, "mode_changes": c.mode_changes,
+                "compass": {"state": self.compass.state, **self.compass.counts},
                 "time_in_mode_s": {k: round(v, 3) for k, v in c.time_in_mode_s.items()}}
 
 

@@ -225,6 +225,7 @@ class KambaraEKF(ExtendedKalmanFilter):
             (EV, self.q_model_lin_white), (EW, self.q_model_ang))
         par[kn.P_QC_KIN:kn.P_QC_KIN + NE] = self._constant_noise_diagonal((EV, self.q_accel), (ETH, self.q_gyro))
         par[kn.P_Q_GYRO], par[kn.P_Q_ACCEL], par[kn.P_Q_CLIP] = self.q_gyro, self.q_accel, self.q_clip
+        par[kn.P_CLIP_EXCESS] = est.clipped_rate_excess_rad_s
         par[kn.P_GYRO_SCALE_VAR] = self.gyro_scale_sd ** 2
         par[kn.P_R_GYRO_SAMPLE] = self.q_gyro * self.rate_hz   # kinematic mode: w's white part, one sample
         par[kn.P_TAU_D], par[kn.P_TAU_DW] = self.tau_d, self.tau_dw
@@ -245,6 +246,8 @@ class KambaraEKF(ExtendedKalmanFilter):
         sd = math.radians(cfg.sensors.tcm2.tilt_noise_deg)
         par[kn.P_R_TILT] = sd * sd
         par[kn.P_IMU_GATE_SCALE] = est.imu_gate_scale
+        par[kn.P_GRAVITY_SD] = est.gravity_reference_sd_m_s2
+        par[kn.P_GRAVITY_DYN] = est.gravity_reference_dynamic_gain
         par[kn.P_GATE:kn.P_GATE + kn.N_IMU] = [self.gate(m) for m in range(1, kn.N_IMU + 1)]
         return par
 
@@ -617,6 +620,25 @@ class KambaraEKF(ExtendedKalmanFilter):
         self.P[ETH, :] = 0.0
         self.P[:, ETH] = 0.0
         self.P[ETH, ETH] = _symmetric(R.T @ Pn @ R)
+
+    def reopen_hard_iron(self, sd_ut: float) -> None:
+        """A new hard iron (a magnet or battery placed near the TCM2): b_m's covariance back to
+        a wide prior, its cross terms cleared, the estimate kept (ekf/compass.py)."""
+        self.P[EBM, :] = 0.0
+        self.P[:, EBM] = 0.0
+        self.P[EBM, EBM] = np.eye(3) * sd_ut * sd_ut
+
+    def hard_iron_sd_ut(self) -> float:
+        """The largest sd of the hard-iron state b_m."""
+        return math.sqrt(max(float(self.P[EBM, EBM].diagonal().max()), 0.0))
+
+    def down_body(self) -> np.ndarray:
+        """k = R^T e_z: the NED down axis in {B}."""
+        return quat_to_rot(self.xn[9:13])[2].copy()
+
+    def set_site_field(self, field_ned_ut) -> None:
+        """The site field B_I the magnetometer model uses (NED, declination included)."""
+        self.par[kn.P_FIELD:kn.P_FIELD + 3] = np.asarray(field_ned_ut, dtype=float)
 
     def heading_sd_rad(self) -> float:
         """sd of the rotation about NED down (the heading), from the {B} rotation-vector block."""

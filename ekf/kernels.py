@@ -117,6 +117,7 @@ P_QC_KIN = _p(NE)        # the same, kinematic mode
 P_Q_GYRO = _p()          # gyro white-noise density^2
 P_Q_ACCEL = _p()         # accelerometer white-noise density^2
 P_Q_CLIP = _p()          # clipped-rate variance
+P_CLIP_EXCESS = _p()     # expected rate beyond a clipped gyro axis's bound, rad/s
 P_GYRO_SCALE_VAR = _p()  # gyro scale sd^2 (rate-proportional attitude noise)
 P_R_GYRO_SAMPLE = _p()   # kinematic mode: w's white part over one sample
 P_TAU_D = _p()           # model acceleration error correlation time, s
@@ -132,6 +133,8 @@ P_R_DEPTH = _p()         # depth reading variance
 P_R_MAG = _p()           # magnetometer variance per axis
 P_R_TILT = _p()          # inclinometer variance per angle
 P_IMU_GATE_SCALE = _p()  # the IMU update's gate is this times the chi-square gate
+P_GRAVITY_SD = _p()      # kinematic mode: the accelerometer as gravity reference, sd floor m/s^2
+P_GRAVITY_DYN = _p()     # ... its sd also grows by this times the estimated non-gravity acceleration
 P_GATE = _p(N_IMU)       # chi2.ppf(gate_probability, m), m = 1..7
 N_PAR = _p.size
 
@@ -145,6 +148,7 @@ MS_JQ = _s(24)           # cached d nu_dot / d q (6x4)
 MS_SD_D2 = _s(3)         # d's variance per axis (force-scaled)
 MS_SD_DW2 = _s(3)        # d_w's variance per axis
 MS_AGE = _s()            # steps since the last re-linearisation; inf: none yet
+MS_CLIP_RUN = _s(3)      # kinematic steps in a row each gyro axis has been clipped
 MS_LAST_M = _s()         # rows of the last update (0: none yet), for filterpy's y, S, K
 MS_LAST_FUSED = _s()     # and whether it was fused (0/1)
 N_MS = _s.size
@@ -829,8 +833,15 @@ def predict_kinematic(par, xn, P, F, A, ms, work, dt, m0, m1, m2, s0, s1, s2, cl
         elif E_TH <= i < E_TH + 3:
             if par[P_GYRO_SCALE_VAR] > 0.0:
                 qd += par[P_GYRO_SCALE_VAR] * wsq * dt
-            if clipped & (1 << (i - E_TH)):
-                qd += par[P_Q_CLIP] * dt * dt
+            # The rate beyond the bound stays much the same through a clipped run, so its
+            # angle error grows as the run's length n, not sqrt(n): (2n - 1) (sd dt)^2 on the
+            # n-th step makes the variance n^2 (sd dt)^2 after n steps.
+            a = i - E_TH
+            if clipped & (1 << a):
+                ms[MS_CLIP_RUN + a] += 1.0
+                qd += par[P_Q_CLIP] * dt * dt * (2.0 * ms[MS_CLIP_RUN + a] - 1.0)
+            else:
+                ms[MS_CLIP_RUN + a] = 0.0
         P[i, i] += qd
     # The rate error in this mode is -db_g plus the gyro's white noise over one sample. A
     # non-finite entry in the rows replaced must not vanish with them (the dense product
@@ -1187,6 +1198,42 @@ def zero_rate_rows(xn, work, model_mode, m0, m1, m2, sd):
 
 
 @jit
+def gravity_rows(par, xn, work, s0, s1, s2):
+    """Kinematic mode: the accelerometer as a gravity reference, as an AHRS uses it. The
+    specific force is s = a - g k + b_a + w x (w x r_a), k = R^T e_z; with the non-gravity
+    acceleration a taken as noise:
+
+        h = -g k + b_a + w x (w x r_a),   dh/dtheta = -g S(k),   dh/db_a = I
+
+    (k = k_hat + S(k_hat) dtheta for q = q_hat (x) exp(dtheta)). Its sd per axis grows with
+    what says a is not zero: sigma^2 = sd0^2 + c^2 (| |s| - g |^2 + |y|^2), y = s - h the
+    estimate of a itself, so a turn or a shake weighs less, as the AHRS gains of Madgwick's and
+    Fusion's acceleration rejection do, and the update stays bounded (NIS <= 3 / c^2) rather
+    than being gated."""
+    _clear_rows(work, 3)
+    g = par[P_G]
+    R = rot(xn[X_Q:X_Q + 4])
+    k0, k1, k2 = R[6], R[7], R[8]
+    w0, w1, w2 = xn[X_W], xn[X_W + 1], xn[X_W + 2]
+    ra0, ra1, ra2 = par[P_R_A], par[P_R_A + 1], par[P_R_A + 2]
+    c0, c1, c2 = w1 * ra2 - w2 * ra1, w2 * ra0 - w0 * ra2, w0 * ra1 - w1 * ra0
+    h0 = -g * k0 + xn[X_BA] + (w1 * c2 - w2 * c1)
+    h1 = -g * k1 + xn[X_BA + 1] + (w2 * c0 - w0 * c2)
+    h2 = -g * k2 + xn[X_BA + 2] + (w0 * c1 - w1 * c0)
+    y0, y1, y2 = s0 - h0, s1 - h1, s2 - h2
+    H = work[W_H:W_H + 3 * NE].reshape((3, NE))
+    skew_into(H, 0, E_TH, k0, k1, k2, -g)
+    for i in range(3):
+        H[i, E_BA + i] = 1.0
+    work[W_Y], work[W_Y + 1], work[W_Y + 2] = y0, y1, y2
+    df = math.sqrt(s0 * s0 + s1 * s1 + s2 * s2) - g
+    c = par[P_GRAVITY_DYN]
+    var = par[P_GRAVITY_SD] ** 2 + c * c * (df * df + y0 * y0 + y1 * y1 + y2 * y2)
+    for i in range(3):
+        work[W_R + i] = var
+
+
+@jit
 def update_temperature(par, xn, P, temp):
     """Kinematic mode: T is decoupled from the rest, a scalar Kalman update on its own."""
     r = par[P_R_TEMP]
@@ -1201,7 +1248,7 @@ def update_temperature(par, xn, P, temp):
     P[E_T, E_T] = p * r / (p + r)
 
 
-U_IMU, U_DEPTH, U_MAGNETOMETER, U_INCLINOMETER, U_VELOCITY, U_ZERO_RATE, U_FUSE = range(7)
+U_IMU, U_DEPTH, U_MAGNETOMETER, U_INCLINOMETER, U_VELOCITY, U_ZERO_RATE, U_FUSE, U_GRAVITY = range(8)
 
 
 @jit
@@ -1214,7 +1261,8 @@ def update(kind, par, mem, z0, z1, z2, z3, z4, z5, z6, mask, flag):
     - U_DEPTH: depth z0; U_MAGNETOMETER: field z0..z2; U_INCLINOMETER: pitch z0, roll z1;
     - U_VELOCITY: velocity z0..z2, sd z3, gated if ``flag``;
     - U_ZERO_RATE: gyro z0..z2, sd z3, ``flag``: model mode;
-    - U_FUSE: the ``mask`` rows of H, y, R already in work, gated if ``flag``, gate scale z0.
+    - U_FUSE: the ``mask`` rows of H, y, R already in work, gated if ``flag``, gate scale z0;
+    - U_GRAVITY: specific force z0..z2 as a gravity reference (kinematic mode), not gated.
 
     Returns (rows, nis, threshold, accepted); no rows: (0, 0, 0, True), nothing fused; the
     IMU and inclinometer without a model Jacobian (MS_AGE inf, just initialised): rows -1,
@@ -1246,6 +1294,9 @@ def update(kind, par, mem, z0, z1, z2, z3, z4, z5, z6, mask, flag):
     elif kind == U_ZERO_RATE:
         zero_rate_rows(xn, work, flag, z0, z1, z2, z3)
         m = 3
+    elif kind == U_GRAVITY:
+        gravity_rows(par, xn, work, z0, z1, z2)
+        m, gate = 3, False
     else:
         m, gate, scale = mask, flag, z0
     nis, thr, ok = fuse(par, xn, P, work, m, gate, scale)

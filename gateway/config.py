@@ -204,6 +204,7 @@ class Estimator:
     gyro_scale_sd: float = param(0.0, 1.0)
     mag_model_error_ut: float = param(0.0, 100.0)
     clipped_rate_sd_rad_s: float = param(0.0, 100.0)
+    clipped_rate_excess_rad_s: float = param(0.0, 100.0)
     initial_velocity_sd_m_s: float = param(1e-4, 100.0)
     initial_depth_sd_m: float = param(1e-4, 1000.0)
     initial_tilt_sd_deg: float = param(1e-3, 90.0)
@@ -222,6 +223,15 @@ class Estimator:
     fuse_time_tolerance_s: float = param(0.0, 0.1)
     depth_gate_recovery_n: int = param(2, 100000)
     depth_scale_sd: float = param(0.0, 0.1)
+    gravity_reference_sd_m_s2: float = param(0.0, 100.0)
+    mag_norm_tolerance: float = param(0.0, 10.0)
+    mag_dip_tolerance_deg: float = param(0.0, 180.0)
+    mag_relearn_after_s: float = param(0.1, 1e5)
+    mag_relearn_sd_ut: float = param(0.01, 1000.0)
+    mag_relearned_sd_ut: float = param(0.001, 1000.0)
+    site_field_from_start_s: float = param(0.0, 1e5)
+    site_field_start_tolerance: float = param(0.0, 1.0)
+    gravity_reference_dynamic_gain: float = param(0.0, 100.0)
 
 
 @dataclass(frozen=True)

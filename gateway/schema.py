@@ -204,6 +204,8 @@ class EstimatorHealth(Message):
     resets: int
     sensors_ok: dict[str, bool]         # per sensor: seen within sensor_lost_s
     last_reset_reason: str = ""
+    compass: str = "ok"                 # ok | disturbed (heading on the gyro) | relearning (hard iron)
+    compass_events: dict[str, int] = dataclasses.field(default_factory=dict)   # ekf/compass.py counts
 
 
 KINDS: dict[str, type[Message]] = {

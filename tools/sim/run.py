@@ -91,12 +91,12 @@ class Simulation:
         self.dt = 1.0 / rate_hz
         self.rate_hz = rate_hz
         ss = np.random.SeedSequence(seed)
-        r_params, r_temp, r_adc, r_tcm, r_fault = (np.random.default_rng(s) for s in ss.spawn(5))
+        r_params, r_temp, r_adc, r_tcm, r_fault, r_dist = (np.random.default_rng(s) for s in ss.spawn(6))
         self.params = perturb(self.cfg, r_params, Perturbation() if perturbation is None else perturbation)
         self.temperature = TemperatureProfile(r_temp)
         x0 = np.array(self.scenario.x0, dtype=float)
         x0[13] = self.temperature(0.0)
-        self.vehicle = TruthVehicle(self.params, x0, rate_hz, method)
+        self.vehicle = TruthVehicle(self.params, x0, rate_hz, method, r_dist)
         self.autopilot = Autopilot(self.cfg)
         self.adc = MotionPakAdc(self.cfg, self.params, r_adc)
         self.tcm2 = Tcm2Module(self.cfg, self.params, r_tcm)
@@ -139,10 +139,17 @@ class Simulation:
         nd = veh.nu_dot()
         k_cmd, k_adc, k_hb, k_tcm, k_truth = self.k_cmd, self.k_adc, self.k_hb, self.k_tcm, self.k_truth
         dt, t0, heappop = self.dt, self.t0_s, heapq.heappop
+        # The TCM2's clock runs free of the ADC's, off by its ppm (on the truth grid's steps).
+        tcm_period = k_tcm * (1.0 + self.params.extras.tcm2_clock_ppm * 1e-6)
+        n_tcm, next_tcm = 0, ph_tcm
         k = 0
         while k <= n_steps:
             cmd_slot = k % k_cmd == ph_cmd
-            adc_slot, hb_slot, tcm_slot = k % k_adc == 0, k % k_hb == ph_hb, k % k_tcm == ph_tcm
+            adc_slot, hb_slot = k % k_adc == 0, k % k_hb == ph_hb
+            tcm_slot = k == next_tcm
+            if tcm_slot:
+                n_tcm += 1
+                next_tcm = ph_tcm + round(n_tcm * tcm_period)
             truth_slot = k % k_truth == 0
             if cmd_slot or adc_slot or hb_slot or tcm_slot or truth_slot:
                 t = k * dt

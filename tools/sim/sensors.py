@@ -9,10 +9,10 @@ of them this module adds what the models leave to a filter's noise:
   correlation time ``DRIFT_TAU_S``) plus a random walk (the configured density);
 - the ADC: nominal ICD transfer to volts, then 16-bit rounding and clipping at full scale
   (drivers.icd.volts_to_counts), an excitation and a reference that are not exactly nominal;
-- depth: the transducer's own offset (the driver's surface zero removes it), gauge pressure
-  never below zero (the transducer out of the water reads zero), noise in metres;
+- depth: the transducer's own offset (the driver's surface zero removes it) and span, gauge
+  pressure never below zero (the transducer out of the water reads zero), noise in metres;
 - TCM2, as the module does it: tilt from the direction of the specific force it feels at
-  r_c (so it is wrong under acceleration), clamped at +/-tilt_range with E002 beyond,
+  r_c (so it is wrong under acceleration) plus the unit's inclinometer zero, clamped at +/-tilt_range with E002 beyond,
   heading from its magnetometer levelled by that tilt (magnetic, 0.1 deg), field in its axes
   (0.01 uT), each with the configured noise.
 Faults reach in through the ``mods`` arguments (see tools/faults.py).
@@ -100,7 +100,8 @@ class MotionPakAdc:
         depth_true = float(self.models.depth(x)[0][0])
         dn = rng.normal(0.0, 1.0)
         depth_m = max(depth_true, 0.0) + self.depth_sd * dn + mods.depth_spike_m
-        pressure_pa = max(self.rho_g * depth_m, 0.0) + self.truth.extras.depth_zero_offset_pa
+        pressure_pa = (max(self.rho_g * depth_m, 0.0) * (1.0 + self.truth.extras.depth_span)
+                       + self.truth.extras.depth_zero_offset_pa)
         volts = np.empty(10)
         volts[0:3] = w_m * self.icd.gyro_v_per_rad_s
         volts[3:6] = a_m * self.icd.accel_v_per_m_s2
@@ -145,8 +146,9 @@ class Tcm2Module:
         # Inclinometer: direction of the felt specific force in the module's axes.
         f_b = self.models.specific_force(x, nu_dot, self.r_c)[0]
         fx, fy, fz = (self.R_BC.T @ f_b).tolist()
-        pitch = math.atan2(fx, math.hypot(fy, fz)) + self.tilt_sd * n[0]
-        roll = math.atan2(-fy, -fz) + self.tilt_sd * n[1]
+        zero_pitch, zero_roll = self.truth.extras.tcm2_tilt_zero_rad
+        pitch = math.atan2(fx, math.hypot(fy, fz)) + zero_pitch + self.tilt_sd * n[0]
+        roll = math.atan2(-fy, -fz) + zero_roll + self.tilt_sd * n[1]
         error = 0
         if abs(pitch) > self.tilt_max or abs(roll) > self.tilt_max:
             error |= 0x002  # inclinometer out of range: heading and tilt of the word invalid
@@ -168,4 +170,4 @@ class Tcm2Module:
         heading = math.degrees(math.atan2(-bhy, bhx)) + self.heading_sd * n[2]
         field = b_c + self.field_sd * n[3:6]
         return Tcm2Reading(t_s, heading % 360.0, math.degrees(pitch), math.degrees(roll), field,
-                           float(x[13]), error)
+                           float(x[13]) + self.truth.extras.tcm2_temp_offset_c, error)

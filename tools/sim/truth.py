@@ -11,12 +11,18 @@ What is perturbed (``Perturbation``, uniform draws, each documented at its field
   D^1/2 M D^1/2, which keeps them symmetric positive definite);
 - thrusters: F_fwd, F_rev +/-20 %, the time constant +/-20 %, and each unit +/-5 % of its own;
 - water density +/-0.2 % (temperature, dissolved matter);
-- sensor errors about the configuration's calibration (``cfg.calibration`` is the centre):
-  accelerometer and gyro scale +/-1 %, misalignment (off-diagonal S) +/-0.5 %, temperature
-  coefficient, bias; magnetometer hard iron +/-2 uT and soft iron +/-2 %; plus the unit's
-  depth-transducer zero offset, excitation and ADC reference errors (``SensorExtras``),
-  which are not configuration keys because the drivers remove them (surface zero,
-  ratiometric excitation, reference monitor).
+- sensor errors about the configuration's calibration (``cfg.calibration`` is the centre),
+  across the whole data-sheet envelope of ICD section 5: accelerometer and gyro scale
+  +/-2 %, misalignment (off-diagonal S) up to 0.5 deg per axis pair, bias at 21 degC
+  (gyro +/-0.3 deg/s, accelerometer +/-30 mg) and its temperature coefficient (+/-0.01
+  deg/s and +/-1 mg per degC); magnetometer hard iron +/-1 uT per axis and soft iron +/-1 %
+  (symmetric); plus the unit's errors that are not configuration keys (``SensorExtras``):
+  the depth transducer's zero offset (+/-2.5 kPa, removed by the surface zero) and span
+  (+/-0.3 % of reading), excitation (4.97-5.03 V) and ADC reference (+/-0.04 %), the
+  TCM2's inclinometer zero (+/-0.2 deg on pitch and roll), its temperature reading (0.3-1
+  degC above the MotionPak's) and its free-running clock (10 Hz +/-50 ppm);
+- forces no model holds (tether, currents): a Gauss-Markov generalised force of a few N and
+  a few tenths of N m, correlated over seconds (``Disturbance``).
 The geometry (lever arms, thruster positions) is taken as measured: not perturbed.
 """
 from __future__ import annotations
@@ -33,6 +39,7 @@ from ekf.state import IT
 from gateway.config import Config
 
 MIN_RATE_HZ = 500.0
+REF_TEMP_C = 21.0           # the data sheet's bias temperature
 
 
 @dataclass(frozen=True)
@@ -48,19 +55,26 @@ class Perturbation:
     thrust_unit: float = 0.05
     time_constant: float = 0.20
     water_density: float = 0.002
-    accel_scale: float = 0.01
-    accel_misalignment: float = 0.005
-    accel_temp_coeff_m_s2_per_c: float = 0.002
-    accel_bias_m_s2: float = 0.05
-    gyro_scale: float = 0.01
-    gyro_misalignment: float = 0.005
-    gyro_temp_coeff_rad_s_per_c: float = 5e-5
-    gyro_bias_rad_s: float = 0.005
-    mag_hard_iron_ut: float = 2.0
-    mag_soft_iron: float = 0.02
-    depth_zero_offset_pa: float = 1000.0       # the transducer's offset (the surface zero removes it)
-    excitation: float = 0.01                   # actual excitation vs nominal 5 V
-    vref: float = 0.002                        # actual ADC reference vs 2.5 V (stays within 2.45-2.55)
+    accel_scale: float = 0.02
+    accel_misalignment: float = math.radians(0.5)
+    accel_temp_coeff_m_s2_per_c: float = 0.001 * icd.G        # 1 mg per degC
+    accel_bias_m_s2: float = 0.030 * icd.G                    # 30 mg at 21 degC
+    gyro_scale: float = 0.02
+    gyro_misalignment: float = math.radians(0.5)
+    gyro_temp_coeff_rad_s_per_c: float = math.radians(0.01)
+    gyro_bias_rad_s: float = math.radians(0.3)                # at 21 degC
+    mag_hard_iron_ut: float = 1.0
+    mag_soft_iron: float = 0.01
+    depth_zero_offset_pa: float = 2500.0       # the transducer's offset (the surface zero removes it)
+    depth_span: float = 0.003                  # the transducer's scale error, relative
+    excitation: float = 0.006                  # actual excitation vs nominal 5 V (4.97-5.03 V)
+    vref: float = 0.0004                       # actual ADC reference vs 2.5 V
+    tcm2_tilt_zero_deg: float = 0.2            # inclinometer zero, pitch and roll (mounting included)
+    tcm2_temp_offset_max_c: float = 1.0        # the TCM2 reads 0.3 ... this above the MotionPak
+    tcm2_clock_ppm: float = 50.0               # the TCM2's free-running output clock
+    disturbance_force_n: float = 3.0           # sd of the unmodelled force per axis ...
+    disturbance_moment_n_m: float = 0.3        # ... and moment, Gauss-Markov ...
+    disturbance_tau_s: float = 5.0             # ... with this correlation time
 
     @classmethod
     def none(cls) -> "Perturbation":
@@ -77,6 +91,10 @@ class SensorExtras:
     depth_zero_offset_pa: float
     excitation_v: float        # actual ch9 reading (half the excitation), V
     vref_v: float              # actual ADC reference monitor, V
+    depth_span: float = 0.0    # the transducer reads (1 + this) times the pressure
+    tcm2_tilt_zero_rad: tuple = (0.0, 0.0)   # inclinometer zero (pitch, roll)
+    tcm2_temp_offset_c: float = 0.0          # TCM2 temperature reading above the MotionPak's
+    tcm2_clock_ppm: float = 0.0              # TCM2 output clock error
 
 
 @dataclass(frozen=True)
@@ -84,6 +102,7 @@ class TruthParams:
     cfg: Config                       # the truth configuration (vehicle, thrusters, calibration)
     thrust_gain: np.ndarray           # per-unit factor on the static thrust model
     extras: SensorExtras
+    disturbance: tuple = (0.0, 0.0, 1.0)   # unmodelled force sd N, moment sd N m, tau s
 
     def summary(self) -> dict:
         """JSON-able record of the truth (written as truth_params.json)."""
@@ -160,14 +179,17 @@ def perturb(cfg: Config, rng: np.random.Generator, p: Perturbation = Perturbatio
     soft[0, 1] += off[0]; soft[1, 0] += off[0]
     soft[0, 2] += off[1]; soft[2, 0] += off[1]
     soft[1, 2] += off[2]; soft[2, 1] += off[2]
+    # The data sheet gives the bias at 21 degC; the sensor model's b is at 0 degC (b + k T).
+    ka = u(p.accel_temp_coeff_m_s2_per_c, 3)
+    kg = u(p.gyro_temp_coeff_rad_s_per_c, 3)
     calibration = dataclasses.replace(
         cal,
         accel_sensitivity=sens(cal.accel_sensitivity, p.accel_scale, p.accel_misalignment),
-        accel_temp_coeff_m_s2_per_c=_ro(np.asarray(cal.accel_temp_coeff_m_s2_per_c) + u(p.accel_temp_coeff_m_s2_per_c, 3)),
-        accel_bias_m_s2=_ro(np.asarray(cal.accel_bias_m_s2) + u(p.accel_bias_m_s2, 3)),
+        accel_temp_coeff_m_s2_per_c=_ro(np.asarray(cal.accel_temp_coeff_m_s2_per_c) + ka),
+        accel_bias_m_s2=_ro(np.asarray(cal.accel_bias_m_s2) + u(p.accel_bias_m_s2, 3) - REF_TEMP_C * ka),
         gyro_sensitivity=sens(cal.gyro_sensitivity, p.gyro_scale, p.gyro_misalignment),
-        gyro_temp_coeff_rad_s_per_c=_ro(np.asarray(cal.gyro_temp_coeff_rad_s_per_c) + u(p.gyro_temp_coeff_rad_s_per_c, 3)),
-        gyro_bias_rad_s=_ro(np.asarray(cal.gyro_bias_rad_s) + u(p.gyro_bias_rad_s, 3)),
+        gyro_temp_coeff_rad_s_per_c=_ro(np.asarray(cal.gyro_temp_coeff_rad_s_per_c) + kg),
+        gyro_bias_rad_s=_ro(np.asarray(cal.gyro_bias_rad_s) + u(p.gyro_bias_rad_s, 3) - REF_TEMP_C * kg),
         mag_hard_iron_ut=_ro(np.asarray(cal.mag_hard_iron_ut) + u(p.mag_hard_iron_ut, 3)),
         mag_soft_iron=_ro(soft),
     )
@@ -175,9 +197,14 @@ def perturb(cfg: Config, rng: np.random.Generator, p: Perturbation = Perturbatio
         depth_zero_offset_pa=float(u(p.depth_zero_offset_pa)),
         excitation_v=float(icd_cfg.vref_nominal_v * (1.0 + u(p.excitation))),
         vref_v=float(icd_cfg.vref_nominal_v * (1.0 + u(p.vref))),
+        depth_span=float(u(p.depth_span)),
+        tcm2_tilt_zero_rad=tuple(math.radians(a) for a in u(p.tcm2_tilt_zero_deg, 2)),
+        tcm2_temp_offset_c=float(rng.uniform(0.3, 1.0) * p.tcm2_temp_offset_max_c),
+        tcm2_clock_ppm=float(u(p.tcm2_clock_ppm)),
     )
     truth_cfg = cfg.replace(vehicle=vehicle, thrusters=thrusters, calibration=calibration)
-    return TruthParams(truth_cfg, thrust_gain, extras)
+    disturbance = (p.disturbance_force_n, p.disturbance_moment_n_m, p.disturbance_tau_s)
+    return TruthParams(truth_cfg, thrust_gain, extras, disturbance)
 
 
 class TemperatureProfile:
@@ -197,11 +224,35 @@ class TemperatureProfile:
                 + self.amp_c * math.sin(2 * math.pi * t_s / self.period_s + self.phase))
 
 
+class Disturbance:
+    """The forces no model holds (tether, currents, skin friction): a first-order Gauss-Markov
+    generalised force [F; M] in {B}, stationary from the start, updated every ``HOLD_S`` and
+    held in between (it is correlated over seconds)."""
+    HOLD_S = 0.02
+
+    def __init__(self, force_sd_n: float, moment_sd_n_m: float, tau_s: float, rng: np.random.Generator):
+        self.sd = np.array([force_sd_n] * 3 + [moment_sd_n_m] * 3)
+        self.phi = math.exp(-self.HOLD_S / tau_s) if tau_s > 0 else 0.0
+        self.rng = rng
+        self.value = self.sd * rng.normal(0.0, 1.0, 6)
+        self.age_s = 0.0
+
+    def step(self, dt: float):
+        if not self.sd.any():
+            return None
+        self.age_s += dt
+        if self.age_s >= self.HOLD_S - 1e-12:
+            self.age_s = 0.0
+            self.value = self.phi * self.value + self.sd * math.sqrt(1.0 - self.phi ** 2) * self.rng.normal(0.0, 1.0, 6)
+        return self.value
+
+
 class TruthVehicle:
     """Integrates the truth: thrust from the THRUST_CMD demands through the (truth) static
     thrust model and first-order lag, then VehicleModel.step (RK4, zero-order hold)."""
 
-    def __init__(self, params: TruthParams, x0: np.ndarray, rate_hz: float = MIN_RATE_HZ, method: str = "rk4"):
+    def __init__(self, params: TruthParams, x0: np.ndarray, rate_hz: float = MIN_RATE_HZ, method: str = "rk4",
+                 rng: np.random.Generator | None = None):
         if rate_hz < MIN_RATE_HZ:
             raise ValueError(f"truth rate must be >= {MIN_RATE_HZ} Hz, got {rate_hz}")
         self.params = params
@@ -217,6 +268,8 @@ class TruthVehicle:
         phi = math.exp(-self.dt / tau) if tau > 0 else 0.0
         self._decay = phi ** np.arange(int(round(0.1 / self.dt)) + 1)
         self.command_hold()
+        self.disturbance = Disturbance(*params.disturbance, rng) if rng is not None else None
+        self.tau_ext = None
 
     def command(self, demand_pct: np.ndarray, enabled: bool, estop: bool = False) -> None:
         """A THRUST_CMD took effect: F* from the static model (zero when disabled)."""
@@ -232,7 +285,7 @@ class TruthVehicle:
 
     def nu_dot(self) -> np.ndarray:
         """dnu/dt now (for the accelerometer and inclinometer)."""
-        return self.model.nu_dot(self.x[:6], self.x[9:13], self.force_n)
+        return self.model.nu_dot(self.x[:6], self.x[9:13], self.force_n, self.tau_ext)
 
     def set_temperature(self, temperature_c: float) -> None:
         # dT/dt = 0 in the model: the truth temperature is imposed (read only by the sensors).
@@ -240,7 +293,9 @@ class TruthVehicle:
 
     def step(self) -> np.ndarray:
         """One step with the force held (zero-order hold), then the lag moves the force on."""
-        self.x = self.model.step(self.x, self.force_n, self.dt, self.method)
+        if self.disturbance is not None:
+            self.tau_ext = self.disturbance.step(self.dt)
+        self.x = self.model.step(self.x, self.force_n, self.dt, self.method, self.tau_ext)
         j = self._j + 1
         if j < len(self._decay):
             self.force_n = self._path[j]

@@ -1,0 +1,125 @@
+"""The compass guard: a magnetometer reading is fused only when it looks like the site field.
+
+A magnet or a battery near the TCM2 adds a field the hard-iron state b_m does not hold; fused
+as it is, it turns the heading. Each reading B_m is checked, with the filter's hard iron and
+attitude, against what the site field must look like:
+
+- its norm: | |B_m - b_m| / |B_I| - 1 | <= ``mag_norm_tolerance``;
+- its dip, the angle below the horizontal: asin((B_m - b_m) . k / |B_m - b_m|), k = R^T e_z
+  the filter's down in {B}, within ``mag_dip_tolerance_deg`` of the site's inclination;
+- its innovation against the gyro-propagated state: the filter's chi-square gate.
+
+A reading that fails one is not fused (counted per reason): the heading runs on the gyro,
+its sd growing as the gyro's errors integrate. When the disturbance lasts
+(``mag_relearn_after_s`` with at least three readings in four failing), the field is taken as
+a new hard iron fixed to the vehicle: b_m's covariance is re-opened to
+``mag_relearn_sd_ut`` (cross terms cleared, the estimate kept) and every reading is fused
+again, the gate still on. b_m enters the model linearly, so the wide prior is safe: while the
+heading is well known the innovation goes into b_m, and each turn separates the two. Once
+b_m's largest sd is under ``mag_relearned_sd_ut`` the checks resume. A field fixed to the
+earth instead (a steel hull alongside) fits the same hard-iron form as long as the vehicle
+holds its heading, and fails the gate when it turns.
+
+The site field itself can be taken from the first readings (``site_field_from_start_s``
+> 0): their mean norm and dip replace the configured ones when within
+``site_field_start_tolerance`` (relative norm; dip within 5 times the dip tolerance), so a
+rig whose local field differs from the surveyed one still checks and fuses against the right
+field; a start inside a disturbance keeps the configured field.
+"""
+from __future__ import annotations
+
+import math
+from collections import Counter, deque
+
+import numpy as np
+
+OK, DISTURBED, RELEARNING = "ok", "disturbed", "relearning"
+STATES = (OK, DISTURBED, RELEARNING)
+
+
+class CompassGuard:
+    """The checks and the state (``OK``, ``DISTURBED``, ``RELEARNING``) of the magnetometer."""
+
+    def __init__(self, est, field_ned_ut):
+        self.norm_tol = est.mag_norm_tolerance
+        self.dip_tol_rad = math.radians(est.mag_dip_tolerance_deg)
+        self.relearn_after_s = est.mag_relearn_after_s
+        self.relearn_sd_ut = est.mag_relearn_sd_ut
+        self.relearned_sd_ut = est.mag_relearned_sd_ut
+        self.start_s = est.site_field_from_start_s
+        self.start_tol = est.site_field_start_tolerance
+        self.set_field(np.asarray(field_ned_ut, dtype=float))
+        self.state = OK
+        self.counts: Counter = Counter()     # disturbed_<reason>, relearns, site_field_learned
+        self._recent: deque = deque()        # (t, failed) over the last relearn_after_s
+        self._start: list = []               # (norm, dip) of the first readings
+        self._t_first: float | None = None
+
+    def set_field(self, field_ned_ut: np.ndarray) -> None:
+        self.field_ned_ut = field_ned_ut
+        self.norm_ut = float(np.linalg.norm(field_ned_ut))
+        self.dip_rad = math.asin(field_ned_ut[2] / self.norm_ut)
+
+    @staticmethod
+    def norm_and_dip(field_body_ut, hard_iron_ut, down_body) -> tuple[float, float]:
+        b = np.asarray(field_body_ut, dtype=float) - hard_iron_ut
+        n = float(np.linalg.norm(b))
+        return n, math.asin(max(-1.0, min(1.0, float(b @ down_body) / n))) if n > 0 else 0.0
+
+    def check(self, field_body_ut, hard_iron_ut, down_body) -> str:
+        """'' when the reading looks like the site field, else the failed check's name."""
+        n, dip = self.norm_and_dip(field_body_ut, hard_iron_ut, down_body)
+        if not abs(n / self.norm_ut - 1.0) <= self.norm_tol:
+            return "norm"
+        if not abs(dip - self.dip_rad) <= self.dip_tol_rad:
+            return "dip"
+        return ""
+
+    def learn_start(self, t: float, field_body_ut, hard_iron_ut, down_body) -> np.ndarray | None:
+        """Collect the first readings; at ``site_field_from_start_s`` the site field (NED) their
+        mean norm and dip give, declination kept, or None (not learning, not yet, refused)."""
+        if self.start_s <= 0.0 or self._start is None:
+            return None
+        self._t_first = t if self._t_first is None else self._t_first
+        self._start.append(self.norm_and_dip(field_body_ut, hard_iron_ut, down_body))
+        if t - self._t_first < self.start_s:
+            return None
+        n, dip = np.mean(np.array(self._start), axis=0)
+        self._start = None
+        if abs(n / self.norm_ut - 1.0) > self.start_tol or abs(dip - self.dip_rad) > 5.0 * self.dip_tol_rad:
+            self.counts["site_field_refused"] += 1
+            return None
+        h = self.field_ned_ut[:2] / max(float(np.linalg.norm(self.field_ned_ut[:2])), 1e-12)
+        self.set_field(np.array([n * math.cos(dip) * h[0], n * math.cos(dip) * h[1], n * math.sin(dip)]))
+        self.counts["site_field_learned"] += 1
+        return self.field_ned_ut
+
+    def outcome(self, t: float, failed: str) -> bool:
+        """Record a checked reading's outcome (``failed``: '' or the check's name); True when
+        the disturbance has lasted long enough to re-learn the hard iron."""
+        if failed:
+            self.counts[f"disturbed_{failed}"] += 1
+        self.state = DISTURBED if failed else OK
+        rec = self._recent
+        rec.append((t, bool(failed)))
+        while rec and t - rec[0][0] > self.relearn_after_s:
+            rec.popleft()
+        span = t - rec[0][0]
+        bad = sum(f for _, f in rec)
+        if failed and span >= 0.9 * self.relearn_after_s and bad >= 0.75 * len(rec):
+            rec.clear()
+            self.state = RELEARNING
+            self.counts["relearns"] += 1
+            return True
+        return False
+
+    def relearned(self, hard_iron_sd_ut: float) -> bool:
+        """While re-learning: True (and back to OK) once b_m's largest sd is small enough."""
+        if hard_iron_sd_ut < self.relearned_sd_ut:
+            self.state = OK
+            return True
+        return False
+
+    def reset(self) -> None:
+        self.state = OK
+        self._recent.clear()
