@@ -47,6 +47,7 @@ C_DEPTH_SURFACE = _c()    # a depth reading under this (3 sd) may be the surface
 C_DEPTH_RECOVERY_N = _c() # this many depth readings gated in a row: the gate re-opens
 C_DEPTH_SCALE_VAR = _c()  # (relative sd of the water density)^2: sd_z's consider term
 C_GRAVITY_ON = _c()       # kinematic mode: the accelerometer as gravity reference (0/1)
+C_DRIFT_VAR = _c()        # (sd of a velocity error no sensor sees, m/s)^2: sd_x, sd_y's consider term
 N_EC = _c.size
 
 # ---------------------------------------------------------------- state (es)
@@ -63,6 +64,7 @@ S_SD_AGE = _e()           # rows since the Euler sds
 S_SD_EULER = _e(3)        # the Euler sds the rows carry, deg
 S_FORCE_CMD = _e(5)       # the thrust command the model takes (zero: disabled, stopped), N
 S_GOOD_T = _e()           # sensor time of the last healthy state kept; -inf: none
+S_T_START = _e()          # sensor time the horizontal position started from (resets keep it); inf: not yet
 S_GOOD = _e(kn.NN)        # that state (a reset keeps its biases)
 # The sample loop's (ekf/sample_loop.py): the reorder buffer's clocks and extent, the last
 # THRUST_CMD, when each CAN sensor was last seen, the last depth reading.
@@ -141,6 +143,7 @@ def config_vector(cfg, rate_hz: float) -> np.ndarray:
     ec[C_DEPTH_RECOVERY_N] = est.depth_gate_recovery_n
     ec[C_DEPTH_SCALE_VAR] = est.depth_scale_sd ** 2
     ec[C_GRAVITY_ON] = 1.0 if est.gravity_reference_sd_m_s2 > 0.0 else 0.0
+    ec[C_DRIFT_VAR] = est.velocity_drift_sd_m_s ** 2
     return ec
 
 
@@ -150,6 +153,7 @@ def state_vector() -> np.ndarray:
     es[S_ACCEL + 2] = -G
     for k in (S_PRIOR_DUE, S_GOOD_T, S_TAIL_T, S_NEWEST, S_TH_T, S_SEEN_IMU, S_SEEN_DEPTH):
         es[k] = -math.inf
+    es[S_T_START] = math.inf
     return es
 
 
@@ -180,7 +184,8 @@ def row_values(ec, block, i, t, es, xn, P):
     es. sd_z adds the water density's error as a consider term: depth is pressure over the
     configured density, so a density off by a fraction s puts s times the depth on every
     reading alike, which no update can see (sd_z^2 = P_zz + C_DEPTH_SCALE_VAR depth^2, the
-    last reading's depth). True when the state might fail the guard (an entry non-finite or
+    last reading's depth); sd_x and sd_y a velocity error no sensor sees, accumulated since
+    the start. True when the state might fail the guard (an entry non-finite or
     over 1e300, which a sum can overflow from, or a diagonal entry <= 0): the caller's numpy
     check then decides."""
     suspect = False
@@ -194,8 +199,12 @@ def row_values(ec, block, i, t, es, xn, P):
     row[0] = t
     for k in range(3):                                   # x y z, the position (NED)
         row[1 + k] = xn[kn.X_R + k]
-    row[18] = math.sqrt(P[kn.E_R, kn.E_R])
-    row[19] = math.sqrt(P[kn.E_R + 1, kn.E_R + 1])
+    # Dead reckoning also carries a velocity error no sensor sees (currents, the model's slowly
+    # varying errors): sd_x^2 = P_xx + C_DRIFT_VAR (t - start)^2, likewise y.
+    run = t - es[S_T_START] if t > es[S_T_START] else 0.0
+    drift = ec[C_DRIFT_VAR] * run * run
+    row[18] = math.sqrt(P[kn.E_R, kn.E_R] + drift)
+    row[19] = math.sqrt(P[kn.E_R + 1, kn.E_R + 1] + drift)
     d = max(es[S_LAST_DEPTH], 0.0)
     row[20] = math.sqrt(P[kn.E_R + 2, kn.E_R + 2] + ec[C_DEPTH_SCALE_VAR] * d * d)
     for k in range(4):                                   # qw qx qy qz

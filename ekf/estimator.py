@@ -382,6 +382,7 @@ class Estimator:
                             biases=biases, sd={"yaw": math.pi})
         if good is not None:
             self.ekf.xn[6:8] = good[6:8]
+        es[cv.S_T_START] = min(es[cv.S_T_START], t)
         es[cv.S_GYRO:cv.S_GYRO + 3] = rate_body_rad_s
         es[cv.S_ACCEL:cv.S_ACCEL + 3] = specific_force_body_m_s2
         es[cv.S_GCLIP] = es[cv.S_ACLIP] = 0.0

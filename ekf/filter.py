@@ -30,6 +30,10 @@ these additions (docs/estimator.md says why each pays):
   with the attitude: as white magnetometer noise it would have to be large (slow heading
   and hard-iron learning), and what it leaves is correlated, so the hard iron converges to
   a wrong value with a confident sd. Constants, observable as the vehicle turns and tilts.
+- z_tilt: the TCM2 inclinometer's zero (pitch, roll; rad), its readings = the modelled angles
+  + z_tilt. The data sheet bounds it (+/-0.2 deg, mounting included); as constants with that
+  prior the roll and pitch sds keep what the inclinometer cannot tell about its own zero,
+  and the accelerometer's view of tilt (with b_a) is weighed against it rather than ruled by it.
 - z_0: the depth reading's zero offset (m), depth_m = h + z_0. Not observable (there is no
   other depth reference): a state so that the depth's sd includes what the depth sensor
   cannot tell, the error of the surface zero, a mean of ``surface_zero_samples`` readings
@@ -39,7 +43,7 @@ these additions (docs/estimator.md says why each pays):
   absorbs model errors (survey depth RMS 3.5 -> 7 mm).
 
 Covariance: error state [dv, dw, dr, dtheta, dT, db_g, db_a, dd, db_m, dd_w, dg_1..5,
-dz_0, de_si] (40 numbers), the
+dz_0, de_si, dz_tilt] (42 numbers), the
 attitude as a rotation vector in {B}, q = q_hat (x) exp(dtheta) (ekf/quat.quat_tangent).
 After each update the error is injected into the nominal state and q renormalised.
 
@@ -87,12 +91,14 @@ EBG, EBA, ED, EBM, EDW = (slice(i, i + 3) for i in (kn.E_BG, kn.E_BA, kn.E_D, kn
 ETG = slice(kn.E_TG, kn.E_TG + 5)
 EZ0 = kn.E_Z0
 ESI = slice(kn.E_SI, kn.E_SI + 6)
+ETZ = slice(kn.E_TZ, kn.E_TZ + 2)
 NE = kn.NE
 # Nominal layout: the 14 of ekf/state.py, then b_g, b_a, d, b_m, d_w, g_1..5, z_0, e_si.
 NBG, NBA, ND, NBM, NDW = (slice(i, i + 3) for i in (kn.X_BG, kn.X_BA, kn.X_D, kn.X_BM, kn.X_DW))
 NTG = slice(kn.X_TG, kn.X_TG + 5)
 NZ0 = kn.X_Z0
 NSI = slice(kn.X_SI, kn.X_SI + 6)
+NTZ = slice(kn.X_TZ, kn.X_TZ + 2)
 NN = kn.NN
 MODES = ("model", "kinematic")
 def nominal_calibration(cfg: Config) -> Config:
@@ -227,6 +233,7 @@ class KambaraEKF(ExtendedKalmanFilter):
         par[kn.P_Q_GYRO], par[kn.P_Q_ACCEL], par[kn.P_Q_CLIP] = self.q_gyro, self.q_accel, self.q_clip
         par[kn.P_CLIP_EXCESS] = est.clipped_rate_excess_rad_s
         par[kn.P_GYRO_SCALE_VAR] = self.gyro_scale_sd ** 2
+        par[kn.P_ACCEL_TURN_VAR] = (self.cfg.estimator.accel_scale_sd * G) ** 2
         par[kn.P_R_GYRO_SAMPLE] = self.q_gyro * self.rate_hz   # kinematic mode: w's white part, one sample
         par[kn.P_TAU_D], par[kn.P_TAU_DW] = self.tau_d, self.tau_dw
         par[kn.P_SD_D2], par[kn.P_SD_DW2] = self.sd_d ** 2, self.sd_dw ** 2
@@ -305,7 +312,8 @@ class KambaraEKF(ExtendedKalmanFilter):
         s = dict(v=est.initial_velocity_sd_m_s, w=0.05, r=0.0, z=est.initial_depth_sd_m,
                  tilt=math.radians(est.initial_tilt_sd_deg), yaw=math.pi,
                  T=1.0, bg=est.gyro_bias_sd_rad_s, ba=est.accel_bias_sd_m_s2, d=self.sd_d,
-                 bm=est.mag_bias_sd_ut, dw=self.sd_dw, tg=self.sd_tg, si=self.sd_si)
+                 bm=est.mag_bias_sd_ut, dw=self.sd_dw, tg=self.sd_tg, si=self.sd_si,
+                 tz=math.radians(est.tcm2_tilt_zero_sd_deg))
         s.update(sd or {})
         P = np.zeros((NE, NE))
         d = np.diagonal(P).copy()
@@ -316,6 +324,7 @@ class KambaraEKF(ExtendedKalmanFilter):
         d[ETG] = s["tg"] ** 2
         d[EZ0] = self._depth_zero_var
         d[ESI] = s["si"] ** 2
+        d[ETZ] = s["tz"] ** 2
         P[np.diag_indices(NE)] = d
         # Attitude: tilt and heading sds given in NED axes, mapped into the {B} rotation vector.
         R = quat_to_rot(self.xn[9:13])

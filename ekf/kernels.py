@@ -14,9 +14,9 @@ Arrays (all float64, C order):
 
 - ``par``: the parameters, one vector (the ``P_*`` offsets), filled once from the
   configuration by :func:`pack_model_and_sensors` and KambaraEKF.
-- ``xn`` (NN = 41): the nominal state [v, w, r, q, T, b_g, b_a, d, b_m, d_w, g_1..5, z_0, e_si]
+- ``xn`` (NN = 43): the nominal state [v, w, r, q, T, b_g, b_a, d, b_m, d_w, g_1..5, z_0, e_si, z_tilt]
   (``X_*`` offsets); ``P`` (NE x NE): the covariance of the error state
-  [dv, dw, dr, dtheta, dT, db_g, db_a, dd, db_m, dd_w, dg, dz_0, de_si] (``E_*`` offsets).
+  [dv, dw, dr, dtheta, dT, db_g, db_a, dd, db_m, dd_w, dg, dz_0, de_si, dz_tilt] (``E_*`` offsets).
 - ``F`` (NE x NE): the step's transition matrix; ``A`` (NE x NE): the mode's continuous error
   dynamics (their constant entries set once by the filter, the rest written here).
 - ``ms``: the model-mode state between steps (``MS_*``): thruster forces after the lag, the
@@ -27,7 +27,7 @@ Arrays (all float64, C order):
 
 Covariance shortcuts (the same numbers as the dense products, up to the order of summation):
 F is the identity but for its first NDYN rows (v, w, r, theta) and a few diagonal entries,
-so F P F^T costs ~6k multiply-adds instead of two dense 40x40 products (128k); H P runs over
+so F P F^T costs ~6k multiply-adds instead of two dense 42x42 products (148k); H P runs over
 H's non-zeros; P is kept exactly symmetric (upper triangle computed, then mirrored). No
 fastmath: IEEE results, reproducible, and as close to the numpy code as reassociation allows.
 
@@ -62,12 +62,12 @@ _V, _M, _F, _I = nt.float64[::1], nt.float64[:, ::1], nt.float64, nt.int64
 # ---------------------------------------------------------------- state layouts
 # Nominal state: the 14 of ekf/state.py, then the filter's additions (ekf/filter.py docstring).
 X_V, X_W, X_R, X_Q, X_T = 0, 3, 6, 9, 13
-X_BG, X_BA, X_D, X_BM, X_DW, X_TG, X_Z0, X_SI = 14, 17, 20, 23, 26, 29, 34, 35
-NN = 41
+X_BG, X_BA, X_D, X_BM, X_DW, X_TG, X_Z0, X_SI, X_TZ = 14, 17, 20, 23, 26, 29, 34, 35, 41
+NN = 43
 # Error state: q's four numbers are a rotation vector dtheta in {B} (q = q_hat (x) exp(dtheta)).
 E_V, E_W, E_R, E_TH, E_T = 0, 3, 6, 9, 12
-E_BG, E_BA, E_D, E_BM, E_DW, E_TG, E_Z0, E_SI = 13, 16, 19, 22, 25, 28, 33, 34
-NE = 40
+E_BG, E_BA, E_D, E_BM, E_DW, E_TG, E_Z0, E_SI, E_TZ = 13, 16, 19, 22, 25, 28, 33, 34, 40
+NE = 42
 NDYN = 12    # error states whose rows of F are not diagonal (v, w, r, theta)
 N_IMU = 7    # gyro (3), accelerometer (3), temperature: the largest measurement
 
@@ -119,6 +119,7 @@ P_Q_ACCEL = _p()         # accelerometer white-noise density^2
 P_Q_CLIP = _p()          # clipped-rate variance
 P_CLIP_EXCESS = _p()     # expected rate beyond a clipped gyro axis's bound, rad/s
 P_GYRO_SCALE_VAR = _p()  # gyro scale sd^2 (rate-proportional attitude noise)
+P_ACCEL_TURN_VAR = _p()  # (accelerometer scale/misalignment sd g)^2: b_a's rate-proportional walk
 P_R_GYRO_SAMPLE = _p()   # kinematic mode: w's white part over one sample
 P_TAU_D = _p()           # model acceleration error correlation time, s
 P_TAU_DW = _p()          # model angular acceleration error correlation time, s
@@ -759,7 +760,9 @@ def predict_model(par, xn, P, F, A, ms, work, dt, f0, f1, f2, f3, f4):
         F[E_DW + i, E_DW + i] = phw
     propagate_covariance(P, F, A, dt, work[W_B:W_B + NDYN * NE].reshape((NDYN, NE)))
     # Q dt: the constant densities; d and d_w's Gauss-Markov increments sd^2 (1 - phi^2) in
-    # place of theirs; the gyro scale error's rate-proportional attitude noise.
+    # place of theirs; the gyro scale error's rate-proportional attitude noise; and b_a's: the
+    # accelerometer's scale and misalignment put delta_S g k on its reading, which b_a holds
+    # only while k = R^T e_z stays put in {B} (|dk/dt| <= |w|).
     wsq = w0 * w0 + w1 * w1 + w2 * w2
     for i in range(NE):
         qd = par[P_QC_MODEL + i] * dt
@@ -769,6 +772,8 @@ def predict_model(par, xn, P, F, A, ms, work, dt, f0, f1, f2, f3, f4):
             qd = ms[MS_SD_DW2 + i - E_DW] * (1.0 - phw * phw)
         elif E_TH <= i < E_TH + 3 and par[P_GYRO_SCALE_VAR] > 0.0:
             qd += par[P_GYRO_SCALE_VAR] * wsq * dt
+        elif E_BA <= i < E_BA + 3:
+            qd += par[P_ACCEL_TURN_VAR] * wsq * dt
         P[i, i] += qd
 
 
@@ -830,6 +835,8 @@ def predict_kinematic(par, xn, P, F, A, ms, work, dt, m0, m1, m2, s0, s1, s2, cl
             qd += par[P_Q_GYRO] * vsq * dt
             if accel_clipped:
                 qd += 3.0 * par[P_Q_ACCEL] * dt
+        elif E_BA <= i < E_BA + 3:
+            qd += par[P_ACCEL_TURN_VAR] * wsq * dt
         elif E_TH <= i < E_TH + 3:
             if par[P_GYRO_SCALE_VAR] > 0.0:
                 qd += par[P_GYRO_SCALE_VAR] * wsq * dt
@@ -1151,9 +1158,10 @@ def magnetometer_rows(par, xn, work, b0, b1, b2):
 
 @jit
 def inclinometer_rows(par, xn, ms, work, pitch_rad, roll_rad):
-    """Acceleration-compensated inclinometer (model mode): roll and pitch as the direction of
-    the modelled specific force at r_c, chained through the process model like the
-    accelerometer (needs the cached model Jacobian, as imu_rows); y wrapped to [-pi, pi)."""
+    """Acceleration-compensated inclinometer (model mode): pitch and roll as the direction of
+    the modelled specific force at r_c plus the module's zero z_tilt, chained through the
+    process model like the accelerometer (needs the cached model Jacobian, as imu_rows); y
+    wrapped to [-pi, pi)."""
     _clear_rows(work, 2)
     H = work[W_H:W_H + 2 * NE].reshape((2, NE))
     h = work[W_HM:W_HM + 2]
@@ -1165,8 +1173,11 @@ def inclinometer_rows(par, xn, ms, work, pitch_rad, roll_rad):
     for i in range(2):
         to_error_row(Hc[i], xn[X_Q:X_Q + 4], H, i)
     model_error_columns(Hn, ms[MS_TG:MS_TG + 30].reshape((5, 6)), H, 0)
-    work[W_Y] = wrap_pi(pitch_rad - h[0])
-    work[W_Y + 1] = wrap_pi(roll_rad - h[1])
+    # The module's own zero (mounting included): a constant the data sheet bounds, z_tilt.
+    H[0, E_TZ] = 1.0
+    H[1, E_TZ + 1] = 1.0
+    work[W_Y] = wrap_pi(pitch_rad - h[0] - xn[X_TZ])
+    work[W_Y + 1] = wrap_pi(roll_rad - h[1] - xn[X_TZ + 1])
     work[W_R] = work[W_R + 1] = par[P_R_TILT]
 
 

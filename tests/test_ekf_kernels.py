@@ -204,7 +204,7 @@ def _moving_filter(cfg, seed=3):
     ekf.initialise(0.0, q / np.linalg.norm(q))
     x = ekf.xn
     x[0:6] = rng.normal(0, 0.3, 6)
-    x[kn.X_BG:kn.X_SI + 6] = rng.normal(0, 0.01, kn.NN - kn.X_BG)
+    x[kn.X_BG:kn.NN] = rng.normal(0, 0.01, kn.NN - kn.X_BG)
     a = rng.normal(size=(kn.NE, kn.NE))
     ekf.P = a @ a.T * 1e-3 + np.eye(kn.NE) * 1e-4
     ekf.P = 0.5 * (ekf.P + ekf.P.T)
@@ -256,6 +256,7 @@ def test_predict_model_is_the_python_models_step(cfg):
     Q[19:22] = ekf._sd_d2 * (1 - phi * phi)
     Q[25:28] = ekf._sd_dw2 * (1 - phw * phw)
     Q[9:12] += ekf.gyro_scale_sd ** 2 * float(x0[3:6] @ x0[3:6]) * dt
+    Q[16:19] += (cfg.estimator.accel_scale_sd * G) ** 2 * float(x0[3:6] @ x0[3:6]) * dt
     close(ekf.P, F @ P0 @ F.T + np.diag(Q), 1e-13)
     assert np.array_equal(ekf.P, ekf.P.T)
 
