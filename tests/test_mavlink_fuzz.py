@@ -43,7 +43,7 @@ def random_message(rng: np.random.Generator):
 
 
 def snapshot(cfg) -> dict[str, float]:
-    return {d.key: get_key(cfg, d.key) for d in DEFS}
+    return {d.key: get_key(cfg, d.key) for d in DEFS if d.fn is None}
 
 
 def test_seeded_fuzz_over_udp(tmp_path):
@@ -151,7 +151,7 @@ def test_param_set_either_refused_unchanged_or_valid(name, value, ptype):
     d = DEFS[idx]
     v = get_key(p.cfg, d.key)
     lo, hi, _ = key_range(d.key)
-    assert math.isfinite(v) and lo <= v <= hi and ptype == d.ptype and not d.readonly
+    assert math.isfinite(v) and lo <= v <= hi and not d.readonly     # any param_type: cast
     if d.ptype in INT_LIMITS:
         assert float(value) == round(float(value))
     assert {k: x for k, x in snapshot(p.cfg).items() if k != d.key} == {k: x for k, x in before.items() if k != d.key}

@@ -139,22 +139,49 @@ def test_parameter_protocol(h, gcs):
     noise0 = cfg.sensors.depth.noise_m
     noise1 = float(np.float32(2 * noise0))
     params = gcs.params()
-    assert len(params) == h.bridge.params.count == 32
+    n = h.bridge.params.count
+    assert len(params) == n
     assert params["SR0_EXTRA1"][1] == mav.MAV_PARAM_TYPE_INT16 and params["SR0_EXTRA1"][0] == round(cfg.mavlink.attitude_rate_hz)
     assert params["KMB_EST_GATE_P"][1] == mav.MAV_PARAM_TYPE_REAL32
     assert params["COMPASS_DEC"][0] == pytest.approx(math.radians(cfg.site.declination_deg))
-    assert sorted(v[2] for v in params.values()) == list(range(32))
+    assert sorted(v[2] for v in params.values()) == list(range(n))
     assert gcs.read_param("KMB_DPT_NSE").param_value == pytest.approx(noise0)
     assert gcs.read_param(index=params["KMB_DPT_NSE"][2]).param_id == "KMB_DPT_NSE"
     R = mav.MAV_PARAM_TYPE_REAL32
-    # refused sets answer with the current value and change nothing
-    assert gcs.set_param("KMB_DPT_NSE", float("nan"), R).param_value == pytest.approx(noise0)
-    assert gcs.set_param("KMB_DPT_NSE", 50.0, R).param_value == pytest.approx(noise0)
-    assert gcs.set_param("KMB_DPT_NSE", noise1, mav.MAV_PARAM_TYPE_INT32).param_value == pytest.approx(noise0)
-    assert gcs.set_param("NOT_A_PARAM", 1.0, R, timeout=0.5) is None
+
+    def refused(g, name, value, ptype=R):
+        """A refused set: PARAM_VALUE at once with the unchanged value, and the reason in words."""
+        t0 = time.monotonic()
+        g.conn.mav.param_set_send(1, 1, name.encode(), value, ptype)
+        text, answer = None, None
+        while time.monotonic() - t0 < 2.0 and (text is None or answer is None):
+            m = g.recv(0.05)
+            if m is not None and m.get_type() == "STATUSTEXT" and m.text.startswith(name):
+                text = m
+            elif m is not None and m.get_type() == "PARAM_VALUE" and m.param_id == name:
+                answer = m
+        assert text is not None and text.severity == mav.MAV_SEVERITY_WARNING, name
+        return text.text, answer
+    # refused sets answer with the current value, change nothing and say why
+    text, pv = refused(gcs, "KMB_DPT_NSE", float("nan"))
+    assert (text, pv.param_value) == ("KMB_DPT_NSE: not finite", pytest.approx(noise0))
+    text, pv = refused(gcs, "KMB_DPT_NSE", 50.0)
+    assert (text, pv.param_value) == ("KMB_DPT_NSE: out of range [0, 10]", pytest.approx(noise0))
+    text, pv = refused(gcs, "SR0_EXTRA1", 2.5)
+    assert (text, pv.param_value) == ("SR0_EXTRA1: not an integer", cfg.mavlink.attitude_rate_hz)
+    text, pv = refused(gcs, "SYSID_THISMAV", 7.0)
+    assert (text, pv.param_value) == ("SYSID_THISMAV: read-only", 1.0)
+    text, pv = refused(gcs, "NOT_A_PARAM", 1.0)
+    assert (text, pv) == ("NOT_A_PARAM: unknown parameter", None)
     intruder = GroundStation(f"udpout:127.0.0.1:{h.ports['udpin']}", sysid=42)
     try:
-        assert intruder.set_param("KMB_DPT_NSE", noise1, R).param_value == pytest.approx(noise0)
+        text, pv = refused(intruder, "KMB_DPT_NSE", noise1)
+        assert (text, pv.param_value) == ("KMB_DPT_NSE: sysid 42 not in gcs_system_ids", pytest.approx(noise0))
+        ack_text = None
+        intruder.conn.mav.command_long_send(1, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1, 0, 0, 0, 0, 0, 0)
+        assert intruder.wait("COMMAND_ACK").result == mav.MAV_RESULT_DENIED
+        ack_text = intruder.wait("STATUSTEXT")
+        assert ack_text.text == "DO_SET_MODE denied: sysid 42 not in gcs_system_ids"
     finally:
         intruder.close()
     assert h.bridge.cfg.sensors.depth.noise_m == noise0 and not changes
@@ -175,14 +202,21 @@ def test_parameter_protocol(h, gcs):
         [("KMB_DPT_NSE", "sensors.depth.noise_m", pytest.approx(noise1), pytest.approx(noise0), True)]
     raw = tomllib.loads(h.bridge.params.overlay.read_text())
     assert raw["sensors"]["depth"]["noise_m"] == pytest.approx(noise1)
-    assert h.bridge.params.rejects["not finite"] == 1 and h.bridge.security.refused["not_gcs"] >= 1
+    assert h.bridge.params.rejects["not finite"] == 1 and h.bridge.security.refused["not_gcs"] >= 2
+    # MAVProxy's way: every PARAM_SET as REAL32, an integer parameter cast to its type
+    pv = gcs.set_param("SR0_EXTRA2", 5.0, R)
+    assert (pv.param_value, pv.param_type) == (5.0, mav.MAV_PARAM_TYPE_INT16)
+    assert h.bridge.cfg.mavlink.hud_rate_hz == 5.0
+    assert gcs.set_param("SR0_EXTRA2", cfg.mavlink.hud_rate_hz, mav.MAV_PARAM_TYPE_INT32).param_value == \
+        cfg.mavlink.hud_rate_hz
 
 
 def test_commands_missions_timesync_ftp(h, gcs):
     ack = gcs.command(mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
     assert ack.result == mav.MAV_RESULT_ACCEPTED and (ack.target_system, ack.target_component) == (255, 190)
     av = gcs.wait("AUTOPILOT_VERSION")
-    assert av.capabilities == CAPABILITIES and av.flight_sw_version >> 16 == 1  # gateway 0.1.x
+    assert av.capabilities == CAPABILITIES and av.capabilities & mav.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+    assert av.flight_sw_version >> 8 == 0x040100 and av.middleware_sw_version >> 16 == 1  # ArduSub 4.1.0, gateway 0.1
     assert gcs.command(mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES).result == mav.MAV_RESULT_ACCEPTED
     assert gcs.wait("AUTOPILOT_VERSION") is not None
     ack = gcs.command(mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_HOME_POSITION, use_int=True)
@@ -194,6 +228,8 @@ def test_commands_missions_timesync_ftp(h, gcs):
     for cmd in (mav.MAV_CMD_COMPONENT_ARM_DISARM, mav.MAV_CMD_DO_SET_MODE, mav.MAV_CMD_NAV_RETURN_TO_LAUNCH,
                 mav.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN):
         assert gcs.command(cmd, 1).result == mav.MAV_RESULT_UNSUPPORTED
+        said = gcs.wait("STATUSTEXT", cond=lambda m: "unsupported" in m.text)
+        assert said.text == f"{mav.enums['MAV_CMD'][cmd].name[8:]} unsupported: no control"
     gcs.conn.mav.command_long_send(7, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
     assert gcs.wait("COMMAND_ACK", 0.5) is None                      # not addressed to us: no ACK
     for mission_type in (mav.MAV_MISSION_TYPE_MISSION, mav.MAV_MISSION_TYPE_FENCE, mav.MAV_MISSION_TYPE_RALLY):
@@ -256,7 +292,7 @@ def test_several_endpoints_at_once_and_health_on_zenoh(h, gcs):
     tcp = GroundStation(f"tcp:127.0.0.1:{h.ports['tcpin']}")        # tcpin endpoint
     try:
         assert tcp.wait("ATTITUDE", 3.0) is not None
-        assert len(tcp.params()) == 32
+        assert len(tcp.params()) == h.bridge.params.count
     finally:
         tcp.close()
     health = []

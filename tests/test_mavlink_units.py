@@ -172,14 +172,21 @@ def test_params_validate_apply_persist_and_restore(tmp_path):
     R = mav.MAV_PARAM_TYPE_REAL32
     assert p.set("KMB_EST_GATE_P", float("nan"), R, source="t") == (i, "not finite")
     assert p.set("KMB_EST_GATE_P", 0.2, R, source="t")[1].startswith("out of range")
-    assert p.set("KMB_EST_GATE_P", 0.99, mav.MAV_PARAM_TYPE_INT32, source="t") == (i, "wrong type")
     assert p.set("NO_SUCH_PARAM", 1.0, R, source="t") == (None, "unknown")
     assert p.set("SYSID_THISMAV", 7, mav.MAV_PARAM_TYPE_INT16, source="t")[1] == "read-only"
-    assert p.set("SR0_EXTRA1", 2.5, mav.MAV_PARAM_TYPE_INT16, source="t")[1] == "not an integer of its type"
+    assert p.set("COMPASS_OFS_X", 7, R, source="t")[1] == "read-only"
+    assert p.set("SR0_EXTRA1", 2.5, R, source="t")[1] == "not an integer"
+    assert p.set("SR0_EXTRA1", 40000, mav.MAV_PARAM_TYPE_INT32, source="t")[1] == "out of range [0, 200]"
     assert p.set("KMB_EST_GATE_P", 0.999, R, source="t", authorized="not_gcs") == (i, "not_gcs")
     assert p.cfg.estimator.gate_probability == cfg.estimator.gate_probability and not changes
-    assert p.rejects == {"not finite": 1, "out of range [0.5, 1]": 1, "wrong type": 1, "unknown": 1,
-                         "read-only": 1, "not an integer of its type": 1, "not_gcs": 1}
+    assert p.rejects == {"not finite": 1, "out of range [0.5, 1]": 1, "unknown": 1, "read-only": 2,
+                         "not an integer": 1, "out of range [0, 200]": 1, "not_gcs": 1}
+    # any param_type is cast to the stored type, as ArduPilot (MAVProxy sends REAL32 for all)
+    assert p.set("SR0_EXTRA1", 5.0, R, source="t") == (p.lookup("SR0_EXTRA1"), "")
+    assert p.cfg.mavlink.attitude_rate_hz == 5.0
+    assert p.set("KMB_EST_GATE_P", 0.99, mav.MAV_PARAM_TYPE_INT32, source="t") == (i, "")
+    assert p.cfg.estimator.gate_probability == 0.99
+    changes.clear()
     # accepted: applied, announced, persisted as the float32's shortest decimal
     assert p.set("KMB_EST_GATE_P", np.float32(0.999).item(), R, source="t") == (i, "")
     assert p.cfg.estimator.gate_probability == 0.999
@@ -267,7 +274,7 @@ def test_ftp_open_is_nak_file_not_found_and_reset_is_ack(tmp_path):
     (seq, _, op, size, req_op, *_), _ = ask(2, 7)                   # ResetSessions
     assert (seq, op, size, req_op) == (8, 128, 0, 2)
     assert CAPABILITIES & mav.MAV_PROTOCOL_CAPABILITY_FTP == 0
-    assert CAPABILITIES & mav.MAV_PROTOCOL_CAPABILITY_MISSION_INT == 0
+    assert CAPABILITIES & mav.MAV_PROTOCOL_CAPABILITY_MISSION_INT
 
 
 def test_a_non_finite_number_on_the_bus_is_refused_at_decode():

@@ -43,7 +43,8 @@ except ImportError:  # pragma: no cover - the bridge also runs without the servi
     ServiceEvent = None
     EXTRA_KINDS = ()
 
-STATUSTEXT_PER_S = 5          # at most this many STATUSTEXT a second; the rest are counted
+STATUSTEXT_PER_S = 5          # at most this many STATUSTEXT events a second; the rest are counted
+REPLY_TEXT_PER_S = 20         # ... and this many refusal explanations (a GCS fuzzing us gets no more)
 HEALTH_PERIOD_S = 1.0         # health/mavlink, like every driver's DriverHealth
 CHECK_PERIOD_S = 0.1          # World silence checks (sensor lost), well below sensor_lost_s
 MAX_WAIT_S = 0.05             # longest select() wait: link upkeep and stop checks
@@ -107,7 +108,8 @@ class Bridge:
         self.encoder = mav.MAVLink(self.fanout, srcSystem=cfg.mavlink.system_id,
                                    srcComponent=cfg.mavlink.component_id)
         self.security.setup_encoder(self.encoder)
-        self.proto = Protocol(cfg, self.tel, self.sched, self.params, self.security, self.send)
+        self.proto = Protocol(cfg, self.tel, self.sched, self.params, self.security, self.send,
+                              notify=lambda sev, text, reply: self.statustext(sev, text, self.clock(), reply))
         self.links = make_links(cfg.mavlink.endpoints, peer_timeout_s=cfg.mavlink.link_timeout_s)
         path = tlog if tlog is not None else cfg.mavlink.tlog_file
         self.tlog = Tlog(path) if path else None
@@ -119,7 +121,7 @@ class Bridge:
         os.set_blocking(self._wake_r, False)
         os.set_blocking(self._wake_w, False)
         self._fd_link: dict[int, tuple[Link, object]] = {}
-        self._statustext_times: deque[float] = deque()
+        self._statustext_times: dict[bool, deque[float]] = {False: deque(), True: deque()}
         self._next_check = self._next_health = 0.0
         self._busy_s = 0.0
         self._load_t0 = clock()
@@ -208,16 +210,21 @@ class Bridge:
         finally:
             self.fanout.dest = None
 
-    def statustext(self, severity: int, text: str, now: float) -> None:
-        times = self._statustext_times
+    def statustext(self, severity: int, text: str, now: float, reply=None) -> None:
+        """A STATUSTEXT to every link, or through ``reply`` to one requester (rate-limited)."""
+        times = self._statustext_times[reply is not None]
         while times and now - times[0] > 1.0:
             times.popleft()
-        if len(times) >= STATUSTEXT_PER_S:
+        if len(times) >= (STATUSTEXT_PER_S if reply is None else REPLY_TEXT_PER_S):
             self.counts["statustext_suppressed"] += 1
             return
         times.append(now)
         log.info("STATUSTEXT %d: %s", severity, text)
-        self.send(mav.MAVLink_statustext_message(severity, text.encode()[:50], 0, 0))
+        out = mav.MAVLink_statustext_message(severity, text.encode()[:50], 0, 0)
+        if reply is None:
+            self.send(out)
+        else:
+            reply(out)
 
     # ------------------------------------------------------------------ the loop
 

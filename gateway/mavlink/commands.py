@@ -44,11 +44,42 @@ from .telemetry import SPECS, Scheduler, Telemetry
 log = logging.getLogger(__name__)
 
 Send = Callable[[object], None]
+Notify = Callable[[int, str, Send], None]   # (severity, text, reply): a STATUSTEXT to the requester
+
+GATE_TEXT = {"not_gcs": "sysid {sysid} not in gcs_system_ids", "unsigned": "unsigned (signing is on)",
+             "bad_signature": "bad signature"}
+
+
+def _notify_directly(severity: int, text: str, reply: Send) -> None:
+    reply(mav.MAVLink_statustext_message(severity, text.encode()[:50], 0, 0))
+
+
+def gate_text(why: str, msg) -> str:
+    """A gate refusal as a pilot reads it."""
+    return GATE_TEXT.get(why, why).format(sysid=msg.get_header().srcSystem)
+
+
+def command_name(cmd: int) -> str:
+    entry = mav.enums["MAV_CMD"].get(cmd)
+    return entry.name.removeprefix("MAV_CMD_") if entry is not None else f"command {cmd}"
+
+
+def explains_unsupported(cmd: int) -> bool:
+    """An action a pilot asked for (arm, mode, move, reboot), not a ground station probing
+    what the vehicle offers (REQUEST_*, GET_*: QGC sends dozens at connect)."""
+    name = command_name(cmd)
+    return not name.startswith(("REQUEST_", "GET_", "SET_MESSAGE_INTERVAL", "command "))
 
 # Capabilities the bridge really has (AUTOPILOT_VERSION): MAVLink 2 (with signing), COMMAND_INT,
-# and ArduPilot's C-cast parameter encoding. No mission items, no FTP, no offboard control.
+# ArduPilot's C-cast parameter encoding, and the MISSION_INT protocol (MAVSDK refuses to download
+# missions, fences or rally points without it; every list is empty). No FTP, no offboard control.
 CAPABILITIES = (mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-                | mav.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST)
+                | mav.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST | mav.MAV_PROTOCOL_CAPABILITY_MISSION_INT)
+
+# flight_sw_version: the ArduSub release whose ground-station behaviour the bridge follows.
+# QGroundControl picks its pages by it (below 3.5 a Flight Modes page and no Frame page); the
+# gateway's own version goes in middleware_sw_version.
+ARDUSUB_VERSION = (4, 1, 0)
 
 READ_ONLY_COMMANDS = {mav.MAV_CMD_REQUEST_MESSAGE, mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
                       mav.MAV_CMD_GET_HOME_POSITION, mav.MAV_CMD_GET_MESSAGE_INTERVAL}
@@ -72,22 +103,31 @@ def _params(msg) -> list[float]:
     return [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7]
 
 
-def firmware_version() -> int:
-    """AUTOPILOT_VERSION.flight_sw_version from the installed gateway package's version."""
+def pack_version(major: int, minor: int, patch: int, vtype: int) -> int:
+    return (major << 24) | (minor << 16) | (patch << 8) | vtype
+
+
+def gateway_version() -> int:
+    """AUTOPILOT_VERSION.middleware_sw_version: the installed gateway package's version."""
     try:
         text = metadata.version("kambara-gateway")
     except metadata.PackageNotFoundError:
         text = "0.0.0"
     nums = [int(p) for p in text.split(".")[:3] if p.isdigit()] + [0, 0, 0]
-    # major, minor, patch, FIRMWARE_VERSION_TYPE (DEV for a 0.x gateway)
     vtype = mav.FIRMWARE_VERSION_TYPE_DEV if nums[0] == 0 else mav.FIRMWARE_VERSION_TYPE_OFFICIAL
-    return (nums[0] << 24) | (nums[1] << 16) | (nums[2] << 8) | vtype
+    return pack_version(nums[0], nums[1], nums[2], vtype)
+
+
+def firmware_version() -> int:
+    """AUTOPILOT_VERSION.flight_sw_version: ARDUSUB_VERSION, an official release."""
+    return pack_version(*ARDUSUB_VERSION, mav.FIRMWARE_VERSION_TYPE_OFFICIAL)
 
 
 class Protocol:
     def __init__(self, cfg: Config, telemetry: Telemetry, scheduler: Scheduler, params: Params,
-                 security: Security, broadcast: Send):
+                 security: Security, broadcast: Send, notify: Notify | None = None):
         self.cfg = cfg
+        self.notify = notify or _notify_directly
         self.tel = telemetry
         self.sched = scheduler
         self.params = params
@@ -148,6 +188,10 @@ class Protocol:
         why = self.sec.refusal(msg)
         idx, refused = self.params.set(msg.param_id, float(msg.param_value), msg.param_type,
                                        source=source, authorized=why)
+        if refused:
+            name = msg.param_id.rstrip("\x00") if isinstance(msg.param_id, str) else str(msg.param_id)
+            reason = gate_text(why, msg) if why else ("unknown parameter" if idx is None else refused)
+            self.notify(mav.MAV_SEVERITY_WARNING, f"{name}: {reason}", reply)
         if idx is None:
             return
         if refused:
@@ -165,8 +209,10 @@ class Protocol:
         if not self._for_us(msg):
             return
         cmd = msg.command
-        if cmd not in READ_ONLY_COMMANDS and self.sec.refusal(msg):
+        why = "" if cmd in READ_ONLY_COMMANDS else self.sec.refusal(msg)
+        if why:
             self._ack(reply, msg, cmd, mav.MAV_RESULT_DENIED)
+            self.notify(mav.MAV_SEVERITY_WARNING, f"{command_name(cmd)} denied: {gate_text(why, msg)}", reply)
             return
         try:
             self._dispatch_command(msg, reply, cmd, _params(msg))
@@ -194,6 +240,8 @@ class Protocol:
         else:
             self.counts["unsupported_command"] += 1
             self._ack(reply, msg, cmd, mav.MAV_RESULT_UNSUPPORTED)
+            if explains_unsupported(cmd):
+                self.notify(mav.MAV_SEVERITY_NOTICE, f"{command_name(cmd)} unsupported: no control", reply)
 
     def _request_message(self, msg, reply: Send, msgid: int, *, broadcast: bool = False, now: float) -> None:
         if msgid == mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
@@ -219,7 +267,7 @@ class Protocol:
         uid = int.from_bytes(hashlib.sha256(
             f"kambara/{self.cfg.vehicle.name}/{self.sysid}".encode()).digest()[:8], "little")
         return mav.MAVLink_autopilot_version_message(
-            CAPABILITIES, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, uid, [0] * 18)
+            CAPABILITIES, version, gateway_version(), 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, uid, [0] * 18)
 
     def _autopilot_version_request(self, msg, reply: Send, source: str) -> None:
         if self._for_us(msg):

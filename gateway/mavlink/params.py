@@ -9,9 +9,10 @@ Encoding: ArduPilot's "C cast" (MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST): pa
 the number as a float whatever param_type says, which is what QGroundControl, MAVProxy and MAVSDK
 send to and expect from an ArduPilot autopilot.
 
-A PARAM_SET is refused (answered with the current value, counted, logged) when the name is
-unknown (no answer: there is no current value), the parameter is read-only, param_type differs
-from the parameter's, the value is not finite, not an integer for an integer type, out of the
+A PARAM_SET of any param_type is cast to the parameter's own type, as ArduPilot does. It is
+refused (answered with the current value, a STATUSTEXT naming the parameter and the reason,
+counted, logged) when the name is unknown (no PARAM_VALUE: there is no current value), the
+parameter is read-only, the value is not finite, not an integer for an integer type, out of the
 configuration's range, or the resulting configuration fails its cross-checks. An accepted set is
 applied live: the new Config goes to the bridge's own users (stream rates, timeouts), a
 :class:`~gateway.mavlink.messages.ParamChange` goes out on ``<prefix>/params`` for the estimator
@@ -30,7 +31,6 @@ import time
 import tomllib
 import typing
 from collections import Counter
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
@@ -39,29 +39,14 @@ import numpy as np
 from gateway.config import Config, ConfigError, from_dict, write_text_atomic
 
 from . import mavlink as mav
+from .ardusub import ARDUSUB_DEFS
 from .messages import ParamChange
+from .paramdef import INT16, INT_LIMITS, REAL32, ParamDef  # noqa: F401 - re-exported
 
 log = logging.getLogger(__name__)
 
-REAL32, INT16 = mav.MAV_PARAM_TYPE_REAL32, mav.MAV_PARAM_TYPE_INT16
-INT_LIMITS = {
-    mav.MAV_PARAM_TYPE_UINT8: (0, 255), mav.MAV_PARAM_TYPE_INT8: (-128, 127),
-    mav.MAV_PARAM_TYPE_UINT16: (0, 65535), mav.MAV_PARAM_TYPE_INT16: (-32768, 32767),
-    mav.MAV_PARAM_TYPE_UINT32: (0, 2**32 - 1), mav.MAV_PARAM_TYPE_INT32: (-2**31, 2**31 - 1),
-}
-
-
-@dataclass(frozen=True)
-class ParamDef:
-    name: str               # MAVLink param_id, at most 16 characters
-    key: str                # dotted configuration key ("[0]" indexes a list)
-    ptype: int = REAL32
-    scale: float = 1.0      # MAVLink value = configuration value * scale
-    readonly: bool = False
-    doc: str = ""
-
-
-DEFS: tuple[ParamDef, ...] = (
+# The gateway's own parameters; ardusub.DEFS adds the ArduSub ones ground stations read.
+GATEWAY_DEFS: tuple[ParamDef, ...] = (
     ParamDef("SYSID_THISMAV", "mavlink.system_id", INT16, readonly=True,
              doc="MAVLink system id of the vehicle (change it in the vehicle file)"),
     ParamDef("SYSID_MYGCS", "mavlink.gcs_system_ids[0]", INT16, readonly=True,
@@ -97,7 +82,8 @@ DEFS: tuple[ParamDef, ...] = (
     ParamDef("KMB_SITE_FIELD", "site.field_ut", doc="earth field strength, uT"),
     ParamDef("KMB_SITE_INCL", "site.inclination_deg", doc="field inclination, deg (down positive)"),
 )
-assert all(len(d.name) <= 16 for d in DEFS)
+DEFS: tuple[ParamDef, ...] = GATEWAY_DEFS + ARDUSUB_DEFS
+assert all(len(d.name) <= 16 for d in DEFS) and len({d.name for d in DEFS}) == len(DEFS)
 
 _INDEX = re.compile(r"^(\w+)\[(\d+)\]$")
 
@@ -213,7 +199,7 @@ class Params:
         self.cfg = cfg
         self.defs = DEFS
         self.by_name = {d.name: i for i, d in enumerate(DEFS)}
-        self.by_key = {d.key: d for d in DEFS}
+        self.by_key = {d.key: d for d in DEFS if d.fn is None}
         self.publish = publish
         self.on_change = on_change
         self.rejects: Counter[str] = Counter()
@@ -232,7 +218,7 @@ class Params:
 
     def value(self, d: ParamDef) -> float:
         try:
-            v = float(get_key(self.cfg, d.key)) * d.scale
+            v = d.fn(self.cfg) if d.fn is not None else float(get_key(self.cfg, d.key)) * d.scale
         except IndexError:  # SYSID_MYGCS with no GCS configured (a read-only bridge)
             v = 0.0
         return float(round(v)) if d.ptype in INT_LIMITS else v
@@ -253,21 +239,22 @@ class Params:
 
     def check(self, d: ParamDef, value: float, ptype: int) -> tuple[Any, str]:
         """(configuration value, "") when acceptable, else (None, reason)."""
+        # param_type is not checked: as ArduPilot, the value is cast to the stored type (MAVProxy
+        # sends every PARAM_SET as REAL32), so only the value itself can be refused.
         if d.readonly:
             return None, "read-only"
-        if ptype != d.ptype:
-            return None, "wrong type"
         if not math.isfinite(value):
             return None, "not finite"
         if d.ptype == REAL32:
             # The wire carried a float32: keep its shortest decimal (0.999, not 0.99900001287).
             value = float(np.format_float_positional(np.float32(value), unique=True, trim="-"))
+        lo, hi, tp = key_range(d.key)
         if d.ptype in INT_LIMITS:
             lo_t, hi_t = INT_LIMITS[d.ptype]
-            if value != round(value) or not lo_t <= value <= hi_t:
-                return None, "not an integer of its type"
+            if value != round(value):
+                return None, "not an integer"
+            lo, hi = max(lo, lo_t / d.scale), min(hi, hi_t / d.scale)
             value = float(round(value))
-        lo, hi, tp = key_range(d.key)
         cv = value / d.scale
         if tp is int:
             cv = int(round(cv))
