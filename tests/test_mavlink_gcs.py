@@ -85,8 +85,8 @@ def test_every_message_at_ardusub_default_rates_and_honest_values(h, gcs):
     st = got["SYS_STATUS"][-1][1]
     bits = (mav.MAV_SYS_STATUS_SENSOR_3D_GYRO | mav.MAV_SYS_STATUS_SENSOR_3D_ACCEL | mav.MAV_SYS_STATUS_SENSOR_3D_MAG
             | mav.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE | mav.MAV_SYS_STATUS_AHRS)
-    assert st.onboard_control_sensors_present == st.onboard_control_sensors_enabled == \
-        st.onboard_control_sensors_health == bits
+    assert st.onboard_control_sensors_present == st.onboard_control_sensors_enabled == bits
+    assert st.onboard_control_sensors_health == bits | mav.MAV_SYS_STATUS_GEOFENCE      # no breach
     assert (st.voltage_battery, st.battery_remaining) == (65535, -1)
     ekf = got["EKF_STATUS_REPORT"][-1][1]
     assert ekf.flags & mav.EKF_ATTITUDE and ekf.flags & mav.EKF_POS_VERT_ABS and not ekf.flags & mav.EKF_POS_HORIZ_ABS

@@ -1,6 +1,7 @@
-"""A real ground station, MAVSDK (its C++ core, through the mavsdk package), against the bridge:
-it detects the vehicle, downloads every parameter, sets one and sees it applied and persisted,
-and receives attitude that matches the state on Zenoh."""
+"""A real ground station, MAVSDK (its C++ core, through the mavsdk package), as it comes (system
+id 245) against the bridge with the vehicle file's settings: it detects the vehicle, downloads
+every parameter, sets one and sees it applied and persisted, downloads the (empty) mission,
+geofence and rally points, and receives attitude that matches the state on Zenoh."""
 from __future__ import annotations
 
 import math
@@ -26,12 +27,16 @@ MAVSDK_SYSID = 245   # MAVSDK's default ground-station system id
 def test_mavsdk_detects_downloads_sets_and_sees_attitude(tmp_path):
     from mavsdk import Autopilot, ComponentType, Configuration, Mavsdk, Vehicle
     from mavsdk.plugins.info.info import Info
+    from mavsdk.plugins.mission.mission import Mission
+    from mavsdk.plugins.mission_raw.mission_raw import MissionRaw
     from mavsdk.plugins.param.param import Param
     from mavsdk.plugins.telemetry.telemetry import Telemetry
 
     port = free_port(socket.SOCK_DGRAM)
-    with BridgeHarness(load_config(), endpoints=[f"udpout:127.0.0.1:{port}"], workdir=tmp_path,
-                       zenoh_port=free_port(), gcs_system_ids=(MAVSDK_SYSID,)) as h:
+    cfg = load_config()
+    assert MAVSDK_SYSID in cfg.mavlink.gcs_system_ids           # out of the box, no configuration
+    with BridgeHarness(cfg, endpoints=[f"udpout:127.0.0.1:{port}"], workdir=tmp_path,
+                       zenoh_port=free_port()) as h:
         conf = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
         assert conf.system_id == MAVSDK_SYSID
         m = Mavsdk(conf)
@@ -41,7 +46,11 @@ def test_mavsdk_detects_downloads_sets_and_sees_attitude(tmp_path):
             assert system is not None
             assert system.autopilot_type() == Autopilot.ARDUPILOT and system.vehicle_type() == Vehicle.SUBMARINE
             version = Info(system).get_version()
-            assert (version.flight_sw_major, version.flight_sw_minor) == (0, 1)
+            assert (version.flight_sw_major, version.flight_sw_minor) == (4, 1)   # ArduSub 4.1
+            raw = MissionRaw(system)
+            assert raw.download_mission() == [] and raw.download_geofence() == [] \
+                and raw.download_rallypoints() == []
+            assert Mission(system).download_mission().mission_items == []
 
             param = Param(system)
             allp = param.get_all_params()

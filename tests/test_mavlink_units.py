@@ -91,8 +91,9 @@ def test_sys_status_bits_follow_samples_and_silence(tmp_path):
                                      b.MAV_SYS_STATUS_SENSOR_3D_MAG, b.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE,
                                      b.MAV_SYS_STATUS_AHRS)
     allbits = gyro | accel | mag | press | ahrs
+    fence = b.MAV_SYS_STATUS_GEOFENCE      # no fence, never breached: healthy as ArduPilot says it
     present, enabled, health = tel.sensor_bits(0.0)
-    assert present == allbits and enabled == 0 and health == 0
+    assert present == allbits and enabled == 0 and health == fence
     bus = _Recorder()
     src = StateSource(cfg, bus)
     src.publish_at(0.0)
@@ -100,7 +101,7 @@ def test_sys_status_bits_follow_samples_and_silence(tmp_path):
         (w.on_state if m.KIND == "state" else w.on_estimator if m.KIND == "estimator_health"
          else w.on_driver if m.KIND == "driver_health" else w.on_sample)(m, 0.0)
     present, enabled, health = tel.sensor_bits(0.1)
-    assert (present, enabled, health) == (allbits, allbits, allbits)
+    assert (present, enabled, health) == (allbits, allbits, allbits | fence)
     # the depth transducer goes silent: lost after sensor_lost_s, a STATUSTEXT-worthy event
     later = cfg.estimator.sensor_lost_s + 0.5
     for m in bus.msgs:

@@ -87,6 +87,7 @@ class StateSource(BackgroundThread):
         self._init_thread("state-source")
         self._n = 0
         self.silent: set[str] = set()   # sensors to stop publishing (tests of "sensor lost")
+        self.thrusters_enabled = True   # THRUST_CMD's enable (the HEARTBEAT's "armed")
 
     # ------------------------------------------------------------------ messages
 
@@ -125,7 +126,7 @@ class StateSource(BackgroundThread):
                                             st.euler_deg[1], st.euler_deg[0], field, st.temperature_c))
             if n % max(1, per_s // 20) == 0:
                 self.bus.publish(ThrustSample(self.t0 + t, n % 256, [20, 20, 0, 0, 0], [8.0, 8.0, 0, 0, 0],
-                                              True, False))
+                                              self.thrusters_enabled, False))
         if n % per_s == 0:
             self.bus.publish(EstimatorHealth(
                 time.time(), self.mode, {"motionpak": 0.1, "depth": 0.2, "tcm2": 0.3},

@@ -146,7 +146,10 @@ class Telemetry:
                  (mav.MAV_SYS_STATUS_SENSOR_3D_MAG, w.sensor_status("tcm2", now)),
                  (mav.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE, w.sensor_status("depth", now)),
                  (mav.MAV_SYS_STATUS_AHRS, w.ahrs_status(now))]
-        present = enabled = health = 0
+        # No geofence: not present, not enabled, and (as ArduPilot reports it) healthy, i.e.
+        # not breached; without the health bit MAVProxy announces "fence breach".
+        present = enabled = 0
+        health = mav.MAV_SYS_STATUS_GEOFENCE
         for bit, st in pairs:
             present |= bit if st.present else 0
             enabled |= bit if st.enabled else 0
