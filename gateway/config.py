@@ -242,6 +242,7 @@ class Mavlink:
     link_timeout_s: float = param(0.5, 600.0)           # a GCS silent this long is reported lost
     state_timeout_s: float = param(0.01, 60.0)          # older state is not forwarded
     surface_pressure_pa: float = param(50_000.0, 120_000.0)  # SCALED_PRESSURE absolute = this + gauge
+    battery_capacity_mah: float = param(0.0, 1e7)       # BATT_CAPACITY: the pack fitted; 0 = not given
     params_file: str                                    # overlay TOML of parameters set over MAVLink
     tlog_file: str                                      # "": no telemetry log
 

@@ -15,7 +15,8 @@ here, read-only, with what it means on the Kambara:
   it); cross-axis and temperature terms have no ArduPilot parameter.
   An uncalibrated unit (all zero) is reported as such: QGC then asks for calibration, which is
   what ``kambara calibrate`` gives.
-- battery: no battery is monitored (BATT_MONITOR 0 = disabled, BATT_CAPACITY 0 = unknown).
+- battery: no battery is monitored (BATT_MONITOR 0 = disabled); BATT_CAPACITY is the pack the
+  vehicle file names (``mavlink.battery_capacity_mah``, 0 = not given: QGC asks for its setup).
 - failsafes: the gateway takes no failsafe action; every FS_* enable is 0 (disabled) and the
   thresholds have no function. ARMING_CHECK 1: the gateway arms nothing and skips no check (what
   HEARTBEAT calls armed is the thruster controller's enable).
@@ -84,7 +85,8 @@ ARDUSUB_DEFS: tuple[ParamDef, ...] = (
     *(_ro(f"INS_ACCSCAL_{a}", REAL32, _accel_scale(i), "inverse sensitivity, diagonal")
       for i, a in enumerate("XYZ")),
     _ro("BATT_MONITOR", INT8, _const(0.0), "no battery monitor"),
-    _ro("BATT_CAPACITY", INT32, _const(0.0), "battery capacity unknown"),
+    _ro("BATT_CAPACITY", INT32, lambda cfg: float(round(cfg.mavlink.battery_capacity_mah)),
+        "the pack fitted (mavlink.battery_capacity_mah), mAh"),
     _ro("ARMING_CHECK", INT32, _const(1.0), "the gateway arms nothing and skips no check"),
     *(_ro(name, INT8, _const(0.0), "no failsafe action: disabled")
       for name in ("FS_GCS_ENABLE", "FS_LEAK_ENABLE", "FS_PILOT_INPUT", "FS_PRESS_ENABLE",
