@@ -64,7 +64,7 @@ def expected_hz(cfg) -> dict[str, float]:
             "VFR_HUD": m.hud_rate_hz, "GLOBAL_POSITION_INT": m.position_rate_hz,
             "LOCAL_POSITION_NED": m.position_rate_hz, "ODOMETRY": m.position_rate_hz,
             "SYS_STATUS": m.extended_status_rate_hz, "SCALED_IMU": m.raw_sensors_rate_hz,
-            "SCALED_PRESSURE": m.raw_sensors_rate_hz, "SYSTEM_TIME": m.extra3_rate_hz,
+            "SCALED_PRESSURE": m.raw_sensors_rate_hz, "SCALED_PRESSURE2": m.raw_sensors_rate_hz, "SYSTEM_TIME": m.extra3_rate_hz,
             "EKF_STATUS_REPORT": m.extra3_rate_hz, "BATTERY_STATUS": m.extra3_rate_hz}
 
 

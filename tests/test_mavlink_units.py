@@ -324,3 +324,60 @@ def test_an_input_with_fields_of_the_wrong_type_is_counted_not_fatal(tmp_path):
     assert b.health().rejects["input_error"] == 1
     assert sent == [(4, "good one")]            # the next input is still served
     b.close()
+
+
+def test_depth_is_the_same_in_every_message_within_the_transducer_lever_arm(tmp_path):
+    # The transducer sits r_d from the centre of mass; it started 0.6 m under water, so its raw
+    # gauge pressure holds 0.6 m the surface zero removed. SCALED_PRESSURE and SCALED_PRESSURE2
+    # must give the transducer's depth as fused (depth_m), GLOBAL_POSITION_INT and VFR_HUD the
+    # centre of mass's: the two differ by exactly (R r_d)_z.
+    from ekf.quat import quat_to_rot
+    from gateway.schema import DepthSample
+    cfg = _cfg(tmp_path)
+    w = World(cfg)
+    tel = Telemetry(cfg, w, boot_s=0.0)
+    st = StateSource(cfg, None, trajectory=Trajectory()).state(7.0)
+    w.on_state(st, 0.0)
+    lever_z = float((quat_to_rot(np.asarray(st.quaternion_wxyz)) @ np.asarray(cfg.sensors.depth.position_m))[2])
+    transducer_m = st.position_ned_m[2] + lever_z
+    rho_g = cfg.vehicle.water_density_kg_m3 * 9.80665
+    w.on_sample(DepthSample(st.t_s, 1, transducer_m, (transducer_m + 0.6) * rho_g, 5.0, True), 0.0)
+    com_m = -tel.global_position_int(0.0).relative_alt / 1000.0
+    assert com_m == pytest.approx(st.position_ned_m[2], abs=1e-3)
+    assert cfg.site.altitude_m - tel.vfr_hud(0.0).alt == pytest.approx(com_m, abs=1e-3)
+    for sp in (tel.scaled_pressure(0.0), tel.scaled_pressure2(0.0)):
+        depth = sp.press_diff * 100.0 / rho_g
+        assert depth == pytest.approx(transducer_m, abs=1e-4)
+        assert (sp.press_abs - sp.press_diff) * 100.0 == pytest.approx(cfg.mavlink.surface_pressure_pa)
+        assert depth - com_m == pytest.approx(lever_z, abs=2e-3)
+    assert abs(lever_z) <= float(np.linalg.norm(cfg.sensors.depth.position_m))
+
+
+def test_ekf_flags_follow_the_estimators_mode_and_compass(tmp_path):
+    cfg = _cfg(tmp_path)
+    w = World(cfg)
+    tel = Telemetry(cfg, w, boot_s=0.0)
+    assert tel.ekf_flags(0.0) == mav.EKF_UNINITIALIZED
+    bus = _Recorder()
+    src = StateSource(cfg, bus)
+    src.publish_at(0.0)
+
+    def feed(now):
+        for m in bus.msgs:
+            (w.on_state if m.KIND == "state" else w.on_estimator if m.KIND == "estimator_health"
+             else w.on_driver if m.KIND == "driver_health" else w.on_sample)(m, now)
+        bus.msgs.clear()
+    feed(0.0)
+    vert = mav.EKF_VELOCITY_VERT | mav.EKF_POS_VERT_ABS
+    horiz = mav.EKF_VELOCITY_HORIZ | mav.EKF_POS_HORIZ_REL | mav.EKF_PRED_POS_HORIZ_REL
+    assert tel.ekf_flags(0.1) == mav.EKF_ATTITUDE | vert | horiz                 # model mode, TCM2 in use
+    src.mode = "kinematic"                                                       # no thrust: IMU-driven
+    src._n = 100                                                                 # a step with health
+    src.publish_at(0.01)
+    feed(0.2)
+    assert tel.ekf_flags(0.2) == mav.EKF_ATTITUDE | vert | mav.EKF_CONST_POS_MODE
+    src.silent.add("tcm2")                                                       # the estimator distrusts it
+    src._n = 200
+    src.publish_at(1.0)
+    feed(0.3)
+    assert tel.ekf_flags(0.3) == vert | mav.EKF_CONST_POS_MODE

@@ -4,7 +4,7 @@ Streams follow ArduPilot's groups so that REQUEST_DATA_STREAM (what QGroundContr
 ArduPilot vehicle at connect) means what it means to ArduSub, with ArduSub's default rates from
 the [mavlink] section (SR0_* parameters):
 
-    RAW_SENSORS      SCALED_IMU, SCALED_PRESSURE                 raw_sensors_rate_hz     (2)
+    RAW_SENSORS      SCALED_IMU, SCALED_PRESSURE(2)              raw_sensors_rate_hz     (2)
     EXTENDED_STATUS  SYS_STATUS                                  extended_status_rate_hz (2)
     POSITION         GLOBAL_POSITION_INT, LOCAL_POSITION_NED,
                      ODOMETRY                                    position_rate_hz        (3)
@@ -78,6 +78,7 @@ SPECS: dict[int, Spec] = {
     mav.MAVLINK_MSG_ID_VFR_HUD: Spec(mav.MAV_DATA_STREAM_EXTRA2, "state", "vfr_hud"),
     mav.MAVLINK_MSG_ID_SCALED_IMU: Spec(mav.MAV_DATA_STREAM_RAW_SENSORS, "motionpak", "scaled_imu"),
     mav.MAVLINK_MSG_ID_SCALED_PRESSURE: Spec(mav.MAV_DATA_STREAM_RAW_SENSORS, "depth", "scaled_pressure"),
+    mav.MAVLINK_MSG_ID_SCALED_PRESSURE2: Spec(mav.MAV_DATA_STREAM_RAW_SENSORS, "depth", "scaled_pressure2"),
 }
 
 # The gateway does not fly the vehicle: it reports ArduSub's MANUAL (no stabilisation by the
@@ -167,21 +168,37 @@ class Telemetry:
     def system_time(self, now: float):
         return mav.MAVLink_system_time_message(int(time.time() * 1e6), self.boot_ms(now))
 
-    def ekf_status_report(self, now: float):
+    def ekf_flags(self, now: float) -> int:
+        """EKF_STATUS_REPORT flags from the estimator's own mode and health:
+
+        - ATTITUDE while the heading is aided: the TCM2 is in use (fresh, the estimator has it
+          OK) and inside its gate; without it the heading is integrated gyro only.
+        - VELOCITY_VERT, POS_VERT_ABS while the depth transducer is healthy.
+        - "model" mode (thrust known): horizontal velocity from the vehicle model, position
+          dead-reckoned from the start point: VELOCITY_HORIZ, POS_HORIZ_REL, PRED_POS_HORIZ_REL.
+        - "kinematic" mode (no thrust, IMU-driven): no horizontal velocity aid, the filter holds
+          the position with zero-velocity and bounded-velocity updates: CONST_POS_MODE.
+        """
         w = self.world
         if not w.state_fresh(now):
-            flags = mav.EKF_UNINITIALIZED
+            return mav.EKF_UNINITIALIZED
+        flags = 0
+        if w.sensor_status("tcm2", now).healthy and w.test_ratio("tcm2", now) < 1.0:
+            flags |= mav.EKF_ATTITUDE
+        if w.sensor_status("depth", now).healthy:
+            flags |= mav.EKF_VELOCITY_VERT | mav.EKF_POS_VERT_ABS
+        if w.state.mode == "model":
+            flags |= mav.EKF_VELOCITY_HORIZ | mav.EKF_POS_HORIZ_REL | mav.EKF_PRED_POS_HORIZ_REL
         else:
-            # Dead reckoning from the start point: horizontal position relative only; depth is
-            # absolute while the transducer is healthy.
-            flags = (mav.EKF_ATTITUDE | mav.EKF_VELOCITY_HORIZ | mav.EKF_VELOCITY_VERT
-                     | mav.EKF_POS_HORIZ_REL | mav.EKF_PRED_POS_HORIZ_REL)
-            if w.sensor_status("depth", now).healthy:
-                flags |= mav.EKF_POS_VERT_ABS
+            flags |= mav.EKF_CONST_POS_MODE
+        return flags
+
+    def ekf_status_report(self, now: float):
+        w = self.world
         # ArduPilot puts normalised innovation test ratios in the "variance" fields (1 = at the
         # gate); so does the bridge, from the estimator's per-sensor test ratios.
         return mav.MAVLink_ekf_status_report_message(
-            flags, w.test_ratio("motionpak", now), 0.0, w.test_ratio("depth", now),
+            self.ekf_flags(now), w.test_ratio("motionpak", now), 0.0, w.test_ratio("depth", now),
             w.test_ratio("tcm2", now), 0.0, 0.0)
 
     def battery_status(self, now: float):
@@ -295,15 +312,31 @@ class Telemetry:
             temp = int(round(s.temperature_c * 100.0)) or 1
         return mav.MAVLink_scaled_imu_message(self.boot_ms(now), *_i16(acc), *_i16(gyr), *_i16(mag), temp)
 
-    def scaled_pressure(self, now: float):
+    def _depth_pressure_hpa(self) -> tuple[float, float] | None:
+        """(absolute, gauge) hPa of the depth transducer's reading: the pressure of its depth
+        below the surface zero, bias removed (depth_m), so that depth = gauge / (rho g) is the
+        depth the estimator fused. The raw gauge pressure before the surface zero is not a
+        depth (it also holds the start-up offset) and stays on Zenoh."""
         s = self.world.samples.get("depth")
         if not isinstance(s, DepthSample):
             return None
-        # press_abs = surface atmosphere + gauge; press_diff = the gauge pressure itself (hPa).
+        gauge_pa = s.depth_m * self.cfg.vehicle.water_density_kg_m3 * G0_M_S2
+        return (self.cfg.mavlink.surface_pressure_pa + gauge_pa) / 100.0, gauge_pa / 100.0
+
+    def scaled_pressure(self, now: float):
+        p = self._depth_pressure_hpa()
+        if p is None:
+            return None
         # The transducer has no temperature channel: temperature 0 = not available.
-        return mav.MAVLink_scaled_pressure_message(
-            self.boot_ms(now), (self.cfg.mavlink.surface_pressure_pa + s.pressure_pa) / 100.0,
-            s.pressure_pa / 100.0, 0, 0)
+        return mav.MAVLink_scaled_pressure_message(self.boot_ms(now), p[0], p[1], 0, 0)
+
+    def scaled_pressure2(self, now: float):
+        # ArduSub sends its external depth sensor as SCALED_PRESSURE2 (SCALED_PRESSURE is the
+        # enclosure's barometer, which the Kambara lacks): both carry the one transducer.
+        p = self._depth_pressure_hpa()
+        if p is None:
+            return None
+        return mav.MAVLink_scaled_pressure2_message(self.boot_ms(now), p[0], p[1], 0, 0)
 
     def build(self, msgid: int, now: float):
         return getattr(self, SPECS[msgid].build)(now)
