@@ -179,7 +179,7 @@ class StatusModel:
                 w(f"  {'component':<11}{'state':<9}{'pid':>8}{'restarts':>10}{'up s':>9}  last exit")
                 for name, c in sorted(s.components.items()):
                     w(f"  {name:<11}{c.get('state', '?'):<9}{str(c.get('pid') or '-'):>8}"
-                      f"{c.get('restarts', 0):>10}{c.get('up_s', 0):>9.1f}  {c.get('last_exit')}")
+                      f"{c.get('restarts', 0):>10}{c.get('up_s', 0):>9.1f}  {_exit_word(c.get('last_exit'))}")
             w("\ndrivers")
             if not self.drivers:
                 w("  (no health/* messages)")
@@ -199,10 +199,16 @@ class StatusModel:
                 t, e = self.estimator
                 w(f"  mode {e.mode}  resets {e.resets}  late dropped {e.late_dropped}"
                   f"  last reset: {e.last_reset_reason or '-'}  ({now - t:.1f} s ago)")
-                for s in sorted(set(e.sensors_ok) | set(e.fused)):
-                    w(f"  {s:<16} {'ok' if e.sensors_ok.get(s) else 'LOST':<5}"
-                      f"ratio {e.test_ratios.get(s, float('nan')):6.2f}  fused {e.fused.get(s, 0):<8}"
-                      f" rejected {e.rejected.get(s, 0)}")
+                w("  sensors  " + "  ".join(_sensor_word(k, v) for k, v in sorted(e.sensors_ok.items())))
+                # Update kinds (a TCM2 word feeds magnetometer and inclinometer updates, the
+                # kinematic mode adds pseudo-measurements): counters, not sensors that can be lost.
+                kinds = sorted(set(e.fused) | set(e.rejected) | set(e.test_ratios))
+                if kinds:
+                    w(f"  {'update':<16}{'ratio':>7}{'fused':>10}{'rejected':>10}")
+                for k in kinds:
+                    ratio = e.test_ratios.get(k)
+                    w(f"  {k:<16}{'-' if ratio is None else f'{ratio:.2f}':>7}{e.fused.get(k, 0):>10}"
+                      f"{e.rejected.get(k, 0):>10}")
             else:
                 w("  (no estimator/health)")
             if self.state:
@@ -231,6 +237,19 @@ class StatusModel:
                 for ev in self.events:
                     w(f"  {time.strftime('%H:%M:%S', time.localtime(ev.t_s))} [{ev.severity}] {ev.text}")
         return "\n".join(out)
+
+
+def _sensor_word(name: str, ok: bool) -> str:
+    if name == "thrust":   # the estimator's "thrust" is whether THRUST_CMD is fresh: its mode
+        return "thrust " + ("known (model)" if ok else "none (kinematic)")
+    return f"{name} {'ok' if ok else 'LOST'}"
+
+
+def _exit_word(code) -> str:
+    """A component's last exit as a pilot reads it: never exited, a code, or a signal."""
+    if code is None:
+        return "-"
+    return f"signal {-code}" if isinstance(code, int) and code < 0 else str(code)
 
 
 def _compact(d: dict, limit: int = 110) -> str:

@@ -62,12 +62,59 @@ def test_status_model_shows_every_part():
     assert "100.0 samples/s" in can_line and "frames 600" in can_line and "gaps 2" in can_line
     assert "late_frame=4" in can_line and "bad_dlc" not in can_line           # zero counters hidden
     assert "sensors/motionpak 100.0" in text
-    assert re.search(r"tcm2\s+LOST\s+ratio\s+1.70\s+fused 20\s+rejected 3", text)
+    assert re.search(r"sensors  depth ok  tcm2 LOST\n", text)
+    assert re.search(r"\n  tcm2\s+1.70\s+20\s+3\n", text)
     assert "mode model" in text and "late dropped 1" in text
-    assert re.search(r"can\s+running\s+4242\s+2\s+3.5\s+-9", text)
+    assert re.search(r"can\s+running\s+4242\s+2\s+3.5\s+signal 9", text)
     assert "1 GCS connected" in text and "tx 80000 B" in text and "connected (1 connected)" in text
     assert "[3] can died (signal 9), retry 0.5s" in text
     assert "alive: can\n" in text
+
+
+def test_status_says_only_what_a_pilot_can_act_on():
+    # The estimator's own keys with every sensor up: update kinds (magnetometer, inclinometer,
+    # velocity_prior, ...) are counters, not lost sensors; no ratio yet is "-", not "nan"; a
+    # component that never exited has no "last exit None".
+    from ekf.estimator import SENSORS
+    m = StatusModel(P)
+    m.on_sample(f"{P}/estimator/health", EstimatorHealth(
+        t_s=1.0, mode="kinematic", test_ratios={"imu": 0.3, "magnetometer": 0.8},
+        fused={k: 5 for k in SENSORS}, rejected={}, late_dropped=0, resets=0,
+        sensors_ok={"imu": True, "depth": True, "tcm2": True, "thrust": False}), now=1.0)
+    m.on_sample(f"{P}/service/health", ServiceHealth(t_s=1.0, uptime_s=1.0, sim=True, components={
+        "bridge": {"state": "running", "pid": 7, "restarts": 0, "up_s": 1.0, "last_exit": None}}), now=1.0)
+    m.on_alive(f"{P}/alive/bridge", True)
+    text = m.render(now=1.0)
+    assert "LOST" not in text and "nan" not in text and "None" not in text
+    assert "thrust none (kinematic)" in text
+    assert re.search(r"\n  velocity_prior\s+-\s+5\s+0\n", text)
+    assert re.search(r"\n  magnetometer\s+0.80\s+5\s+0\n", text)
+
+
+def test_the_bridge_is_announced_once():
+    import dataclasses
+
+    from gateway.config import load_config
+    from gateway.mavlink.bridge import Bridge
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    c = load_config()
+    c = c.replace(mavlink=dataclasses.replace(c.mavlink, endpoints=(), params_file=""))
+    vehicle = Bus.open(c.zenoh, listen=[ep])
+    surface = Bus.open(c.zenoh, connect=[ep])
+    try:
+        b = Bridge(c, vehicle).open()
+        try:
+            names: set[str] = set()
+            deadline = time.monotonic() + 5.0
+            while not names and time.monotonic() < deadline:
+                replies = surface.session.liveliness().get(f"{surface.prefix}/alive/**", timeout=1.0)
+                names = {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in replies if r.ok is not None}
+            assert names == {"bridge"}           # the supervisor's component name: one entry
+        finally:
+            b.close()
+    finally:
+        surface.close()
+        vehicle.close()
 
 
 @pytest.fixture

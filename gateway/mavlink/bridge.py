@@ -141,7 +141,8 @@ class Bridge:
         if self.bus is not None:
             self._subscribe()
             try:
-                self._token = self.bus.liveliness_token("mavlink_bridge")
+                # the supervisor's name for the component, so that it is announced once
+                self._token = self.bus.liveliness_token("bridge")
             except Exception as e:  # noqa: BLE001 - liveliness is a nicety
                 log.debug("no liveliness token: %s", e)
             self.params.announce_all()
