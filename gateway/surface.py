@@ -220,7 +220,9 @@ class StatusModel:
             bridge = self.drivers.get("mavlink")
             if bridge:
                 t, b, _ = bridge
-                w(f"  bridge: {b.extra.get('gcs', 0)} GCS connected, load {b.extra.get('load_pct', 0)} %,"
+                sysid = b.extra.get("system_id")
+                w(f"  bridge{'' if sysid is None else f' (MAVLink system {sysid})'}: "
+                  f"{b.extra.get('gcs', 0)} GCS connected, load {b.extra.get('load_pct', 0)} %,"
                   f" rx {b.frames_seen} tx {b.published} ({now - t:.1f} s ago)")
                 for ep, l in sorted(b.extra.get("links", {}).items()):
                     w(f"  {ep:<28} peers {l.get('peers', 0)}  rx {l.get('rx_bytes', 0)} B  "
@@ -260,24 +262,31 @@ def _compact(d: dict, limit: int = 110) -> str:
 def _status_args(p) -> None:
     p.add_argument("--interval", type=float, default=1.0, help="refresh period, s")
     p.add_argument("--count", type=int, help="exit after N screens")
+    p.add_argument("--prefix", action="append", metavar="PREFIX",
+                   help="a vehicle's zenoh.prefix (repeatable: a fleet on one router; default the config's)")
 
 
 def status(args, bus, stop: threading.Event) -> int:
     import zenoh
-    model = StatusModel(bus.prefix)
-    bus.subscribe_any("**", model.on_sample)
 
-    def on_alive(sample) -> None:
-        model.on_alive(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+    from gateway.bus import Bus
+    prefixes = list(dict.fromkeys(getattr(args, "prefix", None) or [bus.prefix]))
+    models = [StatusModel(p) for p in prefixes]
+    alive_subs = []
+    for model in models:
+        Bus(bus.session, model.prefix).subscribe_any("**", model.on_sample)
 
-    alive_sub = bus.session.liveliness().declare_subscriber(f"{bus.prefix}/alive/**", on_alive,
-                                                           history=True)
+        def on_alive(sample, model=model) -> None:
+            model.on_alive(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+
+        alive_subs.append(bus.session.liveliness().declare_subscriber(
+            f"{model.prefix}/alive/**", on_alive, history=True))
     tty = sys.stdout.isatty()
     deadline = None if args.duration is None else time.monotonic() + args.duration
     screens = 0
     try:
         while not stop.wait(args.interval):
-            text = model.render(f"prefix {bus.prefix}")
+            text = "\n\n".join(m.render(f"prefix {m.prefix}") for m in models)
             sys.stdout.write(("\x1b[H\x1b[2J" if tty else "\n" + "-" * 78 + "\n") + text + "\n")
             sys.stdout.flush()
             screens += 1
@@ -285,7 +294,8 @@ def status(args, bus, stop: threading.Event) -> int:
                     (deadline is not None and time.monotonic() >= deadline):
                 break
     finally:
-        alive_sub.undeclare()
+        for sub in alive_subs:
+            sub.undeclare()
     return 0
 
 

@@ -471,6 +471,7 @@ class Bridge:
                                  "errors": link.stats.errors} for link in self.links}
         return DriverHealth(time.time(), "mavlink", bool(self.gcs), self.counts["rx"], self.counts["tx"],
                             0, rejects, "", {"gcs": len(self.gcs), "links": links,
+                                             "system_id": self.cfg.mavlink.system_id,
                                              "load_pct": round(self.tel.load_pct, 1),
                                              "param_sets": self.params.sets})
 

@@ -119,7 +119,7 @@ class BridgeHarness:
 
     def __init__(self, cfg: Config, *, endpoints: list[str], workdir: str | Path, zenoh_port: int,
                  state: bool = True, samples: bool = True, state_rate_hz: float = 100.0,
-                 tlog: str | Path | None = None, **mavlink):
+                 tlog: str | Path | None = None, source_mode: str = "peer", **mavlink):
         from gateway.bus import Bus
         from tools.state_source import StateSource
 
@@ -130,7 +130,9 @@ class BridgeHarness:
         self.cfg = cfg.replace(mavlink=dataclasses.replace(cfg.mavlink, endpoints=tuple(endpoints), **mavlink))
         endpoint = f"tcp/127.0.0.1:{zenoh_port}"
         self.bridge_bus = Bus.open(self.cfg.zenoh, listen=[endpoint])
-        self.bus = Bus.open(self.cfg.zenoh, connect=[endpoint])
+        # "client": the state source is a client of the bridge's peer, as a vehicle's components
+        # are of its hub, so that a router connected to that peer also gets the source's data.
+        self.bus = Bus.open(self.cfg.zenoh, mode=source_mode, connect=[endpoint], listen=[])
         self.bridge = Bridge(self.cfg, self.bridge_bus, tlog=tlog).open()
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self.bridge.serve, args=(self.stop,), name="bridge", daemon=True)
@@ -144,7 +146,8 @@ class BridgeHarness:
         end = time.monotonic() + timeout
         while time.monotonic() < end:
             try:
-                if list(self.bus.session.info.peers_zid()):
+                info = self.bus.session.info
+                if list(info.peers_zid()) or list(info.routers_zid()):
                     return
             except Exception:  # noqa: BLE001 - older zenoh: just wait
                 pass
