@@ -100,6 +100,7 @@ def test_qgc_connect_sequence_is_answered_and_its_ardusub_pages_find_their_param
             gcs.command(req, mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
             av = gcs.wait("AUTOPILOT_VERSION", 1.0)
             v = tuple((av.flight_sw_version >> s) & 0xFF for s in (24, 16, 8))
+            vtype = av.flight_sw_version & 0xFF
             caps = av.capabilities
             for msgid in (435, 397, 395):          # AVAILABLE_MODES, COMPONENT_METADATA, COMPONENT_INFORMATION
                 ack = gcs.command(req, msgid, timeout=1.0)
@@ -126,6 +127,9 @@ def test_qgc_connect_sequence_is_answered_and_its_ardusub_pages_find_their_param
     assert version_at_least(v, 3, 5, 0)            # no Flight Modes page, the Frame page shown
     assert version_at_least(v, 3, 5, 3)            # the Motors page
     assert version_at_least(v, 3, 6, 0)            # the 3.6 parameter names (BATT_*, not FS_BATT_*)
+    # FirmwarePlugin::_versionFileDownloadFinished warns "not running latest stable firmware" for
+    # an OFFICIAL version older than ArduSub's latest release: the bridge's is no release
+    assert vtype != mav.FIRMWARE_VERSION_TYPE_OFFICIAL
     missing = [n for n in CONNECT_READS + SUMMARY_READS if n not in params]
     assert missing == []
     assert "FRAME_CLASS" not in params              # an ArduSub has none: no airframe setup demanded

@@ -10,9 +10,12 @@ ours or 0) gets one COMMAND_ACK:
   DENIED (a malformed interval). MAV_CMD_GET_MESSAGE_INTERVAL: MESSAGE_INTERVAL + ACCEPTED.
 - anything else: UNSUPPORTED (the gateway observes the vehicle; it cannot arm it, change its
   mode or move it).
-A state-changing command refused by the security gate is answered DENIED.
+A state-changing command refused by the security gate is answered DENIED. A DENIED command, an
+UNSUPPORTED action and a refused PARAM_SET are also explained to the requester in a STATUSTEXT
+(what was refused and why), which MAVProxy and QGC show; the probing requests a GCS sends at
+connect (REQUEST_*, GET_*) are answered by their ACK alone.
 
-Missions: the gateway holds none. MISSION_REQUEST_LIST -> MISSION_COUNT 0 with the mission
+Missions (MISSION_INT claimed): the gateway holds none. MISSION_REQUEST_LIST -> MISSION_COUNT 0 with the mission
 type echoed; an upload of n > 0 items -> MISSION_ACK UNSUPPORTED; clearing -> ACCEPTED.
 
 MAVLink FTP: there is no file system. Claiming ArduPilot makes QGroundControl ask for
@@ -119,8 +122,9 @@ def gateway_version() -> int:
 
 
 def firmware_version() -> int:
-    """AUTOPILOT_VERSION.flight_sw_version: ARDUSUB_VERSION, an official release."""
-    return pack_version(*ARDUSUB_VERSION, mav.FIRMWARE_VERSION_TYPE_OFFICIAL)
+    """AUTOPILOT_VERSION.flight_sw_version: ARDUSUB_VERSION, type DEV (it is no ArduSub release;
+    QGC compares only OFFICIAL versions with ArduSub's latest stable and warns when older)."""
+    return pack_version(*ARDUSUB_VERSION, mav.FIRMWARE_VERSION_TYPE_DEV)
 
 
 class Protocol:

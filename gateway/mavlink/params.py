@@ -41,11 +41,11 @@ from gateway.config import Config, ConfigError, from_dict, write_text_atomic
 from . import mavlink as mav
 from .ardusub import ARDUSUB_DEFS
 from .messages import ParamChange
-from .paramdef import INT16, INT_LIMITS, REAL32, ParamDef  # noqa: F401 - re-exported
+from .paramdef import INT16, INT_LIMITS, REAL32, ParamDef
 
 log = logging.getLogger(__name__)
 
-# The gateway's own parameters; ardusub.DEFS adds the ArduSub ones ground stations read.
+# The gateway's own parameters; ardusub.ARDUSUB_DEFS adds the ArduSub ones ground stations read.
 GATEWAY_DEFS: tuple[ParamDef, ...] = (
     ParamDef("SYSID_THISMAV", "mavlink.system_id", INT16, readonly=True,
              doc="MAVLink system id of the vehicle (change it in the vehicle file)"),
