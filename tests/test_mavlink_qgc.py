@@ -33,12 +33,16 @@ SENSORS_READS = ([f"COMPASS_DEV_ID{n}" for n in ("", "2", "3")] + [f"COMPASS_USE
                  + [f"COMPASS_OFS{n}_{a}" for n in ("", "2", "3") for a in "XYZ"]
                  + [f"INS_ACCOFFS_{a}" for a in "XYZ"])
 POWER_READS = ["BATT_CAPACITY"]                      # APMPowerComponent::setupComplete and its trigger
-# Opened with the setup view: APMPowerComponentSummary.qml, APMSafetyComponentSummarySub.qml (the
-# "r." names remapped for ArduSub >= 3.6 by ArduSubFirmwarePlugin's remap table).
+# Opened with the setup view's summary: APMPowerComponentSummary.qml, APMSafetyComponentSummarySub.qml
+# (the "r." names remapped for ArduSub >= 3.6 by ArduSubFirmwarePlugin's remap table), ...
 SUMMARY_READS = ["BATT_MONITOR", "BATT_FS_LOW_ACT", "FS_EKF_ACTION", "FS_GCS_ENABLE", "FS_LEAK_ENABLE",
                  "FS_PILOT_INPUT", "FS_PRESS_ENABLE", "FS_TEMP_ENABLE", "FS_PRESS_MAX", "FS_TEMP_MAX",
                  "FS_PILOT_TIMEOUT", "LEAK1_PIN", "LEAK1_LOGIC", "FS_EKF_THRESH", "BATT_LOW_VOLT",
-                 "BATT_LOW_MAH", "ARMING_CHECK"]
+                 "BATT_LOW_MAH", "ARMING_CHECK",
+                 # APMSensorsComponentSummary.qml through APMSensorParams.qml (older and newer QGC)
+                 "COMPASS_PRIMARY", "COMPASS_PRIO1_ID", "COMPASS_PRIO2_ID", "COMPASS_PRIO3_ID",
+                 # APMSubFrameComponentSummary.qml, APMLightsComponentSummary.qml ("r." remapped >= 3.5)
+                 "FRAME_CONFIG", *(f"SERVO{n}_FUNCTION" for n in range(5, 15))]
 CONNECT_READS = SENSORS_READS + POWER_READS
 
 

@@ -21,6 +21,9 @@ here, read-only, with what it means on the Kambara:
   thresholds have no function. ARMING_CHECK 1: the gateway arms nothing and skips no check (what
   HEARTBEAT calls armed is the thruster controller's enable).
 - frame: FRAME_CONFIG 7 (custom: the Kambara's five thrusters are no ArduSub frame).
+- compass summary: COMPASS_PRIMARY 0 and COMPASS_PRIO1_ID the TCM2, COMPASS_EXTERNAL 1 (a module
+  of its own), COMPASS_ORIENT 0 (the driver already rotates it into the body frame).
+- outputs: SERVO5..14_FUNCTION 0 (disabled: the gateway drives no lights or servos).
 They are read-only: a set is refused with a STATUSTEXT saying so. Tuning (ATC_*, PSC_*) is not
 served: the gateway controls nothing, and its own tunables are the KMB_* parameters.
 """
@@ -35,7 +38,7 @@ from gateway.config import Config
 from . import mavlink as mav
 from .paramdef import INT32, REAL32, ParamDef
 
-INT8 = mav.MAV_PARAM_TYPE_INT8
+INT8, INT16 = mav.MAV_PARAM_TYPE_INT8, mav.MAV_PARAM_TYPE_INT16
 BUS_TYPE_SERIAL = 6           # ArduPilot AP_HAL::Device::BusType
 FRAME_CUSTOM = 7              # ArduSub FRAME_CONFIG
 UT_TO_MGAUSS = 10.0
@@ -74,6 +77,12 @@ ARDUSUB_DEFS: tuple[ParamDef, ...] = (
     _ro("COMPASS_DEV_ID2", INT32, _const(0.0), "no second compass"),
     _ro("COMPASS_DEV_ID3", INT32, _const(0.0), "no third compass"),
     _ro("COMPASS_USE", INT8, _const(1.0), "the estimator fuses the TCM2"),
+    _ro("COMPASS_PRIMARY", INT8, _const(0.0), "the first compass, the TCM2"),
+    _ro("COMPASS_PRIO1_ID", INT32, tcm2_device_id, "the TCM2 first"),
+    _ro("COMPASS_PRIO2_ID", INT32, _const(0.0), "no second compass"),
+    _ro("COMPASS_PRIO3_ID", INT32, _const(0.0), "no third compass"),
+    _ro("COMPASS_EXTERNAL", INT8, _const(1.0), "a module of its own, not on a flight board"),
+    _ro("COMPASS_ORIENT", INT8, _const(0.0), "none: the driver rotates the module into the body"),
     _ro("COMPASS_USE2", INT8, _const(0.0), "no second compass"),
     _ro("COMPASS_USE3", INT8, _const(0.0), "no third compass"),
     *(_ro(f"COMPASS_OFS_{a}", REAL32, _hard_iron(i), "hard iron as ArduPilot's offset, mGauss")
@@ -96,4 +105,6 @@ ARDUSUB_DEFS: tuple[ParamDef, ...] = (
                    "BATT_LOW_VOLT", "BATT_LOW_MAH", "LEAK1_LOGIC")),
     _ro("LEAK1_PIN", INT8, _const(-1.0), "no leak detector: disabled"),
     _ro("FRAME_CONFIG", INT8, _const(float(FRAME_CUSTOM)), "custom: five thrusters, no ArduSub frame"),
+    *(_ro(f"SERVO{n}_FUNCTION", INT16, _const(0.0), "disabled: the gateway drives no output")
+      for n in range(5, 15)),
 )
