@@ -179,7 +179,7 @@ class StatusModel:
                 w(f"  {'component':<11}{'state':<9}{'pid':>8}{'restarts':>10}{'up s':>9}  last exit")
                 for name, c in sorted(s.components.items()):
                     w(f"  {name:<11}{c.get('state', '?'):<9}{str(c.get('pid') or '-'):>8}"
-                      f"{c.get('restarts', 0):>10}{c.get('up_s', 0):>9.1f}  {c.get('last_exit')}")
+                      f"{c.get('restarts', 0):>10}{c.get('up_s', 0):>9.1f}  {_exit_word(c.get('last_exit'))}")
             w("\ndrivers")
             if not self.drivers:
                 w("  (no health/* messages)")
@@ -199,10 +199,16 @@ class StatusModel:
                 t, e = self.estimator
                 w(f"  mode {e.mode}  resets {e.resets}  late dropped {e.late_dropped}"
                   f"  last reset: {e.last_reset_reason or '-'}  ({now - t:.1f} s ago)")
-                for s in sorted(set(e.sensors_ok) | set(e.fused)):
-                    w(f"  {s:<16} {'ok' if e.sensors_ok.get(s) else 'LOST':<5}"
-                      f"ratio {e.test_ratios.get(s, float('nan')):6.2f}  fused {e.fused.get(s, 0):<8}"
-                      f" rejected {e.rejected.get(s, 0)}")
+                w("  sensors  " + "  ".join(_sensor_word(k, v) for k, v in sorted(e.sensors_ok.items())))
+                # Update kinds (a TCM2 word feeds magnetometer and inclinometer updates, the
+                # kinematic mode adds pseudo-measurements): counters, not sensors that can be lost.
+                kinds = sorted(set(e.fused) | set(e.rejected) | set(e.test_ratios))
+                if kinds:
+                    w(f"  {'update':<16}{'ratio':>7}{'fused':>10}{'rejected':>10}")
+                for k in kinds:
+                    ratio = e.test_ratios.get(k)
+                    w(f"  {k:<16}{'-' if ratio is None else f'{ratio:.2f}':>7}{e.fused.get(k, 0):>10}"
+                      f"{e.rejected.get(k, 0):>10}")
             else:
                 w("  (no estimator/health)")
             if self.state:
@@ -214,7 +220,9 @@ class StatusModel:
             bridge = self.drivers.get("mavlink")
             if bridge:
                 t, b, _ = bridge
-                w(f"  bridge: {b.extra.get('gcs', 0)} GCS connected, load {b.extra.get('load_pct', 0)} %,"
+                sysid = b.extra.get("system_id")
+                w(f"  bridge{'' if sysid is None else f' (MAVLink system {sysid})'}: "
+                  f"{b.extra.get('gcs', 0)} GCS connected, load {b.extra.get('load_pct', 0)} %,"
                   f" rx {b.frames_seen} tx {b.published} ({now - t:.1f} s ago)")
                 for ep, l in sorted(b.extra.get("links", {}).items()):
                     w(f"  {ep:<28} peers {l.get('peers', 0)}  rx {l.get('rx_bytes', 0)} B  "
@@ -233,6 +241,19 @@ class StatusModel:
         return "\n".join(out)
 
 
+def _sensor_word(name: str, ok: bool) -> str:
+    if name == "thrust":   # the estimator's "thrust" is whether THRUST_CMD is fresh: its mode
+        return "thrust " + ("known (model)" if ok else "none (kinematic)")
+    return f"{name} {'ok' if ok else 'LOST'}"
+
+
+def _exit_word(code) -> str:
+    """A component's last exit as a pilot reads it: never exited, a code, or a signal."""
+    if code is None:
+        return "-"
+    return f"signal {-code}" if isinstance(code, int) and code < 0 else str(code)
+
+
 def _compact(d: dict, limit: int = 110) -> str:
     s = json.dumps(d, separators=(",", ":"))
     return s if len(s) <= limit else s[: limit - 3] + "..."
@@ -241,24 +262,31 @@ def _compact(d: dict, limit: int = 110) -> str:
 def _status_args(p) -> None:
     p.add_argument("--interval", type=float, default=1.0, help="refresh period, s")
     p.add_argument("--count", type=int, help="exit after N screens")
+    p.add_argument("--prefix", action="append", metavar="PREFIX",
+                   help="a vehicle's zenoh.prefix (repeatable: a fleet on one router; default the config's)")
 
 
 def status(args, bus, stop: threading.Event) -> int:
     import zenoh
-    model = StatusModel(bus.prefix)
-    bus.subscribe_any("**", model.on_sample)
 
-    def on_alive(sample) -> None:
-        model.on_alive(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+    from gateway.bus import Bus
+    prefixes = list(dict.fromkeys(getattr(args, "prefix", None) or [bus.prefix]))
+    models = [StatusModel(p) for p in prefixes]
+    alive_subs = []
+    for model in models:
+        Bus(bus.session, model.prefix).subscribe_any("**", model.on_sample)
 
-    alive_sub = bus.session.liveliness().declare_subscriber(f"{bus.prefix}/alive/**", on_alive,
-                                                           history=True)
+        def on_alive(sample, model=model) -> None:
+            model.on_alive(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+
+        alive_subs.append(bus.session.liveliness().declare_subscriber(
+            f"{model.prefix}/alive/**", on_alive, history=True))
     tty = sys.stdout.isatty()
     deadline = None if args.duration is None else time.monotonic() + args.duration
     screens = 0
     try:
         while not stop.wait(args.interval):
-            text = model.render(f"prefix {bus.prefix}")
+            text = "\n\n".join(m.render(f"prefix {m.prefix}") for m in models)
             sys.stdout.write(("\x1b[H\x1b[2J" if tty else "\n" + "-" * 78 + "\n") + text + "\n")
             sys.stdout.flush()
             screens += 1
@@ -266,7 +294,8 @@ def status(args, bus, stop: threading.Event) -> int:
                     (deadline is not None and time.monotonic() >= deadline):
                 break
     finally:
-        alive_sub.undeclare()
+        for sub in alive_subs:
+            sub.undeclare()
     return 0
 
 

@@ -91,8 +91,9 @@ def test_sys_status_bits_follow_samples_and_silence(tmp_path):
                                      b.MAV_SYS_STATUS_SENSOR_3D_MAG, b.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE,
                                      b.MAV_SYS_STATUS_AHRS)
     allbits = gyro | accel | mag | press | ahrs
+    fence = b.MAV_SYS_STATUS_GEOFENCE      # no fence, never breached: healthy as ArduPilot says it
     present, enabled, health = tel.sensor_bits(0.0)
-    assert present == allbits and enabled == 0 and health == 0
+    assert present == allbits and enabled == 0 and health == fence
     bus = _Recorder()
     src = StateSource(cfg, bus)
     src.publish_at(0.0)
@@ -100,7 +101,7 @@ def test_sys_status_bits_follow_samples_and_silence(tmp_path):
         (w.on_state if m.KIND == "state" else w.on_estimator if m.KIND == "estimator_health"
          else w.on_driver if m.KIND == "driver_health" else w.on_sample)(m, 0.0)
     present, enabled, health = tel.sensor_bits(0.1)
-    assert (present, enabled, health) == (allbits, allbits, allbits)
+    assert (present, enabled, health) == (allbits, allbits, allbits | fence)
     # the depth transducer goes silent: lost after sensor_lost_s, a STATUSTEXT-worthy event
     later = cfg.estimator.sensor_lost_s + 0.5
     for m in bus.msgs:
@@ -172,14 +173,21 @@ def test_params_validate_apply_persist_and_restore(tmp_path):
     R = mav.MAV_PARAM_TYPE_REAL32
     assert p.set("KMB_EST_GATE_P", float("nan"), R, source="t") == (i, "not finite")
     assert p.set("KMB_EST_GATE_P", 0.2, R, source="t")[1].startswith("out of range")
-    assert p.set("KMB_EST_GATE_P", 0.99, mav.MAV_PARAM_TYPE_INT32, source="t") == (i, "wrong type")
     assert p.set("NO_SUCH_PARAM", 1.0, R, source="t") == (None, "unknown")
     assert p.set("SYSID_THISMAV", 7, mav.MAV_PARAM_TYPE_INT16, source="t")[1] == "read-only"
-    assert p.set("SR0_EXTRA1", 2.5, mav.MAV_PARAM_TYPE_INT16, source="t")[1] == "not an integer of its type"
+    assert p.set("COMPASS_OFS_X", 7, R, source="t")[1] == "read-only"
+    assert p.set("SR0_EXTRA1", 2.5, R, source="t")[1] == "not an integer"
+    assert p.set("SR0_EXTRA1", 40000, mav.MAV_PARAM_TYPE_INT32, source="t")[1] == "out of range [0, 200]"
     assert p.set("KMB_EST_GATE_P", 0.999, R, source="t", authorized="not_gcs") == (i, "not_gcs")
     assert p.cfg.estimator.gate_probability == cfg.estimator.gate_probability and not changes
-    assert p.rejects == {"not finite": 1, "out of range [0.5, 1]": 1, "wrong type": 1, "unknown": 1,
-                         "read-only": 1, "not an integer of its type": 1, "not_gcs": 1}
+    assert p.rejects == {"not finite": 1, "out of range [0.5, 1]": 1, "unknown": 1, "read-only": 2,
+                         "not an integer": 1, "out of range [0, 200]": 1, "not_gcs": 1}
+    # any param_type is cast to the stored type, as ArduPilot (MAVProxy sends REAL32 for all)
+    assert p.set("SR0_EXTRA1", 5.0, R, source="t") == (p.lookup("SR0_EXTRA1"), "")
+    assert p.cfg.mavlink.attitude_rate_hz == 5.0
+    assert p.set("KMB_EST_GATE_P", 0.99, mav.MAV_PARAM_TYPE_INT32, source="t") == (i, "")
+    assert p.cfg.estimator.gate_probability == 0.99
+    changes.clear()
     # accepted: applied, announced, persisted as the float32's shortest decimal
     assert p.set("KMB_EST_GATE_P", np.float32(0.999).item(), R, source="t") == (i, "")
     assert p.cfg.estimator.gate_probability == 0.999
@@ -267,7 +275,7 @@ def test_ftp_open_is_nak_file_not_found_and_reset_is_ack(tmp_path):
     (seq, _, op, size, req_op, *_), _ = ask(2, 7)                   # ResetSessions
     assert (seq, op, size, req_op) == (8, 128, 0, 2)
     assert CAPABILITIES & mav.MAV_PROTOCOL_CAPABILITY_FTP == 0
-    assert CAPABILITIES & mav.MAV_PROTOCOL_CAPABILITY_MISSION_INT == 0
+    assert CAPABILITIES & mav.MAV_PROTOCOL_CAPABILITY_MISSION_INT
 
 
 def test_a_non_finite_number_on_the_bus_is_refused_at_decode():
@@ -316,3 +324,60 @@ def test_an_input_with_fields_of_the_wrong_type_is_counted_not_fatal(tmp_path):
     assert b.health().rejects["input_error"] == 1
     assert sent == [(4, "good one")]            # the next input is still served
     b.close()
+
+
+def test_depth_is_the_same_in_every_message_within_the_transducer_lever_arm(tmp_path):
+    # The transducer sits r_d from the centre of mass; it started 0.6 m under water, so its raw
+    # gauge pressure holds 0.6 m the surface zero removed. SCALED_PRESSURE and SCALED_PRESSURE2
+    # must give the transducer's depth as fused (depth_m), GLOBAL_POSITION_INT and VFR_HUD the
+    # centre of mass's: the two differ by exactly (R r_d)_z.
+    from ekf.quat import quat_to_rot
+    from gateway.schema import DepthSample
+    cfg = _cfg(tmp_path)
+    w = World(cfg)
+    tel = Telemetry(cfg, w, boot_s=0.0)
+    st = StateSource(cfg, None, trajectory=Trajectory()).state(7.0)
+    w.on_state(st, 0.0)
+    lever_z = float((quat_to_rot(np.asarray(st.quaternion_wxyz)) @ np.asarray(cfg.sensors.depth.position_m))[2])
+    transducer_m = st.position_ned_m[2] + lever_z
+    rho_g = cfg.vehicle.water_density_kg_m3 * 9.80665
+    w.on_sample(DepthSample(st.t_s, 1, transducer_m, (transducer_m + 0.6) * rho_g, 5.0, True), 0.0)
+    com_m = -tel.global_position_int(0.0).relative_alt / 1000.0
+    assert com_m == pytest.approx(st.position_ned_m[2], abs=1e-3)
+    assert cfg.site.altitude_m - tel.vfr_hud(0.0).alt == pytest.approx(com_m, abs=1e-3)
+    for sp in (tel.scaled_pressure(0.0), tel.scaled_pressure2(0.0)):
+        depth = sp.press_diff * 100.0 / rho_g
+        assert depth == pytest.approx(transducer_m, abs=1e-4)
+        assert (sp.press_abs - sp.press_diff) * 100.0 == pytest.approx(cfg.mavlink.surface_pressure_pa)
+        assert depth - com_m == pytest.approx(lever_z, abs=2e-3)
+    assert abs(lever_z) <= float(np.linalg.norm(cfg.sensors.depth.position_m))
+
+
+def test_ekf_flags_follow_the_estimators_mode_and_compass(tmp_path):
+    cfg = _cfg(tmp_path)
+    w = World(cfg)
+    tel = Telemetry(cfg, w, boot_s=0.0)
+    assert tel.ekf_flags(0.0) == mav.EKF_UNINITIALIZED
+    bus = _Recorder()
+    src = StateSource(cfg, bus)
+    src.publish_at(0.0)
+
+    def feed(now):
+        for m in bus.msgs:
+            (w.on_state if m.KIND == "state" else w.on_estimator if m.KIND == "estimator_health"
+             else w.on_driver if m.KIND == "driver_health" else w.on_sample)(m, now)
+        bus.msgs.clear()
+    feed(0.0)
+    vert = mav.EKF_VELOCITY_VERT | mav.EKF_POS_VERT_ABS
+    horiz = mav.EKF_VELOCITY_HORIZ | mav.EKF_POS_HORIZ_REL | mav.EKF_PRED_POS_HORIZ_REL
+    assert tel.ekf_flags(0.1) == mav.EKF_ATTITUDE | vert | horiz                 # model mode, TCM2 in use
+    src.mode = "kinematic"                                                       # no thrust: IMU-driven
+    src._n = 100                                                                 # a step with health
+    src.publish_at(0.01)
+    feed(0.2)
+    assert tel.ekf_flags(0.2) == mav.EKF_ATTITUDE | vert | mav.EKF_CONST_POS_MODE
+    src.silent.add("tcm2")                                                       # the estimator distrusts it
+    src._n = 200
+    src.publish_at(1.0)
+    feed(0.3)
+    assert tel.ekf_flags(0.3) == vert | mav.EKF_CONST_POS_MODE
