@@ -376,8 +376,16 @@ def test_ekf_flags_follow_the_estimators_mode_and_compass(tmp_path):
     src.publish_at(0.01)
     feed(0.2)
     assert tel.ekf_flags(0.2) == mav.EKF_ATTITUDE | vert | mav.EKF_CONST_POS_MODE
+    assert tel.ekf_status_report(0.2).compass_variance < 1.0
+    src.compass = "disturbed"                                                    # the field is not the site's
+    src._n = 300
+    src.publish_at(0.5)
+    feed(0.25)
+    assert tel.ekf_flags(0.25) == vert | mav.EKF_CONST_POS_MODE
+    assert tel.ekf_status_report(0.25).compass_variance >= 1.0
+    src.compass = "ok"
     src.silent.add("tcm2")                                                       # the estimator distrusts it
-    src._n = 200
+    src._n = 400
     src.publish_at(1.0)
     feed(0.3)
     assert tel.ekf_flags(0.3) == vert | mav.EKF_CONST_POS_MODE

@@ -87,6 +87,7 @@ class StateSource(BackgroundThread):
         self._init_thread("state-source")
         self._n = 0
         self.silent: set[str] = set()   # sensors to stop publishing (tests of "sensor lost")
+        self.compass = "ok"             # the estimator health's compass guard state
         self.thrusters_enabled = True   # THRUST_CMD's enable (the HEARTBEAT's "armed")
 
     # ------------------------------------------------------------------ messages
@@ -132,7 +133,7 @@ class StateSource(BackgroundThread):
                 time.time(), self.mode, {"motionpak": 0.1, "depth": 0.2, "tcm2": 0.3},
                 {"motionpak": n, "depth": n // 5, "tcm2": n // 10}, {"motionpak": 0, "depth": 0, "tcm2": 0},
                 0, self.resets, {s: s not in self.silent for s in ("motionpak", "depth", "tcm2")},
-                self.last_reset_reason))
+                self.last_reset_reason, compass=self.compass))
             if self.samples:
                 for drv in ("can", "tcm2"):
                     self.bus.publish(DriverHealth(time.time(), drv, True, n, n, 0, {}), name=drv)

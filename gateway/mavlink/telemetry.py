@@ -172,7 +172,8 @@ class Telemetry:
         """EKF_STATUS_REPORT flags from the estimator's own mode and health:
 
         - ATTITUDE while the heading is aided: the TCM2 is in use (fresh, the estimator has it
-          OK) and inside its gate; without it the heading is integrated gyro only.
+          OK), inside its gate and its field trusted (the compass guard's state "ok", not
+          "disturbed" or "relearning" a hard iron); without it the heading is integrated gyro only.
         - VELOCITY_VERT, POS_VERT_ABS while the depth transducer is healthy.
         - "model" mode (thrust known): horizontal velocity from the vehicle model, position
           dead-reckoned from the start point: VELOCITY_HORIZ, POS_HORIZ_REL, PRED_POS_HORIZ_REL.
@@ -183,7 +184,7 @@ class Telemetry:
         if not w.state_fresh(now):
             return mav.EKF_UNINITIALIZED
         flags = 0
-        if w.sensor_status("tcm2", now).healthy and w.test_ratio("tcm2", now) < 1.0:
+        if w.sensor_status("tcm2", now).healthy and w.test_ratio("tcm2", now) < 1.0 and w.compass(now) == "ok":
             flags |= mav.EKF_ATTITUDE
         if w.sensor_status("depth", now).healthy:
             flags |= mav.EKF_VELOCITY_VERT | mav.EKF_POS_VERT_ABS
@@ -197,9 +198,13 @@ class Telemetry:
         w = self.world
         # ArduPilot puts normalised innovation test ratios in the "variance" fields (1 = at the
         # gate); so does the bridge, from the estimator's per-sensor test ratios.
+        # A distrusted field (the compass guard) reads as at the gate: compass_variance >= 1.
+        compass = w.test_ratio("tcm2", now)
+        if w.compass(now) != "ok":
+            compass = max(compass, 1.0)
         return mav.MAVLink_ekf_status_report_message(
             self.ekf_flags(now), w.test_ratio("motionpak", now), 0.0, w.test_ratio("depth", now),
-            w.test_ratio("tcm2", now), 0.0, 0.0)
+            compass, 0.0, 0.0)
 
     def battery_status(self, now: float):
         # Sent so that a GCS expecting ArduPilot's BATTERY_STATUS (QGroundControl restarts its

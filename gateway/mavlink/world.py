@@ -185,6 +185,13 @@ class World:
         vals = [v for k, v in e.test_ratios.items() if matches(k, sensor)]
         return max(vals) if vals else 0.0
 
+    def compass(self, now: float) -> str:
+        """The estimator's compass guard state (ekf/compass.py): ok, disturbed or relearning."""
+        e = self.estimator
+        if e is None or now - self.estimator_rx > HEALTH_STALE_S:
+            return "ok"
+        return e.compass
+
     def armed(self, now: float) -> bool:
         t = self.thrust
         return (t is not None and now - self.thrust_rx <= self.cfg.estimator.thrust_stale_s
