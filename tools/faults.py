@@ -18,6 +18,9 @@ Kinds (``Fault.kind``), with their ``params`` and defaults:
 - ``tcm2_silent``      window; the module sends nothing.
 - ``mag_disturbance``  window; an extra field ``field_ned_ut`` ([0, 15, 0] uT, {I}) and the
                        E001 magnetic distortion alarm.
+- ``magnet``           window; a field fixed to the vehicle ``field_body_ut`` ([6, -4, 3] uT,
+                       {B}): a magnet or a battery placed near the TCM2, a new hard iron the
+                       module does not flag.
 - ``depth_spike``      at t: the next DEPTH conversion reads ``magnitude_m`` (2.0) deeper.
 - ``thrusters_disabled`` window; THRUST_CMD flags bit0 clear (the thrust is zero).
 """
@@ -31,7 +34,7 @@ import numpy as np
 from drivers import icd
 
 KINDS = ("can_drop", "can_reorder", "adc_restart", "ref_fault", "clipping", "serial_corrupt",
-         "tcm2_silent", "mag_disturbance", "depth_spike", "thrusters_disabled")
+         "tcm2_silent", "mag_disturbance", "magnet", "depth_spike", "thrusters_disabled")
 DEFAULTS = {
     "can_drop": {"p": 0.05},
     "can_reorder": {"p": 0.2},
@@ -41,6 +44,7 @@ DEFAULTS = {
     "serial_corrupt": {"p_corrupt": 0.2, "p_truncate": 0.1},
     "tcm2_silent": {},
     "mag_disturbance": {"field_ned_ut": [0.0, 15.0, 0.0]},
+    "magnet": {"field_body_ut": [6.0, -4.0, 3.0]},
     "depth_spike": {"magnitude_m": 2.0},
     "thrusters_disabled": {},
 }
@@ -264,9 +268,11 @@ class FaultInjector:
     def tcm2_mods(self, t_s: float):
         from tools.sim.sensors import Tcm2Mods
         f = self.active("mag_disturbance", t_s)
+        m = self.active("magnet", t_s)
+        body = np.asarray(m.params["field_body_ut"], dtype=float) if m else None
         if f:
-            return Tcm2Mods(np.asarray(f.params["field_ned_ut"], dtype=float), True)
-        return Tcm2Mods()
+            return Tcm2Mods(np.asarray(f.params["field_ned_ut"], dtype=float), True, body)
+        return Tcm2Mods(extra_field_body_ut=body)
 
     def tcm2_line(self, t_s: float, text: str, error_code: int) -> str | None:
         """The line as it reaches the serial port (None: the module is silent)."""

@@ -123,6 +123,7 @@ class MotionPakAdc:
 class Tcm2Mods:
     extra_field_ned_ut: np.ndarray | None = None   # magnetic disturbance, {I}
     distortion_alarm: bool = False
+    extra_field_body_ut: np.ndarray | None = None  # a magnet fixed to the vehicle, {B}
 
 
 class Tcm2Module:
@@ -158,6 +159,8 @@ class Tcm2Module:
         b_b = self.models.magnetometer(x)[0]
         if mods.extra_field_ned_ut is not None:
             b_b = b_b + self.soft @ (quat_to_rot(x[9:13]).T @ mods.extra_field_ned_ut)
+        if mods.extra_field_body_ut is not None:
+            b_b = b_b + mods.extra_field_body_ut
         b_c = self.R_BC.T @ b_b
         if mods.distortion_alarm:
             error |= 0x001
