@@ -2,6 +2,8 @@
 fault counts of faults.json against what is really in the capture files."""
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import math
 
@@ -91,7 +93,10 @@ def test_endless_stream_runs(cfg):
 # ---------------------------------------------------------------- truth against physics
 
 def test_truth_holds_depth_heading_speed(cfg):
-    sim = Simulation(_hold(cfg, depth_m=1.5, heading_deg=40.0, speed=0.3, duration=45.0), 2, 45.0, cfg)
+    # the autopilot's own holding: without the unmodelled forces (they are ICD 5's, not its)
+    calm = dataclasses.replace(Perturbation(), disturbance_force_n=0.0, disturbance_moment_n_m=0.0)
+    sim = Simulation(_hold(cfg, depth_m=1.5, heading_deg=40.0, speed=0.3, duration=45.0), 2, 45.0, cfg,
+                     perturbation=calm)
     list(sim.events())
     tr = np.array(sim.truth)
     q = tr[:, 4:8]
@@ -129,8 +134,49 @@ def test_perturbation_is_seeded_and_bounded(cfg):
     net = a.cfg.vehicle.water_density_kg_m3 * a.cfg.vehicle.displacement_m3 - m
     assert 0.0 < net < 0.05 * m    # still slightly positively buoyant
     S = np.asarray(a.cfg.calibration.accel_sensitivity)
-    assert np.all(np.abs(np.diag(S) - 1) <= 0.01) and np.abs(S - np.diag(np.diag(S))).max() <= 0.005
+    assert np.all(np.abs(np.diag(S) - 1) <= 0.02) and np.abs(S - np.diag(np.diag(S))).max() <= math.radians(0.5)
     assert np.all(np.abs(a.thrust_gain - 1) <= 0.05)
+
+
+def test_perturbation_spans_the_icd_envelope(cfg):
+    """Every unit error of ICD section 5 is drawn per seed, uniform across its whole envelope:
+    over 300 units each term stays inside its bound and reaches past 90 % of it."""
+    G = icd.G
+    bounds = {   # name: (values of one unit, bound)
+        "gyro bias at 21 degC": (lambda p: np.asarray(p.cfg.calibration.gyro_bias_rad_s)
+                                 + 21.0 * np.asarray(p.cfg.calibration.gyro_temp_coeff_rad_s_per_c), math.radians(0.3)),
+        "gyro temperature coefficient": (lambda p: p.cfg.calibration.gyro_temp_coeff_rad_s_per_c, math.radians(0.01)),
+        "gyro scale": (lambda p: np.diag(p.cfg.calibration.gyro_sensitivity) - 1.0, 0.02),
+        "gyro misalignment": (lambda p: _off(p.cfg.calibration.gyro_sensitivity), math.radians(0.5)),
+        "accel bias at 21 degC": (lambda p: np.asarray(p.cfg.calibration.accel_bias_m_s2)
+                                  + 21.0 * np.asarray(p.cfg.calibration.accel_temp_coeff_m_s2_per_c), 0.030 * G),
+        "accel temperature coefficient": (lambda p: p.cfg.calibration.accel_temp_coeff_m_s2_per_c, 0.001 * G),
+        "accel scale": (lambda p: np.diag(p.cfg.calibration.accel_sensitivity) - 1.0, 0.02),
+        "accel misalignment": (lambda p: _off(p.cfg.calibration.accel_sensitivity), math.radians(0.5)),
+        "ADC reference": (lambda p: p.extras.vref_v / 2.5 - 1.0, 0.0004),
+        "depth zero offset": (lambda p: p.extras.depth_zero_offset_pa, 2500.0),
+        "depth span": (lambda p: p.extras.depth_span, 0.003),
+        "excitation": (lambda p: 2.0 * p.extras.excitation_v - 5.0, 0.03),
+        "TCM2 tilt zero": (lambda p: p.extras.tcm2_tilt_zero_rad, math.radians(0.2)),
+        "TCM2 clock": (lambda p: p.extras.tcm2_clock_ppm, 50.0),
+        "hard iron": (lambda p: p.cfg.calibration.mag_hard_iron_ut, 1.0),
+        "soft iron": (lambda p: np.asarray(p.cfg.calibration.mag_soft_iron) - np.eye(3), 0.01),
+        "water density": (lambda p: p.cfg.vehicle.water_density_kg_m3 / cfg.vehicle.water_density_kg_m3 - 1, 0.002),
+    }
+    units = [perturb(cfg, np.random.default_rng(s)) for s in range(300)]
+    for name, (of, bound) in bounds.items():
+        v = np.abs(np.concatenate([np.atleast_1d(np.asarray(of(u), dtype=float)).ravel() for u in units]))
+        assert v.max() <= bound * (1 + 1e-9) and v.max() > 0.9 * bound, (name, v.max(), bound)
+    offs = [u.extras.tcm2_temp_offset_c for u in units]
+    assert 0.3 <= min(offs) < 0.35 and 0.95 < max(offs) <= 1.0
+    sym = [np.asarray(u.cfg.calibration.mag_soft_iron) for u in units]
+    assert all(np.allclose(s, s.T) for s in sym)
+    assert all(u.disturbance[0] > 0 and u.disturbance[1] > 0 for u in units)
+
+
+def _off(S):
+    S = np.asarray(S, dtype=float)
+    return S[~np.eye(3, dtype=bool)]
 
 
 # ---------------------------------------------------------------- the sensor error model
@@ -220,8 +266,10 @@ def test_tcm2_module_heading_tilt_and_range(cfg):
 @pytest.fixture(scope="module")
 def faulty_run(tmp_path_factory):
     from gateway.config import load_config
+    from tools.faults import Fault
     d = tmp_path_factory.mktemp("faults")
-    sim = Simulation("survey_faults", 5, 24.0, load_config())
+    # the scenario's plan and a magnet put beside the TCM2 (not in the scenario: a test of its own)
+    sim = Simulation("survey_faults", 5, 24.0, load_config(), extra_faults=[Fault("magnet", 20.0, 3.0)])
     doc = write_outputs(sim, d)
     return d, doc
 
