@@ -27,6 +27,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 BROAD = REPO.parent / "shared" / "data" / "broad"
 FIXTURE = REPO / "fixtures" / "broad-rig.toml"
+MAG_AHRS = ("madgwick_marg", "mahony", "ekf", "fusion")
 ANCHOR_NAMES = {"gyro_restbias": "gyro integration, bias from the first rest",
                 "madgwick_marg": "Madgwick (ahrs, with magnetometer)", "mahony": "Mahony (ahrs)",
                 "ekf": "EKF (ahrs)", "fusion": "Fusion (imufusion, x-io)", "tcm2_raw": "the TCM2's own angles",
@@ -146,6 +147,17 @@ def main() -> int:
         print(f"{n}: total {sc['total_rmse_deg']:.3f} deg vs best anchor {best[0]} {best[1]['total_rmse_deg']:.3f}"
               f" -> {'beats every anchor' if beats else 'DOES NOT beat every anchor'};"
               f" replay {summ['speed_x_real_time']}x real time")
+        # The compass's promise: heading never worse than the gyro with the rest bias removed,
+        # and better than the best AHRS (the anchors that fuse a magnetometer).
+        gyro = anchors["gyro_restbias"]["heading_rmse_deg"]
+        ahrs = min(v["heading_rmse_deg"] for k, v in anchors.items() if k in MAG_AHRS)
+        h_ok = sc["heading_rmse_deg"] < min(gyro, ahrs)
+        ok &= h_ok
+        guard = summ["estimator"].get("compass", {})
+        held = sum(v for k, v in guard.items() if k.startswith("disturbed_"))
+        print(f"{'':4s}heading {sc['heading_rmse_deg']:.2f} deg vs gyro (rest bias) {gyro:.2f}, best AHRS {ahrs:.2f}"
+              f" -> {'ok' if h_ok else 'MISS'}; compass: {held} readings held out, "
+              f"{guard.get('relearns', 0)} hard-iron relearns")
     return 0 if ok else 1
 
 

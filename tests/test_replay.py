@@ -76,18 +76,23 @@ def test_bad_line_names_file_and_line(captures, tmp_path, capsys):
 
 
 @pytest.mark.skipif(not BROAD.is_dir(), reason="../shared/data/broad not present")
-@pytest.mark.parametrize("prefix,until_s", [("05", 105.0), ("14", 80.0)])
-def test_broad_slice_beats_the_best_anchor(prefix, until_s, tmp_path):
-    """The first movement intervals of each trial (with the opening rest), scored as the full
-    trial is; the bench (bench/score_broad.py) scores the whole trials."""
+@pytest.mark.parametrize("prefix", ["01", "05", "11", "14", "32", "36"])
+def test_broad_trial_beats_every_anchor_with_one_configuration(prefix, tmp_path):
+    """Every shared BROAD trial (continuous rotation, rests, translation, a magnet fixed to
+    the IMU) with fixtures/broad-rig.toml alone: the total error beats every anchor's, and the
+    heading beats the gyro with its rest bias removed and every AHRS that fuses a
+    magnetometer (bench/score_broad.py prints the table)."""
     sys.path.insert(0, str(REPO / "bench"))
-    from score_broad import replay_trial, trials
+    from score_broad import MAG_AHRS, replay_trial, trials
     trial = next(t for t in trials() if t.name.startswith(prefix))
-    sc, summary = replay_trial(trial, until_s=until_s, out_dir=tmp_path)
+    sc, summary = replay_trial(trial, out_dir=tmp_path)
     anchors = json.loads((trial / "anchors.json").read_text())
     best = min(v["total_rmse_deg"] for v in anchors.values())
-    assert sc["samples"] > 2000
+    heading = min([anchors["gyro_restbias"]["heading_rmse_deg"]]
+                  + [v["heading_rmse_deg"] for k, v in anchors.items() if k in MAG_AHRS])
+    assert sc["samples"] > 5000
     assert sc["total_rmse_deg"] < best, (sc, best)
+    assert sc["heading_rmse_deg"] < heading, (sc, heading)
     assert summary["estimator"]["resets"] == 0
 
 
