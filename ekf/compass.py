@@ -113,6 +113,13 @@ class CompassGuard:
             return True
         return False
 
+    def start_relearning(self, failed: str) -> None:
+        """Re-learn at once (the first reading already fails): counted like a lasting one."""
+        self.counts[f"disturbed_{failed}"] += 1
+        self.counts["relearns"] += 1
+        self._recent.clear()
+        self.state = RELEARNING
+
     def relearned(self, hard_iron_sd_ut: float) -> bool:
         """While re-learning: True (and back to OK) once b_m's largest sd is small enough."""
         if hard_iron_sd_ut < self.relearned_sd_ut:

@@ -354,15 +354,26 @@ class Estimator:
     def _seed_heading(self, s: Tcm2Sample, field_ok: bool) -> None:
         """First heading (start or after a reset): tilt-compensated from the field with the
         filter's own roll and pitch, else the TCM2's heading."""
-        ekf = self.ekf
+        ekf, est = self.ekf, self.cfg.estimator
         roll, pitch, _ = np.radians(ekf.euler_deg_and_sd()[0])
+        sd = math.radians(est.seed_heading_sd_deg)
         if field_ok:
-            yaw = tilt_compensated_heading(self._field, roll, pitch) + self.decl
+            b_m = ekf.xn[kn.X_BM:kn.X_BM + 3]
+            yaw = tilt_compensated_heading(self._field - b_m, roll, pitch) + self.decl
+            failed = self.compass.check(self._field, b_m, ekf.down_body())
+            if failed:
+                # A start beside a magnet: the field's heading is off by as much as the unknown
+                # hard iron turns it, so the seed is wide and the hard iron is learned at once.
+                sd = max(sd, math.radians(est.disturbed_seed_heading_sd_deg))
+                self.compass.start_relearning(failed)
+                ekf.reopen_hard_iron(self.compass.relearn_sd_ut)
+                log.warning("compass: the first field is not the site's (%s): heading seeded +/-%.0f deg, "
+                            "learning the hard iron", failed, math.degrees(sd))
         elif s.heading_valid and s.heading_mag_deg is not None:
             yaw = math.radians(s.heading_mag_deg) + self.decl
         else:
             return
-        ekf.set_heading(yaw, math.radians(self.cfg.estimator.seed_heading_sd_deg))
+        ekf.set_heading(yaw, sd)
         self.heading_known = True
 
     # ------------------------------------------------------------------ start, reset

@@ -210,6 +210,7 @@ class Estimator:
     initial_depth_sd_m: float = param(1e-4, 1000.0)
     initial_tilt_sd_deg: float = param(1e-3, 90.0)
     seed_heading_sd_deg: float = param(1e-3, 180.0)
+    disturbed_seed_heading_sd_deg: float = param(1e-3, 180.0)
     gyro_bias_sd_rad_s: float = param(1e-7, 1.0)
     accel_bias_sd_m_s2: float = param(1e-6, 10.0)
     mag_bias_sd_ut: float = param(1e-4, 100.0)

@@ -154,3 +154,22 @@ def test_broad_attached_magnet_heading_beats_the_gyro_and_every_ahrs(trial, tmp_
                if k != "tcm2_raw"}
     assert summary["estimator"]["compass"]["relearns"] >= 1
     assert score["heading_rmse_deg"] < min(heading.values()), (score, heading)
+
+
+def test_a_start_beside_a_magnet_learns_it_as_hard_iron():
+    """The magnet is there from the first reading: the seed fails the guard, so the heading is
+    seeded wide and the hard iron is learned at once; after the compass swing the heading is
+    as good as the undisturbed filter's (0.3-1 deg)."""
+    from tools.faults import Fault
+    from tools.sim.run import simulate
+    logging.disable(logging.WARNING)
+    try:
+        out = simulate("manoeuvre", seed=3, duration_s=150.0,
+                       extra_faults=[Fault("magnet", 0.0, 300.0, {"field_body_ut": [7.0, -5.0, 2.0]})])
+    finally:
+        logging.disable(logging.NOTSET)
+    rows, summary = _replay_heading(load_config(), out.events)
+    guard = summary["estimator"]["compass"]
+    assert guard["relearns"] == 1 and guard["state"] == OK, guard
+    err, _ = _yaw_errors(out, rows, 60.0)
+    assert float(np.sqrt(np.mean(err ** 2))) < 1.5
