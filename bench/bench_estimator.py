@@ -210,7 +210,7 @@ def print_faults(r, cfg):
         ("rejected TCM2 words", c["tcm2"]["lines_corrupted"] + c["tcm2"]["lines_truncated"],
          s["tcm2"]["rejected_words"]),
         ("depth spikes gated", c["depth"]["spikes_gated_worthy"], est["gated"].get("depth", 0)),
-        ("magnetometer words disturbed (E001) / gated", c["tcm2"]["lines_e001"], est["gated"].get("magnetometer", 0)),
+        ("magnetometer words disturbed (E001) / held out", c["tcm2"]["lines_e001"], est["gated"].get("magnetometer", 0)),
         ("reference-fault conversions / skipped", c["adc"]["ref_fault_conversions"],
          est["skipped_invalid"].get("imu", 0)),
         ("THRUST_CMD disabled / time kinematic (s)", c["thrust"]["commands_disabled_delivered"],
@@ -221,6 +221,10 @@ def print_faults(r, cfg):
     p_false = 1.0 - cfg.estimator.gate_probability
     print(f"  depth readings gated: {on} on the {len(spikes)} injected spikes, {other} elsewhere"
           f" (a gate at {cfg.estimator.gate_probability} expects {p_false * n:.1f} false alarms in {n} readings)")
+    guard = est.get("compass", {})
+    print(f"  compass guard: held out by norm {guard.get('disturbed_norm', 0)}, dip {guard.get('disturbed_dip', 0)},"
+          f" innovation {guard.get('disturbed_innovation', 0)}; hard-iron relearns {guard.get('relearns', 0)}"
+          " (words fused while re-learning are not held out)")
     print(f"  resets {est['resets']}, late dropped {est['late_dropped']}")
 
 

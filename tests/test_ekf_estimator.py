@@ -71,6 +71,19 @@ def test_filter_tracks_truth_on_a_short_survey(survey):
     assert s["time_in_mode_s"]["model"] > 50.0
 
 
+def test_the_position_sd_carries_a_velocity_error_no_sensor_sees(survey):
+    """sd_x^2 = P_xx + (velocity_drift_sd_m_s (t - start))^2: the dead-reckoned position grows
+    a consider term no update can shrink (currents, the model's slow errors)."""
+    out, rep = survey
+    R = np.array(rep.rows)
+    est = rep.est
+    drift = load_config().estimator.velocity_drift_sd_m_s * (R[-1, 0] - R[0, 0])
+    P = est.ekf.P
+    assert R[-1, 18] == pytest.approx(math.sqrt(P[6, 6] + drift ** 2), rel=1e-9)
+    assert R[-1, 19] == pytest.approx(math.sqrt(P[7, 7] + drift ** 2), rel=1e-9)
+    assert drift > 0.5 and R[-1, 18] > drift
+
+
 def test_rows_are_finite_and_one_per_conversion(survey):
     out, rep = survey
     R = np.array(rep.rows)
