@@ -284,6 +284,20 @@ class Tether:
 
 
 @dataclass(frozen=True)
+class Validation:
+    """What a receiver refuses (gateway/validation.py) and how the estimator service
+    defends the state (gateway/estimator_service.py)."""
+    sample_future_s: float = param(0.01, 3600.0)   # a sensor time further ahead of the clock is refused
+    sample_past_s: float = param(0.1, 3600.0)      # ... and one further behind
+    reset_storm_n: int = param(2, 1000)            # this many resets within
+    reset_storm_window_s: float = param(0.1, 3600.0)  # this long: an input is bad, quarantine it
+    quarantine_s: float = param(1.0, 86400.0)      # an input set aside this long, then tried again
+    max_speed_m_s: float = param(0.1, 1000.0)      # a state faster than this is published invalid
+    max_range_m: float = param(1.0, 1e7)           # ... and one further than this from the origin
+    max_state_age_s: float = param(0.01, 60.0)     # surface tools: a state older (by its t_s) is stale
+
+
+@dataclass(frozen=True)
 class Config:
     vehicle: Vehicle
     thrusters: Thrusters
@@ -298,6 +312,7 @@ class Config:
     service: Service
     recorder: Recorder
     tether: Tether
+    validation: Validation
     source: str = ""  # where it was loaded from (not a TOML key)
 
     def replace(self, **sections: Any) -> "Config":

@@ -16,43 +16,65 @@ runs), and publishes
 It also subscribes to ``<prefix>/params`` (ParamChange, from the MAVLink bridge) and applies
 each change live with ``Estimator.retune`` (state and covariance kept).
 
-Zenoh callbacks only enqueue; one worker (this function's thread) runs the filter, so
-samples are never processed concurrently and a slow step cannot block Zenoh. A sample that
+Zenoh callbacks only check and enqueue; one worker (this function's thread) runs the filter,
+so samples are never processed concurrently and a slow step cannot block Zenoh. A sample that
 makes the estimator raise is counted and logged (rate-limited), never fatal.
+
+The edge. Every sample is checked on receipt: the schema's types, shapes and finite numbers
+(gateway/schema.py), the vehicle's physical limits and the window of this clock its sensor
+time must lie in (gateway/validation.py). A refused sample never reaches the filter; it is
+counted per ``<kind>/<reason>`` in EstimatorHealth.input_rejected and logged rate-limited.
+
+The state. A state faster than ``validation.max_speed_m_s`` or further than
+``max_range_m`` from the origin is published with ``valid = False`` (and the reason), and
+the filter is reset. ``reset_storm_n`` resets within ``reset_storm_window_s`` mean an input
+the checks let through still breaks the filter: the inputs are set aside one at a time
+(thrust, then depth, then TCM2; the MotionPak drives the state and is never set aside) until
+the resets stop, each for ``quarantine_s``, reported in EstimatorHealth.quarantined.
 """
 from __future__ import annotations
 
 import logging
+import math
 import queue
 import threading
 import time
+from collections import deque
 
 from ekf.estimator import Estimator, warm_up
 from gateway.config import Config
 from gateway.mavlink.messages import ParamChange
 from gateway.mavlink.params import apply_change
 from gateway.schema import DepthSample, MotionPakSample, Tcm2Sample, ThrustSample
+from gateway.validation import Limits, Rejections, implausible, stale_or_future
 
 log = logging.getLogger(__name__)
 INPUTS = (MotionPakSample, DepthSample, Tcm2Sample, ThrustSample)
 HEALTH_PERIOD_S = 1.0
+QUARANTINE_ORDER = (ThrustSample, DepthSample, Tcm2Sample)
 
 
 class EstimatorService:
     """The service's state, separated from ``run`` so tests can drive it step by step."""
 
-    def __init__(self, cfg: Config, bus):
-        self.cfg, self.bus = cfg, bus
+    def __init__(self, cfg: Config, bus, clock=time.time):
+        self.cfg, self.bus, self.clock = cfg, bus, clock
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
         self.est = Estimator(cfg, on_state=self._on_row)
+        self.limits = Limits.from_config(cfg)
+        self.rejections = Rejections(log, "estimator service")
+        self.quarantine: dict[type, float] = {}   # kind -> clock time it is taken again
+        self._resets_seen = 0
+        self._reset_times: deque = deque()
         self.published = 0
+        self.invalid_states = 0
         self.errors = 0
         self.params_applied = 0
         self._last_err_log = 0.0
 
     def subscribe(self) -> None:
         for kind in INPUTS:
-            self.bus.subscribe(kind, self.inbox.put)
+            self.bus.subscribe(kind, self.receive, on_error=self._undecodable)
         # Parameters set over MAVLink arrive as ParamChange; the worker applies them between
         # samples (never concurrently with a filter step).
         self.bus.subscribe(ParamChange, self.inbox.put)
@@ -73,10 +95,81 @@ class EstimatorService:
         log.info("parameter %s (%s) = %s applied live (%d filter values changed)",
                  change.name, change.key, change.value, len(changed))
 
+    # ------------------------------------------------------------------ the edge
+
+    def receive(self, sample) -> None:
+        """A decoded sample from the bus (a Zenoh thread): checked, then queued or refused."""
+        kind = type(sample)
+        name = kind.KIND
+        if kind in self.quarantine:
+            self.rejections.add(name, "quarantined")
+            return
+        why = implausible(sample, self.limits) or stale_or_future(sample.t_s, self.clock(), self.limits)
+        if why is not None:
+            self.rejections.add(name, why, f"t_s={sample.t_s!r}")
+            return
+        self.inbox.put(sample)
+
+    def _undecodable(self, key: str, e: Exception) -> None:
+        self.rejections.add(key.rsplit("/", 1)[-1], getattr(e, "reason", "undecodable"), str(e))
+
+    def _check_resets(self) -> None:
+        """A reset storm sets the next input aside; a quarantine that has run out ends."""
+        now = self.clock()
+        for kind, until in list(self.quarantine.items()):
+            if now >= until:
+                del self.quarantine[kind]
+                log.warning("estimator service: %s samples taken again after %.0f s of quarantine",
+                            kind.KIND, self.cfg.validation.quarantine_s)
+        resets = self.est._counts.resets   # the Python-side count (no fold of the compiled ones)
+        if resets == self._resets_seen:
+            return
+        v = self.cfg.validation
+        times = self._reset_times
+        times.extend([now] * (resets - self._resets_seen))
+        self._resets_seen = resets
+        while times and times[0] < now - v.reset_storm_window_s:
+            times.popleft()
+        if len(times) < v.reset_storm_n:
+            return
+        times.clear()
+        kind = next((k for k in QUARANTINE_ORDER if k not in self.quarantine), None)
+        if kind is None:
+            self._error(f"{v.reset_storm_n} resets within {v.reset_storm_window_s} s with every aiding input "
+                        "set aside: the MotionPak's samples are breaking the filter")
+            return
+        self.quarantine[kind] = now + v.quarantine_s
+        log.error("estimator service: %d resets within %.1f s (last: %s): %s samples quarantined for %.0f s",
+                  v.reset_storm_n, v.reset_storm_window_s, self.est._counts.last_reset_reason, kind.KIND,
+                  v.quarantine_s)
+
+    def _implausible_state(self, msg) -> str:
+        v = self.cfg.validation
+        speed = math.sqrt(sum(x * x for x in msg.velocity_body_m_s))
+        if not speed <= v.max_speed_m_s:
+            return f"speed {speed:.3g} m/s above {v.max_speed_m_s}"
+        horizontal = math.hypot(msg.position_ned_m[0], msg.position_ned_m[1])
+        if not horizontal <= v.max_range_m:
+            return f"position {horizontal:.3g} m from the origin, beyond {v.max_range_m}"
+        if not self.limits.depth_min_m <= msg.position_ned_m[2] <= self.limits.depth_max_m:
+            return f"depth {msg.position_ned_m[2]:.3g} m outside the transducer's range"
+        return ""
+
+    # ------------------------------------------------------------------ the state
+
     def _on_row(self, row) -> None:
         msg = self.est.vehicle_state()
         if msg is None:
             return
+        if not all(math.isfinite(x) for x in row):
+            self.invalid_states += 1
+            self.est.reset("non-finite state row")
+            return
+        why = self._implausible_state(msg)
+        if why:
+            msg.valid, msg.invalid_reason = False, why
+            self.invalid_states += 1
+            self.est.reset(f"implausible state: {why}")
         try:
             self.bus.publish(msg)
             self.published += 1
@@ -98,6 +191,7 @@ class EstimatorService:
             self.est.push(sample)
         except Exception as e:  # never crash the loop on one bad sample
             self._error(f"{type(sample).__name__} at t={getattr(sample, 't_s', '?')}: {e!r}")
+        self._check_resets()
 
     def keep_compass(self) -> None:
         """At stop: the compass calibration this run learned to estimator.compass_file, for
@@ -119,7 +213,11 @@ class EstimatorService:
                  [round(float(v), 3) for v in fit.residual_hard_ut], [round(float(v), 3) for v in fit.sd_hard_ut])
 
     def publish_health(self) -> None:
+        self._check_resets()   # a quarantine also ends while its input is the only one left
         h = self.est.health(time.time())
+        h.input_rejected = dict(self.rejections.counts)
+        h.quarantined = sorted(k.KIND for k in self.quarantine)
+        h.invalid_states = self.invalid_states
         try:
             self.bus.publish(h)
         except Exception as e:

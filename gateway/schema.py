@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import types
 import typing
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
@@ -21,7 +22,12 @@ Vec3 = list[float]
 
 
 class SchemaError(ValueError):
-    """A payload does not decode as the kind and version it claims."""
+    """A payload does not decode as the kind and version it claims. ``reason`` is a short
+    name for counting (encoding, json, missing, type, shape, non_finite)."""
+
+    def __init__(self, text: str, reason: str = "type"):
+        super().__init__(text)
+        self.reason = reason
 
 
 @dataclass
@@ -29,6 +35,8 @@ class Message:
     KIND: ClassVar[str] = ""
     VERSION: ClassVar[int] = 1
     KEY: ClassVar[str] = ""  # key suffix under the configured prefix; may hold {name}
+    SHAPES: ClassVar[dict[str, int]] = {}  # list fields of a fixed length
+
 
     @classmethod
     def schema_name(cls) -> str:
@@ -50,23 +58,127 @@ class Message:
         names = {f.name for f in dataclasses.fields(cls)}
         missing = [n for n in names if n not in d and _required(cls, n)]
         if missing:
-            raise SchemaError(f"{cls.schema_name()}: missing field {missing[0]}")
-        return cls(**{k: v for k, v in d.items() if k in names})
+            raise SchemaError(f"{cls.schema_name()}: missing field {missing[0]}", "missing")
+        values = {k: v for k, v in d.items() if k in names}
+        _check_types(cls, values)
+        return cls(**values)
 
     @classmethod
     def from_bytes(cls, payload: bytes, encoding: str | None = None):
         if encoding is not None and encoding != cls.encoding():
-            raise SchemaError(f"expected encoding {cls.encoding()}, got {encoding}")
+            raise SchemaError(f"expected encoding {cls.encoding()}, got {encoding}", "encoding")
         try:
             # parse_constant: Python's json reads NaN/Infinity by default; a foreign or buggy
             # publisher's NaN must be refused here, as to_bytes refuses to write one.
-            return cls.from_dict(json.loads(payload, parse_constant=_non_finite))
-        except (json.JSONDecodeError, UnicodeDecodeError, TypeError) as e:
-            raise SchemaError(f"{cls.schema_name()}: {e}") from None
+            d = json.loads(payload, parse_constant=_non_finite)
+        except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as e:
+            raise SchemaError(f"{cls.schema_name()}: {e}", "json") from None
+        if not isinstance(d, dict):
+            raise SchemaError(f"{cls.schema_name()}: expected a JSON object, got {type(d).__name__}", "json")
+        return cls.from_dict(d)
 
 
 def _non_finite(name: str):
-    raise SchemaError(f"non-finite number {name} in a message")
+    raise SchemaError(f"non-finite number {name} in a message", "non_finite")
+
+
+_CHECKERS: dict[type, list] = {}
+
+
+def _checkers(cls: type) -> list:
+    """Per field of ``cls``: (name, the fast test of its value, its type), built once."""
+    c = _CHECKERS.get(cls)
+    if c is None:
+        hints = typing.get_type_hints(cls)
+        c = _CHECKERS[cls] = [(f.name, _fast(hints[f.name]), hints[f.name]) for f in dataclasses.fields(cls)]
+    return c
+
+
+def _is_num(v: Any) -> bool:
+    t = type(v)
+    return (t is float and v - v == 0.0) or t is int   # v - v is nan for inf and nan
+
+
+def _fast(tp: Any):
+    """A predicate that is True for a value of type ``tp`` (the common case, cheaply); a
+    False sends the value to :func:`_type_error` for the reason."""
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        inner = _fast(next(a for a in args if a is not type(None)))
+        return (lambda v: v is None or inner(v)) if type(None) in args else inner
+    if origin is list:
+        if args[0] is float:
+            return lambda v: type(v) is list and all(map(_is_num, v))
+        item = _fast(args[0])
+        return lambda v: type(v) is list and all(map(item, v))
+    if origin is dict:
+        return lambda v: _type_error(tp, v) is None
+    if tp is float:
+        return _is_num
+    if tp is int:
+        return lambda v: type(v) is int
+    if tp is bool:
+        return lambda v: type(v) is bool
+    if tp is str:
+        return lambda v: type(v) is str
+    return lambda v: True
+
+
+def _check_types(cls: type, values: dict) -> None:
+    """Each value of its field's type (JSON's forms: an int is a float, a bool is neither),
+    its numbers finite (a large JSON literal reads as inf), a list the length SHAPES gives."""
+    shapes = cls.SHAPES
+    for name, ok, tp in _checkers(cls):
+        if name not in values:
+            continue
+        v = values[name]
+        if ok(v) and (name not in shapes or v is None or len(v) == shapes[name]):
+            continue
+        text, reason = _type_error(tp, v) or (f"expected {shapes[name]} values, got {len(v)}", "shape")
+        raise SchemaError(f"{cls.schema_name()}: field {name} = {_short(v)}: {text}", reason)
+
+
+def _type_error(tp: Any, v: Any) -> tuple[str, str] | None:
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if tp is Any:
+        return None
+    if origin in (typing.Union, types.UnionType):
+        if v is None and type(None) in args:
+            return None
+        (inner,) = [a for a in args if a is not type(None)]
+        return _type_error(inner, v)
+    if origin is list:
+        if not isinstance(v, list):
+            return "expected a list", "type"
+        for x in v:
+            why = _type_error(args[0], x)
+            if why is not None:
+                return why
+        return None
+    if origin is dict:
+        if not isinstance(v, dict) or not all(isinstance(k, str) for k in v):
+            return "expected an object", "type"
+        for x in v.values():
+            why = _type_error(args[1], x)
+            if why is not None:
+                return why
+        return None
+    if tp is float:
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            return "expected a number", "type"
+        return None if math.isfinite(v) else ("not finite", "non_finite")
+    if tp is int:
+        return None if isinstance(v, int) and not isinstance(v, bool) else ("expected an integer", "type")
+    if tp is bool:
+        return None if isinstance(v, bool) else ("expected true or false", "type")
+    if tp is str:
+        return None if isinstance(v, str) else ("expected a string", "type")
+    return None
+
+
+def _short(v: Any) -> str:
+    text = json.dumps(v, default=str)
+    return text if len(text) <= 40 else text[:37] + "..."
 
 
 def _required(cls: type, name: str) -> bool:
@@ -93,6 +205,8 @@ class MotionPakSample(Message):
     """One ADC1 conversion of the MotionPak (100 Hz), calibrated, in {B}."""
     KIND: ClassVar[str] = "motionpak"
     KEY: ClassVar[str] = "sensors/motionpak"
+    SHAPES: ClassVar[dict[str, int]] = {"rate_body_rad_s": 3, "specific_force_body_m_s2": 3,
+                                        "gyro_clipped": 3, "accel_clipped": 3}
     t_s: float                              # sensor time: receive time less latency
     seq: int                                # ADC1 conversion counter, 0..255
     rate_body_rad_s: Vec3 | None            # None when the MP_GYRO frame was lost
@@ -125,6 +239,7 @@ class Tcm2Sample(Message):
     """One TCM2 output word (10 Hz). Angles in degrees as the module gives them, magnetic."""
     KIND: ClassVar[str] = "tcm2"
     KEY: ClassVar[str] = "sensors/tcm2"
+    SHAPES: ClassVar[dict[str, int]] = {"field_body_ut": 3}
     t_s: float
     heading_mag_deg: float | None   # None when the field is disabled or the word says invalid
     pitch_deg: float | None         # positive bow up
@@ -143,6 +258,7 @@ class ThrustSample(Message):
     """THRUST_CMD (20 Hz) through the thrust model: the five thruster forces."""
     KIND: ClassVar[str] = "thrust"
     KEY: ClassVar[str] = "sensors/thrust"
+    SHAPES: ClassVar[dict[str, int]] = {"demand_pct": 5, "force_n": 5}
     t_s: float
     seq: int
     demand_pct: list[int]       # t1..t5 as sent
@@ -171,9 +287,15 @@ class DriverHealth(Message):
 
 @dataclass
 class VehicleState(Message):
-    """The estimator's vehicle state at the IMU rate."""
+    """The estimator's vehicle state at the IMU rate. ``valid`` False: the filter's numbers
+    are implausible (``invalid_reason`` says which); shown, never to be navigated on."""
     KIND: ClassVar[str] = "state"
     KEY: ClassVar[str] = "state"
+    VERSION: ClassVar[int] = 2
+    SHAPES: ClassVar[dict[str, int]] = {
+        "position_ned_m": 3, "quaternion_wxyz": 4, "euler_deg": 3, "velocity_body_m_s": 3, "rate_body_rad_s": 3,
+        "sd_position_m": 3, "sd_euler_deg": 3, "sd_velocity_body_m_s": 3, "sd_rate_body_rad_s": 3,
+        "gyro_bias_rad_s": 3, "accel_bias_m_s2": 3}
     t_s: float                          # sensor time of the last fused MotionPak conversion
     position_ned_m: Vec3                # centre of mass; x,y from the start, z depth
     quaternion_wxyz: list[float]        # {B} to NED, scalar first
@@ -188,6 +310,8 @@ class VehicleState(Message):
     mode: str = "model"                 # model | kinematic (no thrust) | ...
     gyro_bias_rad_s: Vec3 = field(default_factory=lambda: [0.0, 0.0, 0.0])
     accel_bias_m_s2: Vec3 = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    valid: bool = True                  # False: implausible numbers, never to navigate on
+    invalid_reason: str = ""            # why not valid (speed, range, depth)
 
 
 @dataclass
@@ -195,6 +319,7 @@ class EstimatorHealth(Message):
     """The estimator's health at 1 Hz."""
     KIND: ClassVar[str] = "estimator_health"
     KEY: ClassVar[str] = "estimator/health"
+    VERSION: ClassVar[int] = 2
     t_s: float
     mode: str
     test_ratios: dict[str, float]       # per sensor: innovation test ratio (1 = at the gate)
@@ -204,6 +329,9 @@ class EstimatorHealth(Message):
     resets: int
     sensors_ok: dict[str, bool]         # per sensor: seen within sensor_lost_s
     last_reset_reason: str = ""
+    input_rejected: dict[str, int] = field(default_factory=dict)  # refused at the edge: "<kind>/<reason>" -> count
+    quarantined: list[str] = field(default_factory=list)   # inputs set aside after a reset storm
+    invalid_states: int = 0             # states published with valid = False
 
 
 KINDS: dict[str, type[Message]] = {

@@ -3,6 +3,7 @@ in, VehicleState at the IMU rate and EstimatorHealth at 1 Hz out, and late drops
 where Zenoh delivered a sample later than the reorder window allows."""
 from __future__ import annotations
 
+import dataclasses
 import heapq
 import itertools
 import threading
@@ -68,6 +69,10 @@ def test_service_publishes_state_and_health(cfg, zenoh_pair, monkeypatch):
     # Paced at 2x real time: Zenoh keeps order per key, not across keys, so a burst (or a
     # publisher falling behind on a loaded machine and catching up) would mix the sensors by
     # more than the reorder window (live data comes at 1x).
+    # On the service's clock (it refuses sensor times outside a window of it): paced at 2x,
+    # the samples start half their span in the past so that the last is not in the future.
+    shift = time.time() - samples[0].t_s - 0.5 * (samples[-1].t_s - samples[0].t_s)
+    samples = [dataclasses.replace(s, t_s=s.t_s + shift) for s in samples]
     wall0, t0 = time.monotonic(), samples[0].t_s
     # and one depth reading again 1 s after it was due: late by any reorder window
     stale = next(s for s in samples if isinstance(s, DepthSample) and s.t_s > t0 + 2.0)

@@ -52,6 +52,7 @@ def test_telemetry_is_the_state(tmp_path):
     tel = Telemetry(cfg, w, boot_s=0.0)
     src = StateSource(cfg, bus=None, trajectory=Trajectory())
     st = src.state(37.0)
+    w.wall_clock = lambda: st.t_s               # the state is current by its sensor time
     assert tel.attitude(1.0) is None            # nothing before a state
     w.on_state(st, now=1.0)
     a = tel.attitude(1.0)
@@ -283,16 +284,18 @@ def test_a_non_finite_number_on_the_bus_is_refused_at_decode():
 
 
 def test_a_malformed_state_is_counted_and_the_bridge_keeps_serving(tmp_path):
-    # The schema checks that fields are there, not their lengths: a 2-element euler_deg
-    # used to raise out of the loop (a bridge crash per state, restart after restart).
+    # The schema refuses a 2-element euler_deg on the bus; one made in-process (a bug
+    # upstream) must still not raise out of the bridge's loop (a crash per state).
     import json
 
     from gateway.mavlink.bridge import Bridge
-    from gateway.schema import VehicleState
+    from gateway.schema import SchemaError, VehicleState
     cfg = _cfg(tmp_path, endpoints=(), tlog_file="")
     d = StateSource(cfg, bus=None, trajectory=Trajectory()).state(1.0).to_dict()
     d["euler_deg"] = [0.0, 0.0]
-    bad = VehicleState.from_bytes(json.dumps(d).encode())
+    with pytest.raises(SchemaError, match="euler_deg"):
+        VehicleState.from_bytes(json.dumps(d).encode())
+    bad = VehicleState(**d)
     b = Bridge(cfg)
     b.inbox.append((b.clock(), bad))
     b.step(0.0)

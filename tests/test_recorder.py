@@ -72,8 +72,8 @@ def test_records_every_message_with_schemas_and_reads_back(cfg, zenoh_pair, tmp_
         summary = make_reader(f).get_summary()
     assert summary.statistics.message_count == len(sent) + 1
     schemas = {s.name: s for s in summary.schemas.values()}
-    assert set(schemas) == {"kambara.MotionPakSample/1", "kambara.VehicleState/1", "kambara.DriverHealth/1"}
-    sch = schemas["kambara.VehicleState/1"]
+    assert set(schemas) == {"kambara.MotionPakSample/1", "kambara.VehicleState/2", "kambara.DriverHealth/1"}
+    sch = schemas["kambara.VehicleState/2"]
     assert sch.encoding == "jsonschema" and json.loads(sch.data) == json_schema(VehicleState)
     enc = {c.topic: c.message_encoding for c in summary.channels.values()}
     assert enc.pop(f"{pub.prefix}/misc/note") == "zenoh/bytes"     # kept as it came

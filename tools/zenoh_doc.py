@@ -24,7 +24,7 @@ def _comments(cls: type) -> dict[str, str]:
     out, last = {}, None
     for line in inspect.getsource(cls).splitlines():
         m = re.match(r"\s+(\w+): [^=#]+(?:=[^#]*)?(?:#\s*(.*))?$", line)
-        if m and m.group(1) not in ("KIND", "VERSION", "KEY"):
+        if m and m.group(1) not in ("KIND", "VERSION", "KEY", "SHAPES"):
             last = m.group(1)
             out[last] = (m.group(2) or "").strip()
         elif last and re.match(r"\s+#\s*(.*)", line) and out.get(last):

@@ -1,7 +1,10 @@
 """What the bridge knows about the vehicle: the latest state, samples and health from Zenoh.
 
 Everything here is judged on the bridge's monotonic clock at receipt (``now``), so a stalled
-estimator or driver shows up as stale whatever its own time stamps say. The World turns the
+estimator or driver shows up as stale whatever its own time stamps say. The state is also
+judged by its own sensor time against the wall clock: one that arrives on time but is old
+(an estimator catching up after a hang, a flood, a clock fault) is not sent as current, nor
+is one the estimator flagged invalid. The World turns the
 inputs into the honest flags the MAVLink side reports (SYS_STATUS bits, EKF_STATUS_REPORT
 flags, HEARTBEAT system status) and into events (STATUSTEXT): sensor lost or back, filter
 reset, estimator mode change, thrusters enabled/disabled/emergency stop.
@@ -14,6 +17,7 @@ for the MotionPak, "magnetometer", "inclinometer" and "euler" for the TCM2.
 from __future__ import annotations
 
 import math
+import time
 from collections import deque
 from dataclasses import dataclass
 
@@ -33,7 +37,8 @@ ALIASES = {
 # DriverHealth is published at 1 Hz (gateway.schema): three missed reports mean the driver is gone.
 HEALTH_PERIOD_S = 1.0
 HEALTH_STALE_S = 3 * HEALTH_PERIOD_S
-
+# A state stamped further ahead of the wall clock than this is a clock fault, not news.
+STATE_FUTURE_S = 1.0
 
 
 @dataclass
@@ -49,8 +54,9 @@ def matches(key: str, sensor: str) -> bool:
 
 
 class World:
-    def __init__(self, cfg: Config):
+    def __init__(self, cfg: Config, wall_clock=time.time):
         self.cfg = cfg
+        self.wall_clock = wall_clock
         self.state: VehicleState | None = None
         self.state_rx = -math.inf
         self.states = 0
@@ -65,6 +71,8 @@ class World:
         self.events: deque[tuple[int, str]] = deque(maxlen=64)
         self._lost = {s: False for s in SENSORS}
         self._state_lost = False
+        self._state_invalid = ""
+        self._quarantined: list[str] = []
         self._mode: str | None = None
         self._resets: int | None = None
         self._thrusters: str | None = None
@@ -73,12 +81,21 @@ class World:
     # ------------------------------------------------------------------ inputs
 
     def on_state(self, msg: VehicleState, now: float) -> None:
+        if not msg.valid:
+            if not self._state_invalid:
+                self.events.append((mav.MAV_SEVERITY_CRITICAL, f"Estimator state invalid: {msg.invalid_reason}"))
+            self._state_invalid = msg.invalid_reason or "invalid"
+            self.state = None   # the last valid one is stale by now: nothing to navigate on
+            return
+        if self._state_invalid:
+            self._state_invalid = ""
+            self.events.append((mav.MAV_SEVERITY_INFO, "Estimator state valid again"))
         self.state, self.state_rx = msg, now
         self.states += 1
         if self._mode is not None and msg.mode != self._mode:
             self.events.append((mav.MAV_SEVERITY_NOTICE, f"Estimator mode: {self._mode} -> {msg.mode}"))
         self._mode = msg.mode
-        if self._state_lost:
+        if self._state_lost and self.state_fresh(now):
             self._state_lost = False
             self.events.append((mav.MAV_SEVERITY_INFO, "Estimator state back"))
 
@@ -87,6 +104,10 @@ class World:
             why = f": {msg.last_reset_reason}" if msg.last_reset_reason else ""
             self.events.append((mav.MAV_SEVERITY_WARNING, f"Estimator reset{why}"))
         self._resets = msg.resets
+        for name in sorted(set(msg.quarantined) ^ set(self._quarantined)):
+            self.events.append((mav.MAV_SEVERITY_CRITICAL, f"Estimator quarantined {name} input") if name in
+                               msg.quarantined else (mav.MAV_SEVERITY_NOTICE, f"Estimator takes {name} again"))
+        self._quarantined = list(msg.quarantined)
         self.estimator, self.estimator_rx = msg, now
 
     def on_driver(self, msg: DriverHealth, now: float) -> None:
@@ -114,7 +135,11 @@ class World:
     # ------------------------------------------------------------------ judgements
 
     def state_fresh(self, now: float) -> bool:
-        return self.state is not None and now - self.state_rx <= self.cfg.mavlink.state_timeout_s
+        """A valid state received within state_timeout_s whose sensor time is as recent."""
+        if self.state is None or now - self.state_rx > self.cfg.mavlink.state_timeout_s:
+            return False
+        age = self.wall_clock() - self.state.t_s
+        return -STATE_FUTURE_S <= age <= self.cfg.mavlink.state_timeout_s
 
     def sensor_fresh(self, name: str, now: float) -> bool:
         return now - self.valid_rx[name] <= self.cfg.estimator.sensor_lost_s
