@@ -69,10 +69,15 @@ def test_bad_line_names_file_and_line(captures, tmp_path, capsys):
     bad = tmp_path / "bad.log"
     bad.write_text("\n".join(lines) + "\n")
     rc = main(["replay", "--can", str(bad), "--tcm2", str(d / "tcm2.log"), "--out", str(tmp_path / "s.csv"),
-               "--no-progress"])
+               "--no-progress", "--strict"])
     assert rc == 1
     err = capsys.readouterr().err
     assert "bad.log" in err and "42" in err
+    # without --strict: counted, named, skipped
+    rc = main(["replay", "--can", str(bad), "--tcm2", str(d / "tcm2.log"), "--out", str(tmp_path / "s.csv"),
+               "--no-progress"])
+    out = capsys.readouterr().out
+    assert rc == 0 and "skipped lines {'malformed': 1}" in out and "bad.log:42: not a candump" in out
 
 
 @pytest.mark.skipif(not BROAD.is_dir(), reason="../shared/data/broad not present")
@@ -100,7 +105,8 @@ def test_a_bad_line_stops_the_replay_after_the_rows_before_it(tmp_path, capsys):
     bad = tmp_path / "can.log"
     bad.write_text("\n".join(text[:5000]) + "\n(1700000012.3) can0 18")   # no newline: the cut
     out = tmp_path / "state.csv"
-    rc = main(["replay", "--can", str(bad), "--tcm2", str(src / "tcm2.log"), "--out", str(out), "--no-progress"])
+    rc = main(["replay", "--can", str(bad), "--tcm2", str(src / "tcm2.log"), "--out", str(out), "--no-progress",
+               "--strict"])
     err = capsys.readouterr().err
     assert rc == 1 and "can.log:5001: not a candump" in err and "holds the rows before it" in err
     t_last_frame = float(text[4999].split(")")[0][1:])
@@ -118,7 +124,8 @@ def test_a_bad_serial_line_stops_the_replay_at_the_last_good_one(tmp_path, capsy
     bad = tmp_path / "tcm2.log"
     bad.write_text("\n".join(lines[:99] + ["garbage"] + lines[99:]) + "\n")
     out = tmp_path / "state.csv"
-    rc = main(["replay", "--can", str(src / "can.log"), "--tcm2", str(bad), "--out", str(out), "--no-progress"])
+    rc = main(["replay", "--can", str(src / "can.log"), "--tcm2", str(bad), "--out", str(out), "--no-progress",
+               "--strict"])
     err = capsys.readouterr().err
     assert rc == 1 and "tcm2.log:100: not a serial capture line" in err
     t_last_good = float(lines[98].split(")")[0][1:])

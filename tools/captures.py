@@ -37,10 +37,11 @@ DEFAULT_CHANNEL = "can0"
 
 
 class CaptureError(ValueError):
-    """A capture file has a line that is not in the ICD's format (names file and line)."""
+    """A capture file has a line that is not in the ICD's format (names file and line).
+    ``code`` is a short name for counting (not_ascii, malformed, bad_escape, time_jump)."""
 
-    def __init__(self, path, line_no: int, reason: str, line: str = ""):
-        self.path, self.line_no, self.reason = str(path), line_no, reason
+    def __init__(self, path, line_no: int, reason: str, line: str = "", code: str = "malformed"):
+        self.path, self.line_no, self.reason, self.code = str(path), line_no, reason, code
         shown = line.rstrip("\n")
         if len(shown) > 80:
             shown = shown[:77] + "..."
@@ -57,6 +58,40 @@ _CAN_LINE = re.compile(_CAN_LINE_RE)
 _CAN_LINES = re.compile("^" + _CAN_LINE_RE + "\r?$", re.MULTILINE)
 _CAN_ERR_FLAG, _CAN_ERR_BUSERROR = 0x20000000, 0x00000080   # linux/can.h, as python-can reads them
 _CHUNK_BYTES = 1 << 20
+# A record this far (s) from both its neighbours, which agree with each other, is a corrupt
+# stamp (one frame at t = 1e12 would otherwise make every later sample late in the replay).
+TIME_JUMP_S = 1.0
+
+
+class Skipped:
+    """Bad lines a lenient reader skipped: counted by reason, the first few kept to report
+    (CaptureError each). Readers given ``skipped=None`` are strict: the first one raises."""
+    KEEP = 5
+
+    def __init__(self):
+        self.counts: dict[str, int] = {}
+        self.first: list[CaptureError] = []
+
+    def add(self, e: "CaptureError") -> None:
+        self.counts[e.code] = self.counts.get(e.code, 0) + 1
+        if len(self.first) < self.KEEP:
+            self.first.append(e)
+
+    def total(self) -> int:
+        return sum(self.counts.values())
+
+
+def time_spikes(t: np.ndarray, prev: float = math.nan) -> np.ndarray:
+    """Which of the receive times ``t`` (file order; ``prev`` the one before them) are each
+    more than TIME_JUMP_S from both neighbours while the neighbours agree: a stamp that is
+    corrupt, not a gap in the capture (after a real gap the times stay on the new clock)."""
+    if len(t) < 2:
+        return np.zeros(len(t), dtype=bool)
+    before = np.concatenate([[prev], t[:-1]])
+    after = np.concatenate([t[1:], [math.nan]])
+    with np.errstate(invalid="ignore"):
+        return (np.abs(t - before) > TIME_JUMP_S) & (np.abs(after - t) > TIME_JUMP_S) & \
+            (np.abs(after - before) <= TIME_JUMP_S)
 
 
 def _can_message(t: float, ch: str, ident: str, data: str, rt: str) -> can.Message:
@@ -146,14 +181,17 @@ class CanFrames(NamedTuple):
 _FRAME_CHUNK_BYTES = 16 << 20
 
 
-def read_can_frames(path, chunk_bytes: int = _FRAME_CHUNK_BYTES) -> Iterator[CanFrames]:
+def read_can_frames(path, chunk_bytes: int = _FRAME_CHUNK_BYTES, skipped: Skipped | None = None) -> Iterator[CanFrames]:
     """The frames of a candump ``-l`` file as arrays, a chunk of lines at a time, file order:
     the same frames :func:`read_can_records` yields (the same floats), a malformed line a
     :class:`CaptureError` naming it, raised once the frames before it are given (a log cut
-    off mid-line by a power loss still gives everything up to its last line)."""
+    off mid-line by a power loss still gives everything up to its last line). Given
+    ``skipped``, a bad line (and a frame whose stamp is a :func:`time_spikes` spike) is
+    counted there and left out instead."""
     from drivers import can_kernel as ck
     from drivers import capture_kernel as kk
     line_no = 0
+    prev_t = math.nan
     rest = b""
     with open(path, "rb") as f:
         while True:
@@ -182,21 +220,24 @@ def read_can_frames(path, chunk_bytes: int = _FRAME_CHUNK_BYTES) -> Iterator[Can
                 try:
                     line = raw.decode("ascii")
                 except UnicodeDecodeError as e:
-                    bad = CaptureError(path, line_no + r + 1, f"not ASCII text ({e.reason})")
+                    bad = CaptureError(path, line_no + r + 1, f"not ASCII text ({e.reason})", code="not_ascii")
                     bad.__cause__ = e
+                    line = None
+                stripped = line.strip() if line is not None else "-"
+                m = _CAN_LINE.fullmatch(stripped) if line is not None and stripped else None
+                if line is not None and stripped and m is None:
+                    bad = CaptureError(path, line_no + r + 1,
+                                       "not a candump -l line '(<seconds>) <if> <hex id>#<0-8 hex bytes>'", line)
+                if bad is not None and skipped is not None:
+                    skipped.add(bad)
+                    bad = None
+                elif bad is not None:
                     n = r
                     break
-                stripped = line.strip()
-                if not stripped:  # blank lines are skipped, as python-can does
+                if m is None:  # blank lines are skipped, as python-can does; bad ones counted
                     keep = np.ones(n, dtype=bool) if keep is None else keep
                     keep[r] = False
                     continue
-                m = _CAN_LINE.fullmatch(stripped)
-                if m is None:
-                    bad = CaptureError(path, line_no + r + 1,
-                                       "not a candump -l line '(<seconds>) <if> <hex id>#<0-8 hex bytes>'", line)
-                    n = r
-                    break
                 ts, ch, ident, data, rt = m.groups(default="")
                 t = float(ts)
                 if len(ident) == 3:
@@ -211,13 +252,32 @@ def read_can_frames(path, chunk_bytes: int = _FRAME_CHUNK_BYTES) -> Iterator[Can
                 DATA[r, :len(raw_data)] = np.frombuffer(raw_data, dtype=np.uint8)
                 if not math.isfinite(t):
                     KIND[r] = ck.K_BAD_TS
-            line_no += n
             KIND = KIND[:n]
-            if keep is None:
-                yield CanFrames(FT[:n], FID[:n], KIND, FDLC[:n], DATA[:n])
-            else:
+            if keep is not None:
                 keep = keep[:n]
-                yield CanFrames(FT[:n][keep], FID[:n][keep], KIND[keep], FDLC[:n][keep], DATA[:n][keep])
+            spikes = time_spikes(FT[:n] if keep is None else FT[:n][keep], prev_t)
+            if spikes.any():
+                rows = np.flatnonzero(keep if keep is not None else np.ones(n, dtype=bool))[spikes]
+                jump = CaptureError(path, line_no + int(rows[0]) + 1, f"a receive time {TIME_JUMP_S} s or more away "
+                                    f"from both neighbours ({FT[rows[0]]!r})", code="time_jump")
+                if skipped is None:
+                    bad, n = jump, int(rows[0])
+                    KIND = KIND[:n]
+                    keep = keep[:n] if keep is not None else None
+                else:
+                    for r in rows.tolist():
+                        skipped.add(CaptureError(path, line_no + r + 1, jump.reason.split(" (")[0] + f" ({FT[r]!r})",
+                                                 code="time_jump"))
+                    keep = np.ones(n, dtype=bool) if keep is None else keep
+                    keep[rows] = False
+            line_no += n
+            if keep is None:
+                frames = CanFrames(FT[:n], FID[:n], KIND, FDLC[:n], DATA[:n])
+            else:
+                frames = CanFrames(FT[:n][keep], FID[:n][keep], KIND[keep], FDLC[:n][keep], DATA[:n][keep])
+            if len(frames.t):
+                prev_t = float(frames.t[-1])
+            yield frames
             if bad is not None:
                 raise bad
             if not block:
@@ -248,16 +308,19 @@ class CaptureChunk(NamedTuple):
         return float(self.frames.t[-1]) if n else None
 
 
-def read_capture(can_path, tcm2_path, chunk_bytes: int = _FRAME_CHUNK_BYTES) -> Iterator[CaptureChunk]:
+def read_capture(can_path, tcm2_path, chunk_bytes: int = _FRAME_CHUNK_BYTES,
+                 skipped: Skipped | None = None) -> Iterator[CaptureChunk]:
     """The CAN and serial captures merged on receive time, in chunks (what the replay decodes,
     drivers.can_decoder.decode_capture): the order of tools.replay.merged_records (the smaller
     receive time first, CAN first on a tie), as arrays of frames with the lines placed among
     them. Either path may be None. A bad line in either capture: the chunks up to it (a bad
-    serial line: the frames received up to the last line before it), then its CaptureError."""
+    serial line: the frames received up to the last line before it), then its CaptureError;
+    given ``skipped``, bad lines are counted there and left out (read_can_frames,
+    read_serial_log)."""
     from drivers import capture_kernel as kk
     lines, serial_error = [], None
     try:
-        lines.extend(read_serial_log(tcm2_path) if tcm2_path is not None else ())
+        lines.extend(read_serial_log(tcm2_path, skipped) if tcm2_path is not None else ())
     except CaptureError as e:
         serial_error = e
     t_cut = lines[-1][0] if lines else -math.inf   # no frame after it when the serial capture broke
@@ -266,7 +329,7 @@ def read_capture(can_path, tcm2_path, chunk_bytes: int = _FRAME_CHUNK_BYTES) -> 
     j = 0
     last = None
     try:
-        for fr in (read_can_frames(can_path, chunk_bytes) if can_path is not None else ()):
+        for fr in (read_can_frames(can_path, chunk_bytes, skipped) if can_path is not None else ()):
             if serial_error is not None and len(fr.t) and fr.t[-1] > t_cut:
                 k = int(np.searchsorted(fr.t, t_cut, side="right"))
                 fr = CanFrames(*(a[:k] for a in fr))
@@ -339,30 +402,69 @@ def serial_log_line(t_s: float, text: str | bytes) -> str:
     return f"({t_s:.6f}) {escape_serial(text)}"
 
 
-def read_serial_log(path) -> Iterator[tuple[float, str]]:
-    """``(t_s, text)`` per line; text has one character per byte (latin-1), no CR LF."""
-    with open(path, "r", encoding="ascii", errors="strict", newline="\n") as f:
-        line_no = 0
-        while True:
+def read_serial_log(path, skipped: Skipped | None = None) -> Iterator[tuple[float, str]]:
+    """``(t_s, text)`` per line; text has one character per byte (latin-1), no CR LF. A bad
+    line raises :class:`CaptureError` naming it, or, given ``skipped``, is counted there and
+    left out (as is a line whose stamp is a :func:`time_spikes` spike: one line held back to
+    see the next)."""
+    held: list = []   # (t, text, line_no) not yet given: a line is judged by its neighbours
+    lines = _serial_lines(path, skipped)
+    while True:
+        try:
+            rec = next(lines, None)
+        except CaptureError:   # strict: the lines before the bad one first
+            for t, text, _ in held:
+                yield t, text
+            raise
+        if rec is None:
+            break
+        held.append(rec)
+        if len(held) < 3:
+            continue
+        (t0, x0, n0), (t1, x1, n1), (t2, _, _) = held
+        if abs(t1 - t0) > TIME_JUMP_S and abs(t2 - t1) > TIME_JUMP_S and abs(t2 - t0) <= TIME_JUMP_S:
+            e = CaptureError(path, n1, f"a receive time {TIME_JUMP_S} s or more away from both neighbours ({t1!r})",
+                             code="time_jump")
+            if skipped is None:
+                yield t0, x0
+                raise e
+            skipped.add(e)
+            del held[1]
+            continue
+        yield t0, x0
+        del held[0]
+    for t, text, _ in held:
+        yield t, text
+
+
+def _serial_lines(path, skipped: Skipped | None) -> Iterator[tuple[float, str, int]]:
+    with open(path, "rb") as f:
+        for line_no, raw in enumerate(f, 1):
             try:
-                line = f.readline()
+                line = raw.decode("ascii")
             except UnicodeDecodeError as e:
-                raise CaptureError(path, line_no + 1, f"not ASCII text ({e.reason})") from e
-            if not line:
-                return
-            line_no += 1
+                bad = CaptureError(path, line_no, f"not ASCII text ({e.reason})", code="not_ascii")
+                if skipped is None:
+                    raise bad from e
+                skipped.add(bad)
+                continue
             body = line[:-1] if line.endswith("\n") else line
             if body.endswith("\r"):  # a raw CR is never text (it would be \x0D)
                 body = body[:-1]
             if not body.strip():
                 continue
             m = _SERIAL_LINE.match(body)
+            bad = None
             if not m:
-                raise CaptureError(path, line_no, "not a serial capture line '(<seconds>) <text>'", line)
-            rest = m.group(2)
-            if re.search(r"\\(?!x[0-9A-Fa-f]{2})", rest):
-                raise CaptureError(path, line_no, "a backslash that is not a \\xHH escape", line)
-            yield float(m.group(1)), unescape_serial(rest)
+                bad = CaptureError(path, line_no, "not a serial capture line '(<seconds>) <text>'", line)
+            elif re.search(r"\\(?!x[0-9A-Fa-f]{2})", m.group(2)):
+                bad = CaptureError(path, line_no, "a backslash that is not a \\xHH escape", line, code="bad_escape")
+            if bad is not None:
+                if skipped is None:
+                    raise bad
+                skipped.add(bad)
+                continue
+            yield float(m.group(1)), unescape_serial(m.group(2)), line_no
 
 
 def write_serial_log(path, lines: Iterable[tuple[float, str | bytes]]) -> int:

@@ -11,12 +11,16 @@ service runs (ekf/estimator.py). One row per MotionPak conversion, header
 :data:`ekf.estimator.STATE_COLUMNS`, written in blocks by a compiled formatter that gives
 the bytes of ``ROW_FORMAT % row``.
 
-Bad input: a missing file or a line that is not in the capture format stops the replay
-with the file and line named (tools.captures.CaptureError), once the rows before it are
-written (a bad serial line: up to the last good one, CAN frames after it left out). Frames
-and words that are in the format but corrupt (checksum, DLC, lost conversions, out-of-range
-values) are counted by the decoders and the estimator and reported in the summary (printed,
-and written as JSON with --summary).
+Bad input: a missing file stops the replay. A line that is not in the capture format (cut,
+NaN, bad hex, not ASCII) or whose receive time jumps away from both its neighbours is counted
+and skipped (summary ``skipped_lines``, the first few named); with ``--strict`` the first one
+stops the replay with the file and line named (tools.captures.CaptureError), once the rows
+before it are written (a bad serial line: up to the last good one, CAN frames after it left
+out). Frames and words that are in the format but corrupt (checksum, DLC, lost conversions,
+out-of-range values) are counted by the decoders and the estimator; decoded samples outside
+the vehicle's physical limits (gateway/validation.py, as the live service) are refused and
+counted (``rejected_samples``); all of it in the summary (printed, and written as JSON with
+--summary).
 """
 from __future__ import annotations
 
@@ -38,8 +42,9 @@ import numpy as np
 
 import gateway.kernel_cache  # noqa: F401  (before any kernel: numba's cache keyed by every kernel source)
 from ekf.estimator import STATE_COLUMNS, Estimator, StateRows
-from ekf.sample_loop import K_DEPTH, K_IMU, K_THRUST, R_KIND, rows_from_decoder
+from ekf.sample_loop import K_DEPTH, K_IMU, K_THRUST, R_KIND, R_V, rows_from_decoder
 from gateway.config import Config, load_config
+from gateway.validation import Limits, implausible, stale_or_future
 
 ROW_FORMAT = ",".join(["%.6f"] + ["%.6f"] * 3 + ["%.8f"] * 4 + ["%.4f"] * 3 + ["%.5f"] * 3 + ["%.6f"] * 3
                       + ["%.3f"] + ["%.5f"] * 3 + ["%.4f"] * 3 + ["%.5f"] * 3)
@@ -74,10 +79,46 @@ class Replay:
         self.can = CanDecoder(cfg)
         self.tcm2 = Tcm2Parser(cfg)
         self.pushed: Counter = Counter()   # samples handed to the estimator, by kind
+        self.limits = Limits.from_config(cfg)
+        self.rejected: Counter = Counter()  # samples refused as implausible, "<kind>/<reason>"
         self._queue: list = []
 
+    def plausible(self, samples) -> list:
+        """The samples within the vehicle's limits (gateway/validation.py); the rest counted."""
+        lim = self.limits
+        out = []
+        for s in samples:
+            why = implausible(s, lim)
+            if why is None:
+                out.append(s)
+            else:
+                self.rejected[f"{type(s).KIND}/{why}"] += 1
+        return out
+
+    def plausible_rows(self, rows: np.ndarray, before) -> tuple[np.ndarray, object]:
+        """:meth:`plausible` of decoded rows (the CAN samples of a chunk), and the TCM2
+        positions ``before`` moved to match the rows kept."""
+        lim = self.limits
+        kind, v = rows[:, R_KIND], rows[:, R_V:R_V + 7]
+        th = (kind == K_THRUST) & ((v[:, :5] < lim.thrust_min_n) | (v[:, :5] > lim.thrust_max_n)).any(axis=1)
+        dp = (kind == K_DEPTH) & ~((v[:, 0] >= lim.depth_min_m) & (v[:, 0] <= lim.depth_max_m))
+        rate = (kind == K_IMU) & ~(np.abs(v[:, :3]) <= lim.rate_max_rad_s).all(axis=1)
+        sf = (kind == K_IMU) & ~rate & ~(np.abs(v[:, 3:6]) <= lim.specific_force_max_m_s2).all(axis=1)
+        bad = th | dp | rate | sf
+        if not bad.any():
+            return rows, before
+        for name, m in (("thrust/thrust_range", th), ("depth/depth_range", dp), ("motionpak/rate_range", rate),
+                        ("motionpak/specific_force_range", sf)):
+            if m.any():
+                self.rejected[name] += int(m.sum())
+        if len(before):
+            gone = np.concatenate([[0], np.cumsum(bad)])
+            before = np.asarray(before, dtype=np.int64) - gone[np.asarray(before, dtype=np.int64)]
+        return rows[~bad], before
+
     def _decoded(self, samples) -> None:
-        """Samples from the decoders: counted, and pushed a batch at a time (:meth:`drain`)."""
+        """Samples from the decoders: checked, counted, and pushed a batch at a time (:meth:`drain`)."""
+        samples = self.plausible(samples)
         pushed = self.pushed
         for kind, n in Counter(map(type, samples)).items():   # first seen first, as one by one
             pushed[kind.__name__] += n
@@ -107,7 +148,12 @@ class Replay:
         from drivers.can_decoder import decode_capture_arrays
         self.drain()
         (O, OF), tcm2, before = decode_capture_arrays(self.can, self.tcm2, chunk)
-        rows = rows_from_decoder(O, OF)
+        rows, before = self.plausible_rows(rows_from_decoder(O, OF), before)
+        if tcm2:
+            keep = self.plausible(tcm2)
+            if len(keep) < len(tcm2):
+                before = [b for s, b in zip(tcm2, before) if implausible(s, self.limits) is None]
+                tcm2 = keep
         self._count_kinds(rows[:, R_KIND], tcm2, before)
         self.est.push_decoded(rows, tcm2, before)
 
@@ -158,6 +204,7 @@ class Replay:
                      "counts": dict(tc.counts)},
             "estimator": est,
             "samples": dict(self.pushed),
+            "rejected_samples": dict(self.rejected),
         }
 
 
@@ -349,13 +396,14 @@ def write_state_csv(rows: list[tuple] | StateRows, out_path) -> None:
 
 
 def replay_files(cfg: Config, can_path, tcm2_path, out_path=None, *, progress: bool | None = None,
-                 on_finish: Callable[["Replay"], None] | None = None) -> dict:
+                 on_finish: Callable[["Replay"], None] | None = None, strict: bool = False) -> dict:
     """Replay two capture files; write the CSV (if ``out_path``) and return the summary.
     The captures are read and decoded a chunk at a time (tools.captures.read_capture,
-    drivers.can_decoder.decode_capture, compiled), each chunk's samples pushed together."""
+    drivers.can_decoder.decode_capture, compiled), each chunk's samples pushed together.
+    Bad lines are counted and skipped, or with ``strict`` raise at the first."""
     from tqdm import tqdm
 
-    from tools.captures import read_capture
+    from tools.captures import Skipped, read_capture
     for p in (can_path, tcm2_path):
         if p is not None and not Path(p).is_file():
             raise FileNotFoundError(f"capture not found: {p}")
@@ -367,8 +415,9 @@ def replay_files(cfg: Config, can_path, tcm2_path, out_path=None, *, progress: b
     bar = None
     wall0 = time.perf_counter()
     t0 = t_last = None
+    skipped = None if strict else Skipped()
     try:
-        for chunk in read_capture(can_path, tcm2_path):
+        for chunk in read_capture(can_path, tcm2_path, skipped=skipped):
             rep.feed_chunk(chunk)
             out.flush()
             if chunk.last_t is None:
@@ -392,6 +441,8 @@ def replay_files(cfg: Config, can_path, tcm2_path, out_path=None, *, progress: b
     s = rep.summary()
     span = (t_last - t0) if t0 is not None and t_last is not None else 0.0
     s["rows_written"] = out.rows
+    s["skipped_lines"] = dict(skipped.counts) if skipped is not None else {}
+    s["skipped_first"] = [str(e) for e in skipped.first] if skipped is not None else []
     s["capture_span_s"] = round(span, 3)
     s["wall_s"] = round(wall, 3)
     s["speed_x_real_time"] = round(span / wall, 1) if wall > 0 else None
@@ -419,6 +470,12 @@ def replay_mcap(cfg: Config, mcap_path, out_path=None, *, on_finish: Callable[["
                 out.flush()
             if r.msg is None:
                 rep.pushed["undecodable"] += 1
+                continue
+            # stamped after the recorder had it: a corrupt time (past ones are a replayed capture's)
+            why = implausible(r.msg, rep.limits) or (
+                "time_future" if stale_or_future(r.msg.t_s, r.log_time_s, rep.limits) == "time_future" else None)
+            if why is not None:
+                rep.rejected[f"{type(r.msg).KIND}/{why}"] += 1
                 continue
             rep.pushed[type(r.msg).__name__] += 1
             times.append(r.msg.t_s)
@@ -448,6 +505,9 @@ def format_summary(s: dict) -> str:
         f"rejected {s['can']['rejected'] or 0}",
         f"TCM2: {s['tcm2']['lines']} lines, {s['tcm2']['words']} words, rejected {s['tcm2']['rejected_words']} "
         f"{s['tcm2']['rejected'] or ''}",
+        *([f"skipped lines {s['skipped_lines']}: " + "; ".join(s.get('skipped_first', []))]
+          if s.get("skipped_lines") else []),
+        *([f"refused samples {s['rejected_samples']}"] if s.get("rejected_samples") else []),
         f"estimator: fused {e['fused']}",
         f"  gated {e['gated'] or 0}, skipped (flagged invalid) {e['skipped_invalid'] or 0}",
         f"  late dropped {e['late_dropped']}, resets {e['resets']}"
@@ -467,6 +527,8 @@ def add_arguments(p) -> None:
     p.add_argument("--out", required=True, help="state CSV to write")
     p.add_argument("--summary", default=None, help="also write the summary as JSON here")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--strict", action="store_true",
+                   help="stop at the first bad capture line (default: count it, skip it, go on)")
     p.add_argument("--compass-out", default=None,
                    help="also write the compass calibration this dive learned, as a config overlay "
                         "for the next one (tools/calibration/compass.py)")
@@ -484,7 +546,7 @@ def run(args) -> int:
             s = replay_mcap(cfg, args.mcap, args.out, on_finish=ended.append)
         else:
             s = replay_files(cfg, args.can, args.tcm2, args.out, progress=False if args.no_progress else None,
-                             on_finish=ended.append)
+                             on_finish=ended.append, strict=args.strict)
     except (FileNotFoundError, IsADirectoryError, PermissionError) as e:
         print(f"kambara replay: {e}", file=sys.stderr)
         return 1
