@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import math
 import sys
 
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
@@ -22,6 +23,17 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "status": ("gateway.surface", "live view of drivers, estimator, supervisor and ground-station links"),
     "replay": ("tools.replay", "run the decoders and the estimator over CAN/TCM2 captures to a state CSV"),
 }
+
+
+def finite_float(text: str) -> float:
+    """argparse type: a finite number (float() also takes nan and inf, which no option means)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a number") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number")
+    return v
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -414,9 +414,13 @@ def load_raw(path: str | Path, _seen: tuple[Path, ...] = ()) -> dict:
     if p.resolve() in _seen:
         raise ConfigError(f"{p}: 'extends' loops back to itself")
     try:
-        data = tomllib.loads(p.read_text())
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise ConfigError(f"configuration file not found: {p}") from None
+    except UnicodeDecodeError as e:   # TOML is UTF-8
+        raise ConfigError(f"{p}: not UTF-8 text (byte 0x{e.object[e.start]:02x} at offset {e.start})") from None
+    except (IsADirectoryError, PermissionError) as e:
+        raise ConfigError(f"{p}: cannot read the configuration ({e.strerror})") from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{p}: {e}") from None
     parent = data.pop("extends", None)

@@ -35,6 +35,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Iterator, NamedTuple
 
+from gateway.cli import finite_float
 from gateway.schema import KINDS, Message, SchemaError, json_schema
 
 log = logging.getLogger(__name__)
@@ -317,7 +318,7 @@ def add_arguments(p) -> None:
     p.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help="Zenoh endpoint (repeatable; default zenoh.connect, else service.sim_listen)")
     p.add_argument("--key", default=None, help="key expression under the prefix (default recorder.key_expr)")
-    p.add_argument("--duration", type=float, help="stop after S seconds")
+    p.add_argument("--duration", type=finite_float, help="stop after S seconds")
 
 
 def run(args) -> int:

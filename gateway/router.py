@@ -32,6 +32,7 @@ import threading
 import time
 from pathlib import Path
 
+from gateway.cli import finite_float
 from gateway.config import Config, ConfigError
 
 log = logging.getLogger(__name__)
@@ -98,7 +99,7 @@ def add_arguments(p) -> None:
                    help="listen here (repeatable; default tether.router_listen)")
     p.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help="connect to the vehicle here (repeatable; default tether.router_connect)")
-    p.add_argument("--duration", type=float, help="stop after S seconds (default: until a signal)")
+    p.add_argument("--duration", type=finite_float, help="stop after S seconds (default: until a signal)")
 
 
 def open_router(cfg: Config, listen=None, connect=None):

@@ -40,6 +40,7 @@ import threading
 import time
 from pathlib import Path
 
+from gateway.cli import finite_float
 from gateway.config import ConfigError, from_dict, load_raw, _merge, _resolve, NOMINAL
 from gateway.supervisor import Component, Supervisor, configure_logging
 
@@ -52,7 +53,7 @@ COMPONENTS = ("can", "tcm2", "estimator", "bridge")
 def add_arguments(p) -> None:
     p.add_argument("--config", help="vehicle configuration (default: the nominal kambara)")
     p.add_argument("--sim", action="store_true", help="the simulator's hardware emulators as the hardware")
-    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    p.add_argument("--duration", type=finite_float, metavar="S", help="stop after S seconds")
     p.add_argument("--record", metavar="DIR", help="also record everything to MCAP files in DIR")
     p.add_argument("--zenoh-listen", action="append", metavar="EP",
                    help="Zenoh listen endpoint (repeatable; replaces zenoh.listen / service.sim_listen)")
@@ -151,6 +152,36 @@ def with_kept_compass(tables: dict, cfg):
     return kept, new
 
 
+def check_mavlink_endpoints(cfg) -> None:
+    """Refuse an endpoint the bridge could never open (it would crash-loop while the service
+    looked healthy), and warn when one reaches past this machine without signing: any sender
+    that claims a ground station's system id may then command the vehicle and set its
+    parameters (README, "MAVLink trust")."""
+    from gateway.mavlink.links import EndpointError, parse_endpoint
+    open_to = []
+    for ep in cfg.mavlink.endpoints:
+        try:
+            kind, host, _ = parse_endpoint(ep)
+        except EndpointError as e:
+            raise ConfigError(f"mavlink.endpoints: {e}") from None
+        if kind == "serial" or not _loopback(host):
+            open_to.append(ep)
+    if open_to and not cfg.mavlink.signing_key_file:
+        log.warning("MAVLink signing is off (mavlink.signing_key_file) on %s: anyone who can reach it and "
+                    "claims system id %s can command the vehicle and set its parameters", ", ".join(open_to),
+                    "/".join(str(i) for i in cfg.mavlink.gcs_system_ids))
+
+
+def _loopback(host: str) -> bool:
+    import ipaddress
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
 def run(args) -> int:
     tables, source = build_tables(args)
     cfg = from_dict(tables, source)
@@ -159,6 +190,7 @@ def run(args) -> int:
     if cfg.zenoh.mode == "client":
         raise ConfigError("zenoh.mode = 'client': the onboard hub routes for its components, "
                           "so kambara run needs peer (or router)")
+    check_mavlink_endpoints(cfg)
     stop = threading.Event()
 
     def on_signal(signum, _frame) -> None:

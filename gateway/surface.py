@@ -19,6 +19,7 @@ import threading
 import time
 from typing import Any
 
+from gateway.cli import finite_float
 from gateway.schema import DriverHealth, EstimatorHealth, Message, VehicleState
 
 log = logging.getLogger(__name__)
@@ -239,7 +240,7 @@ def _compact(d: dict, limit: int = 110) -> str:
 
 
 def _status_args(p) -> None:
-    p.add_argument("--interval", type=float, default=1.0, help="refresh period, s")
+    p.add_argument("--interval", type=finite_float, default=1.0, help="refresh period, s")
     p.add_argument("--count", type=int, help="exit after N screens")
 
 
@@ -276,7 +277,7 @@ def add_arguments(p) -> None:
     p.add_argument("--config", help="configuration file (default: the nominal kambara)")
     p.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help="Zenoh endpoint (repeatable; default zenoh.connect, else service.sim_listen)")
-    p.add_argument("--duration", type=float, help="exit after S seconds")
+    p.add_argument("--duration", type=finite_float, help="exit after S seconds")
     (_echo_args if p.prog.split()[-1] == "echo" else _status_args)(p)
 
 

@@ -497,21 +497,35 @@ def write_truth(path, rows: Iterable) -> int:
 
 def read_truth(path) -> dict[str, np.ndarray]:
     """Column name -> float array. Raises :class:`CaptureError` on a bad header or row."""
+    try:
+        return _read_truth(path)
+    except UnicodeDecodeError as e:
+        raise CaptureError(path, 0, f"not ASCII text ({e.reason})", code="not_ascii") from None
+
+
+def _read_truth(path) -> dict[str, np.ndarray]:
     with open(path, "r", encoding="ascii", newline="") as f:
         reader = csv.reader(f)
-        header = next(reader, None)
-        if header is None or tuple(h.strip() for h in header) != TRUTH_COLUMNS:
-            raise CaptureError(path, 1, f"truth header must be {','.join(TRUTH_COLUMNS)}", ",".join(header or []))
-        rows = []
-        for row in reader:
-            if not row:
-                continue
-            if len(row) != len(TRUTH_COLUMNS):
-                raise CaptureError(path, reader.line_num, f"expected {len(TRUTH_COLUMNS)} values", ",".join(row))
-            try:
-                rows.append([float(v) for v in row])
-            except ValueError as e:
-                raise CaptureError(path, reader.line_num, f"not a number ({e})", ",".join(row)) from e
+        try:
+            return _truth_rows(path, reader)
+        except csv.Error as e:   # a line beyond the csv module's field limit (128 kB), a NUL
+            raise CaptureError(path, reader.line_num, f"not a CSV line ({e})") from None
+
+
+def _truth_rows(path, reader) -> dict[str, np.ndarray]:
+    header = next(reader, None)
+    if header is None or tuple(h.strip() for h in header) != TRUTH_COLUMNS:
+        raise CaptureError(path, 1, f"truth header must be {','.join(TRUTH_COLUMNS)}", ",".join(header or []))
+    rows = []
+    for row in reader:
+        if not row:
+            continue
+        if len(row) != len(TRUTH_COLUMNS):
+            raise CaptureError(path, reader.line_num, f"expected {len(TRUTH_COLUMNS)} values", ",".join(row))
+        try:
+            rows.append([float(v) for v in row])
+        except ValueError as e:
+            raise CaptureError(path, reader.line_num, f"not a number ({e})", ",".join(row)) from e
     a = np.array(rows, dtype=float).reshape(-1, len(TRUTH_COLUMNS))
     return {name: a[:, i].copy() for i, name in enumerate(TRUTH_COLUMNS)}
 

@@ -9,9 +9,11 @@ DIR/report.json and DIR/*.png. See docs/calibration.md.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
+from gateway.cli import finite_float
 from gateway.config import load_config
 from tools.calibration import lsq
 from tools.calibration.differentiator import METHODS
@@ -26,6 +28,8 @@ def _vec3(text: str) -> tuple[float, float, float]:
         raise argparse.ArgumentTypeError(f"{text!r}: expected X,Y,Z in metres") from None
     if len(v) != 3:
         raise argparse.ArgumentTypeError(f"{text!r}: expected three numbers X,Y,Z")
+    if not all(math.isfinite(x) for x in v):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected finite numbers")
     return v
 
 
@@ -33,8 +37,8 @@ def _lag(text: str):
     if text == "auto":
         return "auto"
     try:
-        return float(text)
-    except ValueError:
+        return finite_float(text)
+    except argparse.ArgumentTypeError:
         raise argparse.ArgumentTypeError(f"{text!r}: expected seconds or 'auto'") from None
 
 
@@ -50,13 +54,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="sensitivity written to calibration.toml: full 3x3 (default) or per axis")
     p.add_argument("--differentiator", choices=METHODS, default="zero_phase",
                    help="zero_phase Butterworth (default), causal Butterworth (the paper's), savgol")
-    p.add_argument("--cutoff-hz", type=float, default=None,
+    p.add_argument("--cutoff-hz", type=finite_float, default=None,
                    help="low-pass cutoff of the differentiator and the compared readings "
                         "(default: a seventh of the sparser stream's rate, at most 5 Hz)")
     p.add_argument("--lag", type=_lag, default=0.0,
                    help="seconds added to the sensor times, or 'auto' (rate cross-correlation); default 0")
-    p.add_argument("--max-gap", type=float, default=0.5, help="largest gap in either stream, s (default 0.5)")
-    p.add_argument("--window", type=float, default=15.0, help="drift window, s (default 15, as the paper)")
+    p.add_argument("--max-gap", type=finite_float, default=0.5, help="largest gap in either stream, s (default 0.5)")
+    p.add_argument("--window", type=finite_float, default=15.0, help="drift window, s (default 15, as the paper)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
 
 

@@ -74,6 +74,8 @@ def read_poses(path) -> Poses:
                 rows.append(vals)
         except UnicodeDecodeError:
             raise InputError(f"{path}: not ASCII text") from None
+        except csv.Error as e:   # a line beyond the csv module's field limit (128 kB), a NUL
+            raise InputError(f"{path}:{reader.line_num}: not a CSV line ({e})") from None
     if len(rows) < 10:
         raise InputError(f"{path}: {len(rows)} poses, too few to calibrate")
     a = np.array(rows)

@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+from gateway.cli import finite_float
 from gateway.config import load_config
 from tools.captures import can_log_line, serial_log_line, truth_row_text, TRUTH_COLUMNS
 from tools.faults import plan_from_json
@@ -25,16 +26,16 @@ log = logging.getLogger("kambara.sim")
 def add_arguments(p) -> None:
     p.add_argument("--scenario", required=True, choices=sorted(SCENARIOS), help="what the vehicle does")
     p.add_argument("--seed", type=int, default=0, help="random seed (vehicle perturbation, noise, faults)")
-    p.add_argument("--duration", type=float, default=60.0, help="simulated seconds")
+    p.add_argument("--duration", type=finite_float, default=60.0, help="simulated seconds")
     p.add_argument("--out", required=True, type=Path, help="output directory (created)")
     p.add_argument("--config", default=None, help="vehicle configuration file (default: the nominal Kambara)")
-    p.add_argument("--truth-rate", type=float, default=100.0, help="truth.csv rows per second (divides 500)")
+    p.add_argument("--truth-rate", type=finite_float, default=100.0, help="truth.csv rows per second (divides 500)")
     p.add_argument("--faults", type=Path, default=None,
                    help="JSON list of extra faults {kind, t_s, duration_s, params} added to the scenario's")
     p.add_argument("--disable", action="append", default=[], metavar="KIND",
                    help="switch a fault kind of the scenario off (repeatable), e.g. --disable can_drop")
     p.add_argument("--no-perturb", action="store_true", help="truth = configuration exactly (no seeded errors)")
-    p.add_argument("--t0", type=float, default=T0_S, help="capture clock at the start, s")
+    p.add_argument("--t0", type=finite_float, default=T0_S, help="capture clock at the start, s")
 
 
 def write_outputs(sim: Simulation, out: Path) -> dict:
