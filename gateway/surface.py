@@ -111,8 +111,11 @@ class StatusModel:
 
     RATE_WINDOW_S = 5.0
 
-    def __init__(self, prefix: str):
+    def __init__(self, prefix: str, max_state_age_s: float = 1.0, wall_clock=time.time):
         self.prefix = prefix
+        # A state is judged by its own sensor time on this clock, not by when it arrived: one
+        # that comes on time but is old (an estimator catching up after a hang) is stale.
+        self.max_state_age_s, self.wall_clock = max_state_age_s, wall_clock
         self.arrivals: dict[str, collections.deque] = {}
         self.drivers: dict[str, tuple[float, DriverHealth, float | None]] = {}  # + published/s
         self.estimator: tuple[float, EstimatorHealth] | None = None
@@ -200,6 +203,10 @@ class StatusModel:
                 t, e = self.estimator
                 w(f"  mode {e.mode}  resets {e.resets}  late dropped {e.late_dropped}"
                   f"  last reset: {e.last_reset_reason or '-'}  ({now - t:.1f} s ago)")
+                if e.input_rejected or e.quarantined or e.invalid_states:
+                    refused = ",".join(f"{k}={v}" for k, v in sorted(e.input_rejected.items())) or "-"
+                    w(f"  refused {refused}  invalid states {e.invalid_states}"
+                      f"  quarantined {' '.join(e.quarantined) or '-'}")
                 for s in sorted(set(e.sensors_ok) | set(e.fused)):
                     w(f"  {s:<16} {'ok' if e.sensors_ok.get(s) else 'LOST':<5}"
                       f"ratio {e.test_ratios.get(s, float('nan')):6.2f}  fused {e.fused.get(s, 0):<8}"
@@ -209,8 +216,11 @@ class StatusModel:
             if self.state:
                 t, s = self.state
                 r, p, y = s.euler_deg
+                age = self.wall_clock() - s.t_s
+                verdict = (f"INVALID ({s.invalid_reason})" if not s.valid else
+                           "STALE" if not -1.0 <= age <= self.max_state_age_s else "current")
                 w(f"  state  rpy {r:7.2f} {p:7.2f} {y:7.2f} deg  depth {s.position_ned_m[2]:6.2f} m"
-                  f"  mode {s.mode}  ({now - t:.1f} s ago)")
+                  f"  mode {s.mode}  age {age:.2f} s {verdict}  ({now - t:.1f} s ago)")
             w("\nground-station links")
             bridge = self.drivers.get("mavlink")
             if bridge:
@@ -244,9 +254,9 @@ def _status_args(p) -> None:
     p.add_argument("--count", type=int, help="exit after N screens")
 
 
-def status(args, bus, stop: threading.Event) -> int:
+def status(args, cfg, bus, stop: threading.Event) -> int:
     import zenoh
-    model = StatusModel(bus.prefix)
+    model = StatusModel(bus.prefix, cfg.validation.max_state_age_s)
     bus.subscribe_any("**", model.on_sample)
 
     def on_alive(sample) -> None:
@@ -284,5 +294,6 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     from gateway.recorder import import_kinds
     import_kinds()
-    view = echo if args.command == "echo" else status
-    return run_surface_client(args, lambda cfg, bus, stop: view(args, bus, stop))
+    if args.command == "echo":
+        return run_surface_client(args, lambda cfg, bus, stop: echo(args, bus, stop))
+    return run_surface_client(args, lambda cfg, bus, stop: status(args, cfg, bus, stop))

@@ -319,3 +319,23 @@ def test_an_input_with_fields_of_the_wrong_type_is_counted_not_fatal(tmp_path):
     assert b.health().rejects["input_error"] == 1
     assert sent == [(4, "good one")]            # the next input is still served
     b.close()
+
+
+def test_a_state_is_judged_by_its_sensor_time_not_its_arrival(tmp_path):
+    """After an estimator hang its backlog arrives promptly but old: not sent as current."""
+    cfg = _cfg(tmp_path)
+    src = StateSource(cfg, bus=None, trajectory=Trajectory())
+    st = src.state(1.0)
+    wall = [st.t_s + 0.05]
+    w = World(cfg, wall_clock=lambda: wall[0])
+    tel = Telemetry(cfg, w, boot_s=0.0)
+    w.on_state(st, now=1.0)
+    assert tel.attitude(1.0) is not None
+    wall[0] = st.t_s + 10.0                       # the same state, now 10 s old, arriving on time
+    w.on_state(st, now=1.1)
+    assert tel.attitude(1.1) is None and tel.global_position_int(1.1) is None
+    w.check(1.1)
+    assert any("Estimator state lost" in t for _, t in w.events)
+    wall[0] = st.t_s - 5.0                        # stamped 5 s ahead of the clock: a clock fault
+    w.on_state(st, now=1.2)
+    assert tel.attitude(1.2) is None

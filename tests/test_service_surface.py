@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 
 from conftest import free_port
+from gateway.config import load_config
 from gateway.bus import Bus
 from gateway.mavlink.messages import GcsLink
 from gateway.schema import DriverHealth, EstimatorHealth, MotionPakSample
@@ -138,3 +139,21 @@ def test_record_command_writes_what_it_receives(publisher, tmp_path):
     by_t = {m.t_s: m for m in sent}
     assert all(by_t[m.t_s] == m for m in mp)
     assert any(isinstance(x.msg, DriverHealth) for x in recs)
+
+
+def test_status_judges_the_state_by_its_sensor_time():
+    """A state that arrives now but was computed 10 s ago (an estimator after a hang) is shown
+    stale, an invalid one invalid; arrival time alone would call both current."""
+    from tools.state_source import StateSource
+    wall = [5000.0]
+    m = StatusModel(P, max_state_age_s=1.0, wall_clock=lambda: wall[0])
+    st = StateSource(load_config(), bus=None).state(0.0)
+    wall[0] = st.t_s + 0.1
+    m.on_sample(f"{P}/state", st, now=20.0)
+    assert re.search(r"age 0.10 s current", m.render(now=20.0))
+    wall[0] = st.t_s + 10.0
+    m.on_sample(f"{P}/state", st, now=20.0)
+    assert re.search(r"age 10.00 s STALE", m.render(now=20.0))
+    st.valid, st.invalid_reason = False, "speed 1e+09 m/s above 10.0"
+    m.on_sample(f"{P}/state", st, now=20.0)
+    assert "INVALID (speed 1e+09 m/s above 10.0)" in m.render(now=20.0)
