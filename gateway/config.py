@@ -256,6 +256,8 @@ class Service:
     stop_timeout_s: float = param(0.1, 1.8)           # SIGTERM to SIGKILL (whole stop < 2 s)
     health_rate_hz: float = param(0.1, 10.0)
     log_format: str                          # text | json (one JSON object a line)
+    hang_fast_s: float = param(0.1, 60.0)    # output that flowed stops this long: hung, restarted
+    hang_s: float = param(1.1, 600.0)        # no output at all (not even 1 Hz health) this long: hung
 
 
 @dataclass(frozen=True)
@@ -267,6 +269,7 @@ class Recorder:
     flush_s: float = param(0.05, 1.0)        # chunk flushed and fsynced: a crash loses < this
     queue_max: int = param(10, 10_000_000)   # messages; beyond it they are dropped and counted
     compression: str                         # zstd | lz4 | none
+    min_free_mb: float = param(0.0, 1e6)     # after a full disk, recording resumes with this much free
 
 
 @dataclass(frozen=True)

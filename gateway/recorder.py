@@ -19,12 +19,19 @@ component of the onboard service) both use :class:`McapRecorder`:
   (and by ``mcap recover``).
 * rotation: a new file past ``rotate_size_mb`` or ``rotate_s``; names
   ``<name>-<UTC start>-<NNN>.mcap``.
+* a full disk: one event, "recording stopped: no space left on DEVICE" (logged, and a
+  ServiceEvent the bridge sends as a STATUSTEXT); the file in progress keeps what was
+  flushed (a file that got no message is removed); messages meanwhile are dropped and
+  counted; once ``recorder.min_free_mb`` is free again it records on into a new file.
+* health: a DriverHealth "recorder" at 1 Hz (received, written, dropped), also the
+  supervisor's heartbeat of the component.
 
 :func:`read_mcap` reads a file or a directory of rotated files back into decoded
 messages (see there; ``kambara replay`` uses it for MCAP input).
 """
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import os
@@ -68,12 +75,16 @@ class RecorderStats:
     files: int = 0
     bytes_closed: int = 0       # size of the files already rotated out
     errors: int = 0
+    dropped_no_space: int = 0   # the disk was full: not written
+    disk_full: int = 0          # times the disk filled up
 
 
 class McapRecorder:
     """Queue + writer thread into rotating MCAP files in ``out_dir``."""
 
-    def __init__(self, out_dir: str | Path, rc, *, name: str = "kambara", metadata: dict | None = None):
+    def __init__(self, out_dir: str | Path, rc, *, name: str = "kambara", metadata: dict | None = None,
+                 on_event=None):
+        """``on_event(severity, text)``: what an operator should see (MAV_SEVERITY, <= 50 chars)."""
         from mcap.writer import CompressionType
         import_kinds()
         self.out_dir = Path(out_dir)
@@ -90,6 +101,9 @@ class McapRecorder:
         self._by_encoding = {k.encoding(): k for k in KINDS.values()}
         self._writer = None
         self._file = None
+        self._file_messages = 0
+        self.no_space = ""          # the device, while the disk is full
+        self._on_event = on_event or (lambda severity, text: None)
 
     # -- data path side (any thread, never blocks)
     def offer(self, key: str, encoding: str, payload: bytes, publish_time_ns: int | None = None) -> bool:
@@ -138,6 +152,7 @@ class McapRecorder:
         self._channels: dict[tuple[str, str], int] = {}
         self._schemas: dict[str, int] = {}
         self._opened = time.monotonic()
+        self._file_messages = 0
         self.paths.append(path)
         self.stats.files += 1
         log.info("recording to %s", path)
@@ -174,6 +189,42 @@ class McapRecorder:
         self._channels[(key, encoding)] = ch
         return ch
 
+    # -- a full disk
+    def _disk_full(self, e: OSError) -> None:
+        """Stop writing: keep what the file in progress has on disk (remove it if it holds
+        no message), and say so once."""
+        f, self._writer, self._file = self._file, None, None
+        if f is not None:
+            path = Path(f.name)
+            try:
+                f.close()
+            except OSError:
+                pass   # its buffer cannot be written either: what was flushed stays
+            if self._file_messages == 0:
+                try:
+                    path.unlink()
+                    self.paths.remove(path)
+                except (OSError, ValueError):
+                    pass
+        self.stats.disk_full += 1
+        self.no_space = device_of(self.out_dir)
+        log.error("recording stopped: no space left on %s (%s); waiting for %.0f MB free", self.no_space,
+                  os.strerror(e.errno), self.rc.min_free_mb)
+        self._on_event(2, f"recording stopped: no space left on {self.no_space}")
+
+    def _space_back(self) -> bool:
+        try:
+            st = os.statvfs(self.out_dir)
+        except OSError:
+            return False
+        if st.f_bavail * st.f_frsize < self.rc.min_free_mb * 1e6:
+            return False
+        log.warning("recording resumed: %s has space again (%d messages not recorded meanwhile)",
+                    self.no_space, self.stats.dropped_no_space)
+        self._on_event(5, "recording resumed")
+        self.no_space = ""
+        return True
+
     def _loop(self) -> None:
         flush_every = self.rc.flush_s
         rotate_bytes = self.rc.rotate_size_mb * 1e6
@@ -187,29 +238,47 @@ class McapRecorder:
                     item = None
                 if item is _STOP:
                     break
-                if item is not None:
-                    if self._writer is None:
-                        self._open()
-                    key, encoding, payload, log_ns, pub_ns = item
-                    try:
-                        self._writer.add_message(self._channel(key, encoding), log_time=log_ns,
-                                                 data=payload, publish_time=pub_ns)
-                        self.stats.written += 1
-                        dirty = True
-                    except Exception as e:  # one bad message must not end the recording
-                        self.stats.errors += 1
-                        if self.stats.errors <= 10 or self.stats.errors % 1000 == 0:
-                            log.warning("recorder: cannot write a message on %s: %s", key, e)
-                now = time.monotonic()
-                if now >= next_flush:
-                    if dirty and self._writer is not None:
-                        self._writer.flush()   # closes the chunk: readable after a crash
-                        os.fsync(self._file.fileno())
-                        dirty = False
-                        if self._file.tell() >= rotate_bytes or now - self._opened >= self.rc.rotate_s:
-                            self._finish()
-                    next_flush = now + flush_every
-        except Exception as e:  # disk full, file system gone: counted, and `alive` says so
+                if self.no_space:
+                    if item is not None:
+                        self.stats.dropped_no_space += 1
+                    now = time.monotonic()
+                    if now >= next_flush:
+                        next_flush = now + max(flush_every, 1.0)
+                        self._space_back()
+                    continue
+                try:
+                    if item is not None:
+                        if self._writer is None:
+                            self._open()
+                        key, encoding, payload, log_ns, pub_ns = item
+                        try:
+                            self._writer.add_message(self._channel(key, encoding), log_time=log_ns,
+                                                     data=payload, publish_time=pub_ns)
+                            self.stats.written += 1
+                            self._file_messages += 1
+                            dirty = True
+                        except OSError:
+                            raise
+                        except Exception as e:  # one bad message must not end the recording
+                            self.stats.errors += 1
+                            if self.stats.errors <= 10 or self.stats.errors % 1000 == 0:
+                                log.warning("recorder: cannot write a message on %s: %s", key, e)
+                    now = time.monotonic()
+                    if now >= next_flush:
+                        if dirty and self._writer is not None:
+                            self._writer.flush()   # closes the chunk: readable after a crash
+                            self._file.flush()
+                            os.fsync(self._file.fileno())
+                            dirty = False
+                            if self._file.tell() >= rotate_bytes or now - self._opened >= self.rc.rotate_s:
+                                self._finish()
+                        next_flush = now + flush_every
+                except OSError as e:
+                    if e.errno not in (errno.ENOSPC, errno.EDQUOT):
+                        raise
+                    dirty = False
+                    self._disk_full(e)
+        except Exception as e:  # file system gone: counted, and `alive` says so
             self.stats.errors += 1
             log.error("recorder: the writer stopped: %r", e)
         finally:
@@ -274,22 +343,62 @@ def read_mcap(path: str | Path, kinds: Iterable[type[Message]] | None = None) ->
                 log.warning("%s ends early (%s): a crash or a file still being written", f, e)
 
 
+def device_of(path: Path) -> str:
+    """The device (and mount point) a path is on, from /proc/self/mounts: what an operator
+    looks for when it is full."""
+    try:
+        p = Path(path).resolve()
+        dev = os.stat(p).st_dev
+        while p.parent != p and os.stat(p.parent).st_dev == dev:
+            p = p.parent
+        with open("/proc/self/mounts") as f:
+            for line in f:
+                fields = line.split()
+                if len(fields) > 1 and fields[1] == str(p):
+                    return f"{fields[0]} ({p})"
+        return str(p)
+    except OSError:
+        return str(path)
+
+
 # ----------------------------------------------------------------------------- runtime
 
 def record(cfg, bus, stop: threading.Event, out_dir: str, key_expr: str | None = None,
            duration_s: float | None = None) -> RecorderStats:
     """Record ``<prefix>/<key_expr>`` from ``bus`` into ``out_dir`` until ``stop``."""
-    rec = McapRecorder(out_dir, cfg.recorder, name=cfg.vehicle.name,
+    from gateway.schema import DriverHealth
+    from gateway.supervisor import ServiceEvent
+
+    def on_event(severity: int, text: str) -> None:
+        try:
+            bus.publish(ServiceEvent(t_s=time.time(), severity=severity, component="recorder",
+                                     event="disk_full" if severity <= 3 else "resumed", text=text[:50]))
+        except Exception as e:  # reporting must not stop the recording
+            log.warning("recorder: event not published: %s", e)
+
+    rec = McapRecorder(out_dir, cfg.recorder, name=cfg.vehicle.name, on_event=on_event,
                        metadata={"vehicle": cfg.vehicle.name, "config": cfg.source,
                                  "prefix": bus.prefix}).start()
     sub = bus.session.declare_subscriber(f"{bus.prefix}/{key_expr or cfg.recorder.key_expr}",
                                          rec.zenoh_handler)
     deadline = None if duration_s is None else time.monotonic() + duration_s
-    last = 0.0
+    last = next_health = 0.0
     try:
         while not stop.wait(0.2):
             if deadline is not None and time.monotonic() >= deadline:
                 break
+            if time.monotonic() >= next_health:
+                next_health = time.monotonic() + 1.0
+                st = rec.stats
+                try:
+                    bus.publish(DriverHealth(
+                        t_s=time.time(), driver="recorder", connected=rec.alive and not rec.no_space,
+                        frames_seen=st.received, published=st.written, gaps=0,
+                        rejects={"queue_full": st.dropped, "no_space": st.dropped_no_space, "errors": st.errors},
+                        last_error=f"no space left on {rec.no_space}" if rec.no_space else "",
+                        extra={"files": st.files}), name="recorder")
+                except Exception as e:
+                    log.debug("recorder health not published: %s", e)
             if not rec.alive:
                 # Return: `kambara record` exits 1 (stats.errors), the `run --record`
                 # component is restarted by the supervisor into a new file.

@@ -105,30 +105,43 @@ def _auth(cfg, rundir: Path) -> tuple[dict, dict]:
     return hub, child
 
 
+# Each component's own output on the bus: its heartbeat for the supervisor's hang watch.
+# (The simulated world's output is CAN frames and serial bytes, not on the bus: not watched.)
+PROGRESS_KEYS = {
+    "can": ("sensors/motionpak", "sensors/depth", "sensors/thrust", "health/can"),
+    "tcm2": ("sensors/tcm2", "health/tcm2"),
+    "estimator": ("state", "estimator/health"),
+    "bridge": ("health/mavlink",),
+    "recorder": ("health/recorder",),
+}
+
+
 def components(args, rundir: Path) -> list[Component]:
     comps: list[Component] = []
+    keys = PROGRESS_KEYS
     if args.record:
         comps.append(Component("recorder", "gateway.recorder:run_component",
-                               {"out_dir": str(Path(args.record).resolve())}, stop_last=True))
+                               {"out_dir": str(Path(args.record).resolve())}, stop_last=True,
+                               progress_keys=keys["recorder"]))
     if "estimator" not in args.without:
-        comps.append(Component("estimator", "gateway.estimator_service:run"))
+        comps.append(Component("estimator", "gateway.estimator_service:run", progress_keys=keys["estimator"]))
     if "bridge" not in args.without:
-        comps.append(Component("bridge", "gateway.mavlink.bridge:run"))
+        comps.append(Component("bridge", "gateway.mavlink.bridge:run", progress_keys=keys["bridge"]))
     if args.sim:
         wire, pty_link = str(rundir / "can-wire"), str(rundir / "tcm2")
         if "can" not in args.without:
-            comps.append(Component("can", "gateway.service:sim_can", {"wire": wire}))
+            comps.append(Component("can", "gateway.service:sim_can", {"wire": wire}, progress_keys=keys["can"]))
         comps.append(Component("world", "gateway.service:sim_world",
                                {"wire": wire, "tcm2_link": pty_link, "scenario": args.scenario,
                                 "seed": args.seed}, stop_last=True))
         if "tcm2" not in args.without:
             comps.append(Component("tcm2", "drivers.runner:run_tcm2", {"port": pty_link},
-                                   wait_for=pty_link))
+                                   wait_for=pty_link, progress_keys=keys["tcm2"]))
     else:
         if "can" not in args.without:
-            comps.append(Component("can", "drivers.runner:run_can"))
+            comps.append(Component("can", "drivers.runner:run_can", progress_keys=keys["can"]))
         if "tcm2" not in args.without:
-            comps.append(Component("tcm2", "drivers.runner:run_tcm2"))
+            comps.append(Component("tcm2", "drivers.runner:run_tcm2", progress_keys=keys["tcm2"]))
     return comps
 
 
@@ -223,9 +236,12 @@ def _run(args, cfg, tables, source, rundir: Path, stop: threading.Event) -> int:
                      hub_endpoint=hub_ep, child_zenoh_extra=child_extra, service_cfg=cfg.service,
                      log_format=args.log_format or cfg.service.log_format, publish=hub.publish,
                      sim=args.sim)
+    cut = len(hub.prefix) + 1
+    watch = hub.session.declare_subscriber(f"{hub.prefix}/**", lambda s: sup.observe(str(s.key_expr)[cut:]))
     try:
         sup.run(stop, args.duration)
     finally:
+        watch.undeclare()
         hub.close()
     log.info("stopped%s", "" if sup.clean_stop else " (a component had to be killed)")
     return EXIT_OK if sup.clean_stop else EXIT_KILLED

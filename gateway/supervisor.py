@@ -30,6 +30,15 @@ as :class:`ServiceHealth` at ``service.health_rate_hz``. A crashed component res
 after ``restart_backoff_s``, doubling per consecutive crash up to
 ``restart_backoff_max_s``; one that stayed up ``restart_stable_s`` starts over at the
 first delay. It is never given up on: on the vehicle a driver must keep trying.
+
+Liveness. A process can be alive and still do nothing: stopped (SIGSTOP, a debugger), or
+wedged in a read or a lock. Each component's own output on the hub is its heartbeat (its
+samples, states or its 1 Hz health report; :attr:`Component.progress_keys`, fed to
+:meth:`Supervisor.observe`): that shows it handled something, not only that it exists. One
+whose output was flowing (5 Hz or more) and stops for ``service.hang_fast_s``, or that is
+silent for ``service.hang_s`` (longer than a 1 Hz health report ever takes), is hung: it is
+killed (SIGKILL: a stopped process cannot take SIGTERM), reported as a ServiceEvent (the
+bridge forwards it as a STATUSTEXT) and started again at once.
 """
 from __future__ import annotations
 
@@ -45,6 +54,7 @@ import sys
 import threading
 import time
 import traceback
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Callable, ClassVar
 
@@ -59,6 +69,8 @@ STATUSTEXT_MAX = 50
 
 EXIT_STOPPED, EXIT_RAISED, EXIT_BAD_SPEC, EXIT_RETURNED = 0, 1, 2, 3
 EXIT_SPAWN_FAILED = 127   # (the supervisor's own record: the process never started)
+# Output "flowing": FAST_COUNT messages within FAST_COUNT / FAST_HZ seconds.
+FAST_COUNT, FAST_HZ = 10, 5.0
 
 
 # ----------------------------------------------------------------------------- messages
@@ -72,7 +84,7 @@ class ServiceEvent(Message):
     t_s: float                  # wall-clock time
     severity: int               # MAV_SEVERITY: 3 error (crash), 4 warning, 6 info
     component: str
-    event: str                  # started | exited | stopped | killed
+    event: str                  # started | exited | stopped | killed | hung
     text: str                   # <= 50 characters: fits one STATUSTEXT
     exit_code: int | None = None
     restarts: int = 0
@@ -130,6 +142,7 @@ class Component:
     wait_for: str | None = None         # a path that must exist first (the sim's TCM2 pty)
     wait_for_s: float = 10.0
     stop_last: bool = False             # SIGTERM in the second wave (see Supervisor.shutdown)
+    progress_keys: tuple[str, ...] = ()   # keys (under the prefix) of its output: its heartbeat
 
 
 @dataclass
@@ -143,6 +156,9 @@ class _Child:
     wait_deadline: float = 0.0          # waiting for spec.wait_for until then
     last_exit: int | None = None
     state: str = "pending"              # pending | waiting | running | backoff | stopped
+    last_progress: float | None = None  # monotonic time of its last output since it started
+    recent: deque = field(default_factory=lambda: deque(maxlen=FAST_COUNT))   # its last outputs' times
+    hangs: int = 0
 
 
 class Supervisor:
@@ -153,6 +169,7 @@ class Supervisor:
                  publish: Callable[[Message], None] | None = None, sim: bool = False,
                  env: dict[str, str] | None = None):
         self.children = {c.name: _Child(c) for c in components}
+        self._by_key = {k: self.children[c.name] for c in components for k in c.progress_keys}
         self._tables = config_tables
         self._source = config_source
         self._hub = hub_endpoint
@@ -187,7 +204,9 @@ class Supervisor:
         for name, c in self.children.items():
             running = c.proc is not None and c.proc.poll() is None
             comps[name] = {"state": c.state, "pid": c.proc.pid if running else None,
-                           "restarts": c.restarts,
+                           "restarts": c.restarts, "hangs": c.hangs,
+                           "progress_age_s": None if c.last_progress is None or not running
+                           else round(now - c.last_progress, 3),
                            "up_s": round(now - c.started_mono, 3) if running else 0.0,
                            "last_exit": c.last_exit}
         return ServiceHealth(t_s=time.time(), uptime_s=round(now - self._t0, 3), sim=self._sim,
@@ -213,6 +232,8 @@ class Supervisor:
         except BrokenPipeError:
             pass  # it died at once; poll() reports it
         child.proc, child.started_mono, child.state = proc, time.monotonic(), "running"
+        child.last_progress = None
+        child.recent.clear()
         if child.restarts:
             self._event(child, "started", "notice", f"{child.spec.name} restarted (#{child.restarts})")
         else:
@@ -241,14 +262,49 @@ class Supervisor:
                         child.spec.wait_for, child.spec.wait_for_s)
         self._spawn(child)
 
+    def observe(self, key: str) -> None:
+        """A message on ``key`` (under the prefix) arrived at the hub: its component's progress.
+        Called on a Zenoh thread; it only stores a time."""
+        child = self._by_key.get(key)
+        if child is not None and child.proc is not None:
+            now = time.monotonic()
+            child.last_progress = now
+            child.recent.append(now)
+
+    def _hung(self, child: _Child, now: float) -> float | None:
+        """How long a running child has made no progress, when that is a hang; else None."""
+        last = child.last_progress
+        if not child.spec.progress_keys or last is None:   # none yet: still starting
+            return None
+        r = child.recent
+        flowing = len(r) == r.maxlen and r[-1] - r[0] <= FAST_COUNT / FAST_HZ
+        silent = now - last
+        return silent if silent > (self._svc.hang_fast_s if flowing else self._svc.hang_s) else None
+
+    def _kill_hung(self, child: _Child, silent: float) -> None:
+        proc = child.proc
+        try:
+            proc.kill()   # SIGKILL: a stopped process cannot take SIGTERM
+        except ProcessLookupError:
+            pass
+        proc.wait()
+        child.hangs += 1
+        child.restarts += 1
+        child.last_exit, child.proc = proc.returncode, None
+        child.next_start, child.state = time.monotonic(), "backoff"   # at once: it did not crash
+        self._event(child, "hung", "error", f"{child.spec.name} hung {silent:.1f}s: killed, restarting",
+                    proc.returncode)
+
     def step(self) -> None:
-        """One pass: reap exits, start what is due."""
+        """One pass: reap exits, kill the hung, start what is due."""
         now = time.monotonic()
         for child in self.children.values():
             if child.proc is not None:
                 code = child.proc.poll()
                 if code is not None:
                     self._on_exit(child, code)
+                elif (silent := self._hung(child, now)) is not None:
+                    self._kill_hung(child, silent)
             elif now >= child.next_start:
                 self._start_due(child, now)
 

@@ -138,15 +138,16 @@ def test_offer_never_blocks_the_data_path(cfg, tmp_path):
 
 
 def test_a_writer_that_fails_is_counted_and_ends_the_recording(cfg, tmp_path):
-    # Disk full when the file opens: the writer thread used to die with errors == 0 and
-    # record() went on "recording" nothing, so `run --record` never restarted it.
+    # The file system failing when the file opens (not a full disk, which the recorder waits
+    # out: tests/test_recorder_full_disk.py): the writer thread used to die with errors == 0
+    # and record() went on "recording" nothing, so `run --record` never restarted it.
     import errno
     import threading
 
     from gateway import recorder as recorder_mod
 
     def no_space(self):
-        raise OSError(errno.ENOSPC, "No space left on device")
+        raise OSError(errno.EIO, "Input/output error")
 
     class _Sub:
         def undeclare(self):

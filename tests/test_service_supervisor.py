@@ -136,3 +136,55 @@ def test_stop_is_bounded_and_reports_the_killed(cfg, hub):
     assert sup.clean_stop is False
     assert [e.component for e in sup.events if e.event == "killed"] == ["wedged"]
     assert sup.children["ok"].last_exit == 0 and sup.children["wedged"].last_exit == -signal.SIGKILL
+
+
+def test_a_stopped_component_is_caught_as_hung_and_restarted(cfg, hub):
+    """SIGSTOP (a hang: the process is there, its output is not). A 50 Hz component is
+    killed within 2 s and publishing again within 3 s; a 1 Hz one (health only) is never
+    mistaken for hung, and caught within service.hang_s once it is stopped."""
+    bus, _ = hub
+    col = Collector(bus)
+    sup = _supervisor(cfg, hub, [
+        Component("a", "service_components:ticker", {"name": "a"}, progress_keys=("health/a",)),
+        Component("slow", "service_components:ticker", {"name": "slow", "rate_hz": 1.0},
+                  progress_keys=("health/slow",))], restart_backoff_s=0.2)
+    cut = len(bus.prefix) + 1
+    watch = bus.session.declare_subscriber(f"{bus.prefix}/**", lambda s: sup.observe(str(s.key_expr)[cut:]))
+    stop = threading.Event()
+    t = threading.Thread(target=sup.run, args=(stop,))
+    t.start()
+    stopped = []
+    try:
+        assert _wait(lambda: sum(m.driver == "slow" for _, m in col.health) >= 5, 20)   # 5 s at 1 Hz
+        assert not [e for e in sup.events if e.event == "hung"]
+        pid = sup.health().components["a"]["pid"]
+        os.kill(pid, signal.SIGSTOP)
+        stopped.append(pid)
+        t_stop = time.monotonic()
+        assert _wait(lambda: any(e.event == "hung" and e.component == "a" for e in sup.events), 5)
+        t_hung = time.monotonic()
+        assert _wait(lambda: any(m.driver == "a" and m.extra["pid"] != pid and t > t_stop
+                                 for t, m in col.health), 5)
+        t_back = min(t for t, m in col.health if m.driver == "a" and m.extra["pid"] != pid and t > t_stop)
+        slow_pid = sup.health().components["slow"]["pid"]
+        os.kill(slow_pid, signal.SIGSTOP)
+        stopped.append(slow_pid)
+        t_slow = time.monotonic()
+        assert _wait(lambda: any(e.event == "hung" and e.component == "slow" for e in sup.events), 5)
+        t_slow_hung = time.monotonic()
+    finally:
+        stop.set()
+        t.join(5)
+        watch.undeclare()
+        for p in stopped:   # a stopped process left over would never die on SIGTERM
+            try:
+                os.kill(p, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+    (ev,) = [e for e in sup.events if e.event == "hung" and e.component == "a"]
+    assert ev.severity == 3 and ev.exit_code == -signal.SIGKILL and len(ev.text) <= 50
+    assert t_hung - t_stop < 2.0, t_hung - t_stop
+    assert t_back - t_stop < 3.0, t_back - t_stop
+    # silent hang_s after its last report, which came up to 1 s before the stop
+    assert cfg.service.hang_s - 1.1 < t_slow_hung - t_slow < cfg.service.hang_s + 0.3
+    assert sup.children["a"].hangs == 1 and sup.health().components["a"]["hangs"] == 1
