@@ -44,7 +44,7 @@ from collections import deque
 from ekf.estimator import Estimator, warm_up
 from gateway.config import Config
 from gateway.mavlink.messages import ParamChange
-from gateway.mavlink.params import apply_change
+from gateway.mavlink.params import DEFS, apply_change
 from gateway.schema import DepthSample, MotionPakSample, Tcm2Sample, ThrustSample
 from gateway.validation import Limits, Rejections, implausible, stale_or_future
 
@@ -52,6 +52,7 @@ log = logging.getLogger(__name__)
 INPUTS = (MotionPakSample, DepthSample, Tcm2Sample, ThrustSample)
 HEALTH_PERIOD_S = 1.0
 QUARANTINE_ORDER = (ThrustSample, DepthSample, Tcm2Sample)
+MAVLINK_KEYS = frozenset((d.name, d.key) for d in DEFS if not d.readonly)
 
 
 class EstimatorService:
@@ -80,6 +81,11 @@ class EstimatorService:
         self.bus.subscribe(ParamChange, self.inbox.put)
 
     def apply_param(self, change) -> None:
+        # Only the MAVLink parameters may change live (the hub lets only the bridge publish
+        # them; this is the second check, for a hub without it or a bridge gone wrong).
+        if (change.name, change.key) not in MAVLINK_KEYS:
+            self.rejections.add("params", "not_a_mavlink_parameter", f"{change.name} ({change.key})")
+            return
         try:
             cfg = apply_change(self.cfg, change)
         except Exception as e:  # the bridge validated it; a stale or foreign key is logged only

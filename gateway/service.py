@@ -116,6 +116,36 @@ PROGRESS_KEYS = {
 }
 
 
+# Links of anything outside this machine's components (which reach the hub on its Unix socket).
+TETHER_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "serial", "unixpipe", "vsock")
+# Only the bridge publishes parameter changes (the keys exposed as MAVLink parameters;
+# the estimator checks that too: gateway/estimator_service.py).
+PARAM_WRITERS = ("bridge",)
+
+
+def bus_authority(prefix: str, comps: list[Component]) -> dict:
+    """The hub's Zenoh access control: puts on <prefix>/params are refused from every session
+    but the bridge's, told apart by the Zenoh id the supervisor gives each component (one
+    per run, kept across restarts), and from every link that is not the hub's Unix socket
+    (the tether, a surface tool), whatever id such a peer claims."""
+    for c in comps:
+        c.zenoh_extra = {**c.zenoh_extra, "id": _zenoh_id()}
+    others = [c.zenoh_extra["id"] for c in comps if c.name not in PARAM_WRITERS]
+    subjects = [{"id": "tether", "link_protocols": list(TETHER_PROTOCOLS)}]
+    if others:
+        subjects.append({"id": "components", "zids": others})
+    return {"enabled": True, "default_permission": "allow",
+            "rules": [{"id": "params", "permission": "deny", "flows": ["ingress"], "messages": ["put", "delete"],
+                       "key_exprs": [f"{prefix}/params", f"{prefix}/params/**"]}],
+            "subjects": subjects,
+            "policies": [{"rules": ["params"], "subjects": [s["id"] for s in subjects]}]}
+
+
+def _zenoh_id() -> str:
+    """A random Zenoh id (hex; Zenoh refuses a leading zero)."""
+    return "%x" % (secrets.randbits(127) | 1 << 127)
+
+
 def components(args, rundir: Path) -> list[Component]:
     comps: list[Component] = []
     keys = PROGRESS_KEYS
@@ -223,6 +253,8 @@ def run(args) -> int:
 def _run(args, cfg, tables, source, rundir: Path, stop: threading.Event) -> int:
     from gateway.bus import Bus
     hub_extra, child_extra = _auth(cfg, rundir)
+    comps = components(args, rundir)
+    hub_extra["access_control"] = bus_authority(cfg.zenoh.prefix, comps)
     hub_ep = f"unixsock-stream/{rundir / 'hub.sock'}"
     try:
         hub = Bus.open(cfg.zenoh, listen=[*cfg.zenoh.listen, hub_ep], extra=hub_extra)
@@ -232,7 +264,7 @@ def _run(args, cfg, tables, source, rundir: Path, stop: threading.Event) -> int:
     log.info("gateway %s%s: Zenoh on %s (prefix %s), MAVLink to %s", cfg.vehicle.name,
              " (sim)" if args.sim else "", list(cfg.zenoh.listen), cfg.zenoh.prefix,
              list(cfg.mavlink.endpoints))
-    sup = Supervisor(components(args, rundir), config_tables=tables, config_source=source,
+    sup = Supervisor(comps, config_tables=tables, config_source=source,
                      hub_endpoint=hub_ep, child_zenoh_extra=child_extra, service_cfg=cfg.service,
                      log_format=args.log_format or cfg.service.log_format, publish=hub.publish,
                      sim=args.sim)

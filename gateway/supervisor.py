@@ -143,6 +143,7 @@ class Component:
     wait_for_s: float = 10.0
     stop_last: bool = False             # SIGTERM in the second wave (see Supervisor.shutdown)
     progress_keys: tuple[str, ...] = ()   # keys (under the prefix) of its output: its heartbeat
+    zenoh_extra: dict[str, Any] = field(default_factory=dict)   # its own session settings (its Zenoh id)
 
 
 @dataclass
@@ -216,7 +217,7 @@ class Supervisor:
     def _spawn(self, child: _Child) -> None:
         spec = {"name": child.spec.name, "target": child.spec.target, "kwargs": child.spec.kwargs,
                 "config": self._tables, "source": self._source, "hub": self._hub,
-                "zenoh_extra": self._child_extra, "log_format": self._log_format,
+                "zenoh_extra": {**self._child_extra, **child.spec.zenoh_extra}, "log_format": self._log_format,
                 "log_level": logging.getLogger().getEffectiveLevel(), "parent": os.getpid()}
         try:
             proc = subprocess.Popen([sys.executable, "-m", "gateway.supervisor", child.spec.name],
