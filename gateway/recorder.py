@@ -207,10 +207,11 @@ class McapRecorder:
                 except (OSError, ValueError):
                     pass
         self.stats.disk_full += 1
-        self.no_space = device_of(self.out_dir)
+        device, mount = device_of(self.out_dir)
+        self.no_space = f"{device} ({mount})"
         log.error("recording stopped: no space left on %s (%s); waiting for %.0f MB free", self.no_space,
                   os.strerror(e.errno), self.rc.min_free_mb)
-        self._on_event(2, f"recording stopped: no space left on {self.no_space}")
+        self._on_event(2, f"recording stopped: no space left on {device}")
 
     def _space_back(self) -> bool:
         try:
@@ -343,9 +344,9 @@ def read_mcap(path: str | Path, kinds: Iterable[type[Message]] | None = None) ->
                 log.warning("%s ends early (%s): a crash or a file still being written", f, e)
 
 
-def device_of(path: Path) -> str:
-    """The device (and mount point) a path is on, from /proc/self/mounts: what an operator
-    looks for when it is full."""
+def device_of(path: Path) -> tuple[str, str]:
+    """(device, mount point) of a path, from /proc/self/mounts: what an operator looks for
+    when it is full."""
     try:
         p = Path(path).resolve()
         dev = os.stat(p).st_dev
@@ -355,10 +356,10 @@ def device_of(path: Path) -> str:
             for line in f:
                 fields = line.split()
                 if len(fields) > 1 and fields[1] == str(p):
-                    return f"{fields[0]} ({p})"
-        return str(p)
+                    return fields[0], str(p)
+        return str(p), str(p)
     except OSError:
-        return str(path)
+        return str(path), str(path)
 
 
 # ----------------------------------------------------------------------------- runtime

@@ -25,11 +25,11 @@ def test_a_full_disk_is_one_event_and_recording_resumes(tmp_path):
     assert p.returncode == 0, p.stderr
     r = json.loads(p.stdout.splitlines()[-1])
     texts = [t for _, t, _ in r["events"]]
-    assert texts == [f"recording stopped: no space left on tmpfs ({d})", "recording resumed"], texts
+    assert texts == ["recording stopped: no space left on tmpfs", "recording resumed"], texts
     assert r["events"][0][0] == 2 and r["alive"] and r["stats"]["disk_full"] == 1
     assert r["stats"]["dropped_no_space"] >= 400                  # counted while full
     assert all(n > 0 for _, n in r["files"].values())             # no file without a message
     assert len(r["files"]) == len(r["files_when_full"])          # one freed, one new after
     assert set(r["files"]) - set(r["files_when_full"])            # the new one
     written = sum(n for _, n in r["files"].values())
-    assert written > 50 and r["stats"]["written"] >= written
+    assert written >= 50 and r["stats"]["written"] >= written     # the 50 offered after it resumed, at least
