@@ -31,6 +31,11 @@ the filter is reset. ``reset_storm_n`` resets within ``reset_storm_window_s`` me
 the checks let through still breaks the filter: the inputs are set aside one at a time
 (thrust, then depth, then TCM2; the MotionPak drives the state and is never set aside) until
 the resets stop, each for ``quarantine_s``, reported in EstimatorHealth.quarantined.
+
+Restarts. Given a checkpoint file (``kambara run`` gives one), the state is written there
+every second and a new process resumes from it (gateway/checkpoint.py): position, heading
+and biases continue, their sds grown for the gap, and the restart counts as a reset.
+EstimatorHealth.started says which: a resume and its gap, or a cold start and why.
 """
 from __future__ import annotations
 
@@ -58,8 +63,11 @@ MAVLINK_KEYS = frozenset((d.name, d.key) for d in DEFS if not d.readonly)
 class EstimatorService:
     """The service's state, separated from ``run`` so tests can drive it step by step."""
 
-    def __init__(self, cfg: Config, bus, clock=time.time):
+    def __init__(self, cfg: Config, bus, clock=time.time, checkpoint_file: str = ""):
         self.cfg, self.bus, self.clock = cfg, bus, clock
+        self.checkpoint_file = checkpoint_file
+        self._resume_pending = True
+        self.started = ""
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
         self.est = Estimator(cfg, on_state=self._on_row)
         self.limits = Limits.from_config(cfg)
@@ -163,7 +171,38 @@ class EstimatorService:
 
     # ------------------------------------------------------------------ the state
 
+    def _start(self) -> bool:
+        """The filter's first start: resume from the checkpoint if there is one to resume
+        from. True when it did (the start's own row, at the origin, is then not published)."""
+        self._resume_pending = False
+        from gateway import checkpoint
+        if not self.checkpoint_file:
+            self.started = "cold start (no checkpoint file)"
+            return False
+        ck, why = checkpoint.load(self.checkpoint_file, self.est.ekf.t, self.cfg.service.checkpoint_max_age_s)
+        if ck is not None:
+            why = checkpoint.resume(self.est, ck, self.cfg)
+        if ck is None or not why.startswith("resumed"):
+            self.started = f"cold start: {why}"
+            log.warning("estimator: %s", self.started)
+            return False
+        self.started = why
+        self._resets_seen = self.est._counts.resets   # the restart is one reset, not a storm
+        log.warning("estimator: %s (resets %d)", why, self.est._counts.resets)
+        return True
+
+    def save_checkpoint(self) -> None:
+        if not self.checkpoint_file:
+            return
+        from gateway import checkpoint
+        try:
+            checkpoint.save(self.est, self.checkpoint_file)
+        except OSError as e:
+            self._error(f"checkpoint not written to {self.checkpoint_file}: {e}")
+
     def _on_row(self, row) -> None:
+        if self._resume_pending and self.est.initialised and self._start():
+            return
         msg = self.est.vehicle_state()
         if msg is None:
             return
@@ -224,16 +263,18 @@ class EstimatorService:
         h.input_rejected = dict(self.rejections.counts)
         h.quarantined = sorted(k.KIND for k in self.quarantine)
         h.invalid_states = self.invalid_states
+        h.started = self.started
         try:
             self.bus.publish(h)
         except Exception as e:
             self._error(f"health publish failed: {e}")
 
 
-def run(cfg: Config, bus, stop: threading.Event) -> None:
-    """Run the estimator service on ``bus`` until ``stop`` is set."""
+def run(cfg: Config, bus, stop: threading.Event, checkpoint: str = "") -> None:
+    """Run the estimator service on ``bus`` until ``stop`` is set (``checkpoint``: the file
+    to keep its state in and resume from, gateway/checkpoint.py)."""
     warm_up(cfg)   # the kernels loaded before the first sample, not while samples queue
-    svc = EstimatorService(cfg, bus)
+    svc = EstimatorService(cfg, bus, checkpoint_file=checkpoint)
     token = None
     try:
         token = bus.liveliness_token("estimator")
@@ -254,6 +295,7 @@ def run(cfg: Config, bus, stop: threading.Event) -> None:
                 pass
             if time.monotonic() >= next_health:
                 svc.publish_health()
+                svc.save_checkpoint()
                 next_health += HEALTH_PERIOD_S
     finally:
         svc.keep_compass()

@@ -332,6 +332,7 @@ class EstimatorHealth(Message):
     input_rejected: dict[str, int] = field(default_factory=dict)  # refused at the edge: "<kind>/<reason>" -> count
     quarantined: list[str] = field(default_factory=list)   # inputs set aside after a reset storm
     invalid_states: int = 0             # states published with valid = False
+    started: str = ""                   # how this process started: resumed from a checkpoint, or cold and why
 
 
 KINDS: dict[str, type[Message]] = {

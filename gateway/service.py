@@ -154,7 +154,11 @@ def components(args, rundir: Path) -> list[Component]:
                                {"out_dir": str(Path(args.record).resolve())}, stop_last=True,
                                progress_keys=keys["recorder"]))
     if "estimator" not in args.without:
-        comps.append(Component("estimator", "gateway.estimator_service:run", progress_keys=keys["estimator"]))
+        # systemd's StateDirectory= keeps it across service restarts; else across this run's
+        comps.append(Component("estimator", "gateway.estimator_service:run",
+                               {"checkpoint": str(Path(os.environ.get("STATE_DIRECTORY") or rundir)
+                                                  / "estimator-checkpoint.npz")},
+                               progress_keys=keys["estimator"]))
     if "bridge" not in args.without:
         comps.append(Component("bridge", "gateway.mavlink.bridge:run", progress_keys=keys["bridge"]))
     if args.sim:

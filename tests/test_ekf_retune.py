@@ -50,14 +50,14 @@ def test_param_change_on_zenoh_is_applied_by_the_service(cfg, zenoh_pair):
     svc.subscribe()
     time.sleep(0.3)
     a.publish(_change("estimator.gate_probability", 0.995, "KMB_EST_GATE_P"))
-    a.publish(_change("estimator.no_such_key", 1.0))  # refused, counted, not fatal
+    a.publish(_change("estimator.no_such_key", 1.0))  # not a MAVLink parameter: refused, counted, not fatal
     deadline = time.time() + 5.0
-    while svc.params_applied + svc.errors < 2 and time.time() < deadline:
+    while svc.params_applied + svc.rejections.total() < 2 and time.time() < deadline:
         try:
             svc.handle(svc.inbox.get(timeout=0.1))
         except Exception:
             pass
-    assert svc.params_applied == 1 and svc.errors == 1
+    assert svc.params_applied == 1 and svc.rejections.counts["params/not_a_mavlink_parameter"] == 1
     assert svc.est.ekf.gate_p == 0.995 and svc.cfg.estimator.gate_probability == 0.995
 
 

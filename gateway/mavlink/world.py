@@ -73,6 +73,7 @@ class World:
         self._state_lost = False
         self._state_invalid = ""
         self._quarantined: list[str] = []
+        self._started = ""
         self._mode: str | None = None
         self._resets: int | None = None
         self._thrusters: str | None = None
@@ -108,6 +109,10 @@ class World:
             self.events.append((mav.MAV_SEVERITY_CRITICAL, f"Estimator quarantined {name} input") if name in
                                msg.quarantined else (mav.MAV_SEVERITY_NOTICE, f"Estimator takes {name} again"))
         self._quarantined = list(msg.quarantined)
+        if msg.started and msg.started != self._started:
+            self.events.append((mav.MAV_SEVERITY_NOTICE if msg.started.startswith("resumed") else
+                                mav.MAV_SEVERITY_WARNING, f"Estimator {msg.started}"[:50]))
+        self._started = msg.started
         self.estimator, self.estimator_rx = msg, now
 
     def on_driver(self, msg: DriverHealth, now: float) -> None:
