@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from collections import Counter
 from dataclasses import dataclass, field
 
@@ -131,6 +132,7 @@ class Estimator:
         self.row: tuple | None = None
         self._es[cv.S_SD_AGE] = self._ec[cv.C_SD_EVERY]   # the first row computes the Euler sds
         self._row_buf = np.zeros((1, len(STATE_COLUMNS)))   # the row of on_state, before its tuple
+        self._reset_logged_at, self._reset_logged_n = -math.inf, 0
 
     # ------------------------------------------------------------------ input
 
@@ -381,7 +383,12 @@ class Estimator:
         gravity, heading from the next field, biases and horizontal position kept)."""
         self._counts.resets += 1
         self._counts.last_reset_reason = reason
-        log.warning("estimator reset: %s", reason)
+        # at most a line a second: a bad input can reset it at the IMU rate until it is set aside
+        now = time.monotonic()
+        if now - self._reset_logged_at >= 1.0:
+            more = self._counts.resets - self._reset_logged_n - 1
+            log.warning("estimator reset: %s%s", reason, f" ({more} more since the last report)" if more else "")
+            self._reset_logged_at, self._reset_logged_n = now, self._counts.resets
         self.initialised = False
         self._es[cv.S_STILL] = 0.0
 

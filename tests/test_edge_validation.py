@@ -209,3 +209,25 @@ def test_a_reset_storm_quarantines_the_aiding_inputs_one_at_a_time(cfg):
     assert svc.quarantine == {}
     svc.receive(dataclasses.replace(thrust, t_s=clock[0]))
     assert not svc.inbox.empty()
+
+
+def test_reset_and_rejection_warnings_are_rate_limited(cfg, caplog):
+    """A reset or a refusal at the IMU rate is a counter each, not a log line each."""
+    import logging
+
+    from ekf.estimator import Estimator
+    svc, samples, clock = _service(cfg, duration_s=0.5)
+    caplog.set_level(logging.WARNING)
+    caplog.clear()
+    est = Estimator(cfg, on_state=lambda row: None)
+    for _ in range(300):
+        est.reset("test")
+        svc.receive(dataclasses.replace(samples[-1], t_s=clock[0] + 1e6))
+    time.sleep(1.05)
+    est.reset("test")
+    assert est.counts.resets == 301 and svc.rejections.total() == 300
+    texts = [r.getMessage() for r in caplog.records]
+    assert len(texts) == 3, texts      # the first reset, the first refusal, the reset a second on
+    assert texts.count("estimator reset: test") == 1
+    assert "estimator reset: test (299 more since the last report)" in texts
+    assert sum("time_future" in t for t in texts) == 1
