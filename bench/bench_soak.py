@@ -49,19 +49,20 @@ def _reexec_in_namespace(args) -> int:
 
 
 class Totals:
-    """Counters of a component that restarts from zero: summed over its lives."""
+    """Counters of the estimator, which restarts from zero: the last report of each life
+    (told apart by EstimatorHealth.started, which names its start and its gap), summed."""
 
     def __init__(self):
-        self.done: Counter = Counter()
-        self.life: dict = {}
+        self.lives: dict[str, dict] = {}
 
-    def update(self, now: dict) -> None:
-        if any(now.get(k, 0) < v for k, v in self.life.items()):   # a new process
-            self.done.update(self.life)
-        self.life = dict(now)
+    def update(self, life: str, now: dict) -> None:
+        self.lives[life] = dict(now)
 
     def total(self) -> Counter:
-        return self.done + Counter(self.life)
+        out: Counter = Counter()
+        for counts in self.lives.values():
+            out.update(counts)
+        return out
 
 
 class Monitor:
@@ -74,7 +75,8 @@ class Monitor:
         self.worst_age = 0.0
         self.last_state_rx = None
         self.longest_gap = (0.0, 0.0)          # s without a current state, at (bench time)
-        self.rejected, self.resets = Totals(), Totals()
+        self.rejected = Totals()
+        self.resets = {"resets": 0, "invalid_states": Totals()}
         self.events: list = []
         self.service = None
         self.rss: dict[str, int] = defaultdict(int)
@@ -100,8 +102,9 @@ class Monitor:
 
     def on_estimator(self, h) -> None:
         with self.lock:
-            self.rejected.update(h.input_rejected)
-            self.resets.update({"resets": h.resets, "invalid_states": h.invalid_states})
+            self.rejected.update(h.started, h.input_rejected)
+            self.resets["resets"] = max(self.resets["resets"], h.resets)   # a resume carries the count on
+            self.resets["invalid_states"].update(h.started, {"n": h.invalid_states})
 
     def on_service(self, h) -> None:
         with self.lock:
@@ -285,8 +288,8 @@ def report(mon: Monitor, gcs: Gcs, injected: Counter, hang_caught, done_faults, 
         print(f"{m:6d}  {n:6d}  {age:11.3f}")
     print(f"\nworst state age {mon.worst_age:.3f} s; longest time without a current state "
           f"{mon.longest_gap[0]:.2f} s (at {mon.longest_gap[1]:.0f} s)")
-    r = mon.resets.total()
-    print(f"estimator resets {r['resets']}, invalid states {r['invalid_states']}")
+    print(f"estimator resets {mon.resets['resets']} (a resume after a restart counts as one), "
+          f"invalid states {mon.resets['invalid_states'].total()['n']}")
     comps = mon.service.components if mon.service else {}
     print("\ncomponent   restarts  hangs  max RSS MB")
     for name in COMPONENTS:
