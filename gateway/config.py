@@ -271,6 +271,9 @@ class Service:
     stop_timeout_s: float = param(0.1, 1.8)           # SIGTERM to SIGKILL (whole stop < 2 s)
     health_rate_hz: float = param(0.1, 10.0)
     log_format: str                          # text | json (one JSON object a line)
+    hang_fast_s: float = param(0.1, 60.0)    # output that flowed stops this long: hung, restarted
+    hang_s: float = param(1.1, 600.0)        # no output at all (not even 1 Hz health) this long: hung
+    checkpoint_max_age_s: float = param(0.0, 86400.0)  # an older estimator checkpoint is not resumed from
 
 
 @dataclass(frozen=True)
@@ -282,6 +285,7 @@ class Recorder:
     flush_s: float = param(0.05, 1.0)        # chunk flushed and fsynced: a crash loses < this
     queue_max: int = param(10, 10_000_000)   # messages; beyond it they are dropped and counted
     compression: str                         # zstd | lz4 | none
+    min_free_mb: float = param(0.0, 1e6)     # after a full disk, recording resumes with this much free
 
 
 @dataclass(frozen=True)
@@ -299,6 +303,20 @@ class Tether:
 
 
 @dataclass(frozen=True)
+class Validation:
+    """What a receiver refuses (gateway/validation.py) and how the estimator service
+    defends the state (gateway/estimator_service.py)."""
+    sample_future_s: float = param(0.01, 3600.0)   # a sensor time further ahead of the clock is refused
+    sample_past_s: float = param(0.1, 3600.0)      # ... and one further behind
+    reset_storm_n: int = param(2, 1000)            # this many resets within
+    reset_storm_window_s: float = param(0.1, 3600.0)  # this long: an input is bad, quarantine it
+    quarantine_s: float = param(1.0, 86400.0)      # an input set aside this long, then tried again
+    max_speed_m_s: float = param(0.1, 1000.0)      # a state faster than this is published invalid
+    max_range_m: float = param(1.0, 1e7)           # ... and one further than this from the origin
+    max_state_age_s: float = param(0.01, 60.0)     # surface tools: a state older (by its t_s) is stale
+
+
+@dataclass(frozen=True)
 class Config:
     vehicle: Vehicle
     thrusters: Thrusters
@@ -313,6 +331,7 @@ class Config:
     service: Service
     recorder: Recorder
     tether: Tether
+    validation: Validation
     source: str = ""  # where it was loaded from (not a TOML key)
 
     def replace(self, **sections: Any) -> "Config":
@@ -414,9 +433,13 @@ def load_raw(path: str | Path, _seen: tuple[Path, ...] = ()) -> dict:
     if p.resolve() in _seen:
         raise ConfigError(f"{p}: 'extends' loops back to itself")
     try:
-        data = tomllib.loads(p.read_text())
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise ConfigError(f"configuration file not found: {p}") from None
+    except UnicodeDecodeError as e:   # TOML is UTF-8
+        raise ConfigError(f"{p}: not UTF-8 text (byte 0x{e.object[e.start]:02x} at offset {e.start})") from None
+    except (IsADirectoryError, PermissionError) as e:
+        raise ConfigError(f"{p}: cannot read the configuration ({e.strerror})") from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{p}: {e}") from None
     parent = data.pop("extends", None)

@@ -40,6 +40,7 @@ import threading
 import time
 from pathlib import Path
 
+from gateway.cli import finite_float
 from gateway.config import ConfigError, from_dict, load_raw, _merge, _resolve, NOMINAL
 from gateway.supervisor import Component, Supervisor, configure_logging
 
@@ -52,7 +53,7 @@ COMPONENTS = ("can", "tcm2", "estimator", "bridge")
 def add_arguments(p) -> None:
     p.add_argument("--config", help="vehicle configuration (default: the nominal kambara)")
     p.add_argument("--sim", action="store_true", help="the simulator's hardware emulators as the hardware")
-    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    p.add_argument("--duration", type=finite_float, metavar="S", help="stop after S seconds")
     p.add_argument("--record", metavar="DIR", help="also record everything to MCAP files in DIR")
     p.add_argument("--zenoh-listen", action="append", metavar="EP",
                    help="Zenoh listen endpoint (repeatable; replaces zenoh.listen / service.sim_listen)")
@@ -104,30 +105,77 @@ def _auth(cfg, rundir: Path) -> tuple[dict, dict]:
     return hub, child
 
 
+# Each component's own output on the bus: its heartbeat for the supervisor's hang watch.
+# (The simulated world's output is CAN frames and serial bytes, not on the bus: not watched.)
+PROGRESS_KEYS = {
+    "can": ("sensors/motionpak", "sensors/depth", "sensors/thrust", "health/can"),
+    "tcm2": ("sensors/tcm2", "health/tcm2"),
+    "estimator": ("state", "estimator/health"),
+    "bridge": ("health/mavlink",),
+    "recorder": ("health/recorder",),
+}
+
+
+# Links of anything outside this machine's components (which reach the hub on its Unix socket).
+TETHER_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "serial", "unixpipe", "vsock")
+# Only the bridge publishes parameter changes (the keys exposed as MAVLink parameters;
+# the estimator checks that too: gateway/estimator_service.py).
+PARAM_WRITERS = ("bridge",)
+
+
+def bus_authority(prefix: str, comps: list[Component]) -> dict:
+    """The hub's Zenoh access control: puts on <prefix>/params are refused from every session
+    but the bridge's, told apart by the Zenoh id the supervisor gives each component (one
+    per run, kept across restarts), and from every link that is not the hub's Unix socket
+    (the tether, a surface tool), whatever id such a peer claims."""
+    for c in comps:
+        c.zenoh_extra = {**c.zenoh_extra, "id": _zenoh_id()}
+    others = [c.zenoh_extra["id"] for c in comps if c.name not in PARAM_WRITERS]
+    subjects = [{"id": "tether", "link_protocols": list(TETHER_PROTOCOLS)}]
+    if others:
+        subjects.append({"id": "components", "zids": others})
+    return {"enabled": True, "default_permission": "allow",
+            "rules": [{"id": "params", "permission": "deny", "flows": ["ingress"], "messages": ["put", "delete"],
+                       "key_exprs": [f"{prefix}/params", f"{prefix}/params/**"]}],
+            "subjects": subjects,
+            "policies": [{"rules": ["params"], "subjects": [s["id"] for s in subjects]}]}
+
+
+def _zenoh_id() -> str:
+    """A random Zenoh id (hex; Zenoh refuses a leading zero)."""
+    return "%x" % (secrets.randbits(127) | 1 << 127)
+
+
 def components(args, rundir: Path) -> list[Component]:
     comps: list[Component] = []
+    keys = PROGRESS_KEYS
     if args.record:
         comps.append(Component("recorder", "gateway.recorder:run_component",
-                               {"out_dir": str(Path(args.record).resolve())}, stop_last=True))
+                               {"out_dir": str(Path(args.record).resolve())}, stop_last=True,
+                               progress_keys=keys["recorder"]))
     if "estimator" not in args.without:
-        comps.append(Component("estimator", "gateway.estimator_service:run"))
+        # systemd's StateDirectory= keeps it across service restarts; else across this run's
+        comps.append(Component("estimator", "gateway.estimator_service:run",
+                               {"checkpoint": str(Path(os.environ.get("STATE_DIRECTORY") or rundir)
+                                                  / "estimator-checkpoint.npz")},
+                               progress_keys=keys["estimator"]))
     if "bridge" not in args.without:
-        comps.append(Component("bridge", "gateway.mavlink.bridge:run"))
+        comps.append(Component("bridge", "gateway.mavlink.bridge:run", progress_keys=keys["bridge"]))
     if args.sim:
         wire, pty_link = str(rundir / "can-wire"), str(rundir / "tcm2")
         if "can" not in args.without:
-            comps.append(Component("can", "gateway.service:sim_can", {"wire": wire}))
+            comps.append(Component("can", "gateway.service:sim_can", {"wire": wire}, progress_keys=keys["can"]))
         comps.append(Component("world", "gateway.service:sim_world",
                                {"wire": wire, "tcm2_link": pty_link, "scenario": args.scenario,
                                 "seed": args.seed}, stop_last=True))
         if "tcm2" not in args.without:
             comps.append(Component("tcm2", "drivers.runner:run_tcm2", {"port": pty_link},
-                                   wait_for=pty_link))
+                                   wait_for=pty_link, progress_keys=keys["tcm2"]))
     else:
         if "can" not in args.without:
-            comps.append(Component("can", "drivers.runner:run_can"))
+            comps.append(Component("can", "drivers.runner:run_can", progress_keys=keys["can"]))
         if "tcm2" not in args.without:
-            comps.append(Component("tcm2", "drivers.runner:run_tcm2"))
+            comps.append(Component("tcm2", "drivers.runner:run_tcm2", progress_keys=keys["tcm2"]))
     return comps
 
 
@@ -151,6 +199,36 @@ def with_kept_compass(tables: dict, cfg):
     return kept, new
 
 
+def check_mavlink_endpoints(cfg) -> None:
+    """Refuse an endpoint the bridge could never open (it would crash-loop while the service
+    looked healthy), and warn when one reaches past this machine without signing: any sender
+    that claims a ground station's system id may then command the vehicle and set its
+    parameters (README, "MAVLink trust")."""
+    from gateway.mavlink.links import EndpointError, parse_endpoint
+    open_to = []
+    for ep in cfg.mavlink.endpoints:
+        try:
+            kind, host, _ = parse_endpoint(ep)
+        except EndpointError as e:
+            raise ConfigError(f"mavlink.endpoints: {e}") from None
+        if kind == "serial" or not _loopback(host):
+            open_to.append(ep)
+    if open_to and not cfg.mavlink.signing_key_file:
+        log.warning("MAVLink signing is off (mavlink.signing_key_file) on %s: anyone who can reach it and "
+                    "claims system id %s can command the vehicle and set its parameters", ", ".join(open_to),
+                    "/".join(str(i) for i in cfg.mavlink.gcs_system_ids))
+
+
+def _loopback(host: str) -> bool:
+    import ipaddress
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
 def run(args) -> int:
     tables, source = build_tables(args)
     cfg = from_dict(tables, source)
@@ -159,6 +237,7 @@ def run(args) -> int:
     if cfg.zenoh.mode == "client":
         raise ConfigError("zenoh.mode = 'client': the onboard hub routes for its components, "
                           "so kambara run needs peer (or router)")
+    check_mavlink_endpoints(cfg)
     stop = threading.Event()
 
     def on_signal(signum, _frame) -> None:
@@ -178,6 +257,8 @@ def run(args) -> int:
 def _run(args, cfg, tables, source, rundir: Path, stop: threading.Event) -> int:
     from gateway.bus import Bus
     hub_extra, child_extra = _auth(cfg, rundir)
+    comps = components(args, rundir)
+    hub_extra["access_control"] = bus_authority(cfg.zenoh.prefix, comps)
     hub_ep = f"unixsock-stream/{rundir / 'hub.sock'}"
     try:
         hub = Bus.open(cfg.zenoh, listen=[*cfg.zenoh.listen, hub_ep], extra=hub_extra)
@@ -187,13 +268,16 @@ def _run(args, cfg, tables, source, rundir: Path, stop: threading.Event) -> int:
     log.info("gateway %s%s: Zenoh on %s (prefix %s), MAVLink to %s", cfg.vehicle.name,
              " (sim)" if args.sim else "", list(cfg.zenoh.listen), cfg.zenoh.prefix,
              list(cfg.mavlink.endpoints))
-    sup = Supervisor(components(args, rundir), config_tables=tables, config_source=source,
+    sup = Supervisor(comps, config_tables=tables, config_source=source,
                      hub_endpoint=hub_ep, child_zenoh_extra=child_extra, service_cfg=cfg.service,
                      log_format=args.log_format or cfg.service.log_format, publish=hub.publish,
                      sim=args.sim)
+    cut = len(hub.prefix) + 1
+    watch = hub.session.declare_subscriber(f"{hub.prefix}/**", lambda s: sup.observe(str(s.key_expr)[cut:]))
     try:
         sup.run(stop, args.duration)
     finally:
+        watch.undeclare()
         hub.close()
     log.info("stopped%s", "" if sup.clean_stop else " (a component had to be killed)")
     return EXIT_OK if sup.clean_stop else EXIT_KILLED

@@ -19,6 +19,7 @@ import threading
 import time
 from typing import Any
 
+from gateway.cli import finite_float
 from gateway.schema import DriverHealth, EstimatorHealth, Message, VehicleState
 
 log = logging.getLogger(__name__)
@@ -110,8 +111,11 @@ class StatusModel:
 
     RATE_WINDOW_S = 5.0
 
-    def __init__(self, prefix: str):
+    def __init__(self, prefix: str, max_state_age_s: float = 1.0, wall_clock=time.time):
         self.prefix = prefix
+        # A state is judged by its own sensor time on this clock, not by when it arrived: one
+        # that comes on time but is old (an estimator catching up after a hang) is stale.
+        self.max_state_age_s, self.wall_clock = max_state_age_s, wall_clock
         self.arrivals: dict[str, collections.deque] = {}
         self.drivers: dict[str, tuple[float, DriverHealth, float | None]] = {}  # + published/s
         self.estimator: tuple[float, EstimatorHealth] | None = None
@@ -199,7 +203,12 @@ class StatusModel:
                 t, e = self.estimator
                 w(f"  mode {e.mode}  resets {e.resets}  late dropped {e.late_dropped}"
                   f"  last reset: {e.last_reset_reason or '-'}  ({now - t:.1f} s ago)")
-                w("  sensors  " + "  ".join(_sensor_word(k, v) for k, v in sorted(e.sensors_ok.items())))
+                if e.input_rejected or e.quarantined or e.invalid_states:
+                    refused = ",".join(f"{k}={v}" for k, v in sorted(e.input_rejected.items())) or "-"
+                    w(f"  refused {refused}  invalid states {e.invalid_states}"
+                      f"  quarantined {' '.join(e.quarantined) or '-'}")
+                w("  sensors  " + "  ".join(_sensor_word(k, v) for k, v in sorted(e.sensors_ok.items()))
+                  + f"  compass {e.compass}")
                 # Update kinds (a TCM2 word feeds magnetometer and inclinometer updates, the
                 # kinematic mode adds pseudo-measurements): counters, not sensors that can be lost.
                 kinds = sorted(set(e.fused) | set(e.rejected) | set(e.test_ratios))
@@ -214,8 +223,11 @@ class StatusModel:
             if self.state:
                 t, s = self.state
                 r, p, y = s.euler_deg
+                age = self.wall_clock() - s.t_s
+                verdict = (f"INVALID ({s.invalid_reason})" if not s.valid else
+                           "STALE" if not -1.0 <= age <= self.max_state_age_s else "current")
                 w(f"  state  rpy {r:7.2f} {p:7.2f} {y:7.2f} deg  depth {s.position_ned_m[2]:6.2f} m"
-                  f"  mode {s.mode}  ({now - t:.1f} s ago)")
+                  f"  mode {s.mode}  age {age:.2f} s {verdict}  ({now - t:.1f} s ago)")
             w("\nground-station links")
             bridge = self.drivers.get("mavlink")
             if bridge:
@@ -260,13 +272,13 @@ def _compact(d: dict, limit: int = 110) -> str:
 
 
 def _status_args(p) -> None:
-    p.add_argument("--interval", type=float, default=1.0, help="refresh period, s")
+    p.add_argument("--interval", type=finite_float, default=1.0, help="refresh period, s")
     p.add_argument("--count", type=int, help="exit after N screens")
     p.add_argument("--prefix", action="append", metavar="PREFIX",
                    help="a vehicle's zenoh.prefix (repeatable: a fleet on one router; default the config's)")
 
 
-def status(args, bus, stop: threading.Event) -> int:
+def status(args, cfg, bus, stop: threading.Event) -> int:
     import zenoh
 
     from gateway.bus import Bus
@@ -305,12 +317,13 @@ def add_arguments(p) -> None:
     p.add_argument("--config", help="configuration file (default: the nominal kambara)")
     p.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help="Zenoh endpoint (repeatable; default zenoh.connect, else service.sim_listen)")
-    p.add_argument("--duration", type=float, help="exit after S seconds")
+    p.add_argument("--duration", type=finite_float, help="exit after S seconds")
     (_echo_args if p.prog.split()[-1] == "echo" else _status_args)(p)
 
 
 def run(args) -> int:
     from gateway.recorder import import_kinds
     import_kinds()
-    view = echo if args.command == "echo" else status
-    return run_surface_client(args, lambda cfg, bus, stop: view(args, bus, stop))
+    if args.command == "echo":
+        return run_surface_client(args, lambda cfg, bus, stop: echo(args, bus, stop))
+    return run_surface_client(args, lambda cfg, bus, stop: status(args, cfg, bus, stop))

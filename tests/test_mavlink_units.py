@@ -52,6 +52,7 @@ def test_telemetry_is_the_state(tmp_path):
     tel = Telemetry(cfg, w, boot_s=0.0)
     src = StateSource(cfg, bus=None, trajectory=Trajectory())
     st = src.state(37.0)
+    w.wall_clock = lambda: st.t_s               # the state is current by its sensor time
     assert tel.attitude(1.0) is None            # nothing before a state
     w.on_state(st, now=1.0)
     a = tel.attitude(1.0)
@@ -291,16 +292,18 @@ def test_a_non_finite_number_on_the_bus_is_refused_at_decode():
 
 
 def test_a_malformed_state_is_counted_and_the_bridge_keeps_serving(tmp_path):
-    # The schema checks that fields are there, not their lengths: a 2-element euler_deg
-    # used to raise out of the loop (a bridge crash per state, restart after restart).
+    # The schema refuses a 2-element euler_deg on the bus; one made in-process (a bug
+    # upstream) must still not raise out of the bridge's loop (a crash per state).
     import json
 
     from gateway.mavlink.bridge import Bridge
-    from gateway.schema import VehicleState
+    from gateway.schema import SchemaError, VehicleState
     cfg = _cfg(tmp_path, endpoints=(), tlog_file="")
     d = StateSource(cfg, bus=None, trajectory=Trajectory()).state(1.0).to_dict()
     d["euler_deg"] = [0.0, 0.0]
-    bad = VehicleState.from_bytes(json.dumps(d).encode())
+    with pytest.raises(SchemaError, match="euler_deg"):
+        VehicleState.from_bytes(json.dumps(d).encode())
+    bad = VehicleState(**d)
     b = Bridge(cfg)
     b.inbox.append((b.clock(), bad))
     b.step(0.0)
@@ -337,6 +340,7 @@ def test_depth_is_the_same_in_every_message_within_the_transducer_lever_arm(tmp_
     w = World(cfg)
     tel = Telemetry(cfg, w, boot_s=0.0)
     st = StateSource(cfg, None, trajectory=Trajectory()).state(7.0)
+    w.wall_clock = lambda: st.t_s               # the state is current by its sensor time
     w.on_state(st, 0.0)
     lever_z = float((quat_to_rot(np.asarray(st.quaternion_wxyz)) @ np.asarray(cfg.sensors.depth.position_m))[2])
     transducer_m = st.position_ned_m[2] + lever_z
@@ -389,3 +393,23 @@ def test_ekf_flags_follow_the_estimators_mode_and_compass(tmp_path):
     src.publish_at(1.0)
     feed(0.3)
     assert tel.ekf_flags(0.3) == vert | mav.EKF_CONST_POS_MODE
+
+
+def test_a_state_is_judged_by_its_sensor_time_not_its_arrival(tmp_path):
+    """After an estimator hang its backlog arrives promptly but old: not sent as current."""
+    cfg = _cfg(tmp_path)
+    src = StateSource(cfg, bus=None, trajectory=Trajectory())
+    st = src.state(1.0)
+    wall = [st.t_s + 0.05]
+    w = World(cfg, wall_clock=lambda: wall[0])
+    tel = Telemetry(cfg, w, boot_s=0.0)
+    w.on_state(st, now=1.0)
+    assert tel.attitude(1.0) is not None
+    wall[0] = st.t_s + 10.0                       # the same state, now 10 s old, arriving on time
+    w.on_state(st, now=1.1)
+    assert tel.attitude(1.1) is None and tel.global_position_int(1.1) is None
+    w.check(1.1)
+    assert any("Estimator state lost" in t for _, t in w.events)
+    wall[0] = st.t_s - 5.0                        # stamped 5 s ahead of the clock: a clock fault
+    w.on_state(st, now=1.2)
+    assert tel.attitude(1.2) is None

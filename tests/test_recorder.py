@@ -72,8 +72,8 @@ def test_records_every_message_with_schemas_and_reads_back(cfg, zenoh_pair, tmp_
         summary = make_reader(f).get_summary()
     assert summary.statistics.message_count == len(sent) + 1
     schemas = {s.name: s for s in summary.schemas.values()}
-    assert set(schemas) == {"kambara.MotionPakSample/1", "kambara.VehicleState/1", "kambara.DriverHealth/1"}
-    sch = schemas["kambara.VehicleState/1"]
+    assert set(schemas) == {"kambara.MotionPakSample/1", "kambara.VehicleState/2", "kambara.DriverHealth/1"}
+    sch = schemas["kambara.VehicleState/2"]
     assert sch.encoding == "jsonschema" and json.loads(sch.data) == json_schema(VehicleState)
     enc = {c.topic: c.message_encoding for c in summary.channels.values()}
     assert enc.pop(f"{pub.prefix}/misc/note") == "zenoh/bytes"     # kept as it came
@@ -138,15 +138,16 @@ def test_offer_never_blocks_the_data_path(cfg, tmp_path):
 
 
 def test_a_writer_that_fails_is_counted_and_ends_the_recording(cfg, tmp_path):
-    # Disk full when the file opens: the writer thread used to die with errors == 0 and
-    # record() went on "recording" nothing, so `run --record` never restarted it.
+    # The file system failing when the file opens (not a full disk, which the recorder waits
+    # out: tests/test_recorder_full_disk.py): the writer thread used to die with errors == 0
+    # and record() went on "recording" nothing, so `run --record` never restarted it.
     import errno
     import threading
 
     from gateway import recorder as recorder_mod
 
     def no_space(self):
-        raise OSError(errno.ENOSPC, "No space left on device")
+        raise OSError(errno.EIO, "Input/output error")
 
     class _Sub:
         def undeclare(self):
