@@ -99,18 +99,21 @@ def _replay_heading(cfg, events_or_trial):
 OFF = {"mag_norm_tolerance": 10.0, "mag_dip_tolerance_deg": 180.0, "mag_relearn_after_s": 1e5}
 
 
-@pytest.fixture(scope="module")
-def magnet_run():
-    """The manoeuvre with a magnet put beside the TCM2 at 60 s (a new 9 uT hard iron)."""
+def _manoeuvre_with_magnet(t_s):
+    """150 s of the manoeuvre with a magnet beside the TCM2 from t_s on (a new 9 uT hard iron)."""
     from tools.faults import Fault
     from tools.sim.run import simulate
     logging.disable(logging.WARNING)
     try:
-        out = simulate("manoeuvre", seed=3, duration_s=150.0,
-                       extra_faults=[Fault("magnet", 60.0, 200.0, {"field_body_ut": [7.0, -5.0, 2.0]})])
+        return simulate("manoeuvre", seed=3, duration_s=150.0,
+                        extra_faults=[Fault("magnet", t_s, 300.0, {"field_body_ut": [7.0, -5.0, 2.0]})])
     finally:
         logging.disable(logging.NOTSET)
-    return out
+
+
+@pytest.fixture(scope="module")
+def magnet_run():
+    return _manoeuvre_with_magnet(60.0)
 
 
 def _yaw_errors(out, rows, after_s):
@@ -160,14 +163,7 @@ def test_a_start_beside_a_magnet_learns_it_as_hard_iron():
     """The magnet is there from the first reading: the seed fails the guard, so the heading is
     seeded wide and the hard iron is learned at once; after the compass swing the heading is
     as good as the undisturbed filter's (0.3-1 deg)."""
-    from tools.faults import Fault
-    from tools.sim.run import simulate
-    logging.disable(logging.WARNING)
-    try:
-        out = simulate("manoeuvre", seed=3, duration_s=150.0,
-                       extra_faults=[Fault("magnet", 0.0, 300.0, {"field_body_ut": [7.0, -5.0, 2.0]})])
-    finally:
-        logging.disable(logging.NOTSET)
+    out = _manoeuvre_with_magnet(0.0)
     rows, summary = _replay_heading(load_config(), out.events)
     guard = summary["estimator"]["compass"]
     assert guard["relearns"] == 1 and guard["state"] == OK, guard
