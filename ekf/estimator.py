@@ -420,7 +420,13 @@ class Estimator:
         changed = transfer_derived(self.ekf, KambaraEKF(old_cfg), KambaraEKF(cfg))
         self.ekf._gate = {}  # chi-square thresholds cached per dimension for the old gate
         changed += transfer_derived(self, Estimator(old_cfg), Estimator(cfg),
-                                    keep=("ekf", "_counts", "_es", "_rb", "_objects", "on_state", "rows"))
+                                    keep=("ekf", "_counts", "_es", "_rb", "_objects", "on_state", "rows", "compass"))
+        # the compass guard holds state (its disturbance, counts, a site field it learned): only
+        # its tolerances follow the configuration
+        f = self.compass.field_ned_ut
+        changed += [f"compass.{n}" for n in transfer_derived(
+            self.compass, CompassGuard(old_cfg.estimator, f), CompassGuard(cfg.estimator, f),
+            keep=("state", "counts", "_recent", "_start", "_t_first", "field_ned_ut", "norm_ut", "dip_rad"))]
         self.cfg = self.ekf.cfg = cfg
         return changed
 

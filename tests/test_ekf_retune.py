@@ -77,3 +77,20 @@ def test_a_retune_that_raises_is_counted_and_the_service_keeps_its_config(cfg):
     svc.handle(ParamChange(0.0, "KMB_EST_Q_SCALE", "estimator.process_noise_scale", before * 2, before, "t", False))
     assert svc.errors == 1 and svc.params_applied == 0
     assert svc.cfg.estimator.process_noise_scale == before
+
+
+def test_a_retune_keeps_the_compass_guards_state_and_takes_its_tolerances():
+    import dataclasses
+    from ekf.compass import RELEARNING
+    from ekf.estimator import Estimator
+    from gateway.config import load_config
+    cfg = load_config()
+    est = Estimator(cfg)
+    est.compass.start_relearning("norm")
+    est.compass.set_field(est.compass.field_ned_ut * 0.97)   # as if learned at the start
+    learned = est.compass.norm_ut
+    new = cfg.replace(estimator=dataclasses.replace(cfg.estimator, mag_norm_tolerance=0.03))
+    changed = est.retune(new)
+    assert "compass.norm_tol" in changed
+    assert est.compass.norm_tol == 0.03 and est.compass.state == RELEARNING
+    assert est.compass.counts["relearns"] == 1 and est.compass.norm_ut == learned
