@@ -13,7 +13,7 @@ from pathlib import Path
 from conftest import free_port
 from gateway.bus import Bus
 from gateway.config import load_config
-from gateway.schema import MotionPakSample
+from gateway.schema import MotionPakSample, Tcm2Sample
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -60,12 +60,15 @@ def test_authenticated_hub_json_logs_and_sigint(tmp_path):
                 time.sleep(0.25)
         assert bus is not None
         got: list[MotionPakSample] = []
+        words: list[Tcm2Sample] = []
         bus.subscribe(MotionPakSample, got.append)
+        bus.subscribe(Tcm2Sample, words.append)
         t_end = time.monotonic() + 20
-        while len(got) < 100 and time.monotonic() < t_end:   # the components authenticated
+        # the components authenticated; the TCM2 driver has opened its port (and logged it)
+        while (len(got) < 100 or not words) and time.monotonic() < t_end:
             time.sleep(0.1)
         bus.close()
-        assert len(got) >= 100
+        assert len(got) >= 100 and words
         try:   # the same client without its credentials
             Bus.open(surface.zenoh, mode="client", connect=[ep], listen=[]).close()
             refused = False
