@@ -8,7 +8,7 @@ sockets, answers requests (commands.Protocol), sends the timer-driven messages, 
 stations by their heartbeats (``<prefix>/mavlink/links``), turns World events into STATUSTEXT
 and publishes its own health on ``health/mavlink`` once a second.
 
-``run(cfg, bus, stop)`` is the service entry point (docs/CONTRACTS.md).
+``run(cfg, bus, stop)`` is the service entry point.
 """
 from __future__ import annotations
 
