@@ -7,12 +7,12 @@ re-linearises), the start and the resets, the depth and TCM2 updates (10-20 Hz),
 guard's rare second opinion (a row the compiled screen flags: the numpy sum decides, as
 tests/test_estimator_rows.py pins).
 
-Two arrays carry the estimator's side (the filter's is ``mem``, ekf/kernels.py):
+Two arrays carry the estimator's side (the filter's is ``mem``, ekf/kernels/layout.py MEM):
 
-- ``ec`` (C_*): values derived from the configuration, rebuilt by :func:`config_vector`;
-- ``es`` (S_*, K_*, L_*): the state between conversions, the counters the kernel adds to (the
-  estimator folds them into its Counts, K_*) and the last outcome of each update it runs
-  (L_*, for the health message's test ratios).
+- ``conf`` (CONF_*): values derived from the configuration, rebuilt by :func:`config_vector`;
+- ``held`` (HELD_*, COUNT_*, AID_* and LAST_*): the state between conversions, the counters the kernel adds to (the
+  estimator folds them into its Counts, COUNT_*) and the last outcome of each update it runs
+  (AID_* and LAST_*, for the health message's test ratios).
 """
 from __future__ import annotations
 
@@ -23,169 +23,186 @@ import numpy as np
 
 import gateway.kernel_cache  # noqa: F401  (before any kernel: numba's cache keyed by every kernel source)
 from drivers.icd import G
-from ekf import kernels as kn
-from ekf.kernels import _Layout
+from ekf.kernels import layout as lay
+from ekf.kernels.layout import Layout
+from ekf.kernels import outputs
+from ekf.kernels import propagation as prop
+from ekf.kernels import updates as upd
 
 jit = numba.njit(cache=True)
 
-# ---------------------------------------------------------------- configuration (ec)
-_c = _Layout()
-C_REST_N = _c()           # conversions in a row that make "at rest"
-C_REST_W2 = _c()          # |gyro|^2 under this, rad^2/s^2
-C_REST_LO = _c()          # |f|^2 over this ((g - tolerance)^2)
-C_REST_HI = _c()          # and under this ((g + tolerance)^2)
-C_PRIOR_INTERVAL = _c()   # kinematic mode: the bounded-velocity prior every this many s
-C_PRIOR_SD = _c()         # its sd, m/s
-C_ZV_SD = _c()            # zero-velocity update sd, m/s
-C_ZR_SD = _c()            # zero-rate update sd, rad/s
-C_CHECK_EVERY = _c()      # the full health check every this many rows
-C_SD_EVERY = _c()         # the Euler sds every this many rows
-C_WINDOW = _c()           # reorder window, s (ekf/sample_loop.py)
-C_TOL = _c()              # depth/TCM2 this close after the filter time: fused without a predict, s
-C_STALE = _c()            # a THRUST_CMD older than this: kinematic mode, s
-C_DEPTH_SURFACE = _c()    # a depth reading under this (3 sd) may be the surface's zero, m
-C_DEPTH_RECOVERY_N = _c() # this many depth readings gated in a row: the gate re-opens
-C_DEPTH_SCALE_VAR = _c()  # (relative sd of the water density)^2: sd_z's consider term
-C_GRAVITY_ON = _c()       # kinematic mode: the accelerometer as gravity reference (0/1)
-C_DRIFT_VAR = _c()        # (sd of a velocity error no sensor sees, m/s)^2: sd_x, sd_y's consider term
-N_EC = _c.size
+# ---------------------------------------------------------------- configuration (conf)
+CONF = Layout("estimator configuration")
+CONF_REST_N = CONF.add("rest_n", 1, doc="conversions in a row that make 'at rest'")
+CONF_REST_RATE2 = CONF.add("rest_rate2", 1, doc="|gyro|^2 under this, rad^2/s^2")
+CONF_REST_FORCE2_LO = CONF.add("rest_force2_lo", 1, doc="|f|^2 over this ((g - tolerance)^2)")
+CONF_REST_FORCE2_HI = CONF.add("rest_force2_hi", 1, doc="and under this ((g + tolerance)^2)")
+CONF_PRIOR_INTERVAL = CONF.add("prior_interval", 1, doc="kinematic mode: the bounded-velocity prior every this many s")
+CONF_PRIOR_SD = CONF.add("prior_sd", 1, doc="its sd, m/s")
+CONF_ZERO_VELOCITY_SD = CONF.add("zero_velocity_sd", 1, doc="zero-velocity update sd, m/s")
+CONF_ZERO_RATE_SD = CONF.add("zero_rate_sd", 1, doc="zero-rate update sd, rad/s")
+CONF_CHECK_EVERY = CONF.add("check_every", 1, doc="the full health check every this many rows")
+CONF_SD_EVERY = CONF.add("sd_every", 1, doc="the Euler sds every this many rows")
+CONF_WINDOW = CONF.add("window", 1, doc="reorder window, s (ekf/sample_loop.py)")
+CONF_TOLERANCE = CONF.add("tolerance", 1, doc="depth/TCM2 this close after the filter time: fused without a predict, s")
+CONF_THRUST_STALE = CONF.add("thrust_stale", 1, doc="a THRUST_CMD older than this: kinematic mode, s")
+CONF_DEPTH_SURFACE = CONF.add("depth_surface", 1, doc="a depth reading under this (3 sd) may be the surface's zero, m")
+CONF_DEPTH_RECOVERY_N = CONF.add("depth_recovery_n", 1, doc="this many depth readings gated in a row: the gate re-opens")
+CONF_DEPTH_SCALE_VAR = CONF.add("depth_scale_var", 1, doc="(relative sd of the water density)^2: sd_z's consider term")
+CONF_GRAVITY_ON = CONF.add("gravity_on", 1, doc="kinematic mode: the accelerometer as gravity reference (0/1)")
+CONF_DRIFT_VAR = CONF.add("drift_var", 1, doc="(sd of a velocity error no sensor sees, m/s)^2: sd_x, sd_y's consider term")
+CONF_SIZE = CONF.size
 
-# ---------------------------------------------------------------- state (es)
-_e = _Layout()
-S_GYRO = _e(3)            # the last gyro reading (held when its frame is lost), rad/s
-S_ACCEL = _e(3)           # the last specific force, m/s^2
-S_GCLIP = _e()            # the gyro axes counted clipped, a bit mask
-S_ACLIP = _e()            # the accelerometer counted clipped, 0/1
-S_STILL = _e()            # conversions in a row inside the rest thresholds
-S_AT_REST = _e()          # 0/1
-S_PRIOR_DUE = _e()        # sensor time of the next velocity prior, s
-S_CHECK_AGE = _e()        # rows since the full health check
-S_SD_AGE = _e()           # rows since the Euler sds
-S_SD_EULER = _e(3)        # the Euler sds the rows carry, deg
-S_FORCE_CMD = _e(5)       # the thrust command the model takes (zero: disabled, stopped), N
-S_GOOD_T = _e()           # sensor time of the last healthy state kept; -inf: none
-S_T_START = _e()          # sensor time the horizontal position started from (resets keep it); inf: not yet
-S_GOOD = _e(kn.NN)        # that state (a reset keeps its biases)
+# ---------------------------------------------------------------- state (held)
+HELD = Layout("estimator state")
+HELD_GYRO = HELD.add("gyro", 3, doc="the last gyro reading (held when its frame is lost), rad/s")
+HELD_ACCEL = HELD.add("accel", 3, doc="the last specific force, m/s^2")
+HELD_GYRO_CLIPPED = HELD.add("gyro_clipped", 1, doc="the gyro axes counted clipped, a bit mask")
+HELD_ACCEL_CLIPPED = HELD.add("accel_clipped", 1, doc="the accelerometer counted clipped, 0/1")
+HELD_STILL = HELD.add("still", 1, doc="conversions in a row inside the rest thresholds")
+HELD_AT_REST = HELD.add("at_rest", 1, doc="0/1")
+HELD_PRIOR_DUE = HELD.add("prior_due", 1, doc="sensor time of the next velocity prior, s")
+HELD_CHECK_AGE = HELD.add("check_age", 1, doc="rows since the full health check")
+HELD_SD_AGE = HELD.add("sd_age", 1, doc="rows since the Euler sds")
+HELD_SD_EULER = HELD.add("sd_euler", 3, doc="the Euler sds the rows carry, deg")
+HELD_FORCE_CMD = HELD.add("force_cmd", 5, doc="the thrust command the model takes (zero: disabled, stopped), N")
+HELD_GOOD_T = HELD.add("good_t", 1, doc="sensor time of the last healthy state kept; -inf: none")
+HELD_T_START = HELD.add("t_start", 1, doc="sensor time the horizontal position started from (resets keep it); inf: not yet")
+HELD_GOOD = HELD.add("good", lay.NOM_SIZE, doc="that state (a reset keeps its biases)")
 # The sample loop's (ekf/sample_loop.py): the reorder buffer's clocks and extent, the last
 # THRUST_CMD, when each CAN sensor was last seen, the last depth reading.
-S_TAIL_T = _e()           # sensor time of the last sample appended in order; -inf: none
-S_NEWEST = _e()           # the newest sensor time pushed; -inf: none
-S_HEAD = _e()             # the buffer's first row in rb
-S_COUNT = _e()            # rows buffered
-S_HAVE_TH = _e()          # a THRUST_CMD was seen (0/1)
-S_TH_T = _e()             # its sensor time, s
-S_TH_ON = _e()            # enabled and not emergency-stopped (0/1)
-S_SEEN_IMU = _e()         # sensor time each was last seen; -inf: never
-S_SEEN_DEPTH = _e()
-S_HAVE_DEPTH = _e()       # a usable depth reading was seen (0/1)
-S_LAST_DEPTH = _e()       # and its value, m
-S_DEPTH_REJECTS = _e()    # depth readings gated in a row
-S_DEPTH_ANCHORED = _e()   # a depth reading was fused since the start (0/1)
-S_OUT_STATUS = _e()       # a stop's details for Python: the row's guard status,
-S_OUT = _e(11)            # the sample row (ekf/sample_loop.py R_*)
+HELD_TAIL_T = HELD.add("tail_t", 1, doc="sensor time of the last sample appended in order; -inf: none")
+HELD_NEWEST = HELD.add("newest", 1, doc="the newest sensor time pushed; -inf: none")
+HELD_HEAD = HELD.add("head", 1, doc="the buffer's first row in rb")
+HELD_COUNT = HELD.add("count", 1, doc="rows buffered")
+HELD_HAVE_THRUST = HELD.add("have_thrust", 1, doc="a THRUST_CMD was seen (0/1)")
+HELD_THRUST_T = HELD.add("thrust_t", 1, doc="its sensor time, s")
+HELD_THRUST_ON = HELD.add("thrust_on", 1, doc="enabled and not emergency-stopped (0/1)")
+HELD_SEEN_IMU = HELD.add("seen_imu", 1, doc="sensor time each was last seen; -inf: never")
+HELD_SEEN_DEPTH = HELD.add("seen_depth", 1)
+HELD_HAVE_DEPTH = HELD.add("have_depth", 1, doc="a usable depth reading was seen (0/1)")
+HELD_LAST_DEPTH = HELD.add("last_depth", 1, doc="and its value, m")
+HELD_DEPTH_REJECTS = HELD.add("depth_rejects", 1, doc="depth readings gated in a row")
+HELD_DEPTH_ANCHORED = HELD.add("depth_anchored", 1, doc="a depth reading was fused since the start (0/1)")
+HELD_OUT_STATUS = HELD.add("out_status", 1, doc="a stop's details for Python: the row's guard status,")
+HELD_OUT = HELD.add("out", 11, doc="the sample row (ekf/sample_loop.py SAMPLE_*)")
 # Counters the kernel adds to; the estimator folds them into Counts and zeroes them.
-K_CONVERSIONS = _e()
-K_SKIPPED_IMU = _e()
-K_SKIPPED_DEPTH = _e()
-K_LATE = _e()
-K_BAD_TIME = _e()         # samples with a non-finite sensor time, dropped
-K_SKIPPED_SURFACE = _e()  # depth readings near the surface's zero with the state above them
-K_DEPTH_CENSORED = _e()   # ... with the state below them, fused censored
-L_SENSORS = ("imu", "zero_velocity", "zero_rate", "velocity_prior", "depth", "gravity")
-L_IMU, L_ZV, L_ZR, L_VP, L_DEPTH, L_GRAVITY = range(6)
-K_FUSED = _e(6)           # per L_SENSORS
-K_REJECTED = _e(6)
+COUNT_CONVERSIONS = HELD.add("conversions", 1)
+COUNT_SKIPPED_IMU = HELD.add("skipped_imu", 1)
+COUNT_SKIPPED_DEPTH = HELD.add("skipped_depth", 1)
+COUNT_LATE = HELD.add("late", 1)
+COUNT_BAD_TIME = HELD.add("bad_time", 1, doc="samples with a non-finite sensor time, dropped")
+COUNT_SKIPPED_SURFACE = HELD.add("skipped_surface", 1, doc="depth readings near the surface's zero with the state above them")
+COUNT_DEPTH_CENSORED = HELD.add("depth_censored", 1, doc="... with the state below them, fused censored")
+AID_SENSORS = ("imu", "zero_velocity", "zero_rate", "velocity_prior", "depth", "gravity")
+AID_IMU, AID_ZERO_VELOCITY, AID_ZERO_RATE, AID_VELOCITY_PRIOR, AID_DEPTH, AID_GRAVITY = range(6)
+COUNT_FUSED = HELD.add("fused", 6, doc="per AID_SENSORS")
+COUNT_REJECTED = HELD.add("rejected", 6)
 # Totals (never zeroed): time in each mode, and which mode was counted first (1 model, 2 kinematic).
-K_TIME_MODEL = _e()
-K_TIME_KIN = _e()
-K_TIME_FIRST = _e()
-K_TIME_SEEN = _e(2)
+COUNT_TIME_MODEL = HELD.add("time_model", 1)
+COUNT_TIME_KINEMATIC = HELD.add("time_kinematic", 1)
+COUNT_TIME_FIRST = HELD.add("time_first", 1)
+COUNT_TIME_SEEN = HELD.add("time_seen", 2)
 # The last outcome of each update the kernel runs: nis, nis / threshold, accepted, fresh (not
 # yet on the filter's last_innovation).
-L_NIS = _e(6)
-L_RATIO = _e(6)
-L_OK = _e(6)
-L_FRESH = _e(6)
-N_ES = _e.size
+LAST_NIS = HELD.add("nis", 6)
+LAST_RATIO = HELD.add("ratio", 6)
+LAST_OK = HELD.add("ok", 6)
+LAST_FRESH = HELD.add("fresh", 6)
+HELD_SIZE = HELD.size
 
 # ---------------------------------------------------------------- flags of a conversion
-F_VALID = 1               # no reference fault
-F_GYRO = 2                # the MP_GYRO frame came
-F_ACCEL = 4               # the MP_ACCEL frame came
-F_TEMP = 8                # the MP_AUX frame came (temperature)
-F_MODEL = 16              # model mode (else kinematic)
-F_GCLIP_SHIFT = 5         # gyro clipped axes, 3 bits from here
-F_ACLIP_SHIFT = 8         # accelerometer clipped axes, 3 bits from here
+CONV_VALID = 1               # no reference fault
+CONV_GYRO = 2                # the MP_GYRO frame came
+CONV_ACCEL = 4               # the MP_ACCEL frame came
+CONV_TEMP = 8                # the MP_AUX frame came (temperature)
+CONV_MODEL = 16              # model mode (else kinematic)
+CONV_GYRO_CLIP_SHIFT = 5         # gyro clipped axes, 3 bits from here
+CONV_ACCEL_CLIP_SHIFT = 8         # accelerometer clipped axes, 3 bits from here
 
-# Outcome of conversion / emit: the row is out (OK); the screen flagged it (SUSPECT: the
-# caller decides, then calls emit again with screened=True); the full check failed (BAD + the
-# kernels.H_* code).
-OK, SUSPECT, BAD = 0, 1, 2
+# Outcome of conversion / emit: the row is out (EMIT_OK); the screen flagged it (EMIT_SUSPECT: the
+# caller decides, then calls emit again with screened=True); the full check failed (EMIT_BAD + the
+# outputs.HEALTH_* code).
+EMIT_OK, EMIT_SUSPECT, EMIT_BAD = 0, 1, 2
 
 
 def config_vector(cfg, rate_hz: float) -> np.ndarray:
-    """``ec`` from the configuration (estimator section, MotionPak noise)."""
+    """``conf`` from the configuration (estimator section, MotionPak noise)."""
     est = cfg.estimator
-    ec = np.zeros(N_EC)
-    ec[C_REST_N] = max(2, int(round(est.rest_window_s * cfg.sensors.motionpak.rate_hz)))
-    ec[C_REST_W2] = est.rest_rate_rad_s ** 2
-    ec[C_REST_LO], ec[C_REST_HI] = (G - est.rest_accel_m_s2) ** 2, (G + est.rest_accel_m_s2) ** 2
-    ec[C_PRIOR_INTERVAL] = est.velocity_prior_interval_s
-    ec[C_PRIOR_SD] = est.velocity_prior_sd_m_s
-    ec[C_ZV_SD] = est.zero_velocity_sd_m_s
-    ec[C_ZR_SD] = cfg.sensors.motionpak.gyro_noise_density_rad_s_sqrt_hz * math.sqrt(rate_hz)
-    ec[C_CHECK_EVERY] = 10
-    ec[C_SD_EVERY] = max(1, int(est.euler_sd_every))
-    ec[C_WINDOW] = est.reorder_window_s
-    ec[C_TOL] = est.fuse_time_tolerance_s
-    ec[C_STALE] = est.thrust_stale_s
-    ec[C_DEPTH_SURFACE] = 3.0 * cfg.sensors.depth.noise_m
-    ec[C_DEPTH_RECOVERY_N] = est.depth_gate_recovery_n
-    ec[C_DEPTH_SCALE_VAR] = est.depth_scale_sd ** 2
-    ec[C_GRAVITY_ON] = 1.0 if est.gravity_reference_sd_m_s2 > 0.0 else 0.0
-    ec[C_DRIFT_VAR] = est.velocity_drift_sd_m_s ** 2
-    return ec
+    conf = np.zeros(CONF_SIZE)
+    conf[CONF_REST_N] = max(2, int(round(est.rest_window_s * cfg.sensors.motionpak.rate_hz)))
+    conf[CONF_REST_RATE2] = est.rest_rate_rad_s ** 2
+    conf[CONF_REST_FORCE2_LO], conf[CONF_REST_FORCE2_HI] = (G - est.rest_accel_m_s2) ** 2, (G + est.rest_accel_m_s2) ** 2
+    conf[CONF_PRIOR_INTERVAL] = est.velocity_prior_interval_s
+    conf[CONF_PRIOR_SD] = est.velocity_prior_sd_m_s
+    conf[CONF_ZERO_VELOCITY_SD] = est.zero_velocity_sd_m_s
+    conf[CONF_ZERO_RATE_SD] = cfg.sensors.motionpak.gyro_noise_density_rad_s_sqrt_hz * math.sqrt(rate_hz)
+    conf[CONF_CHECK_EVERY] = 10
+    conf[CONF_SD_EVERY] = max(1, int(est.euler_sd_every))
+    conf[CONF_WINDOW] = est.reorder_window_s
+    conf[CONF_TOLERANCE] = est.fuse_time_tolerance_s
+    conf[CONF_THRUST_STALE] = est.thrust_stale_s
+    conf[CONF_DEPTH_SURFACE] = 3.0 * cfg.sensors.depth.noise_m
+    conf[CONF_DEPTH_RECOVERY_N] = est.depth_gate_recovery_n
+    conf[CONF_DEPTH_SCALE_VAR] = est.depth_scale_sd ** 2
+    conf[CONF_GRAVITY_ON] = 1.0 if est.gravity_reference_sd_m_s2 > 0.0 else 0.0
+    conf[CONF_DRIFT_VAR] = est.velocity_drift_sd_m_s ** 2
+    return conf
 
 
 def state_vector() -> np.ndarray:
-    """A fresh ``es``: nothing held, no prior due yet, no healthy state kept."""
-    es = np.zeros(N_ES)
-    es[S_ACCEL + 2] = -G
-    for k in (S_PRIOR_DUE, S_GOOD_T, S_TAIL_T, S_NEWEST, S_TH_T, S_SEEN_IMU, S_SEEN_DEPTH):
-        es[k] = -math.inf
-    es[S_T_START] = math.inf
-    return es
+    """A fresh ``held``: nothing held, no prior due yet, no healthy state kept."""
+    held = np.zeros(HELD_SIZE)
+    held[HELD_ACCEL + 2] = -G
+    for k in (HELD_PRIOR_DUE, HELD_GOOD_T, HELD_TAIL_T, HELD_NEWEST, HELD_THRUST_T, HELD_SEEN_IMU, HELD_SEEN_DEPTH):
+        held[k] = -math.inf
+    held[HELD_T_START] = math.inf
+    return held
 
 
 @jit
-def outcome(es, l, nis, thr, ok):
-    """Update l's (L_*) last outcome, kept for the health message's test ratios."""
-    es[L_NIS + l] = nis
-    es[L_RATIO + l] = nis / thr
-    es[L_OK + l] = 1.0 if ok else 0.0
-    es[L_FRESH + l] = 1.0
+def outcome(held, l, nis, thr, ok):
+    """Update l's (AID_* and LAST_*) last outcome, kept for the health message's test ratios."""
+    held[LAST_NIS + l] = nis
+    held[LAST_RATIO + l] = nis / thr
+    held[LAST_OK + l] = 1.0 if ok else 0.0
+    held[LAST_FRESH + l] = 1.0
 
 
 @jit
-def record(es, l, m, nis, thr, ok):
+def record(held, l, m, nis, thr, ok):
     """An update's result (kernels.update's) on record: counted, and its outcome kept."""
     if ok:
-        es[K_FUSED + l] += 1.0
+        held[COUNT_FUSED + l] += 1.0
     else:
-        es[K_REJECTED + l] += 1.0
+        held[COUNT_REJECTED + l] += 1.0
     if m > 0:
-        outcome(es, l, nis, thr, ok)
+        outcome(held, l, nis, thr, ok)
 
 
 @jit
-def row_values(ec, block, i, t, es, xn, P):
-    """A row of ekf/estimator.py STATE_COLUMNS into ``block[i]``: t, the position, q, the
-    Euler angles (KambaraEKF.euler_deg's kernel), nu, T, their sds and the Euler sds kept in
-    es. sd_z adds the water density's error as a consider term: depth is pressure over the
-    configured density, so a density off by a fraction s puts s times the depth on every
-    reading alike, which no update can see (sd_z^2 = P_zz + C_DEPTH_SCALE_VAR depth^2, the
-    last reading's depth); sd_x and sd_y a velocity error no sensor sees, accumulated since
-    the start. True when the state might fail the guard (an entry non-finite or
+def horizontal_drift_var(conf, held, t):
+    """Consider term of sd_x and sd_y: dead reckoning also carries a velocity error no sensor
+    sees (currents, the model's slowly varying errors), CONF_DRIFT_VAR (t - start)^2 m^2."""
+    run = t - held[HELD_T_START] if t > held[HELD_T_START] else 0.0
+    return conf[CONF_DRIFT_VAR] * run * run
+
+
+@jit
+def depth_scale_var(conf, held):
+    """Consider term of sd_z: depth is pressure over the configured water density, so a density
+    off by a fraction s puts s times the depth on every reading alike, which no update can
+    see: CONF_DEPTH_SCALE_VAR depth^2 m^2 at the last reading's depth."""
+    d = max(held[HELD_LAST_DEPTH], 0.0)
+    return conf[CONF_DEPTH_SCALE_VAR] * d * d
+
+
+@jit
+def row_values(conf, block, i, t, held, xn, P):
+    """A row (ekf/kernels/layout.py ROW) into ``block[i]``: t, the position, q, the Euler
+    angles (KambaraEKF.euler_deg's kernel), nu, T, their sds and the Euler sds kept in held;
+    sd_x, sd_y and sd_z with their consider terms (:func:`horizontal_drift_var`,
+    :func:`depth_scale_var`). True when the state might fail the guard (an entry non-finite or
     over 1e300, which a sum can overflow from, or a diagonal entry <= 0): the caller's numpy
     check then decides."""
     suspect = False
@@ -196,72 +213,70 @@ def row_values(ec, block, i, t, es, xn, P):
         if not 0.0 < P[k, k] <= 1e300:
             suspect = True
     row = block[i]
-    row[0] = t
-    for k in range(3):                                   # x y z, the position (NED)
-        row[1 + k] = xn[kn.X_R + k]
-    # Dead reckoning also carries a velocity error no sensor sees (currents, the model's slowly
-    # varying errors): sd_x^2 = P_xx + C_DRIFT_VAR (t - start)^2, likewise y.
-    run = t - es[S_T_START] if t > es[S_T_START] else 0.0
-    drift = ec[C_DRIFT_VAR] * run * run
-    row[18] = math.sqrt(P[kn.E_R, kn.E_R] + drift)
-    row[19] = math.sqrt(P[kn.E_R + 1, kn.E_R + 1] + drift)
-    d = max(es[S_LAST_DEPTH], 0.0)
-    row[20] = math.sqrt(P[kn.E_R + 2, kn.E_R + 2] + ec[C_DEPTH_SCALE_VAR] * d * d)
-    for k in range(4):                                   # qw qx qy qz
-        row[4 + k] = xn[kn.X_Q + k]
-    row[8], row[9], row[10] = kn.euler_deg(xn)
-    for k in range(6):                                   # u v w p q r, nu
-        row[11 + k] = xn[kn.X_V + k]
-    row[17] = xn[kn.X_T]
+    row[lay.ROW_T] = t
     for k in range(3):
-        row[21 + k] = es[S_SD_EULER + k]
-        row[24 + k] = math.sqrt(P[kn.E_V + k, kn.E_V + k])   # sd_u sd_v sd_w
+        row[lay.ROW_POSITION + k] = xn[lay.NOM_POSITION + k]
+    drift = horizontal_drift_var(conf, held, t)
+    ep = lay.ERR_POSITION
+    row[lay.ROW_SD_POSITION] = math.sqrt(P[ep, ep] + drift)
+    row[lay.ROW_SD_POSITION + 1] = math.sqrt(P[ep + 1, ep + 1] + drift)
+    row[lay.ROW_SD_POSITION + 2] = math.sqrt(P[ep + 2, ep + 2] + depth_scale_var(conf, held))
+    for k in range(4):
+        row[lay.ROW_QUATERNION + k] = xn[lay.NOM_QUATERNION + k]
+    row[lay.ROW_EULER], row[lay.ROW_EULER + 1], row[lay.ROW_EULER + 2] = outputs.euler_deg(xn)
+    for k in range(3):
+        row[lay.ROW_VELOCITY + k] = xn[lay.NOM_VELOCITY + k]
+        row[lay.ROW_RATE + k] = xn[lay.NOM_RATE + k]
+    row[lay.ROW_TEMPERATURE] = xn[lay.NOM_TEMPERATURE]
+    for k in range(3):
+        row[lay.ROW_SD_EULER + k] = held[HELD_SD_EULER + k]
+        row[lay.ROW_SD_VELOCITY + k] = math.sqrt(P[lay.ERR_VELOCITY + k, lay.ERR_VELOCITY + k])
     return suspect
 
 
 @jit
-def emit(ec, es, mem, block, i, t, screened):
+def emit(conf, held, mem, block, i, t, screened):
     """The row of time t into block[i], through the guard: the full check (kernels.health)
-    every C_CHECK_EVERY rows, the screen of :func:`row_values` on the others. A healthy row
+    every CONF_CHECK_EVERY rows, the screen of :func:`row_values` on the others. A healthy row
     then keeps the state for a reset (once a second) and refreshes the Euler sds every
-    C_SD_EVERY rows. ``screened``: the row is written and judged healthy already (the caller's
-    answer to SUSPECT). Returns OK, SUSPECT or BAD + the health code."""
-    xn, P, _, _, _, _, _ = kn.unpack(mem)
+    CONF_SD_EVERY rows. ``screened``: the row is written and judged healthy already (the caller's
+    answer to EMIT_SUSPECT). Returns EMIT_OK, EMIT_SUSPECT or EMIT_BAD + the health code."""
+    xn, P, _, _, _, _, _ = lay.unpack(mem)
     if not screened:
-        suspect = row_values(ec, block, i, t, es, xn, P)
-        es[S_CHECK_AGE] += 1.0
-        if es[S_CHECK_AGE] >= ec[C_CHECK_EVERY]:
-            es[S_CHECK_AGE] = 0.0
-            h = kn.health(xn, P)
-            if h != kn.H_OK:
-                return BAD + h
+        suspect = row_values(conf, block, i, t, held, xn, P)
+        held[HELD_CHECK_AGE] += 1.0
+        if held[HELD_CHECK_AGE] >= conf[CONF_CHECK_EVERY]:
+            held[HELD_CHECK_AGE] = 0.0
+            h = outputs.health(xn, P)
+            if h != outputs.HEALTH_OK:
+                return EMIT_BAD + h
         elif suspect:
-            return SUSPECT
-    if t - es[S_GOOD_T] >= 1.0:
-        es[S_GOOD:S_GOOD + kn.NN] = xn
-        es[S_GOOD_T] = t
-    es[S_SD_AGE] += 1.0
-    if es[S_SD_AGE] >= ec[C_SD_EVERY]:
+            return EMIT_SUSPECT
+    if t - held[HELD_GOOD_T] >= 1.0:
+        held[HELD_GOOD:HELD_GOOD + lay.NOM_SIZE] = xn
+        held[HELD_GOOD_T] = t
+    held[HELD_SD_AGE] += 1.0
+    if held[HELD_SD_AGE] >= conf[CONF_SD_EVERY]:
         out = np.empty(6)
-        kn.euler_deg_and_sd(xn, P, out)
+        outputs.euler_deg_and_sd(xn, P, out)
         for k in range(3):
-            es[S_SD_EULER + k] = out[3 + k]
-            block[i, 21 + k] = out[3 + k]
-        es[S_SD_AGE] = 0.0
-    return OK
+            held[HELD_SD_EULER + k] = out[3 + k]
+            block[i, lay.ROW_SD_EULER + k] = out[3 + k]
+        held[HELD_SD_AGE] = 0.0
+    return EMIT_OK
 
 
 @jit
-def thrust_fresh(ec, es, t):
-    """Model mode at sensor time t: a THRUST_CMD not older than C_STALE says the thrusters are
+def thrust_fresh(conf, held, t):
+    """Model mode at sensor time t: a THRUST_CMD not older than CONF_THRUST_STALE says the thrusters are
     enabled and not emergency-stopped (else kinematic mode)."""
-    return es[S_HAVE_TH] != 0.0 and t - es[S_TH_T] <= ec[C_STALE] and es[S_TH_ON] != 0.0
+    return held[HELD_HAVE_THRUST] != 0.0 and t - held[HELD_THRUST_T] <= conf[CONF_THRUST_STALE] and held[HELD_THRUST_ON] != 0.0
 
 
 @jit
-def predict_to(par, mem, es, t, tf, tol, model):
+def predict_to(par, mem, held, t, tf, tol, model):
     """Predict to t unless it is within ``tol`` after the filter time tf (the depth frame
-    follows its conversion by 0.75 ms): model mode on the thrust command, kinematic mode on the
+    follows its conversion by 0.75 carry): model mode on the thrust command, kinematic mode on the
     last reading. Returns the filter time."""
     if t <= tf + tol:
         return tf
@@ -269,42 +284,42 @@ def predict_to(par, mem, es, t, tf, tol, model):
     if dt <= 0.0:
         return tf
     if model:
-        f = es[S_FORCE_CMD:S_FORCE_CMD + 5]
-        kn.predict_model_mem(par, mem, dt, f[0], f[1], f[2], f[3], f[4])
+        f = held[HELD_FORCE_CMD:HELD_FORCE_CMD + 5]
+        prop.predict_model_mem(par, mem, dt, f[0], f[1], f[2], f[3], f[4])
     else:
-        kn.predict_kinematic_mem(par, mem, dt, es[S_GYRO], es[S_GYRO + 1], es[S_GYRO + 2],
-                                 es[S_ACCEL], es[S_ACCEL + 1], es[S_ACCEL + 2],
-                                 int(es[S_GCLIP]), es[S_ACLIP] != 0.0)
+        prop.predict_kinematic_mem(par, mem, dt, held[HELD_GYRO], held[HELD_GYRO + 1], held[HELD_GYRO + 2],
+                                 held[HELD_ACCEL], held[HELD_ACCEL + 1], held[HELD_ACCEL + 2],
+                                 int(held[HELD_GYRO_CLIPPED]), held[HELD_ACCEL_CLIPPED] != 0.0)
     return t
 
 
 @jit
-def conversion(par, mem, ec, es, block, i, t, tf, flags, g0, g1, g2, a0, a1, a2, temp):
-    """One conversion at sensor time t (filter time tf) with the reading's F_* ``flags``:
+def conversion(par, mem, conf, held, block, i, t, tf, flags, g0, g1, g2, a0, a1, a2, temp):
+    """One conversion at sensor time t (filter time tf) with the reading's CONV_* ``flags``:
 
     1. a lost frame holds the last reading and counts its axes clipped (the noise widens);
     2. kinematic mode: predict with the trapezoid of the last and this reading, then the
-       temperature on its own and the accelerometer as a gravity reference (unless clipped); model mode: predict on the thrust command (S_FORCE_CMD), then
+       temperature on its own and the accelerometer as a gravity reference (unless clipped); model mode: predict on the thrust command (HELD_FORCE_CMD), then
        gyro, accelerometer and temperature as one measurement, clipped or lost axes left out;
-    3. at rest (|w| and | |f| - g | under their thresholds for C_REST_N conversions) a
+    3. at rest (|w| and | |f| - g | under their thresholds for CONF_REST_N conversions) a
        zero-velocity and a zero-rate update; kinematic mode in motion: the bounded-velocity
-       prior every C_PRIOR_INTERVAL s;
+       prior every CONF_PRIOR_INTERVAL s;
     4. the row (:func:`emit`).
 
-    Returns (OK / SUSPECT / BAD + code, the filter time after the step)."""
-    es[K_CONVERSIONS] += 1.0
-    valid = (flags & F_VALID) != 0
-    has_g = valid and (flags & F_GYRO) != 0
-    has_a = valid and (flags & F_ACCEL) != 0
+    Returns (EMIT_OK / EMIT_SUSPECT / EMIT_BAD + code, the filter time after the step)."""
+    held[COUNT_CONVERSIONS] += 1.0
+    valid = (flags & CONV_VALID) != 0
+    has_g = valid and (flags & CONV_GYRO) != 0
+    has_a = valid and (flags & CONV_ACCEL) != 0
     if not valid:
-        es[K_SKIPPED_IMU] += 1.0
-    p0, p1, p2 = es[S_GYRO], es[S_GYRO + 1], es[S_GYRO + 2]
-    q0, q1, q2 = es[S_ACCEL], es[S_ACCEL + 1], es[S_ACCEL + 2]
+        held[COUNT_SKIPPED_IMU] += 1.0
+    p0, p1, p2 = held[HELD_GYRO], held[HELD_GYRO + 1], held[HELD_GYRO + 2]
+    q0, q1, q2 = held[HELD_ACCEL], held[HELD_ACCEL + 1], held[HELD_ACCEL + 2]
     if has_g:
-        clip = (flags >> F_GCLIP_SHIFT) & 7
-        es[S_GCLIP] = clip
+        clip = (flags >> CONV_GYRO_CLIP_SHIFT) & 7
+        held[HELD_GYRO_CLIPPED] = clip
         if clip:   # a clipped axis reads its bound: the true rate is beyond it, by this expected
-            ex = par[kn.P_CLIP_EXCESS]
+            ex = par[lay.PAR_CLIPPED_RATE_EXCESS]
             if clip & 1:
                 g0 += ex if g0 > 0.0 else -ex
             if clip & 2:
@@ -312,65 +327,65 @@ def conversion(par, mem, ec, es, block, i, t, tf, flags, g0, g1, g2, a0, a1, a2,
             if clip & 4:
                 g2 += ex if g2 > 0.0 else -ex
     else:
-        es[S_GCLIP] = 7
+        held[HELD_GYRO_CLIPPED] = 7
         g0, g1, g2 = p0, p1, p2
     if has_a:
-        es[S_ACLIP] = 1.0 if (flags >> F_ACLIP_SHIFT) & 7 else 0.0
+        held[HELD_ACCEL_CLIPPED] = 1.0 if (flags >> CONV_ACCEL_CLIP_SHIFT) & 7 else 0.0
     else:
-        es[S_ACLIP] = 1.0
+        held[HELD_ACCEL_CLIPPED] = 1.0
         a0, a1, a2 = q0, q1, q2
-    es[S_GYRO], es[S_GYRO + 1], es[S_GYRO + 2] = g0, g1, g2
-    es[S_ACCEL], es[S_ACCEL + 1], es[S_ACCEL + 2] = a0, a1, a2
-    model = (flags & F_MODEL) != 0
+    held[HELD_GYRO], held[HELD_GYRO + 1], held[HELD_GYRO + 2] = g0, g1, g2
+    held[HELD_ACCEL], held[HELD_ACCEL + 1], held[HELD_ACCEL + 2] = a0, a1, a2
+    model = (flags & CONV_MODEL) != 0
     dt = t - tf
     if not model:
         if not t <= tf:
-            kn.predict_kinematic_mem(par, mem, dt, 0.5 * (p0 + g0), 0.5 * (p1 + g1), 0.5 * (p2 + g2),
+            prop.predict_kinematic_mem(par, mem, dt, 0.5 * (p0 + g0), 0.5 * (p1 + g1), 0.5 * (p2 + g2),
                                      0.5 * (q0 + a0), 0.5 * (q1 + a1), 0.5 * (q2 + a2),
-                                     int(es[S_GCLIP]), es[S_ACLIP] != 0.0)
+                                     int(held[HELD_GYRO_CLIPPED]), held[HELD_ACCEL_CLIPPED] != 0.0)
             tf = t
-        if valid and (flags & F_TEMP) != 0:
-            kn.update_temperature_mem(par, mem, temp)
-        if has_a and es[S_ACLIP] == 0.0 and ec[C_GRAVITY_ON] != 0.0:
-            m, nis, thr, ok = kn.update(kn.U_GRAVITY, par, mem, a0, a1, a2, 0.0, 0.0, 0.0, 0.0, 0, False)
-            record(es, L_GRAVITY, m, nis, thr, ok)
+        if valid and (flags & CONV_TEMP) != 0:
+            upd.update_temperature_mem(par, mem, temp)
+        if has_a and held[HELD_ACCEL_CLIPPED] == 0.0 and conf[CONF_GRAVITY_ON] != 0.0:
+            m, nis, thr, ok = upd.update(upd.UPDATE_GRAVITY, par, mem, a0, a1, a2, 0.0, 0.0, 0.0, 0.0, 0, False)
+            record(held, AID_GRAVITY, m, nis, thr, ok)
     else:
-        tf = predict_to(par, mem, es, t, tf, 0.0, True)
+        tf = predict_to(par, mem, held, t, tf, 0.0, True)
         mask = 0
         if has_g:
-            mask = 7 & ~(flags >> F_GCLIP_SHIFT)
+            mask = 7 & ~(flags >> CONV_GYRO_CLIP_SHIFT)
         if has_a:
-            mask |= (7 & ~(flags >> F_ACLIP_SHIFT)) << 3
-        if valid and (flags & F_TEMP) != 0:
+            mask |= (7 & ~(flags >> CONV_ACCEL_CLIP_SHIFT)) << 3
+        if valid and (flags & CONV_TEMP) != 0:
             mask |= 64
-        m, nis, thr, ok = kn.update(kn.U_IMU, par, mem, g0, g1, g2, a0, a1, a2, temp, mask, False)
+        m, nis, thr, ok = upd.update(upd.UPDATE_IMU, par, mem, g0, g1, g2, a0, a1, a2, temp, mask, False)
         if m < 0:   # no model Jacobian since the initialisation
-            kn.relinearise_mem(par, mem)
-            m, nis, thr, ok = kn.update(kn.U_IMU, par, mem, g0, g1, g2, a0, a1, a2, temp, mask, False)
-        record(es, L_IMU, m, nis, thr, ok)
+            prop.relinearise_mem(par, mem)
+            m, nis, thr, ok = upd.update(upd.UPDATE_IMU, par, mem, g0, g1, g2, a0, a1, a2, temp, mask, False)
+        record(held, AID_IMU, m, nis, thr, ok)
     k = 0 if model else 1
-    if es[K_TIME_SEEN + k] == 0.0:
-        es[K_TIME_SEEN + k] = 1.0
-        if es[K_TIME_FIRST] == 0.0:
-            es[K_TIME_FIRST] = 1.0 + k
-    es[K_TIME_MODEL + k] += 0.0 if 0.0 > dt else dt   # max(dt, 0.0), NaN kept
+    if held[COUNT_TIME_SEEN + k] == 0.0:
+        held[COUNT_TIME_SEEN + k] = 1.0
+        if held[COUNT_TIME_FIRST] == 0.0:
+            held[COUNT_TIME_FIRST] = 1.0 + k
+    held[COUNT_TIME_MODEL + k] += 0.0 if 0.0 > dt else dt   # max(dt, 0.0), NaN kept
     if has_g and has_a:
-        if g0 * g0 + g1 * g1 + g2 * g2 < ec[C_REST_W2] and \
-                ec[C_REST_LO] < a0 * a0 + a1 * a1 + a2 * a2 < ec[C_REST_HI]:
-            es[S_STILL] += 1.0
+        if g0 * g0 + g1 * g1 + g2 * g2 < conf[CONF_REST_RATE2] and \
+                conf[CONF_REST_FORCE2_LO] < a0 * a0 + a1 * a1 + a2 * a2 < conf[CONF_REST_FORCE2_HI]:
+            held[HELD_STILL] += 1.0
         else:
-            es[S_STILL] = 0.0
-        es[S_AT_REST] = 1.0 if es[S_STILL] >= ec[C_REST_N] else 0.0
-        if es[S_AT_REST] != 0.0:
-            m, nis, thr, ok = kn.update(kn.U_VELOCITY, par, mem, 0.0, 0.0, 0.0, ec[C_ZV_SD], 0.0, 0.0, 0.0,
+            held[HELD_STILL] = 0.0
+        held[HELD_AT_REST] = 1.0 if held[HELD_STILL] >= conf[CONF_REST_N] else 0.0
+        if held[HELD_AT_REST] != 0.0:
+            m, nis, thr, ok = upd.update(upd.UPDATE_VELOCITY, par, mem, 0.0, 0.0, 0.0, conf[CONF_ZERO_VELOCITY_SD], 0.0, 0.0, 0.0,
                                         0, True)
-            record(es, L_ZV, m, nis, thr, ok)
-            m, nis, thr, ok = kn.update(kn.U_ZERO_RATE, par, mem, g0, g1, g2, ec[C_ZR_SD], 0.0, 0.0, 0.0,
+            record(held, AID_ZERO_VELOCITY, m, nis, thr, ok)
+            m, nis, thr, ok = upd.update(upd.UPDATE_ZERO_RATE, par, mem, g0, g1, g2, conf[CONF_ZERO_RATE_SD], 0.0, 0.0, 0.0,
                                         0, model)
-            record(es, L_ZR, m, nis, thr, ok)
-    if not model and t >= es[S_PRIOR_DUE] and es[S_AT_REST] == 0.0:
-        es[S_PRIOR_DUE] = t + ec[C_PRIOR_INTERVAL]
-        m, nis, thr, ok = kn.update(kn.U_VELOCITY, par, mem, 0.0, 0.0, 0.0, ec[C_PRIOR_SD], 0.0, 0.0, 0.0,
+            record(held, AID_ZERO_RATE, m, nis, thr, ok)
+    if not model and t >= held[HELD_PRIOR_DUE] and held[HELD_AT_REST] == 0.0:
+        held[HELD_PRIOR_DUE] = t + conf[CONF_PRIOR_INTERVAL]
+        m, nis, thr, ok = upd.update(upd.UPDATE_VELOCITY, par, mem, 0.0, 0.0, 0.0, conf[CONF_PRIOR_SD], 0.0, 0.0, 0.0,
                                     0, False)
-        record(es, L_VP, m, nis, thr, ok)
-    return emit(ec, es, mem, block, i, t, False), tf
+        record(held, AID_VELOCITY_PRIOR, m, nis, thr, ok)
+    return emit(conf, held, mem, block, i, t, False), tf

@@ -1,4 +1,4 @@
-"""Kambara process model, MODELS.md section 2 (the paper's [3.1]-[3.6]), two discretisations
+"""Kambara process model, docs/models.md section 2 (the paper's [3.1]-[3.6]), two discretisations
 and their Jacobians.
 
 Continuous model, nu = [v, w], x = [v, w, r, q, T] (ekf/state.py):
@@ -12,7 +12,7 @@ mass, p1 = m v + a1 and p2 = I_B w + a2, so
 
     C_RB nu + C_A nu = [m w x v + w x a1 ; w x I_B w + v x a1 + w x a2] = [w x p1 ; w x p2 + v x p1]
 
-(v x m v = 0). tests/test_models_dynamics.py checks this against MODELS.md's separate terms.
+(v x m v = 0). tests/test_models_dynamics.py checks this against docs/models.md's separate terms.
 Both are skew-symmetric in nu, so they do no work: energy only leaves through drag.
 
 Discretisations (``method``):

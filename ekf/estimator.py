@@ -8,7 +8,7 @@ stops for: the TCM2 words, the start and resets, mode changes, the guard's secon
 
 Timing. Samples are pushed in arrival order; a buffer ordered on sensor time releases them
 once the newest sensor time seen is ``reorder_window_s`` ahead (so a TCM2 word, whose sample time
-is ~55 ms before its last byte arrives, still goes in before the IMU samples after it). The
+is ~55 carry before its last byte arrives, still goes in before the IMU samples after it). The
 filter predicts to each released sample's time; one older than the filter's time (it came
 later than the window allows) is counted in ``late_dropped`` and dropped.
 
@@ -32,22 +32,23 @@ import numpy as np
 
 from drivers.icd import G
 from ekf import conversion as cv
-from ekf import kernels as kn
+from ekf.kernels import layout as lay
 from ekf import sample_loop as sl
 from ekf.compass import OK, RELEARNING, CompassGuard
-from ekf.filter import (_HEALTH, Innovation, _mask3, KambaraEKF, attitude_from_gravity_and_field,
+from ekf.filter import (_DEPTH_ERR, _HEALTH, EW, NBA, NBG, NBM, Innovation, _mask3, KambaraEKF,
+                        attitude_from_gravity_and_field,
                         tilt_compensated_heading)
 from gateway.config import Config, ConfigError
 from gateway.schema import (DepthSample, EstimatorHealth, MotionPakSample, Tcm2Sample, ThrustSample,
                             VehicleState)
 
 log = logging.getLogger(__name__)
+_HORIZONTAL = slice(lay.NOM_POSITION, lay.NOM_POSITION + 2)   # x, y of r
 
-STATE_COLUMNS = ("t,x,y,z,qw,qx,qy,qz,roll_deg,pitch_deg,yaw_deg,u,v,w,p,q,r,temp_c,"
-                 "sd_x,sd_y,sd_z,sd_roll_deg,sd_pitch_deg,sd_yaw_deg,sd_u,sd_v,sd_w").split(",")
+STATE_COLUMNS = lay.ROW.columns()   # the row's columns (ekf/kernels/layout.py ROW), the CSV's header
 SENSORS = ("imu", "depth", "magnetometer", "inclinometer", "euler", "zero_velocity", "zero_rate",
            "velocity_prior", "gravity")
-_NO_ROWS = np.zeros((0, sl.RW))
+_NO_ROWS = np.zeros((0, sl.SAMPLE_WIDTH))
 
 
 def _not_finite_or_pd(xn: np.ndarray, dP: np.ndarray) -> bool:
@@ -113,19 +114,19 @@ class Estimator:
         self.on_state = on_state
         self.rows = rows
         self._counts = Counts()
-        # The compiled sample loop's configuration and state (ekf/conversion.py C_* and S_*:
+        # The compiled sample loop's configuration and state (ekf/conversion.py CONF_* and HELD_*:
         # the reorder buffer's clocks, the last reading and THRUST_CMD, the rest and prior
         # bookkeeping, the row guard's ages, the state kept for a reset, counters to fold into
-        # _counts) and its reorder buffer: rows of ekf/sample_loop.py R_*, in release order.
-        self._ec = cv.config_vector(cfg, self.ekf.rate_hz)
-        self._es = cv.state_vector()
-        self._rb = np.zeros((256, sl.RW))
-        self._objects: dict[int, Tcm2Sample] = {}   # the TCM2 samples buffered, by their rows' R_REF
+        # _counts) and its reorder buffer: rows of ekf/sample_loop.py SAMPLE_*, in release order.
+        self._conf = cv.config_vector(cfg, self.ekf.rate_hz)
+        self._held = cv.state_vector()
+        self._rb = np.zeros((256, sl.SAMPLE_WIDTH))
+        self._objects: dict[int, Tcm2Sample] = {}   # the TCM2 samples buffered, by their rows' SAMPLE_REF
         self._next_ref = 0
         self.initialised = False
         self.heading_known = False
         self._field: np.ndarray | None = None
-        self.compass = CompassGuard(est, self.ekf.par[kn.P_FIELD:kn.P_FIELD + 3].copy())
+        self.compass = CompassGuard(est, lay.site_field(self.ekf.par))
         self._tcm2_seen = -math.inf
         self.mode = "kinematic"
         if est.tcm2_fusion not in ("vector", "euler"):
@@ -133,7 +134,7 @@ class Estimator:
         self.fusion = est.tcm2_fusion
         self.decl = math.radians(cfg.site.declination_deg)
         self.row: tuple | None = None
-        self._es[cv.S_SD_AGE] = self._ec[cv.C_SD_EVERY]   # the first row computes the Euler sds
+        self._held[cv.HELD_SD_AGE] = self._conf[cv.CONF_SD_EVERY]   # the first row computes the Euler sds
         self._row_buf = np.zeros((1, len(STATE_COLUMNS)))   # the row of on_state, before its tuple
         self._reset_logged_at, self._reset_logged_n = -math.inf, 0
 
@@ -163,35 +164,35 @@ class Estimator:
         self._run(_NO_ROWS, flush=True)
 
     def _row_of(self, s) -> np.ndarray:
-        """A sample as a row of ekf/sample_loop.py R_* (a TCM2 sample is kept aside, by R_REF)."""
+        """A sample as a row of ekf/sample_loop.py SAMPLE_* (a TCM2 sample is kept aside, by SAMPLE_REF)."""
         kind = type(s)
-        row = np.zeros(sl.RW)
-        row[sl.R_T] = s.t_s
+        row = np.zeros(sl.SAMPLE_WIDTH)
+        row[sl.SAMPLE_T] = s.t_s
         if kind is MotionPakSample:
-            flags = cv.F_VALID if s.valid else 0
+            flags = cv.CONV_VALID if s.valid else 0
             g, a, temp = s.rate_body_rad_s, s.specific_force_body_m_s2, s.temperature_c
             if g is not None:
-                flags |= cv.F_GYRO | _mask3(s.gyro_clipped) << cv.F_GCLIP_SHIFT
-                row[sl.R_V:sl.R_V + 3] = g
+                flags |= cv.CONV_GYRO | _mask3(s.gyro_clipped) << cv.CONV_GYRO_CLIP_SHIFT
+                row[sl.SAMPLE_VALUES:sl.SAMPLE_VALUES + 3] = g
             if a is not None:
-                flags |= cv.F_ACCEL | _mask3(s.accel_clipped) << cv.F_ACLIP_SHIFT
-                row[sl.R_V + 3:sl.R_V + 6] = a
+                flags |= cv.CONV_ACCEL | _mask3(s.accel_clipped) << cv.CONV_ACCEL_CLIP_SHIFT
+                row[sl.SAMPLE_VALUES + 3:sl.SAMPLE_VALUES + 6] = a
             if temp is not None:
-                flags |= cv.F_TEMP
-                row[sl.R_V + 6] = temp
-            row[sl.R_KIND], row[sl.R_FLAGS] = sl.K_IMU, flags
+                flags |= cv.CONV_TEMP
+                row[sl.SAMPLE_VALUES + 6] = temp
+            row[sl.SAMPLE_KIND], row[sl.SAMPLE_FLAGS] = sl.KIND_IMU, flags
         elif kind is DepthSample:
-            row[sl.R_KIND] = sl.K_DEPTH
-            row[sl.R_FLAGS] = (sl.D_VALID if s.valid else 0) | (sl.D_CLIPPED if s.clipped else 0)
-            row[sl.R_V] = s.depth_m
+            row[sl.SAMPLE_KIND] = sl.KIND_DEPTH
+            row[sl.SAMPLE_FLAGS] = (sl.DEPTH_VALID if s.valid else 0) | (sl.DEPTH_CLIPPED if s.clipped else 0)
+            row[sl.SAMPLE_VALUES] = s.depth_m
         elif kind is ThrustSample:
-            row[sl.R_KIND] = sl.K_THRUST
-            row[sl.R_FLAGS] = 1 if s.enabled and not s.emergency_stop else 0
-            row[sl.R_V:sl.R_V + 5] = s.force_n
+            row[sl.SAMPLE_KIND] = sl.KIND_THRUST
+            row[sl.SAMPLE_FLAGS] = 1 if s.enabled and not s.emergency_stop else 0
+            row[sl.SAMPLE_VALUES:sl.SAMPLE_VALUES + 5] = s.force_n
         elif kind is Tcm2Sample:
-            row[sl.R_KIND] = sl.K_TCM2
+            row[sl.SAMPLE_KIND] = sl.KIND_TCM2
             if math.isfinite(s.t_s):   # else the loop drops the row (counted): nothing to keep
-                row[sl.R_REF] = ref = self._next_ref
+                row[sl.SAMPLE_REF] = ref = self._next_ref
                 self._next_ref += 1
                 self._objects[ref] = s
         else:
@@ -200,20 +201,20 @@ class Estimator:
 
     def _run(self, rows: np.ndarray, flush: bool = False) -> None:
         """ekf/sample_loop.py run over ``rows``, handling its stops, until done."""
-        ekf, es, sink = self.ekf, self._es, self.rows
+        ekf, held, sink = self.ekf, self._held, self.rows
         j = 0
         while True:
             if sink is None:
                 block, n = self._row_buf, 0
             else:
-                need = sink.n + len(rows) - j + int(es[cv.S_COUNT]) + 2
+                need = sink.n + len(rows) - j + int(held[cv.HELD_COUNT]) + 2
                 while len(sink.block) < need:
                     sink.grow()
                 block, n = sink.block, sink.n
             flags = ((sl.RUN_INITIALISED if self.initialised else 0) | (sl.RUN_MODEL if self.mode == "model" else 0)
                      | (sl.RUN_LIVE if sink is None else 0) | (sl.RUN_FLUSH if flush else 0))
             tf = ekf.t if ekf.t is not None else -math.inf
-            code, j, n, tf = sl.run(ekf.par, ekf._mem, self._ec, es, self._rb, rows, j, block, n, tf, flags)
+            code, j, n, tf = sl.run(ekf.par, ekf._mem, self._conf, held, self._rb, rows, j, block, n, tf, flags)
             if self.initialised:
                 ekf.t = tf
             if sink is not None:
@@ -224,15 +225,15 @@ class Estimator:
 
     def _stop(self, code: int, block: np.ndarray, n: int) -> None:
         """What the compiled loop left to Python (ekf/sample_loop.py STOP_*)."""
-        es = self._es
-        out = es[cv.S_OUT:cv.S_OUT + sl.RW]
-        t = float(out[sl.R_T])
+        held = self._held
+        out = held[cv.HELD_OUT:cv.HELD_OUT + sl.SAMPLE_WIDTH]
+        t = float(out[sl.SAMPLE_T])
         if code == sl.STOP_ROW:
-            self._emitted(cv.OK, t, block, 0)
+            self._emitted(cv.EMIT_OK, t, block, 0)
         elif code == sl.STOP_STATUS:
-            self._emitted(int(es[cv.S_OUT_STATUS]), t, block, n)
+            self._emitted(int(held[cv.HELD_OUT_STATUS]), t, block, n)
         elif code == sl.STOP_TCM2:
-            s = self._objects.pop(int(out[sl.R_REF]))
+            s = self._objects.pop(int(out[sl.SAMPLE_REF]))
             if self.initialised:
                 self._tcm2(s)
             elif s.field_valid and s.field_body_ut is not None:
@@ -240,11 +241,11 @@ class Estimator:
         elif code == sl.STOP_MODE:
             self._update_mode(t)
         elif code == sl.STOP_IMU:
-            self._imu_start(t, int(out[sl.R_FLAGS]), out[sl.R_V:sl.R_V + 7].tolist())
+            self._imu_start(t, int(out[sl.SAMPLE_FLAGS]), out[sl.SAMPLE_VALUES:sl.SAMPLE_VALUES + 7].tolist())
         elif code == sl.STOP_DEPTH_RECOVER:
-            self._depth_recover(float(out[sl.R_V]))
+            self._depth_recover(float(out[sl.SAMPLE_VALUES]))
         elif code == sl.STOP_TCM2_LATE:
-            del self._objects[int(out[sl.R_REF])]
+            del self._objects[int(out[sl.SAMPLE_REF])]
         elif code == sl.STOP_FULL:
             self._rb = np.concatenate([self._rb, np.zeros_like(self._rb)])
         else:
@@ -253,21 +254,21 @@ class Estimator:
     def _predict_to(self, t: float, tolerance_s: float = 0.0) -> None:
         """Predict to ``t`` (ekf/conversion.py predict_to: the TCM2's, as the loop's own)."""
         ekf = self.ekf
-        ekf.t = cv.predict_to(ekf.par, ekf._mem, self._es, t, ekf.t, tolerance_s, self.mode == "model")
+        ekf.t = cv.predict_to(ekf.par, ekf._mem, self._held, t, ekf.t, tolerance_s, self.mode == "model")
 
     # ------------------------------------------------------------------ MotionPak
 
     def _imu_start(self, t: float, flags: int, values: list) -> None:
         """A conversion while not initialised: the start from it when it is complete."""
-        self._es[cv.S_SEEN_IMU] = t
+        self._held[cv.HELD_SEEN_IMU] = t
         self._counts.conversions += 1
-        if not flags & cv.F_VALID:
+        if not flags & cv.CONV_VALID:
             self._counts.skipped["imu"] += 1
-        elif flags & cv.F_GYRO and flags & cv.F_ACCEL:
-            self._initialise(t, values[0:3], values[3:6], values[6] if flags & cv.F_TEMP else None)
+        elif flags & cv.CONV_GYRO and flags & cv.CONV_ACCEL:
+            self._initialise(t, values[0:3], values[3:6], values[6] if flags & cv.CONV_TEMP else None)
 
     def _update_mode(self, t: float) -> None:
-        want = "model" if cv.thrust_fresh(self._ec, self._es, t) else "kinematic"
+        want = "model" if cv.thrust_fresh(self._conf, self._held, t) else "kinematic"
         if want != self.mode:
             self._counts.mode_changes += 1
             log.info("estimator mode %s -> %s at t=%.3f", self.mode, want, t)
@@ -284,17 +285,17 @@ class Estimator:
         (a lock-out): widen the depth variance to the innovation and fuse."""
         ekf = self.ekf
         self._sync_innovations()
-        h, _ = ekf.sensors.depth(ekf.xn[:14])
-        ekf.P[8, 8] += (depth_m - h[0]) ** 2
+        h, _ = ekf.sensors.depth(ekf.xn[:lay.VEHICLE_STATE_SIZE])
+        ekf.P[_DEPTH_ERR, _DEPTH_ERR] += (depth_m - h[0]) ** 2
         self._counts.fused["depth_gate_recoveries"] += 1
-        self._es[cv.S_DEPTH_REJECTS] = 0.0
-        self._es[cv.S_DEPTH_ANCHORED] = 1.0
+        self._held[cv.HELD_DEPTH_REJECTS] = 0.0
+        self._held[cv.HELD_DEPTH_ANCHORED] = 1.0
         self._count(ekf.update_depth(depth_m))
 
     def _tcm2(self, s: Tcm2Sample) -> None:
         self._tcm2_seen = s.t_s
         ekf = self.ekf
-        self._predict_to(s.t_s, self._ec[cv.C_TOL])
+        self._predict_to(s.t_s, self._conf[cv.CONF_TOLERANCE])
         field_ok = s.field_valid and s.field_body_ut is not None
         if field_ok:
             self._field = np.asarray(s.field_body_ut, dtype=float)
@@ -326,7 +327,7 @@ class Estimator:
         """The field through the compass guard (ekf/compass.py): fused when it looks like the
         site field, else held out and, when the disturbance lasts, learned as a new hard iron."""
         ekf, guard = self.ekf, self.compass
-        b_m = ekf.xn[kn.X_BM:kn.X_BM + 3]
+        b_m = ekf.xn[lay.NOM_MAG_BIAS:lay.NOM_MAG_BIAS + 3]
         down = ekf.down_body()
         learned = guard.learn_start(t, field, b_m, down)
         if learned is not None:
@@ -360,7 +361,7 @@ class Estimator:
         roll, pitch, _ = np.radians(ekf.euler_deg_and_sd()[0])
         sd = math.radians(est.seed_heading_sd_deg)
         if field_ok:
-            b_m = ekf.xn[kn.X_BM:kn.X_BM + 3]
+            b_m = ekf.xn[lay.NOM_MAG_BIAS:lay.NOM_MAG_BIAS + 3]
             yaw = tilt_compensated_heading(self._field - b_m, roll, pitch) + self.decl
             failed = self.compass.check(self._field, b_m, ekf.down_body())
             if failed:
@@ -385,20 +386,20 @@ class Estimator:
         attitude from gravity, heading from the last field, biases and the horizontal
         position from the last healthy state when there is one."""
         est = self.cfg.estimator
-        es = self._es
+        held = self._held
         a = np.asarray(specific_force_body_m_s2, dtype=float)
         q = attitude_from_gravity_and_field(a, None, self.decl)
-        good = es[cv.S_GOOD:cv.S_GOOD + len(self.ekf.xn)] if es[cv.S_GOOD_T] > -math.inf else None
-        biases = (good[14:17].copy(), good[17:20].copy(), good[23:26].copy()) if good is not None else None
-        depth_m = float(es[cv.S_LAST_DEPTH]) if es[cv.S_HAVE_DEPTH] else 0.0
+        good = held[cv.HELD_GOOD:cv.HELD_GOOD + len(self.ekf.xn)] if held[cv.HELD_GOOD_T] > -math.inf else None
+        biases = (good[NBG].copy(), good[NBA].copy(), good[NBM].copy()) if good is not None else None
+        depth_m = float(held[cv.HELD_LAST_DEPTH]) if held[cv.HELD_HAVE_DEPTH] else 0.0
         self.ekf.initialise(t, q, depth_m=depth_m, temperature_c=temperature_c if temperature_c is not None else 20.0,
                             biases=biases, sd={"yaw": math.pi})
         if good is not None:
-            self.ekf.xn[6:8] = good[6:8]
-        es[cv.S_T_START] = min(es[cv.S_T_START], t)
-        es[cv.S_GYRO:cv.S_GYRO + 3] = rate_body_rad_s
-        es[cv.S_ACCEL:cv.S_ACCEL + 3] = specific_force_body_m_s2
-        es[cv.S_GCLIP] = es[cv.S_ACLIP] = 0.0
+            self.ekf.xn[_HORIZONTAL] = good[_HORIZONTAL]
+        held[cv.HELD_T_START] = min(held[cv.HELD_T_START], t)
+        held[cv.HELD_GYRO:cv.HELD_GYRO + 3] = rate_body_rad_s
+        held[cv.HELD_ACCEL:cv.HELD_ACCEL + 3] = specific_force_body_m_s2
+        held[cv.HELD_GYRO_CLIPPED] = held[cv.HELD_ACCEL_CLIPPED] = 0.0
         self.initialised = True
         self.heading_known = False
         self.mode = "kinematic"
@@ -407,9 +408,9 @@ class Estimator:
         if self._field is not None:
             self._seed_heading(Tcm2Sample(t_s=t, heading_mag_deg=None, pitch_deg=None, roll_deg=None,
                                           field_body_ut=list(self._field), temperature_c=None), True)
-        if not es[cv.S_HAVE_DEPTH]:
-            self.ekf.P[8, 8] = est.initial_depth_sd_m ** 2
-        es[cv.S_DEPTH_ANCHORED] = 0.0
+        if not held[cv.HELD_HAVE_DEPTH]:
+            self.ekf.P[_DEPTH_ERR, _DEPTH_ERR] = est.initial_depth_sd_m ** 2
+        held[cv.HELD_DEPTH_ANCHORED] = 0.0
         self._emit(t)
 
     def retune(self, cfg: Config) -> list[str]:
@@ -442,42 +443,42 @@ class Estimator:
             log.warning("estimator reset: %s%s", reason, f" ({more} more since the last report)" if more else "")
             self._reset_logged_at, self._reset_logged_n = now, self._counts.resets
         self.initialised = False
-        self._es[cv.S_STILL] = 0.0
+        self._held[cv.HELD_STILL] = 0.0
         self.compass.reset()
 
     # ------------------------------------------------------------------ output
 
     @property
     def counts(self) -> Counts:
-        """The counters, with the compiled loop's folded in (ekf/conversion.py K_*)."""
-        es, c = self._es, self._counts
-        c.conversions += int(es[cv.K_CONVERSIONS])
-        c.late_dropped += int(es[cv.K_LATE])
-        for book, name, k in ((c.skipped, "imu", cv.K_SKIPPED_IMU), (c.skipped, "depth", cv.K_SKIPPED_DEPTH),
-                              (c.skipped, "bad_time", cv.K_BAD_TIME), (c.skipped, "depth_at_surface", cv.K_SKIPPED_SURFACE),
-                              (c.fused, "depth_censored", cv.K_DEPTH_CENSORED)):
-            if es[k]:
-                book[name] += int(es[k])
-        for j, name in enumerate(cv.L_SENSORS):
-            for book, k in ((c.fused, cv.K_FUSED + j), (c.rejected, cv.K_REJECTED + j)):
-                if es[k]:
-                    book[name] += int(es[k])
-        es[cv.K_CONVERSIONS:cv.K_REJECTED + len(cv.L_SENSORS)] = 0.0
+        """The counters, with the compiled loop's folded in (ekf/conversion.py COUNT_*)."""
+        held, c = self._held, self._counts
+        c.conversions += int(held[cv.COUNT_CONVERSIONS])
+        c.late_dropped += int(held[cv.COUNT_LATE])
+        for book, name, k in ((c.skipped, "imu", cv.COUNT_SKIPPED_IMU), (c.skipped, "depth", cv.COUNT_SKIPPED_DEPTH),
+                              (c.skipped, "bad_time", cv.COUNT_BAD_TIME), (c.skipped, "depth_at_surface", cv.COUNT_SKIPPED_SURFACE),
+                              (c.fused, "depth_censored", cv.COUNT_DEPTH_CENSORED)):
+            if held[k]:
+                book[name] += int(held[k])
+        for j, name in enumerate(cv.AID_SENSORS):
+            for book, k in ((c.fused, cv.COUNT_FUSED + j), (c.rejected, cv.COUNT_REJECTED + j)):
+                if held[k]:
+                    book[name] += int(held[k])
+        held[cv.COUNT_CONVERSIONS:cv.COUNT_REJECTED + len(cv.AID_SENSORS)] = 0.0
         modes = ("model", "kinematic")
-        first = int(es[cv.K_TIME_FIRST])
+        first = int(held[cv.COUNT_TIME_FIRST])
         for j in ((first - 1, 2 - first) if first else ()):
-            if es[cv.K_TIME_SEEN + j]:
-                c.time_in_mode_s[modes[j]] = float(es[cv.K_TIME_MODEL + j])
+            if held[cv.COUNT_TIME_SEEN + j]:
+                c.time_in_mode_s[modes[j]] = float(held[cv.COUNT_TIME_MODEL + j])
         return c
 
     def _sync_innovations(self) -> None:
         """The compiled step's last outcomes onto the filter's last_innovation."""
-        es, last = self._es, self.ekf.last_innovation
-        for j, name in enumerate(cv.L_SENSORS):
-            if es[cv.L_FRESH + j]:
-                last[name] = Innovation(name, float(es[cv.L_NIS + j]), float(es[cv.L_RATIO + j]),
-                                        bool(es[cv.L_OK + j]))
-                es[cv.L_FRESH + j] = 0.0
+        held, last = self._held, self.ekf.last_innovation
+        for j, name in enumerate(cv.AID_SENSORS):
+            if held[cv.LAST_FRESH + j]:
+                last[name] = Innovation(name, float(held[cv.LAST_NIS + j]), float(held[cv.LAST_RATIO + j]),
+                                        bool(held[cv.LAST_OK + j]))
+                held[cv.LAST_FRESH + j] = 0.0
 
     def _count(self, inn) -> None:
         if inn.accepted:
@@ -494,18 +495,18 @@ class Estimator:
             block, i = sink.block, sink.n
             if i == len(block):
                 block = sink.grow()
-        self._emitted(cv.emit(self._ec, self._es, self.ekf._mem, block, i, t, False), t, block, i)
+        self._emitted(cv.emit(self._conf, self._held, self.ekf._mem, block, i, t, False), t, block, i)
 
     def _emitted(self, status: int, t: float, block: np.ndarray, i: int) -> None:
         """A row written to block[i] with the guard's ``status`` (ekf/conversion.py OK, SUSPECT,
         BAD): out to the sink or ``on_state``, or a reset. The compiled screen flags a row whose
         entries might not sum finite; the numpy sum then decides (and the full check names why)."""
-        if status == cv.SUSPECT:
+        if status == cv.EMIT_SUSPECT:
             ekf = self.ekf
             why = (ekf.healthy() or "non-finite state") if _not_finite_or_pd(ekf.xn, ekf.P.diagonal()) else ""
-            status = cv.emit(self._ec, self._es, ekf._mem, block, i, t, True) if not why else -1
-        elif status >= cv.BAD:
-            why = _HEALTH[status - cv.BAD]
+            status = cv.emit(self._conf, self._held, ekf._mem, block, i, t, True) if not why else -1
+        elif status >= cv.EMIT_BAD:
+            why = _HEALTH[status - cv.EMIT_BAD]
         if status:
             self.reset(why)
             self.row = None
@@ -524,19 +525,19 @@ class Estimator:
         if r is None:
             return None
         xn, d = self.ekf.xn, self.ekf.P.diagonal()
+        col = {f.name: list(r[f.slice]) for f in lay.ROW.fields.values()}
         return VehicleState(
-            t_s=r[0], position_ned_m=[r[1], r[2], r[3]], quaternion_wxyz=[r[4], r[5], r[6], r[7]],
-            euler_deg=[r[8], r[9], r[10]], velocity_body_m_s=[r[11], r[12], r[13]],
-            rate_body_rad_s=[r[14], r[15], r[16]], temperature_c=r[17],
-            sd_position_m=[r[18], r[19], r[20]], sd_euler_deg=[r[21], r[22], r[23]],
-            sd_velocity_body_m_s=[r[24], r[25], r[26]],
-            sd_rate_body_rad_s=[math.sqrt(d[3]), math.sqrt(d[4]), math.sqrt(d[5])], mode=self.mode,
-            gyro_bias_rad_s=[float(b) for b in xn[14:17]], accel_bias_m_s2=[float(b) for b in xn[17:20]])
+            t_s=r[lay.ROW_T], position_ned_m=col["position"], quaternion_wxyz=col["quaternion"],
+            euler_deg=col["euler"], velocity_body_m_s=col["velocity"], rate_body_rad_s=col["rate"],
+            temperature_c=r[lay.ROW_TEMPERATURE], sd_position_m=col["sd_position"], sd_euler_deg=col["sd_euler"],
+            sd_velocity_body_m_s=col["sd_velocity"],
+            sd_rate_body_rad_s=[math.sqrt(v) for v in d[EW].tolist()], mode=self.mode,
+            gyro_bias_rad_s=xn[NBG].tolist(), accel_bias_m_s2=xn[NBA].tolist())
 
     def sensors_ok(self, t: float) -> dict[str, bool]:
         lost = self.cfg.estimator.sensor_lost_s
-        es = self._es
-        seen = {"imu": es[cv.S_SEEN_IMU], "depth": es[cv.S_SEEN_DEPTH], "tcm2": self._tcm2_seen}
+        held = self._held
+        seen = {"imu": held[cv.HELD_SEEN_IMU], "depth": held[cv.HELD_SEEN_DEPTH], "tcm2": self._tcm2_seen}
         return {k: bool(t - seen[k] <= lost) for k in ("imu", "depth", "tcm2")} | {"thrust": self.mode == "model"}
 
     def health(self, t_s: float) -> EstimatorHealth:

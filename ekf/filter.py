@@ -1,7 +1,7 @@
 """The Kambara error-state EKF: the paper's vehicle model and sensor models (ekf/dynamics.py,
 ekf/sensors.py) in an extended Kalman filter built on filterpy's ExtendedKalmanFilter.
 
-Nominal state (what is published): x = [v, w, r, q, T] of MODELS.md 1 (ekf/state.py), plus
+Nominal state (what is published): x = [v, w, r, q, T] of docs/models.md 1 (ekf/state.py), plus
 these additions (docs/estimator.md says why each pays):
 
 - b_g, gyro bias (rad/s) and b_a, accelerometer bias (m/s^2): the residual after the
@@ -38,9 +38,9 @@ these additions (docs/estimator.md says why each pays):
   other depth reference): a state so that the depth's sd includes what the depth sensor
   cannot tell, the error of the surface zero, a mean of ``surface_zero_samples`` readings
   (sd noise / sqrt(n)); without it the depth is over-confident (the 3 mm sd of the
-  averaged readings against a zero that is itself uncertain by 1 mm). A scale state (water
-  density) was tried: the model's heave velocity makes it observable in name only, and it
-  absorbs model errors (survey depth RMS 3.5 -> 7 mm).
+  averaged readings against a zero that is itself uncertain by 1 mm). No water-density scale
+  state: the model's heave velocity makes it observable in name only, and it absorbs model
+  errors (the depth scale is a consider term on sd_z instead, ekf/conversion.py).
 
 Covariance: error state [dv, dw, dr, dtheta, dT, db_g, db_a, dd, db_m, dd_w, dg_1..5,
 dz_0, de_si, dz_tilt] (42 numbers), the
@@ -49,7 +49,7 @@ After each update the error is injected into the nominal state and q renormalise
 
 Two process models (the ``mode``):
 
-- "model": MODELS.md 2, the vehicle dynamics with the five thruster forces as input, Euler
+- "model": docs/models.md 2, the vehicle dynamics with the five thruster forces as input, Euler
   step [3.1 (4)]; the accelerometer, gyro and temperature are measurements (one 7-vector a
   conversion) through the sensor models, the accelerometer's dnu/dt from the process model.
 - "kinematic": no thrust to drive the model (THRUST_CMD silent or thrusters disabled), so
@@ -57,9 +57,9 @@ Two process models (the ``mode``):
   less b_a plus gravity (strapdown). Velocity then has no reference but depth and the
   rest/bounded-motion pseudo-measurements of the estimator.
 
-Speed: the 100 Hz path is compiled (ekf/kernels.py, numba): one kernel call per predict and
+Speed: the 100 Hz path is compiled (ekf/kernels/, numba): one kernel call per predict and
 one per update, on the nominal state ``xn``, ``P``, ``F``, the mode's ``A``, the model-mode
-state ``_ms`` and a work array (all views of one buffer ``_mem``) and a parameter vector
+state ``_carry`` and a work array (all views of one buffer ``_mem``) and a parameter vector
 ``par`` packed once from the configuration. filterpy's P, F, y, S, SI and K stay current (y
 and S are views of the work array, SI and K computed from it when read) so that its
 ``mahalanobis`` and friends work, but its generic ``update`` (deepcopy, scipy inv) is not on
@@ -76,30 +76,31 @@ from filterpy.kalman import ExtendedKalmanFilter
 from scipy.stats import chi2
 
 from drivers.icd import G
-from ekf import kernels as kn
+from ekf.kernels import censored_depth as depth_gauge
+from ekf.kernels import layout as lay
+from ekf.kernels import models
+from ekf.kernels import outputs
+from ekf.kernels import propagation as prop
+from ekf.kernels import updates as upd
 from ekf.dynamics import VehicleModel
 from ekf.quat import euler_from_quat, quat_from_euler, quat_tangent, quat_to_rot
 from ekf.sensors import SensorModels, wrap_pi
 from ekf.state import IQ, IT, NX
 from gateway.config import Calibration, Config
 
-# ---------------------------------------------------------------- error-state layout
-# (the offsets are ekf/kernels.py's, where the compiled code needs them as constants)
-EV, EW, ER, ETH = (slice(i, i + 3) for i in (kn.E_V, kn.E_W, kn.E_R, kn.E_TH))
-ET = kn.E_T
-EBG, EBA, ED, EBM, EDW = (slice(i, i + 3) for i in (kn.E_BG, kn.E_BA, kn.E_D, kn.E_BM, kn.E_DW))
-ETG = slice(kn.E_TG, kn.E_TG + 5)
-EZ0 = kn.E_Z0
-ESI = slice(kn.E_SI, kn.E_SI + 6)
-ETZ = slice(kn.E_TZ, kn.E_TZ + 2)
-NE = kn.NE
-# Nominal layout: the 14 of ekf/state.py, then b_g, b_a, d, b_m, d_w, g_1..5, z_0, e_si.
-NBG, NBA, ND, NBM, NDW = (slice(i, i + 3) for i in (kn.X_BG, kn.X_BA, kn.X_D, kn.X_BM, kn.X_DW))
-NTG = slice(kn.X_TG, kn.X_TG + 5)
-NZ0 = kn.X_Z0
-NSI = slice(kn.X_SI, kn.X_SI + 6)
-NTZ = slice(kn.X_TZ, kn.X_TZ + 2)
-NN = kn.NN
+# ---------------------------------------------------------------- layouts (ekf/kernels/layout.py)
+_err, _nom = lay.ERROR.slice, lay.NOMINAL.slice
+EV, EW, ER, ETH = _err("velocity"), _err("rate"), _err("position"), _err("attitude")
+ET = lay.ERR_TEMPERATURE
+EBG, EBA, ED, EBM, EDW = (_err(n) for n in ("gyro_bias", "accel_bias", "model_accel_error", "mag_bias",
+                                           "model_angular_error"))
+ETG, EZ0, ESI, ETZ = _err("thrust_gain"), lay.ERR_DEPTH_ZERO, _err("soft_iron"), _err("tilt_zero")
+NE = lay.ERR_SIZE
+NQ, NBG, NBA, ND, NBM, NDW = (_nom(n) for n in ("quaternion", "gyro_bias", "accel_bias", "model_accel_error",
+                                               "mag_bias", "model_angular_error"))
+NTG, NZ0, NSI, NTZ = _nom("thrust_gain"), lay.NOM_DEPTH_ZERO, _nom("soft_iron"), _nom("tilt_zero")
+NN = lay.NOM_SIZE
+_DEPTH_NOM, _DEPTH_ERR = lay.NOM_POSITION + 2, lay.ERR_POSITION + 2   # z (NED down) of r
 MODES = ("model", "kinematic")
 def nominal_calibration(cfg: Config) -> Config:
     """The configuration with the unit calibration set to nominal: the drivers publish
@@ -126,8 +127,8 @@ _ALL3 = (True, True, True)
 # Row masks of (ok, ok, ok) flags, by value (a dict lookup is cheaper than the bits).
 _MASK3 = {(a, b, c): (1 if a else 0) | (2 if b else 0) | (4 if c else 0)
           for a in (False, True) for b in (False, True) for c in (False, True)}
-_HEALTH = {kn.H_OK: "", kn.H_STATE: "non-finite state", kn.H_COVARIANCE: "non-finite covariance",
-           kn.H_NOT_PD: "covariance lost positive definiteness", kn.H_QUATERNION: "quaternion not unit"}
+_HEALTH = {outputs.HEALTH_OK: "", outputs.HEALTH_STATE: "non-finite state", outputs.HEALTH_COVARIANCE: "non-finite covariance",
+           outputs.HEALTH_NOT_PD: "covariance lost positive definiteness", outputs.HEALTH_QUATERNION: "quaternion not unit"}
 
 
 def _mask3(ok) -> int:
@@ -148,7 +149,7 @@ def _floats(v):
 
 def _record(ekf: KambaraEKF, sensor: str, m: int, nis: float, thr: float, accepted: bool) -> Innovation:
     """A kernel's update on last_innovation (its rows and outcome, for filterpy's y, S, SI and
-    K, the kernel keeps: MS_LAST_M). A function, not a method: it runs after every update."""
+    K, the kernel keeps: CARRY_LAST_ROWS). A function, not a method: it runs after every update."""
     inn = Innovation(sensor, nis, nis / thr, accepted)
     ekf.last_innovation[sensor] = inn
     return inn
@@ -164,16 +165,16 @@ class KambaraEKF(ExtendedKalmanFilter):
         self.model = VehicleModel(cfg)
         self.sensors = SensorModels(nominal_calibration(cfg))
         self.r_a = np.array(mp.lever_arm_m, dtype=float)
-        # The arrays the kernels work on, views of one buffer (ekf/kernels.py M_*: one array
+        # The arrays the kernels work on, views of one buffer (ekf/kernels/layout.py MEM: one array
         # argument per call instead of seven); update them in place.
-        self._mem = np.zeros(kn.N_MEM)
-        self.xn, self._P, self.F, self._A_model, self._A_kin, self._ms, self._work = kn.unpack(self._mem)
-        self.xn[9] = 1.0
+        self._mem = np.zeros(lay.MEM_SIZE)
+        self.xn, self._P, self.F, self._A_model, self._A_kin, self._carry, self._work = lay.unpack(self._mem)
+        self.xn[lay.NOM_QUATERNION] = 1.0
         self.P = np.eye(NE)
         self.F[...] = np.eye(NE)
         self.mode = "kinematic"
         scale = est.process_noise_scale
-        # Continuous process-noise densities (squared), MODELS.md 3's sensor noise and the
+        # Continuous process-noise densities (squared), docs/models.md 3's sensor noise and the
         # configured model uncertainty. Discretised per step as q dt.
         self.q_gyro = mp.gyro_noise_density_rad_s_sqrt_hz ** 2 * scale
         self.q_accel = mp.accel_noise_density_m_s2_sqrt_hz ** 2 * scale
@@ -201,61 +202,61 @@ class KambaraEKF(ExtendedKalmanFilter):
         self.t = None               # filter (sensor) time of the state
         self.jacobian_every = max(1, int(est.model_jacobian_every))
         self.last_innovation: dict[str, Innovation] = {}
-        # Between model-mode steps (ekf/kernels.py MS_*): the thruster forces after the
+        # Between model-mode steps (ekf/kernels/layout.py CARRY): the thruster forces after the
         # first-order lag, dnu/dt of the process model at the current state, d nu_dot / d g_i
         # as rows, the cached model Jacobian (age inf: none yet) and the model errors' spread.
-        self._ms[kn.MS_AGE] = math.inf
-        self.force_n = self._ms[kn.MS_FORCE:kn.MS_FORCE + 5]
-        self.nu_dot = self._ms[kn.MS_NUDOT:kn.MS_NUDOT + 6]
-        self._tg_rows = self._ms[kn.MS_TG:kn.MS_TG + 30].reshape(5, 6)
-        self._sd_d2 = self._ms[kn.MS_SD_D2:kn.MS_SD_D2 + 3]
-        self._sd_dw2 = self._ms[kn.MS_SD_DW2:kn.MS_SD_DW2 + 3]
+        self._carry[lay.CARRY_JAC_AGE] = math.inf
+        self.force_n = self._carry[lay.CARRY_FORCE:lay.CARRY_FORCE + 5]
+        self.nu_dot = self._carry[lay.CARRY_NUDOT:lay.CARRY_NUDOT + 6]
+        self._tg_rows = self._carry[lay.CARRY_THRUST_GAIN_ROWS:lay.CARRY_THRUST_GAIN_ROWS + 30].reshape(5, 6)
+        self._sd_d2 = self._carry[lay.CARRY_ACCEL_ERROR_VAR:lay.CARRY_ACCEL_ERROR_VAR + 3]
+        self._sd_dw2 = self._carry[lay.CARRY_ANGULAR_ERROR_VAR:lay.CARRY_ANGULAR_ERROR_VAR + 3]
         self._fuse_views: dict[int, tuple] = {}   # filled on first use (empty when fresh: see ekf/retune.py)
         # Model-mode A: constant entries once, the rest written per step / relinearisation.
-        self._A_model[0, 19] = self._A_model[1, 20] = self._A_model[2, 21] = 1.0   # d enters dv/dt
-        self._A_model[3, 25] = self._A_model[4, 26] = self._A_model[5, 27] = 1.0   # d_w enters dw/dt
-        self._A_model[9, 3] = self._A_model[10, 4] = self._A_model[11, 5] = 1.0    # dth/dt = dw
         for i in range(3):
-            self._A_kin[i, 16 + i] = -1.0     # -db_a
-            self._A_kin[9 + i, 13 + i] = -1.0  # -db_g
+            self._A_model[lay.ERR_VELOCITY + i, lay.ERR_ACCEL_ERROR + i] = 1.0    # d enters dv/dt
+            self._A_model[lay.ERR_RATE + i, lay.ERR_ANGULAR_ERROR + i] = 1.0      # d_w enters dw/dt
+            self._A_model[lay.ERR_ATTITUDE + i, lay.ERR_RATE + i] = 1.0           # dth/dt = dw
+            self._A_kin[lay.ERR_VELOCITY + i, lay.ERR_ACCEL_BIAS + i] = -1.0      # -db_a
+            self._A_kin[lay.ERR_ATTITUDE + i, lay.ERR_GYRO_BIAS + i] = -1.0       # -db_g
         self.par = self._parameters()
 
     def _parameters(self) -> np.ndarray:
-        """The compiled code's parameter vector (ekf/kernels.py P_*), from the configuration."""
+        """The compiled code's parameter vector (ekf/kernels/layout.py PARAMS), from the configuration."""
         cfg, est, mp = self.cfg, self.cfg.estimator, self.cfg.sensors.motionpak
-        par = np.zeros(kn.N_PAR)
-        kn.pack_model_and_sensors(par, self.model, self.sensors, G)
+        par = np.zeros(lay.PAR_SIZE)
+        models.pack_model_and_sensors(par, self.model, self.sensors, G)
         # Model mode: the model's white acceleration errors drive v and w. Kinematic mode: the
         # IMU's white noise drives v (accelerometer) and theta (gyro).
-        par[kn.P_QC_MODEL:kn.P_QC_MODEL + NE] = self._constant_noise_diagonal(
+        par[lay.PAR_NOISE_MODEL_MODE:lay.PAR_NOISE_MODEL_MODE + NE] = self._constant_noise_diagonal(
             (EV, self.q_model_lin_white), (EW, self.q_model_ang))
-        par[kn.P_QC_KIN:kn.P_QC_KIN + NE] = self._constant_noise_diagonal((EV, self.q_accel), (ETH, self.q_gyro))
-        par[kn.P_Q_GYRO], par[kn.P_Q_ACCEL], par[kn.P_Q_CLIP] = self.q_gyro, self.q_accel, self.q_clip
-        par[kn.P_CLIP_EXCESS] = est.clipped_rate_excess_rad_s
-        par[kn.P_GYRO_SCALE_VAR] = self.gyro_scale_sd ** 2
-        par[kn.P_ACCEL_TURN_VAR] = (self.cfg.estimator.accel_scale_sd * G) ** 2
-        par[kn.P_R_GYRO_SAMPLE] = self.q_gyro * self.rate_hz   # kinematic mode: w's white part, one sample
-        par[kn.P_TAU_D], par[kn.P_TAU_DW] = self.tau_d, self.tau_dw
-        par[kn.P_SD_D2], par[kn.P_SD_DW2] = self.sd_d ** 2, self.sd_dw ** 2
-        par[kn.P_REL_MODEL] = self.rel_model
-        par[kn.P_JAC_EVERY] = self.jacobian_every
-        par[kn.P_TAU_THR] = cfg.thrusters.time_constant_s
+        par[lay.PAR_NOISE_KINEMATIC_MODE:lay.PAR_NOISE_KINEMATIC_MODE + NE] = self._constant_noise_diagonal((EV, self.q_accel), (ETH, self.q_gyro))
+        par[lay.PAR_GYRO_NOISE], par[lay.PAR_ACCEL_NOISE], par[lay.PAR_CLIPPED_RATE_VAR] = self.q_gyro, self.q_accel, self.q_clip
+        par[lay.PAR_CLIPPED_RATE_EXCESS] = est.clipped_rate_excess_rad_s
+        par[lay.PAR_GYRO_SCALE_VAR] = self.gyro_scale_sd ** 2
+        par[lay.PAR_ACCEL_TURN_VAR] = (self.cfg.estimator.accel_scale_sd * G) ** 2
+        par[lay.PAR_GYRO_SAMPLE_VAR] = self.q_gyro * self.rate_hz   # kinematic mode: w's white part, one sample
+        par[lay.PAR_ACCEL_ERROR_TAU], par[lay.PAR_ANGULAR_ERROR_TAU] = self.tau_d, self.tau_dw
+        par[lay.PAR_ACCEL_ERROR_FLOOR_VAR], par[lay.PAR_ANGULAR_ERROR_FLOOR_VAR] = self.sd_d ** 2, self.sd_dw ** 2
+        par[lay.PAR_MODEL_RELATIVE_ERROR] = self.rel_model
+        par[lay.PAR_JACOBIAN_EVERY] = self.jacobian_every
+        par[lay.PAR_THRUSTER_TAU] = cfg.thrusters.time_constant_s
         # R of one conversion: a white density N (per sqrt Hz) sampled at rate f has variance
         # N^2 f. The accelerometer adds the model's white angular-acceleration error seen at the
         # lever arm (dw/dt x r_a [4.1]), which the process noise puts on w, not on dnu/dt.
-        par[kn.P_R_IMU:kn.P_R_IMU + 7] = ([self.q_gyro * self.rate_hz] * 3
+        par[lay.PAR_IMU_VAR:lay.PAR_IMU_VAR + 7] = ([self.q_gyro * self.rate_hz] * 3
                                           + [self.q_accel * self.rate_hz + self.q_model_ang * self.rate_hz
                                              * float(self.r_a @ self.r_a)] * 3
                                           + [mp.temperature_noise_c ** 2])
-        par[kn.P_R_TEMP] = mp.temperature_noise_c ** 2
-        par[kn.P_R_DEPTH] = cfg.sensors.depth.noise_m ** 2
-        par[kn.P_R_MAG] = self.r_mag
+        par[lay.PAR_TEMPERATURE_VAR] = mp.temperature_noise_c ** 2
+        par[lay.PAR_DEPTH_VAR] = cfg.sensors.depth.noise_m ** 2
+        par[lay.PAR_MAG_VAR] = self.r_mag
         sd = math.radians(cfg.sensors.tcm2.tilt_noise_deg)
-        par[kn.P_R_TILT] = sd * sd
-        par[kn.P_IMU_GATE_SCALE] = est.imu_gate_scale
-        par[kn.P_GRAVITY_SD] = est.gravity_reference_sd_m_s2
-        par[kn.P_GRAVITY_DYN] = est.gravity_reference_dynamic_gain
-        par[kn.P_GATE:kn.P_GATE + kn.N_IMU] = [self.gate(m) for m in range(1, kn.N_IMU + 1)]
+        par[lay.PAR_TILT_VAR] = sd * sd
+        par[lay.PAR_IMU_GATE_SCALE] = est.imu_gate_scale
+        par[lay.PAR_GRAVITY_REF_SD] = est.gravity_reference_sd_m_s2
+        par[lay.PAR_GRAVITY_REF_GAIN] = est.gravity_reference_dynamic_gain
+        par[lay.PAR_GATE:lay.PAR_GATE + lay.IMU_ROWS] = [self.gate(m) for m in range(1, lay.IMU_ROWS + 1)]
         return par
 
     def _constant_noise_diagonal(self, *driven: tuple[slice, float]) -> np.ndarray:
@@ -286,7 +287,7 @@ class KambaraEKF(ExtendedKalmanFilter):
 
     @property
     def q(self) -> np.ndarray:
-        return self.xn[9:13]
+        return self.xn[NQ]
 
     def state14(self) -> np.ndarray:
         return self.xn[:NX]
@@ -302,8 +303,8 @@ class KambaraEKF(ExtendedKalmanFilter):
         """Start from attitude q at rest; ``sd`` overrides the initial standard deviations."""
         est = self.cfg.estimator
         self.xn[:] = 0.0
-        self.xn[9:13] = q / np.linalg.norm(q)
-        self.xn[8] = depth_m
+        self.xn[NQ] = q / np.linalg.norm(q)
+        self.xn[_DEPTH_NOM] = depth_m
         self.xn[IT] = temperature_c
         if biases is not None:
             self.xn[NBG], self.xn[NBA], self.xn[NBM] = biases[:3]
@@ -317,7 +318,7 @@ class KambaraEKF(ExtendedKalmanFilter):
         s.update(sd or {})
         P = np.zeros((NE, NE))
         d = np.diagonal(P).copy()
-        d[EV], d[EW], d[6:8], d[8] = s["v"] ** 2, s["w"] ** 2, max(s["r"], 1e-3) ** 2, s["z"] ** 2
+        d[EV], d[EW], d[ER], d[_DEPTH_ERR] = s["v"] ** 2, s["w"] ** 2, max(s["r"], 1e-3) ** 2, s["z"] ** 2
         d[ET], d[EBG], d[EBA], d[ED] = s["T"] ** 2, s["bg"] ** 2, s["ba"] ** 2, s["d"] ** 2
         d[EBM] = s["bm"] ** 2
         d[EDW] = s["dw"] ** 2
@@ -327,12 +328,12 @@ class KambaraEKF(ExtendedKalmanFilter):
         d[ETZ] = s["tz"] ** 2
         P[np.diag_indices(NE)] = d
         # Attitude: tilt and heading sds given in NED axes, mapped into the {B} rotation vector.
-        R = quat_to_rot(self.xn[9:13])
+        R = quat_to_rot(self.xn[NQ])
         P[ETH, ETH] = _symmetric(R.T @ np.diag([s["tilt"] ** 2, s["tilt"] ** 2, s["yaw"] ** 2]) @ R)
         self.P = P
         self.t = t_s
         self.force_n[:] = 0.0
-        self._ms[kn.MS_AGE] = math.inf   # no model Jacobian yet
+        self._carry[lay.CARRY_JAC_AGE] = math.inf   # no model Jacobian yet
         self.nu_dot[:] = 0.0
 
     # ------------------------------------------------------------------ predict
@@ -345,13 +346,13 @@ class KambaraEKF(ExtendedKalmanFilter):
             dv/dt = f(r_a) - w x (w x r_a) + g R^T e_z - w x v,   dr/dt = R v,
             q <- q (x) exp(w dt)
 
-        The error dynamics (A) are those of the same equations (ekf/kernels.py predict_kinematic)."""
+        The error dynamics (A) are those of the same equations (ekf/kernels/propagation.py predict_kinematic)."""
         dt = t_s - self.t
         if dt <= 0.0:
             return
         m0, m1, m2 = _floats(rate_body_rad_s)
         s0, s1, s2 = _floats(specific_force_m_s2)
-        kn.predict_kinematic_mem(self.par, self._mem, dt, m0, m1, m2, s0, s1, s2, _mask3(clipped),
+        prop.predict_kinematic_mem(self.par, self._mem, dt, m0, m1, m2, s0, s1, s2, _mask3(clipped),
                                  bool(accel_clipped))
         self.t = t_s
 
@@ -359,10 +360,10 @@ class KambaraEKF(ExtendedKalmanFilter):
         """First-order thruster lag (ICD 1, time constant): the model's input follows the
         static thrust of THRUST_CMD as F <- F + (1 - exp(-dt/tau)) (F_cmd - F)."""
         f0, f1, f2, f3, f4 = (float(f) for f in force_cmd_n)
-        kn.thrust_lag(self.par, self._ms, f0, f1, f2, f3, f4, float(dt))
+        prop.thrust_lag(self.par, self._carry, f0, f1, f2, f3, f4, float(dt))
 
     def predict_model(self, t_s: float, force_cmd_n) -> None:
-        """Vehicle-dynamics step to ``t_s`` (MODELS.md 2, the paper's first-order Euler step)
+        """Vehicle-dynamics step to ``t_s`` (docs/models.md 2, the paper's first-order Euler step)
         with the thrust command through the thruster lag (:meth:`set_thrust`):
         nu += dt (nu_dot(nu, q, F (1 + g)) + [d; d_w]), r += dt R v, q <- q (x) exp(w dt),
         d <- exp(-dt/tau_d) d, d_w <- exp(-dt/tau_dw) d_w.  Error dynamics, F = I + A dt:
@@ -373,17 +374,17 @@ class KambaraEKF(ExtendedKalmanFilter):
 
         The model Jacobian (and d's force-scaled spread) is re-linearised every
         ``model_jacobian_every`` steps: it changes on the vehicle's time scales, not 10 ms.
-        The step is ekf/kernels.py predict_model."""
+        The step is ekf/kernels/propagation.py predict_model."""
         dt = t_s - self.t
         if dt <= 0.0:
             return
         f0, f1, f2, f3, f4 = force_cmd_n
-        kn.predict_model_mem(self.par, self._mem, dt, f0, f1, f2, f3, f4)
+        prop.predict_model_mem(self.par, self._mem, dt, f0, f1, f2, f3, f4)
         self.t = t_s
 
     def _relinearise(self) -> None:
         """Model Jacobian blocks of A and the model-error spread, at the current state."""
-        kn.relinearise_mem(self.par, self._mem)
+        prop.relinearise_mem(self.par, self._mem)
 
     def enter_model_mode(self) -> None:
         """Kinematic -> model: the model-error states start again from zero (its meaning
@@ -407,30 +408,30 @@ class KambaraEKF(ExtendedKalmanFilter):
         """A 14-state Jacobian (rows x 14, q in raw components) as rows x NE (error state)."""
         H = np.zeros((H14.shape[0], NE))
         H[:, 0:9] = H14[:, 0:9]
-        H[:, ETH] = H14[:, IQ] @ quat_tangent(self.xn[9:13])
+        H[:, ETH] = H14[:, IQ] @ quat_tangent(self.xn[NQ])
         H[:, ET] = H14[:, IT]
         return H
 
     def _views(self, m: int) -> tuple:
         """(H, y, R, S, L, W) of an m-row update: views into the work array the kernels fill
-        (ekf/kernels.py fuse: S = L L^T, W = L^-1 H P once fused, H P if not)."""
+        (ekf/kernels/updates.py fuse: S = L L^T, W = L^-1 H P once fused, H P if not)."""
         v = self._fuse_views.get(m)
         if v is None:
             w = self._work
             v = self._fuse_views[m] = (
-                w[kn.W_H:kn.W_H + m * NE].reshape(m, NE), w[kn.W_Y:kn.W_Y + m], w[kn.W_R:kn.W_R + m],
-                w[kn.W_S:kn.W_S + m * m].reshape(m, m), w[kn.W_L:kn.W_L + m * m].reshape(m, m),
-                w[kn.W_W:kn.W_W + m * NE].reshape(m, NE))
+                w[lay.WORK_H:lay.WORK_H + m * NE].reshape(m, NE), w[lay.WORK_Y:lay.WORK_Y + m], w[lay.WORK_R:lay.WORK_R + m],
+                w[lay.WORK_S:lay.WORK_S + m * m].reshape(m, m), w[lay.WORK_L:lay.WORK_L + m * m].reshape(m, m),
+                w[lay.WORK_W:lay.WORK_W + m * NE].reshape(m, NE))
         return v
 
     @property
     def _m(self) -> int:
-        """Rows of the last update (0: none yet); the kernel keeps it (ekf/kernels.py MS_LAST_M)."""
-        return int(self._ms[kn.MS_LAST_M])
+        """Rows of the last update (0: none yet); the kernel keeps it (ekf/kernels/layout.py CARRY_LAST_ROWS)."""
+        return int(self._carry[lay.CARRY_LAST_ROWS])
 
     @property
     def _fused(self) -> bool:
-        return bool(self._ms[kn.MS_LAST_FUSED])
+        return bool(self._carry[lay.CARRY_LAST_FUSED])
 
     # filterpy's y, S, S^-1 and gain of the last update, read from the work array the kernel
     # left them in (S^-1 and K computed when read: no 100 Hz code needs them). filterpy's
@@ -476,25 +477,25 @@ class KambaraEKF(ExtendedKalmanFilter):
     def fuse(self, sensor: str, y: np.ndarray, H: np.ndarray, Rdiag: np.ndarray, *, gate: bool = True,
              gate_scale: float = 1.0) -> Innovation:
         """Kalman update with innovation y = z - h(x), Jacobian H (error state), diagonal R
-        (up to 7 rows; ekf/kernels.py fuse).
+        (up to 7 rows; ekf/kernels/updates.py fuse).
 
         Chi-square gate: NIS = y^T S^-1 y against chi2.ppf(gate_probability, dim); a rejected
         measurement leaves the state untouched. The covariance update is the short form
         P - K S K^T (cheaper than Joseph; the PD guard in the estimator checks), P kept exactly
         symmetric."""
         m = len(y)
-        if not 1 <= m <= kn.N_IMU:
-            raise ValueError(f"fuse: {m} rows, expected 1..{kn.N_IMU}")
+        if not 1 <= m <= lay.IMU_ROWS:
+            raise ValueError(f"fuse: {m} rows, expected 1..{lay.IMU_ROWS}")
         Hw, yw, Rw = self._views(m)[:3]
         Hw[:] = H
         yw[:] = y
         Rw[:] = Rdiag
-        return _record(self, sensor, *kn.update(kn.U_FUSE, self.par, self._mem,
+        return _record(self, sensor, *upd.update(upd.UPDATE_FUSE, self.par, self._mem,
                                                    float(gate_scale), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, m, bool(gate)))
 
     def inject(self, dx: np.ndarray) -> None:
         """Nominal <- nominal (+) error: additive except q <- q (x) exp(dtheta)."""
-        kn.inject(self.xn, np.ascontiguousarray(dx, dtype=float))
+        upd.inject(self.xn, np.ascontiguousarray(dx, dtype=float))
 
     # ------------------------------------------------------------------ measurements
 
@@ -506,7 +507,7 @@ class KambaraEKF(ExtendedKalmanFilter):
 
         dnu/dt is the process model's (so the accelerometer's Jacobian is chained through
         d nu_dot/dx, SensorModels.chain, and dh/dd = dh/d(dv/dt)); a clipped or missing axis
-        is left out (ekf/kernels.py imu_rows, fuse)."""
+        is left out (ekf/kernels/updates.py imu_rows, fuse)."""
         mask = 0
         m0 = m1 = m2 = s0 = s1 = s2 = t = 0.0
         if rate_body_rad_s is not None:
@@ -519,31 +520,31 @@ class KambaraEKF(ExtendedKalmanFilter):
         if temperature_c is not None:
             t = temperature_c
             mask |= 64
-        args = (kn.U_IMU, self.par, self._mem, m0, m1, m2, s0, s1, s2, t, mask, False)
-        m, nis, thr, ok = kn.update(*args)
+        args = (upd.UPDATE_IMU, self.par, self._mem, m0, m1, m2, s0, s1, s2, t, mask, False)
+        m, nis, thr, ok = upd.update(*args)
         if m < 0:   # no model Jacobian since the initialisation
             self._relinearise()
-            m, nis, thr, ok = kn.update(*args)
+            m, nis, thr, ok = upd.update(*args)
         if m == 0:
             return Innovation("imu", 0.0, 0.0, True)
         return _record(self, "imu", m, nis, thr, ok)
 
     def update_temperature(self, temperature_c: float) -> None:
         """Kinematic mode: T is decoupled from the rest, a scalar Kalman update on its own."""
-        kn.update_temperature_mem(self.par, self._mem, float(temperature_c))
+        upd.update_temperature_mem(self.par, self._mem, float(temperature_c))
 
     def update_depth(self, depth_m: float) -> Innovation:
-        """depth_m = r_z + [R(q) r_d]_z + z_0 (ekf/sensors.py depth, ekf/kernels.py depth_rows)."""
-        return _record(self, "depth", *kn.update(kn.U_DEPTH, self.par, self._mem,
+        """depth_m = r_z + [R(q) r_d]_z + z_0 (ekf/sensors.py depth, ekf/kernels/updates.py depth_rows)."""
+        return _record(self, "depth", *upd.update(upd.UPDATE_DEPTH, self.par, self._mem,
                                                     float(depth_m), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0, False))
 
     def update_depth_at_surface(self, depth_m: float) -> Innovation:
         """A reading near the surface's zero, censored: a gauge reads zero out of the water
-        however high it is (ekf/kernels.py gauge_posterior, depth_surface_rows). Not gated;
+        however high it is (ekf/kernels/censored_depth.py gauge_posterior, depth_surface_rows). Not gated;
         the Innovation is the reading's own (y = depth_m - mu against S = H P H^T + R)."""
-        mu, s2, r_var = kn.depth_prediction(self.par, self.xn, self._P, self._work, float(depth_m))
-        kn.depth_surface_rows(self._work, mu, s2, float(depth_m), r_var)
-        kn.update(kn.U_FUSE, self.par, self._mem, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1, False)
+        mu, s2, r_var = depth_gauge.depth_prediction(self.par, self.xn, self._P, self._work, float(depth_m))
+        depth_gauge.depth_surface_rows(self._work, mu, s2, float(depth_m), r_var)
+        upd.update(upd.UPDATE_FUSE, self.par, self._mem, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1, False)
         nis = (float(depth_m) - mu) ** 2 / (s2 + r_var)
         inn = self.last_innovation["depth"] = Innovation("depth", nis, nis / self.gate(1), True)
         return inn
@@ -551,23 +552,23 @@ class KambaraEKF(ExtendedKalmanFilter):
     def update_magnetometer(self, field_body_ut) -> Innovation:
         """B_m = (I + E) R(q)^T B_I + b_m (site field, declination included), uT: the vector
         form, with the residual soft iron E and hard iron b_m states, R = r_mag per axis
-        (ekf/kernels.py magnetometer_rows)."""
+        (ekf/kernels/updates.py magnetometer_rows)."""
         b0, b1, b2 = _floats(field_body_ut)
-        return _record(self, "magnetometer", *kn.update(
-            kn.U_MAGNETOMETER, self.par, self._mem,
+        return _record(self, "magnetometer", *upd.update(
+            upd.UPDATE_MAGNETOMETER, self.par, self._mem,
             float(b0), float(b1), float(b2), 0.0, 0.0, 0.0, 0.0, 0, False))
 
     def update_inclinometer(self, pitch_rad: float, roll_rad: float) -> Innovation:
         """Acceleration-compensated inclinometer (model mode): roll and pitch as the direction
         of the modelled specific force at r_c (ekf/sensors.py tcm2_inclinometer), chained
         through the process model, y wrapped to [-pi, pi), R = tilt_noise_deg^2 per angle
-        (ekf/kernels.py inclinometer_rows)."""
-        args = (kn.U_INCLINOMETER, self.par, self._mem,
+        (ekf/kernels/updates.py inclinometer_rows)."""
+        args = (upd.UPDATE_INCLINOMETER, self.par, self._mem,
                 float(pitch_rad), float(roll_rad), 0.0, 0.0, 0.0, 0.0, 0.0, 0, False)
-        r = kn.update(*args)
+        r = upd.update(*args)
         if r[0] < 0:   # no model Jacobian since the initialisation
             self._relinearise()
-            r = kn.update(*args)
+            r = upd.update(*args)
         return _record(self, "inclinometer", *r)
 
     def update_euler(self, heading_mag_rad: float | None, pitch_rad: float | None,
@@ -592,24 +593,24 @@ class KambaraEKF(ExtendedKalmanFilter):
     def update_velocity(self, sensor: str, v_body_m_s, sd_m_s: float, gate: bool = True) -> Innovation:
         """Pseudo-measurement of the body velocity (zero at rest, bounded motion)."""
         v0, v1, v2 = _floats(v_body_m_s)
-        return _record(self, sensor, *kn.update(
-            kn.U_VELOCITY, self.par, self._mem,
+        return _record(self, sensor, *upd.update(
+            upd.UPDATE_VELOCITY, self.par, self._mem,
             float(v0), float(v1), float(v2), float(sd_m_s), 0.0, 0.0, 0.0, 0, bool(gate)))
 
     def update_position(self, sensor: str, r_ned_m, sd_m: float, axes=(0, 1, 2), gate: bool = True) -> Innovation:
         """Pseudo-measurement of the position (bounded motion about a point)."""
         H = np.zeros((len(axes), NE))
         for i, a in enumerate(axes):
-            H[i, 6 + a] = 1.0
-        y = np.asarray(r_ned_m, dtype=float)[list(axes)] - self.xn[[6 + a for a in axes]]
+            H[i, lay.ERR_POSITION + a] = 1.0
+        y = np.asarray(r_ned_m, dtype=float)[list(axes)] - self.xn[[lay.NOM_POSITION + a for a in axes]]
         return self.fuse(sensor, y, H, np.full(len(axes), sd_m * sd_m), gate=gate)
 
     def update_zero_rate(self, rate_body_rad_s, sd_rad_s: float) -> Innovation:
         """At rest the true rate is zero: the gyro reading is its bias (w_m = 0 + b_g; in model
         mode w is a state, w_m = w + b_g)."""
         m0, m1, m2 = _floats(rate_body_rad_s)
-        return _record(self, "zero_rate", *kn.update(
-            kn.U_ZERO_RATE, self.par, self._mem,
+        return _record(self, "zero_rate", *upd.update(
+            upd.UPDATE_ZERO_RATE, self.par, self._mem,
             float(m0), float(m1), float(m2), float(sd_rad_s), 0.0, 0.0, 0.0, 0, self.mode == "model"))
 
     # ------------------------------------------------------------------ heading reset
@@ -617,9 +618,9 @@ class KambaraEKF(ExtendedKalmanFilter):
     def set_heading(self, yaw_rad: float, sd_rad: float) -> None:
         """Replace the yaw (true heading) keeping roll and pitch; used when the heading is
         still unknown (start, reset) and the first magnetometer reading arrives."""
-        roll, pitch, _ = euler_from_quat(self.xn[9:13])
-        self.xn[9:13] = quat_from_euler(roll, pitch, yaw_rad)
-        R = quat_to_rot(self.xn[9:13])
+        roll, pitch, _ = euler_from_quat(self.xn[NQ])
+        self.xn[NQ] = quat_from_euler(roll, pitch, yaw_rad)
+        R = quat_to_rot(self.xn[NQ])
         Pth = self.P[ETH, ETH]
         # keep the tilt covariance (NED axes), set the heading one, no cross terms
         Pn = R @ Pth @ R.T
@@ -643,15 +644,15 @@ class KambaraEKF(ExtendedKalmanFilter):
 
     def down_body(self) -> np.ndarray:
         """k = R^T e_z: the NED down axis in {B}."""
-        return quat_to_rot(self.xn[9:13])[2].copy()
+        return quat_to_rot(self.xn[NQ])[2].copy()
 
     def set_site_field(self, field_ned_ut) -> None:
         """The site field B_I the magnetometer model uses (NED, declination included)."""
-        self.par[kn.P_FIELD:kn.P_FIELD + 3] = np.asarray(field_ned_ut, dtype=float)
+        lay.set_site_field(self.par, field_ned_ut)
 
     def heading_sd_rad(self) -> float:
         """sd of the rotation about NED down (the heading), from the {B} rotation-vector block."""
-        R = quat_to_rot(self.xn[9:13])
+        R = quat_to_rot(self.xn[NQ])
         d = R[2]  # down in {B} is R^T e_z; rotation about down = e_z^T R dth
         return math.sqrt(max(float(d @ self.P[ETH, ETH] @ d), 0.0))
 
@@ -659,20 +660,20 @@ class KambaraEKF(ExtendedKalmanFilter):
 
     def euler_deg_and_sd(self) -> tuple[np.ndarray, np.ndarray]:
         """Z-Y-X Euler angles (deg, yaw true heading 0..360) and their sds from the dtheta block
-        (ekf/kernels.py euler_deg_and_sd)."""
+        (ekf/kernels/outputs.py euler_deg_and_sd)."""
         out = np.empty(6)
-        kn.euler_deg_and_sd(self.xn, self._P, out)
+        outputs.euler_deg_and_sd(self.xn, self._P, out)
         return out[0:3], out[3:6]
 
     def euler_deg(self) -> tuple[float, float, float]:
         """Z-Y-X Euler angles in degrees (yaw 0..360), without the Jacobian work."""
-        return kn.euler_deg(self.xn)
+        return outputs.euler_deg(self.xn)
 
     def healthy(self) -> str:
         """'' if the state and covariance are finite, the covariance has a positive diagonal
         and q is unit; else the reason (the estimator then resets). Symmetry is not checked
         here: the kernels keep P exactly symmetric."""
-        return _HEALTH[kn.health(self.xn, self._P)]
+        return _HEALTH[outputs.health(self.xn, self._P)]
 
 
 def attitude_from_gravity_and_field(specific_force_m_s2, field_body_ut, declination_rad: float,

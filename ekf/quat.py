@@ -1,4 +1,4 @@
-"""Quaternion and rotation helpers. Convention (MODELS.md): q = [w, x, y, z] scalar first,
+"""Quaternion and rotation helpers. Convention (docs/models.md): q = [w, x, y, z] scalar first,
 unit norm, rotating {B} vectors into {I} (NED): v_I = R(q) v_B. Euler angles are Z-Y-X
 (yaw psi about Z, then pitch theta about Y, then roll phi about X).
 """

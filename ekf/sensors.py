@@ -1,4 +1,4 @@
-"""Kambara sensor models, MODELS.md section 3 (the paper's [4]), with analytic Jacobians.
+"""Kambara sensor models, docs/models.md section 3 (the paper's [4]), with analytic Jacobians.
 
 Every model returns ``(h, H)``: the predicted reading and dh/dx (rows x 14, state order of
 ekf/state.py). The two that depend on the acceleration (accelerometer, compensated
@@ -169,7 +169,7 @@ class SensorModels:
         return np.array([heading, pitch, math.atan2(a_r, b_r)]), H
 
     def tcm2_inclinometer(self, x, nu_dot) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Acceleration-compensated inclinometer (MODELS.md 3, after Smith et al. 1999):
+        """Acceleration-compensated inclinometer (docs/models.md 3, after Smith et al. 1999):
         h = [pitch, roll] rad (the order of tcm2_euler's h[1:]) as the module computes them
         from the specific force it feels at r_c, in its own axes f_C = R_BC^T f_B:
         pitch = atan2(fx, hypot(fy, fz)), roll = atan2(-fy, -fz) (the formulas of the data's

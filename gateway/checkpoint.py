@@ -99,7 +99,7 @@ def resume(est, ck: Checkpoint, cfg) -> str:
     ekf.set_heading(ck.yaw_rad, math.hypot(ck.yaw_sd_rad, turn * gap))
     est.heading_known = True
     from ekf import conversion as cv
-    est._es[cv.S_SD_AGE] = est._ec[cv.C_SD_EVERY]   # the next row's Euler sds computed afresh, not the start's
+    est._held[cv.HELD_SD_AGE] = est._conf[cv.CONF_SD_EVERY]   # the next row's Euler sds computed afresh, not the start's
     est._counts.resets = ck.resets + 1
     why = f"resumed from the checkpoint after a {gap:.2f} s gap"
     est._counts.last_reset_reason = why

@@ -2,7 +2,7 @@
 
 numba caches a compiled function next to its module (``__pycache__``) and checks only that
 module's own file for changes. A kernel that inlines another module's functions (the sample
-loop inlines ekf/conversion.py and ekf/kernels.py) would keep the old machine code when only
+loop inlines ekf/conversion.py and the ekf/kernels/ modules) would keep the old machine code when only
 the other file changed: on a developer's tree, or on a vehicle after an update. So the cache
 lives in a directory named by a hash of those sources, ``<base>/numba-<hash>``: any change
 to any of them starts a fresh cache, and the older ones in that base are removed.
@@ -25,8 +25,10 @@ from pathlib import Path
 import numba
 
 ROOT = Path(__file__).resolve().parents[1]
-KERNEL_SOURCES = ("drivers/can_kernel.py", "drivers/capture_kernel.py", "ekf/kernels.py",
-                  "ekf/conversion.py", "ekf/sample_loop.py")
+KERNEL_SOURCES = ("drivers/can_kernel.py", "drivers/capture_kernel.py", "ekf/kernels/layout.py",
+                  "ekf/kernels/quaternion.py", "ekf/kernels/models.py", "ekf/kernels/sparse.py",
+                  "ekf/kernels/propagation.py", "ekf/kernels/updates.py", "ekf/kernels/censored_depth.py",
+                  "ekf/kernels/outputs.py", "ekf/conversion.py", "ekf/sample_loop.py")
 
 
 def source_key(root: Path = ROOT) -> str:

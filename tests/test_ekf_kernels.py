@@ -1,4 +1,4 @@
-"""The compiled kernels (ekf/kernels.py) against their Python references: every model
+"""The compiled kernels (ekf/kernels/) against their Python references: every model
 function against VehicleModel / SensorModels at random states (a rich vehicle and a
 calibration far from nominal, so that every term counts), the covariance shortcuts against
 the dense products, and the compiled filter against a numpy reading of the same equations."""
@@ -11,7 +11,12 @@ import pytest
 from scipy.linalg.lapack import dgesv
 
 from drivers.icd import G
-from ekf import kernels as kn
+from ekf.kernels import censored_depth as depth_gauge
+from ekf.kernels import layout as lay
+from ekf.kernels import models
+from ekf.kernels import propagation as prop
+from ekf.kernels import quaternion
+from ekf.kernels import updates as upd
 from ekf.dynamics import VehicleModel
 from ekf.filter import KambaraEKF
 from ekf.quat import quat_tangent
@@ -38,8 +43,8 @@ def refs(request):
     if request.param == "rich":
         cfg = rich_sensors(rich_vehicle(cfg))
     model, sensors = VehicleModel(cfg), SensorModels(cfg)
-    par = np.zeros(kn.N_PAR)
-    kn.pack_model_and_sensors(par, model, sensors, G)
+    par = np.zeros(lay.PAR_SIZE)
+    models.pack_model_and_sensors(par, model, sensors, G)
     return model, sensors, par
 
 
@@ -52,9 +57,9 @@ def test_nu_dot_and_jacobian(refs):
     model, _, par = refs
     out, j_nu, j_q = np.empty(6), np.empty((6, 6)), np.empty((6, 4))
     for x, _, u in states():
-        kn.nu_dot(par, x[0:6], x[9:13], u, out)
+        models.nu_dot(par, x[0:6], x[9:13], u, out)
         close(out, model.nu_dot(x[0:6], x[9:13], u))
-        kn.nu_dot_jacobian(par, x[0:6], x[9:13], j_nu, j_q)
+        models.nu_dot_jacobian(par, x[0:6], x[9:13], j_nu, j_q)
         r_nu, r_q = model.nu_dot_jacobian(x[0:6], x[9:13], u)
         close(j_nu, r_nu)
         close(j_q, r_q)
@@ -66,16 +71,16 @@ def test_sensor_models(refs):
     h2, Hx2, Hn2 = np.empty(2), np.empty((2, 14)), np.empty((2, 6))
     H1 = np.empty((1, 14))
     for x, nd, _ in states():
-        kn.accelerometer(par, x, nd, h, Hx, Hn)
+        models.accelerometer_reading(par, x, nd, h, Hx, Hn)
         for a, b in zip((h, Hx, Hn), sm.accelerometer(x, nd)):
             close(a, b)
-        kn.tcm2_inclinometer(par, x, nd, h2, Hx2, Hn2)
+        models.inclinometer_reading(par, x, nd, h2, Hx2, Hn2)
         for a, b in zip((h2, Hx2, Hn2), sm.tcm2_inclinometer(x, nd)):
             close(a, b)
-        kn.magnetometer(par, x, h, Hx)
+        models.magnetometer_reading(par, x, h, Hx)
         for a, b in zip((h, Hx), sm.magnetometer(x)):
             close(a, b)
-        d = kn.depth(par, x, H1)
+        d = models.depth_reading(par, x, H1)
         rd, rH = sm.depth(x)
         close(d, rd[0])
         close(H1, rH)
@@ -84,15 +89,15 @@ def test_sensor_models(refs):
 def test_chain_and_error_rows(refs):
     model, sm, par = refs
     out = np.empty((3, 14))
-    H = np.zeros((3, kn.NE))
+    H = np.zeros((3, lay.ERR_SIZE))
     for x, nd, u in states()[:10]:
         _, Hx, Hn = sm.accelerometer(x, nd)
         j_nu, j_q = model.nu_dot_jacobian(x[0:6], x[9:13], u)
-        kn.chain(Hx, Hn, j_nu, j_q, out)
+        models.chain_through_model(Hx, Hn, j_nu, j_q, out)
         ref = SensorModels.chain(Hx, Hn, j_nu, j_q)
         close(out, ref)
         for i in range(3):
-            kn.to_error_row(out[i], x[9:13], H, i)
+            upd.to_error_row(out[i], x[9:13], H, i)
         close(H[:, 0:9], ref[:, 0:9])
         close(H[:, 9:12], ref[:, 9:13] @ quat_tangent(x[9:13]))
         close(H[:, 12], ref[:, 13])
@@ -104,33 +109,33 @@ def test_small_helpers():
         q = rng.normal(size=4)
         q /= np.linalg.norm(q)
         from ekf.quat import quat_exp, quat_mult, quat_to_rot
-        close(np.reshape(kn.rot(q), (3, 3)), quat_to_rot(q))
+        close(np.reshape(quaternion.rotation_matrix(q), (3, 3)), quat_to_rot(q))
         r = rng.normal(0, 0.3, 3)
         p = q.copy()
-        kn.qmul_exp(p, *r)
+        quaternion.times_exp_normalised(p, *r)
         ref = quat_mult(q, quat_exp(r))
         close(p, ref if ref[0] >= 0 else -ref)
         h = rng.normal(size=4)
-        close(kn.tangent_row(*h, q), h @ quat_tangent(q))
+        close(quaternion.tangent_row(*h, q), h @ quat_tangent(q))
         a = rng.uniform(-20, 20)
-        assert kn.wrap_pi(a) == pytest.approx(float(wrap_pi(a)), abs=1e-15)
-    assert kn.wrap_pi(math.pi) == float(wrap_pi(math.pi)) == -math.pi
+        assert quaternion.wrap_pi(a) == pytest.approx(float(wrap_pi(a)), abs=1e-15)
+    assert quaternion.wrap_pi(math.pi) == float(wrap_pi(math.pi)) == -math.pi
 
 
 def test_propagate_covariance_is_the_dense_product():
     """F = I + A dt in the first NDYN rows, diagonal below; P <- F P F^T as the dense product."""
     rng = np.random.default_rng(4)
-    a = rng.normal(size=(kn.NE, kn.NE))
+    a = rng.normal(size=(lay.ERR_SIZE, lay.ERR_SIZE))
     P = a @ a.T
-    A = np.zeros((kn.NE, kn.NE))
-    A[:kn.NDYN] = np.where(rng.random((kn.NDYN, kn.NE)) < 0.3, rng.normal(size=(kn.NDYN, kn.NE)), 0.0)
+    A = np.zeros((lay.ERR_SIZE, lay.ERR_SIZE))
+    A[:lay.ERR_DYNAMIC] = np.where(rng.random((lay.ERR_DYNAMIC, lay.ERR_SIZE)) < 0.3, rng.normal(size=(lay.ERR_DYNAMIC, lay.ERR_SIZE)), 0.0)
     dt = 0.01
-    F = np.eye(kn.NE)
+    F = np.eye(lay.ERR_SIZE)
     F[19, 19] = F[26, 26] = 0.97
     F_ref = F.copy()
-    F_ref[:kn.NDYN] += A[:kn.NDYN] * dt
+    F_ref[:lay.ERR_DYNAMIC] += A[:lay.ERR_DYNAMIC] * dt
     ref = F_ref @ P @ F_ref.T
-    kn.propagate_covariance(P, F, A, dt, np.empty((kn.NDYN, kn.NE)))
+    prop.propagate_covariance(P, F, A, dt, np.empty((lay.ERR_DYNAMIC, lay.ERR_SIZE)))
     assert np.array_equal(F, F_ref)
     close(P, ref, 1e-13)
     assert np.array_equal(P, P.T)
@@ -141,42 +146,42 @@ def test_fuse_is_the_textbook_update(m):
     """Sparse H P, the Cholesky form and the short-form covariance update against the
     numpy/LAPACK forms, and the gate."""
     rng = np.random.default_rng(m)
-    a = rng.normal(size=(kn.NE, kn.NE))
-    P0 = a @ a.T / kn.NE + np.eye(kn.NE)
-    H = np.where(rng.random((m, kn.NE)) < 0.3, rng.normal(size=(m, kn.NE)), 0.0)
+    a = rng.normal(size=(lay.ERR_SIZE, lay.ERR_SIZE))
+    P0 = a @ a.T / lay.ERR_SIZE + np.eye(lay.ERR_SIZE)
+    H = np.where(rng.random((m, lay.ERR_SIZE)) < 0.3, rng.normal(size=(m, lay.ERR_SIZE)), 0.0)
     y = rng.normal(size=m)
     Rd = rng.uniform(0.5, 2.0, m)
-    xn = np.zeros(kn.NN)
+    xn = np.zeros(lay.NOM_SIZE)
     xn[9] = 1.0
-    par = np.zeros(kn.N_PAR)
-    par[kn.P_GATE + m - 1] = 1e9
-    work = np.zeros(kn.N_WORK)
-    work[kn.W_H:kn.W_H + m * kn.NE] = H.ravel()
-    work[kn.W_Y:kn.W_Y + m] = y
-    work[kn.W_R:kn.W_R + m] = Rd
+    par = np.zeros(lay.PAR_SIZE)
+    par[lay.PAR_GATE + m - 1] = 1e9
+    work = np.zeros(lay.WORK_SIZE)
+    work[lay.WORK_H:lay.WORK_H + m * lay.ERR_SIZE] = H.ravel()
+    work[lay.WORK_Y:lay.WORK_Y + m] = y
+    work[lay.WORK_R:lay.WORK_R + m] = Rd
     P = P0.copy()
-    nis, thr, ok = kn.fuse(par, xn, P, work, m, True, 1.0)
+    nis, thr, ok = upd.fuse(par, xn, P, work, m, True, 1.0)
     S = H @ P0 @ H.T + np.diag(Rd)
     SI = dgesv(S, np.eye(m))[2]
     K = P0 @ H.T @ SI
     assert ok and thr == 1e9
     close(nis, y @ SI @ y)
-    close(work[kn.W_S:kn.W_S + m * m].reshape(m, m), S)
+    close(work[lay.WORK_S:lay.WORK_S + m * m].reshape(m, m), S)
     close(P, P0 - K @ S @ K.T, 1e-13)
     assert np.array_equal(P, P.T)
     dx = K @ y
     close(xn[0:9], dx[0:9])
     close(xn[14:], dx[13:])
     # the gate: below the NIS, nothing changes
-    par[kn.P_GATE + m - 1] = 0.5 * nis
+    par[lay.PAR_GATE + m - 1] = 0.5 * nis
     P = P0.copy()
-    x2 = np.zeros(kn.NN)
+    x2 = np.zeros(lay.NOM_SIZE)
     x2[9] = 1.0
-    assert kn.fuse(par, x2, P, work, m, True, 1.0)[2] is False
+    assert upd.fuse(par, x2, P, work, m, True, 1.0)[2] is False
     assert np.array_equal(P, P0) and x2[0] == 0.0
     # an S that is not positive definite (a broken P) is not fused, gate or no gate
     P = -P0
-    nis, _, ok = kn.fuse(par, x2, P, work, m, False, 1.0)
+    nis, _, ok = upd.fuse(par, x2, P, work, m, False, 1.0)
     assert not ok and math.isnan(nis) and np.array_equal(P, -P0)
 
 
@@ -186,7 +191,7 @@ def test_filterpy_attributes_after_an_update(cfg):
     ekf.initialise(0.0, np.array([1.0, 0.0, 0.0, 0.0]))
     P0 = ekf.P.copy()
     inn = ekf.update_velocity("v", (0.1, -0.2, 0.05), 0.3)
-    H = np.zeros((3, kn.NE))
+    H = np.zeros((3, lay.ERR_SIZE))
     H[0, 0] = H[1, 1] = H[2, 2] = 1.0
     S = H @ P0 @ H.T + np.eye(3) * 0.09
     close(ekf.y, [0.1, -0.2, 0.05])
@@ -204,9 +209,9 @@ def _moving_filter(cfg, seed=3):
     ekf.initialise(0.0, q / np.linalg.norm(q))
     x = ekf.xn
     x[0:6] = rng.normal(0, 0.3, 6)
-    x[kn.X_BG:kn.NN] = rng.normal(0, 0.01, kn.NN - kn.X_BG)
-    a = rng.normal(size=(kn.NE, kn.NE))
-    ekf.P = a @ a.T * 1e-3 + np.eye(kn.NE) * 1e-4
+    x[lay.NOM_GYRO_BIAS:lay.NOM_SIZE] = rng.normal(0, 0.01, lay.NOM_SIZE - lay.NOM_GYRO_BIAS)
+    a = rng.normal(size=(lay.ERR_SIZE, lay.ERR_SIZE))
+    ekf.P = a @ a.T * 1e-3 + np.eye(lay.ERR_SIZE) * 1e-4
     ekf.P = 0.5 * (ekf.P + ekf.P.T)
     ekf.force_n[:] = rng.uniform(-20, 30, 5)
     ekf.enter_model_mode()
@@ -224,8 +229,8 @@ def test_predict_model_is_the_python_models_step(cfg):
     f = f_prev + (1.0 - math.exp(-dt / tau)) * (cmd - f_prev)
     close(ekf.force_n, f)
     q0 = x0[9:13]
-    g = x0[kn.X_TG:kn.X_TG + 5]
-    nd = m.nu_dot(x0[0:6], q0, f * (1.0 + g)) + np.r_[x0[kn.X_D:kn.X_D + 3], x0[kn.X_DW:kn.X_DW + 3]]
+    g = x0[lay.NOM_THRUST_GAIN:lay.NOM_THRUST_GAIN + 5]
+    nd = m.nu_dot(x0[0:6], q0, f * (1.0 + g)) + np.r_[x0[lay.NOM_ACCEL_ERROR:lay.NOM_ACCEL_ERROR + 3], x0[lay.NOM_ANGULAR_ERROR:lay.NOM_ANGULAR_ERROR + 3]]
     close(ekf.nu_dot, nd)
     close(ekf.xn[0:6], x0[0:6] + dt * nd)
     from ekf.quat import quat_exp, quat_mult, quat_to_rot
@@ -234,11 +239,11 @@ def test_predict_model_is_the_python_models_step(cfg):
     qn = quat_mult(q0, quat_exp(x0[3:6] * dt))
     close(ekf.xn[9:13], qn if qn[0] >= 0 else -qn)
     phi, phw = math.exp(-dt / ekf.tau_d), math.exp(-dt / ekf.tau_dw)
-    close(ekf.xn[kn.X_D:kn.X_D + 3], x0[kn.X_D:kn.X_D + 3] * phi)
-    close(ekf.xn[kn.X_DW:kn.X_DW + 3], x0[kn.X_DW:kn.X_DW + 3] * phw)
+    close(ekf.xn[lay.NOM_ACCEL_ERROR:lay.NOM_ACCEL_ERROR + 3], x0[lay.NOM_ACCEL_ERROR:lay.NOM_ACCEL_ERROR + 3] * phi)
+    close(ekf.xn[lay.NOM_ANGULAR_ERROR:lay.NOM_ANGULAR_ERROR + 3], x0[lay.NOM_ANGULAR_ERROR:lay.NOM_ANGULAR_ERROR + 3] * phw)
     # F = I + A dt: the model's Jacobian blocks at the state before the step
     j_nu, j_q = m.nu_dot_jacobian(x0[0:6], q0, f)
-    A = np.zeros((kn.NE, kn.NE))
+    A = np.zeros((lay.ERR_SIZE, lay.ERR_SIZE))
     A[0:6, 0:6] = j_nu
     A[0:6, 9:12] = j_q @ quat_tangent(q0)
     A[0:3, 19:22] = A[3:6, 25:28] = np.eye(3)
@@ -248,11 +253,11 @@ def test_predict_model_is_the_python_models_step(cfg):
     A[6:9, 9:12] = -R @ skew(x0[0:3])
     A[9:12, 3:6] = np.eye(3)
     A[9:12, 9:12] = -skew(x0[3:6])
-    F = np.eye(kn.NE) + A * dt
+    F = np.eye(lay.ERR_SIZE) + A * dt
     F[19:22, 19:22] = np.eye(3) * phi
     F[25:28, 25:28] = np.eye(3) * phw
     close(ekf.F, F)
-    Q = ekf.par[kn.P_QC_MODEL:kn.P_QC_MODEL + kn.NE] * dt
+    Q = ekf.par[lay.PAR_NOISE_MODEL_MODE:lay.PAR_NOISE_MODEL_MODE + lay.ERR_SIZE] * dt
     Q[19:22] = ekf._sd_d2 * (1 - phi * phi)
     Q[25:28] = ekf._sd_dw2 * (1 - phw * phw)
     Q[9:12] += ekf.gyro_scale_sd ** 2 * float(x0[3:6] @ x0[3:6]) * dt
@@ -270,7 +275,7 @@ def test_update_imu_is_the_python_models_update(cfg):
     j_nu, j_q = m.nu_dot_jacobian(x0[0:6], x0[9:13], ekf.force_n)
     h_a, Hx, Hn = sm.accelerometer(x0[:14], ekf.nu_dot)
     Hc = SensorModels.chain(Hx, Hn, j_nu, j_q)
-    H = np.zeros((7, kn.NE))
+    H = np.zeros((7, lay.ERR_SIZE))
     for i in range(3):
         H[i, 3 + i] = H[i, 13 + i] = 1.0
         H[3 + i, 16 + i] = 1.0
@@ -285,7 +290,7 @@ def test_update_imu_is_the_python_models_update(cfg):
     z = h + np.array([0.001, -0.002, 0.001, 0.02, -0.01, 0.03, 0.05])   # readings within the gate
     gyro, accel, temp = z[0:3].tolist(), z[3:6].tolist(), float(z[6])
     y = z - h
-    Rd = ekf.par[kn.P_R_IMU:kn.P_R_IMU + 7]
+    Rd = ekf.par[lay.PAR_IMU_VAR:lay.PAR_IMU_VAR + 7]
     S = H @ P0 @ H.T + np.diag(Rd)
     K = P0 @ H.T @ np.linalg.inv(S)
     inn = ekf.update_imu(gyro, accel, temp)
@@ -319,7 +324,7 @@ def test_retune_reaches_the_kernels(cfg):
     assert np.array_equal(ekf.par, KambaraEKF(new).par)
     assert np.array_equal(ekf.xn, x) and np.array_equal(ekf.P, P)
     assert np.shares_memory(ekf.xn, ekf._mem) and np.shares_memory(ekf.P, ekf._mem)
-    assert ekf.par[kn.P_Q_GYRO] == pytest.approx(0.002 ** 2 * cfg.estimator.process_noise_scale)
+    assert ekf.par[lay.PAR_GYRO_NOISE] == pytest.approx(0.002 ** 2 * cfg.estimator.process_noise_scale)
 
 
 def test_the_censored_depth_update_gives_the_state_the_gauge_posterior(cfg):
@@ -328,17 +333,17 @@ def test_the_censored_depth_update_gives_the_state_the_gauge_posterior(cfg):
     linear in the error state, and a moving filter's P correlates it with the attitude)."""
     ekf = _moving_filter(cfg)
     ekf.xn[8] = 0.0
-    mu0, s2_0, r_var = kn.depth_prediction(ekf.par, ekf.xn, ekf._P, ekf._work, 0.0)
+    mu0, s2_0, r_var = depth_gauge.depth_prediction(ekf.par, ekf.xn, ekf._P, ekf._work, 0.0)
     ekf.xn[8] += 0.009 - mu0                      # the state 9 mm under, P's spread ~0.2 m
-    mu0, s2_0, r_var = kn.depth_prediction(ekf.par, ekf.xn, ekf._P, ekf._work, 0.003)
-    H = ekf._work[kn.W_H:kn.W_H + kn.NE].copy()
-    m, v = kn.gauge_posterior(mu0, s2_0, 0.003, r_var)
+    mu0, s2_0, r_var = depth_gauge.depth_prediction(ekf.par, ekf.xn, ekf._P, ekf._work, 0.003)
+    H = ekf._work[lay.WORK_H:lay.WORK_H + lay.ERR_SIZE].copy()
+    m, v = depth_gauge.gauge_posterior(mu0, s2_0, 0.003, r_var)
     P0 = ekf.P.copy()
     inn = ekf.update_depth_at_surface(0.003)
     assert inn.accepted and inn.nis == pytest.approx((0.003 - mu0) ** 2 / (s2_0 + r_var))
     assert float(H @ ekf.P @ H) == pytest.approx(v, rel=1e-9)
     # The mean moved along P H^T by (m - mu0): the linear update's change of H dx
     dx_along = (m - mu0)
-    mu1, _, _ = kn.depth_prediction(ekf.par, ekf.xn, ekf._P, ekf._work, 0.003)
+    mu1, _, _ = depth_gauge.depth_prediction(ekf.par, ekf.xn, ekf._P, ekf._work, 0.003)
     assert mu1 - mu0 == pytest.approx(dx_along, rel=2e-3)
     assert v < s2_0 and m < mu0 and np.allclose(ekf.P, ekf.P.T) and np.all(np.diag(ekf.P) <= np.diag(P0) + 1e-15)

@@ -22,7 +22,7 @@ def _samples(cfg, duration_s):
     return decode_events(cfg, simulate("survey", seed=8, duration_s=duration_s).events)
 
 
-_KIND = {ThrustSample: sl.K_THRUST, MotionPakSample: sl.K_IMU, DepthSample: sl.K_DEPTH, Tcm2Sample: sl.K_TCM2}
+_KIND = {ThrustSample: sl.KIND_THRUST, MotionPakSample: sl.KIND_IMU, DepthSample: sl.KIND_DEPTH, Tcm2Sample: sl.KIND_TCM2}
 
 
 def _late(arrivals, window_s):
@@ -39,7 +39,7 @@ def _late(arrivals, window_s):
             late += 1
             return
         last = max(last, t) if started else t
-        started = started or kind == sl.K_IMU
+        started = started or kind == sl.KIND_IMU
     for kind, t in arrivals:
         heapq.heappush(heap, (t, _KIND[kind], next(tick)))
         newest = max(newest, t)

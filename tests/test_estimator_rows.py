@@ -54,7 +54,7 @@ def _emitting_estimator():
     est = Estimator(cfg, on_state=lambda r: None)
     est.ekf.initialise(0.0, np.array([1.0, 0.0, 0.0, 0.0]))
     est.initialised = True
-    est._es[conversion.S_CHECK_AGE] = 0   # a row between the periodic full checks
+    est._held[conversion.HELD_CHECK_AGE] = 0   # a row between the periodic full checks
     return est
 
 

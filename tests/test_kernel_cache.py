@@ -45,6 +45,6 @@ def test_a_numba_cache_dir_from_the_environment_is_the_base_and_still_keyed(tmp_
 def test_this_process_caches_the_kernels_in_the_keyed_directory():
     base = Path(os.environ["NUMBA_CACHE_DIR"]) if os.environ.get("NUMBA_CACHE_DIR") else kc.ROOT / "__pycache__"
     assert numba.config.CACHE_DIR == str(base / f"numba-{kc.source_key()}")
-    from ekf.kernels import log_ndtr
+    from ekf.kernels.censored_depth import log_ndtr
     assert log_ndtr(0.0) == pytest.approx(-0.6931471805599453)
-    assert any(Path(numba.config.CACHE_DIR).rglob("kernels.log_ndtr-*.nbi"))
+    assert any(Path(numba.config.CACHE_DIR).rglob("censored_depth.log_ndtr-*.nbi"))

@@ -11,7 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ekf import kernels as kn
+from ekf.kernels import layout as lay
+from ekf.kernels import propagation as prop
+from ekf.kernels import updates as upd
 from ekf.filter import KambaraEKF
 from ekf.quat import quat_from_euler
 from gateway.config import load_config
@@ -34,16 +36,16 @@ def test_a_clipped_run_grows_the_angle_variance_as_its_length_squared():
     (the rate beyond the bound persists through the run), not n (sd dt)^2."""
     sd, dt = 0.7, 0.01
     ekf = _ekf(clipped_rate_sd_rad_s=sd, gyro_scale_sd=0.0)
-    ekf.par[kn.P_QC_KIN:kn.P_QC_KIN + kn.NE] = 0.0   # only the clip's noise
-    ekf.P[:] = np.eye(kn.NE) * 1e-12
-    ekf.xn[kn.X_BG:kn.X_BG + 3] = 0.0
-    e = kn.E_TH
+    ekf.par[lay.PAR_NOISE_KINEMATIC_MODE:lay.PAR_NOISE_KINEMATIC_MODE + lay.ERR_SIZE] = 0.0   # only the clip's noise
+    ekf.P[:] = np.eye(lay.ERR_SIZE) * 1e-12
+    ekf.xn[lay.NOM_GYRO_BIAS:lay.NOM_GYRO_BIAS + 3] = 0.0
+    e = lay.ERR_ATTITUDE
     for n in range(1, 8):
-        kn.predict_kinematic_mem(ekf.par, ekf._mem, dt, 3.49, 0.0, 0.0, 0.0, 0.0, -9.80665, 1, False)
+        prop.predict_kinematic_mem(ekf.par, ekf._mem, dt, 3.49, 0.0, 0.0, 0.0, 0.0, -9.80665, 1, False)
     # rotation about x only: theta_x is not mixed with the other axes by -S(w) dth
     assert ekf.P[e, e] == pytest.approx(49 * (sd * dt) ** 2 + 1e-12, rel=1e-6)
-    kn.predict_kinematic_mem(ekf.par, ekf._mem, dt, 0.1, 0.0, 0.0, 0.0, 0.0, -9.80665, 0, False)
-    assert ekf._ms[kn.MS_CLIP_RUN] == 0.0     # the run ends with an unclipped reading
+    prop.predict_kinematic_mem(ekf.par, ekf._mem, dt, 0.1, 0.0, 0.0, 0.0, 0.0, -9.80665, 0, False)
+    assert ekf._carry[lay.CARRY_CLIP_RUN] == 0.0     # the run ends with an unclipped reading
 
 
 def test_gravity_reference_pulls_tilt_back_and_weighs_motion_less():
@@ -56,7 +58,7 @@ def test_gravity_reference_pulls_tilt_back_and_weighs_motion_less():
         true_roll = math.radians(2.0)
         # at rest f = -g k, k = R^T e_z = [0, sin(roll), cos(roll)] for a roll alone
         f = np.array([0.0, -9.80665 * math.sin(true_roll), -9.80665 * math.cos(true_roll)]) + np.array([shake, 0, 0])
-        kn.update(kn.U_GRAVITY, ekf.par, ekf._mem, *f, 0.0, 0.0, 0.0, 0.0, 0, False)
+        upd.update(upd.UPDATE_GRAVITY, ekf.par, ekf._mem, *f, 0.0, 0.0, 0.0, 0.0, 0, False)
         moved.append(ekf.euler_deg()[0])
     assert 0.2 < moved[0] <= 2.0 and 0.0 < moved[1] < 0.5 * moved[0], moved
 

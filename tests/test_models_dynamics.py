@@ -1,4 +1,4 @@
-"""Process model (MODELS.md 2): the Coriolis form against MODELS.md's terms, every analytic
+"""Process model (docs/models.md 2): the Coriolis form against docs/models.md's terms, every analytic
 Jacobian against central finite differences at random states, the two discretisations."""
 from __future__ import annotations
 
@@ -64,7 +64,7 @@ def model(request, cfg):
 
 
 def test_coriolis_and_forces_match_models_md(model):
-    """M nu_dot equals MODELS.md's right-hand side written term by term."""
+    """M nu_dot equals docs/models.md's right-hand side written term by term."""
     m, ib, ma, r_b = model.mass_kg, model.inertia_kg_m2, model.added_mass, model.r_b
     for x, u in random_states(20, seed=3):
         v, w, q = x[IV], x[IW], x[IQ]

@@ -1,4 +1,4 @@
-"""Sensor models (MODELS.md 3): analytic Jacobians against central finite differences at random
+"""Sensor models (docs/models.md 3): analytic Jacobians against central finite differences at random
 states, with a calibration that is far from nominal, and the models' meaning at known poses."""
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import pytest
 from drivers.icd import G
 from ekf.dynamics import VehicleModel
 from ekf.quat import euler_from_quat, quat_from_euler, quat_mult, quat_to_rot, rot_to_quat
-from ekf.kernels import gauge_posterior, log_ndtr
+from ekf.kernels.censored_depth import gauge_posterior, log_ndtr
 from ekf.sensors import SensorModels, wrap_pi
 from ekf.state import IQ, IT, make_state, to_error_jacobians
 
@@ -240,7 +240,7 @@ def test_q_bc_round_trip(cfg):
     (0.2, 0.2, 0.03),
 ])
 def test_gauge_posterior_is_the_censored_likelihood_times_the_prior(mu, sd, r):
-    """ekf/kernels.py gauge_posterior against the posterior integrated on a grid:
+    """ekf/kernels/censored_depth.py gauge_posterior against the posterior integrated on a grid:
     prior N(mu, sd^2) times p(r | h) = N(r; max(h, 0), R)."""
     R = 0.013 ** 2
     h = np.linspace(mu - 12 * sd, mu + 12 * sd, 400001)

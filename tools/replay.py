@@ -42,7 +42,10 @@ import numpy as np
 
 import gateway.kernel_cache  # noqa: F401  (before any kernel: numba's cache keyed by every kernel source)
 from ekf.estimator import STATE_COLUMNS, Estimator, StateRows
-from ekf.sample_loop import K_DEPTH, K_IMU, K_THRUST, R_KIND, R_V, rows_from_decoder
+from drivers import can_kernel as ck
+from ekf import conversion as cv
+from ekf.sample_loop import (DEPTH_CLIPPED, DEPTH_VALID, KIND_DEPTH, KIND_IMU, KIND_THRUST, SAMPLE_FLAGS, SAMPLE_KIND,
+                             SAMPLE_T, SAMPLE_VALUES, SAMPLE_WIDTH)
 from gateway.config import Config, load_config
 from gateway.validation import Limits, implausible, stale_or_future
 
@@ -61,6 +64,37 @@ _CSV_BLOCK_ROWS = 2048
 _PUSH_BATCH = 256   # decoded samples the replay hands the estimator at a time
 _ROW_STRUCT = struct.Struct(f"={len(STATE_COLUMNS)}d")
 _MAX_CHARS = 28   # a value: sign, 16 integer digits (< 2**53), point, 8 decimals; its separator
+
+
+
+def rows_from_decoder(O: np.ndarray, OF: np.ndarray) -> np.ndarray:
+    """Sample rows (ekf/sample_loop.py SAMPLE_*) of the CAN decoder's output arrays (drivers/can_kernel.py O_*, OF;
+    calibrated), in their order: the values the drivers' sample objects would carry
+    (drivers/motionpak.py, depth.py, thrust.py samples)."""
+    n = len(O)
+    rows = np.zeros((n, SAMPLE_WIDTH))
+    kind = O[:, ck.O_KIND]
+    rows[:, SAMPLE_T] = OF[:, 0]
+    mp, dp, th = kind == ck.O_MP, kind == ck.O_DEPTH, kind == ck.O_THRUST
+    rows[mp, SAMPLE_KIND], rows[dp, SAMPLE_KIND], rows[th, SAMPLE_KIND] = KIND_IMU, KIND_DEPTH, KIND_THRUST
+    # conversion: frames present (mask bits gyro 1, accel 2, aux 4), validity, clipped axes
+    m = O[mp, ck.O_MP_MASK]
+    fl = np.where(O[mp, ck.O_MP_VALID] != 0, cv.CONV_VALID, 0)
+    fl |= np.where(m & 1, cv.CONV_GYRO | (O[mp, ck.O_MP_GCLIP] << cv.CONV_GYRO_CLIP_SHIFT), 0)
+    fl |= np.where(m & 2, cv.CONV_ACCEL | (O[mp, ck.O_MP_ACLIP] << cv.CONV_ACCEL_CLIP_SHIFT), 0)
+    fl |= np.where(m & 4, cv.CONV_TEMP, 0)
+    rows[mp, SAMPLE_FLAGS] = fl
+    v = OF[mp, 1:8].copy()
+    v[(m & 1) == 0, 0:3] = 0.0
+    v[(m & 2) == 0, 3:6] = 0.0
+    v[(m & 4) == 0, 6] = 0.0
+    rows[mp, SAMPLE_VALUES:SAMPLE_VALUES + 7] = v
+    rows[dp, SAMPLE_FLAGS] = np.where(O[dp, ck.O_D_VALID] != 0, DEPTH_VALID, 0) | np.where(O[dp, ck.O_D_CLIPPED] != 0,
+                                                                                 DEPTH_CLIPPED, 0)
+    rows[dp, SAMPLE_VALUES] = OF[dp, 1]
+    rows[th, SAMPLE_FLAGS] = (O[th, ck.O_T_ENABLED] != 0) & (O[th, ck.O_T_ESTOP] == 0)
+    rows[th, SAMPLE_VALUES:SAMPLE_VALUES + 5] = OF[th, 1:6]
+    return rows
 
 
 class Replay:
@@ -99,11 +133,11 @@ class Replay:
         """:meth:`plausible` of decoded rows (the CAN samples of a chunk), and the TCM2
         positions ``before`` moved to match the rows kept."""
         lim = self.limits
-        kind, v = rows[:, R_KIND], rows[:, R_V:R_V + 7]
-        th = (kind == K_THRUST) & ((v[:, :5] < lim.thrust_min_n) | (v[:, :5] > lim.thrust_max_n)).any(axis=1)
-        dp = (kind == K_DEPTH) & ~((v[:, 0] >= lim.depth_min_m) & (v[:, 0] <= lim.depth_max_m))
-        rate = (kind == K_IMU) & ~(np.abs(v[:, :3]) <= lim.rate_max_rad_s).all(axis=1)
-        sf = (kind == K_IMU) & ~rate & ~(np.abs(v[:, 3:6]) <= lim.specific_force_max_m_s2).all(axis=1)
+        kind, v = rows[:, SAMPLE_KIND], rows[:, SAMPLE_VALUES:SAMPLE_VALUES + 7]
+        th = (kind == KIND_THRUST) & ((v[:, :5] < lim.thrust_min_n) | (v[:, :5] > lim.thrust_max_n)).any(axis=1)
+        dp = (kind == KIND_DEPTH) & ~((v[:, 0] >= lim.depth_min_m) & (v[:, 0] <= lim.depth_max_m))
+        rate = (kind == KIND_IMU) & ~(np.abs(v[:, :3]) <= lim.rate_max_rad_s).all(axis=1)
+        sf = (kind == KIND_IMU) & ~rate & ~(np.abs(v[:, 3:6]) <= lim.specific_force_max_m_s2).all(axis=1)
         bad = th | dp | rate | sf
         if not bad.any():
             return rows, before
@@ -144,7 +178,7 @@ class Replay:
     def feed_chunk(self, chunk) -> None:
         """A tools.captures.read_capture chunk, through the compiled decoders, its samples
         pushed at once: the CAN ones as the decoder's rows, no sample objects
-        (drivers.can_decoder.decode_capture_arrays, ekf/sample_loop.py rows_from_decoder)."""
+        (drivers.can_decoder.decode_capture_arrays, rows_from_decoder)."""
         from drivers.can_decoder import decode_capture_arrays
         self.drain()
         (O, OF), tcm2, before = decode_capture_arrays(self.can, self.tcm2, chunk)
@@ -154,14 +188,14 @@ class Replay:
             if len(keep) < len(tcm2):
                 before = [b for s, b in zip(tcm2, before) if implausible(s, self.limits) is None]
                 tcm2 = keep
-        self._count_kinds(rows[:, R_KIND], tcm2, before)
+        self._count_kinds(rows[:, SAMPLE_KIND], tcm2, before)
         self.est.push_decoded(rows, tcm2, before)
 
     def _count_kinds(self, kinds: np.ndarray, tcm2: list, before: list) -> None:
         """:attr:`pushed` of a chunk of rows and TCM2 samples, kinds first seen first (as
         counting the objects in order would)."""
         pushed = self.pushed
-        names = {K_IMU: "MotionPakSample", K_DEPTH: "DepthSample", K_THRUST: "ThrustSample"}
+        names = {KIND_IMU: "MotionPakSample", KIND_DEPTH: "DepthSample", KIND_THRUST: "ThrustSample"}
         first = {}
         for kind in names:
             hit = np.flatnonzero(kinds == kind)

@@ -3,7 +3,7 @@ gateway start, so that no service process compiles while it should be serving da
 
     python -m tools.warm_kernels
 
-The kernels (drivers/can_kernel.py, drivers/capture_kernel.py, ekf/kernels.py,
+The kernels (drivers/can_kernel.py, drivers/capture_kernel.py, ekf/kernels/,
 ekf/conversion.py, ekf/sample_loop.py and the replay's CSV kernel) are cached by numba in
 ``__pycache__/numba-<hash of their sources>`` (gateway/kernel_cache.py: a kernel inlines the
 others, so a change to any of them starts a fresh cache). In a fresh clone nothing is

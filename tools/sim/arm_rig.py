@@ -1,4 +1,4 @@
-"""The simulator's arm-rig scenario: the paper's section 5 test rig (MODELS.md section 4).
+"""The simulator's arm-rig scenario: the paper's section 5 test rig (docs/models.md section 4).
 
 A sensor plate carried by an arm through a 2 m^3 workspace (a 1.26 m cube) with large,
 smooth rotations (roll to +/-130 deg, pitch through +/-90 deg, yaw all round), the arm
@@ -13,7 +13,7 @@ The motion is analytic (sums of sinusoids in position and in Z-Y-X Euler angles)
 truth has exact derivatives: w from the Euler rates, dw/dt by a central difference of
 that analytic w (h = 1 us, error ~1e-10), the plate's acceleration analytically. The plate
 origin plays the vehicle's centre of mass in the state x = [v, w, r, q, T], with
-nu_dot = [R^T a_W - w x v, dw/dt], and H2's sensor error model (tools/sim/sensors.py:
+nu_dot = [R^T a_W - w x v, dw/dt], and the simulator's sensor error model (tools/sim/sensors.py:
 noise, bias drift, ADC counts) and frame encoders (tools/emulators/frames.py) make the
 captures, with the truth configuration's calibration = this rig's unit.
 """
@@ -157,7 +157,7 @@ class ArmRigOutput:
         cal = self.truth_params.cfg.calibration
         mp = self.truth_params.cfg.sensors.motionpak
         return {
-            "scenario": "arm_rig", "convention": "reading = S true + k T + b (MODELS.md section 3)",
+            "scenario": "arm_rig", "convention": "reading = S true + k T + b (docs/models.md section 3)",
             "accel_sensitivity": np.asarray(cal.accel_sensitivity).tolist(),
             "accel_bias_m_s2": np.asarray(cal.accel_bias_m_s2).tolist(),
             "accel_temp_coeff_m_s2_per_c": np.asarray(cal.accel_temp_coeff_m_s2_per_c).tolist(),

@@ -8,7 +8,7 @@ speed, PID on depth, with the nominal net buoyancy and surge drag as feed-forwar
 
 Generalised demand tau = [X, Z, K, M, N] (surge force, heave force, roll, pitch, yaw moments,
 {B}); allocation solves B f = tau with B from the thruster geometry (ICD section 1):
-each thruster i contributes d_i F_i and p_i x d_i F_i (MODELS.md section 2, tau_thr).
+each thruster i contributes d_i F_i and p_i x d_i F_i (docs/models.md section 2, tau_thr).
 """
 from __future__ import annotations
 
@@ -76,7 +76,7 @@ class Autopilot:
         self.drag_surge = float(np.asarray(v.drag_quadratic)[0, 0])
         self.drag_heave = float(np.asarray(v.drag_quadratic)[2, 2])
         # Righting moment of the buoyancy at r_b: r_b x f_b = -rho g V r_b x k, k = R^T e_z
-        # (MODELS.md 2, g(q)); the roll/pitch loops cancel it (nominal) to hold a tilt set-point.
+        # (docs/models.md 2, g(q)); the roll/pitch loops cancel it (nominal) to hold a tilt set-point.
         self.buoyancy_n = v.water_density_kg_m3 * v.displacement_m3 * icd.G
         self.r_b = np.asarray(v.centre_of_buoyancy_m, dtype=float)
         self.z_int = 0.0

@@ -1,7 +1,7 @@
 """The sensors as the hardware produces them, from the truth state: MotionPak + depth through
 ADC1 (counts), and the TCM2 module (its own inclinometer, magnetometer and heading).
 
-Ideal readings come from H1's sensor models (ekf.sensors.SensorModels, MODELS.md section 3)
+Ideal readings come from the sensor models (ekf.sensors.SensorModels, docs/models.md section 3)
 built on the *truth* configuration, so S, k, b, soft/hard iron are the truth unit's. On top
 of them this module adds what the models leave to a filter's noise:
 - white noise from the configured densities: sigma = density * sqrt(rate) per sample;

@@ -1,6 +1,6 @@
 """The truth vehicle: the configuration perturbed by a seeded amount (the world the gateway
-does not know exactly), integrated with H1's process model (ekf.dynamics.VehicleModel,
-MODELS.md section 2) by RK4 at >= 500 Hz.
+does not know exactly), integrated with the process model (ekf.dynamics.VehicleModel,
+docs/models.md section 2) by RK4 at >= 500 Hz.
 
 What is perturbed (``Perturbation``, uniform draws, each documented at its field):
 - mass properties: mass and displacement by the same factor (+/-20 %), the displacement
