@@ -28,6 +28,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from ekf.estimator import Estimator  # noqa: E402
+from ekf.kernels.layout import (ROW_EULER, ROW_POSITION, ROW_SD_EULER, ROW_SD_POSITION,  # noqa: E402
+                                ROW_SD_VELOCITY, ROW_VELOCITY, row_in_degrees)
 from ekf.quat import euler_from_quat, quat_exp, quat_mult  # noqa: E402
 from gateway.config import load_config  # noqa: E402
 from gateway.schema import DepthSample, MotionPakSample, Tcm2Sample  # noqa: E402
@@ -41,8 +43,9 @@ CONVERGE_S = 30.0
 
 
 def match(rows, truth, t0):
-    """(truth rows, estimate rows) matched on the conversion index (both on t0 + k/100)."""
-    R = np.asarray(rows)
+    """(truth rows, estimate rows) matched on the conversion index (both on t0 + k/100); the
+    estimate's angles in degrees (the CSV's units, ekf/kernels/layout.py row_in_degrees)."""
+    R = row_in_degrees(np.asarray(rows))
     T = np.asarray(truth)
     pos = {k: i for i, k in enumerate(np.round((R[:, 0] - t0) * 100).astype(np.int64))}
     kt = np.round((T[:, 0] - t0) * 100).astype(np.int64)
@@ -58,13 +61,14 @@ def errors(T, R, t0, r_d, after_s=CONVERGE_S):
     m = (T[:, 0] - t0) >= after_s
     T, R = T[m], R[m]
     eul = np.degrees(np.array([euler_from_quat(q) for q in T[:, 4:8]]))
-    e = {n: (wrap180(eul[:, j] - R[:, 8 + j]), R[:, 21 + j]) for j, n in enumerate(("roll", "pitch", "yaw"))}
+    e = {n: (wrap180(eul[:, j] - R[:, ROW_EULER + j]), R[:, ROW_SD_EULER + j])
+         for j, n in enumerate(("roll", "pitch", "yaw"))}
     # Depth only while the transducer is under water: the simulated vehicle can rise above
     # the surface (the process model has no free surface), where a gauge reads zero.
     wet = transducer_depth_m(T, r_d) > 0.02
-    e["depth"] = (T[wet, 3] - R[wet, 3], R[wet, 20])
+    e["depth"] = (T[wet, 3] - R[wet, ROW_POSITION + 2], R[wet, ROW_SD_POSITION + 2])
     for j, n in enumerate("uvw"):
-        e[n] = (T[:, 8 + j] - R[:, 11 + j], R[:, 24 + j])
+        e[n] = (T[:, 8 + j] - R[:, ROW_VELOCITY + j], R[:, ROW_SD_VELOCITY + j])
     return e, T
 
 

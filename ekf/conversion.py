@@ -64,7 +64,7 @@ HELD_AT_REST = HELD.add("at_rest", 1, doc="0/1")
 HELD_PRIOR_DUE = HELD.add("prior_due", 1, doc="sensor time of the next velocity prior, s")
 HELD_CHECK_AGE = HELD.add("check_age", 1, doc="rows since the full health check")
 HELD_SD_AGE = HELD.add("sd_age", 1, doc="rows since the Euler sds")
-HELD_SD_EULER = HELD.add("sd_euler", 3, doc="the Euler sds the rows carry, deg")
+HELD_SD_EULER = HELD.add("sd_euler", 3, "rad", "the Euler sds the rows carry")
 HELD_FORCE_CMD = HELD.add("force_cmd", 5, doc="the thrust command the model takes (zero: disabled, stopped), N")
 HELD_GOOD_T = HELD.add("good_t", 1, doc="sensor time of the last healthy state kept; -inf: none")
 HELD_T_START = HELD.add("t_start", 1, doc="sensor time the horizontal position started from (resets keep it); inf: not yet")
@@ -200,7 +200,7 @@ def depth_scale_var(conf, held):
 @jit
 def row_values(conf, block, i, t, held, xn, P):
     """A row (ekf/kernels/layout.py ROW) into ``block[i]``: t, the position, q, the Euler
-    angles (KambaraEKF.euler_deg's kernel), nu, T, their sds and the Euler sds kept in held;
+    angles (outputs.euler_rad), nu, T, their sds and the Euler sds kept in held;
     sd_x, sd_y and sd_z with their consider terms (:func:`horizontal_drift_var`,
     :func:`depth_scale_var`). True when the state might fail the guard (an entry non-finite or
     over 1e300, which a sum can overflow from, or a diagonal entry <= 0): the caller's numpy
@@ -223,7 +223,7 @@ def row_values(conf, block, i, t, held, xn, P):
     row[lay.ROW_SD_POSITION + 2] = math.sqrt(P[ep + 2, ep + 2] + depth_scale_var(conf, held))
     for k in range(4):
         row[lay.ROW_QUATERNION + k] = xn[lay.NOM_QUATERNION + k]
-    row[lay.ROW_EULER], row[lay.ROW_EULER + 1], row[lay.ROW_EULER + 2] = outputs.euler_deg(xn)
+    row[lay.ROW_EULER], row[lay.ROW_EULER + 1], row[lay.ROW_EULER + 2] = outputs.euler_rad(xn)
     for k in range(3):
         row[lay.ROW_VELOCITY + k] = xn[lay.NOM_VELOCITY + k]
         row[lay.ROW_RATE + k] = xn[lay.NOM_RATE + k]
@@ -258,7 +258,7 @@ def emit(conf, held, mem, block, i, t, screened):
     held[HELD_SD_AGE] += 1.0
     if held[HELD_SD_AGE] >= conf[CONF_SD_EVERY]:
         out = np.empty(6)
-        outputs.euler_deg_and_sd(xn, P, out)
+        outputs.euler_and_sd(xn, P, out)
         for k in range(3):
             held[HELD_SD_EULER + k] = out[3 + k]
             block[i, lay.ROW_SD_EULER + k] = out[3 + k]

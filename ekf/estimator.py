@@ -45,7 +45,9 @@ from gateway.schema import (DepthSample, EstimatorHealth, MotionPakSample, Tcm2S
 log = logging.getLogger(__name__)
 _HORIZONTAL = slice(lay.NOM_POSITION, lay.NOM_POSITION + 2)   # x, y of r
 
-STATE_COLUMNS = lay.ROW.columns()   # the row's columns (ekf/kernels/layout.py ROW), the CSV's header
+# The replay CSV's header: the row's columns (ekf/kernels/layout.py ROW) with the angles in
+# degrees (lay.row_in_degrees); the rows themselves are SI.
+STATE_COLUMNS = lay.row_columns_in_degrees()
 SENSORS = ("imu", "depth", "magnetometer", "inclinometer", "euler", "zero_velocity", "zero_rate",
            "velocity_prior", "gravity")
 _NO_ROWS = np.zeros((0, sl.SAMPLE_WIDTH))
@@ -358,7 +360,7 @@ class Estimator:
         """First heading (start or after a reset): tilt-compensated from the field with the
         filter's own roll and pitch, else the TCM2's heading."""
         ekf, est = self.ekf, self.cfg.estimator
-        roll, pitch, _ = np.radians(ekf.euler_deg_and_sd()[0])
+        roll, pitch, _ = ekf.euler_rad()
         sd = math.radians(est.seed_heading_sd_deg)
         if field_ok:
             b_m = ekf.xn[lay.NOM_MAG_BIAS:lay.NOM_MAG_BIAS + 3]
@@ -525,7 +527,8 @@ class Estimator:
         if r is None:
             return None
         xn, d = self.ekf.xn, self.ekf.P.diagonal()
-        col = {f.name: list(r[f.slice]) for f in lay.ROW.fields.values()}
+        deg = lay.row_in_degrees(r)   # the message's units (gateway/schema.py VehicleState)
+        col = {f.name: deg[f.slice].tolist() for f in lay.ROW.fields.values()}
         return VehicleState(
             t_s=r[lay.ROW_T], position_ned_m=col["position"], quaternion_wxyz=col["quaternion"],
             euler_deg=col["euler"], velocity_body_m_s=col["velocity"], rate_body_rad_s=col["rate"],

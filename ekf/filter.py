@@ -658,15 +658,26 @@ class KambaraEKF(ExtendedKalmanFilter):
 
     # ------------------------------------------------------------------ outputs
 
-    def euler_deg_and_sd(self) -> tuple[np.ndarray, np.ndarray]:
-        """Z-Y-X Euler angles (deg, yaw true heading 0..360) and their sds from the dtheta block
-        (ekf/kernels/outputs.py euler_deg_and_sd)."""
+    def euler_rad_and_sd(self) -> tuple[np.ndarray, np.ndarray]:
+        """Z-Y-X Euler angles (rad, yaw true heading in (-pi, pi]) and their sds from the dtheta
+        block (ekf/kernels/outputs.py euler_and_sd)."""
         out = np.empty(6)
-        outputs.euler_deg_and_sd(self.xn, self._P, out)
+        outputs.euler_and_sd(self.xn, self._P, out)
         return out[0:3], out[3:6]
 
+    def euler_deg_and_sd(self) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`euler_rad_and_sd` in degrees, yaw 0..360."""
+        e, sd = self.euler_rad_and_sd()
+        e = e * lay.DEG_PER_RAD
+        e[2] %= 360.0
+        return e, sd * lay.DEG_PER_RAD
+
+    def euler_rad(self) -> tuple[float, float, float]:
+        """Z-Y-X Euler angles in rad (yaw in (-pi, pi]), without the Jacobian work."""
+        return outputs.euler_rad(self.xn)
+
     def euler_deg(self) -> tuple[float, float, float]:
-        """Z-Y-X Euler angles in degrees (yaw 0..360), without the Jacobian work."""
+        """:meth:`euler_rad` in degrees (yaw 0..360)."""
         return outputs.euler_deg(self.xn)
 
     def healthy(self) -> str:

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from ekf.estimator import Estimator
+from ekf.kernels import layout as lay
 from ekf.quat import euler_from_quat
 from gateway.config import load_config
 from gateway.schema import DepthSample, MotionPakSample, Tcm2Sample, ThrustSample
@@ -24,7 +25,7 @@ G = 9.80665
 
 def _errors(rows, truth, t0, after_s):
     """Per-quantity errors (truth - estimate) and the estimate's sds, matched by sample index."""
-    R = np.array(rows)
+    R = lay.row_in_degrees(np.array(rows))
     T = np.array(truth)
     kt = np.round((T[:, 0] - t0) * 100).astype(int)
     pos = {k: i for i, k in enumerate(np.round((R[:, 0] - t0) * 100).astype(int))}
@@ -34,10 +35,10 @@ def _errors(rows, truth, t0, after_s):
     eul = np.degrees(np.array([euler_from_quat(q) for q in T[:, 4:8]]))
     e = {}
     for j, n in enumerate(("roll", "pitch", "yaw")):
-        e[n] = (((eul[:, j] - R[:, 8 + j] + 180.0) % 360.0) - 180.0, R[:, 21 + j])
-    e["depth"] = (T[:, 3] - R[:, 3], R[:, 20])
+        e[n] = (((eul[:, j] - R[:, lay.ROW_EULER + j] + 180.0) % 360.0) - 180.0, R[:, lay.ROW_SD_EULER + j])
+    e["depth"] = (T[:, 3] - R[:, lay.ROW_POSITION + 2], R[:, lay.ROW_SD_POSITION + 2])
     for j, n in enumerate("uvw"):
-        e[n] = (T[:, 8 + j] - R[:, 11 + j], R[:, 24 + j])
+        e[n] = (T[:, 8 + j] - R[:, lay.ROW_VELOCITY + j], R[:, lay.ROW_SD_VELOCITY + j])
     return e
 
 
@@ -79,9 +80,10 @@ def test_the_position_sd_carries_a_velocity_error_no_sensor_sees(survey):
     est = rep.est
     drift = load_config().estimator.velocity_drift_sd_m_s * (R[-1, 0] - R[0, 0])
     P = est.ekf.P
-    assert R[-1, 18] == pytest.approx(math.sqrt(P[6, 6] + drift ** 2), rel=1e-9)
-    assert R[-1, 19] == pytest.approx(math.sqrt(P[7, 7] + drift ** 2), rel=1e-9)
-    assert drift > 0.5 and R[-1, 18] > drift
+    sd_x, sd_y, ex, ey = lay.ROW_SD_POSITION, lay.ROW_SD_POSITION + 1, lay.ERR_POSITION, lay.ERR_POSITION + 1
+    assert R[-1, sd_x] == pytest.approx(math.sqrt(P[ex, ex] + drift ** 2), rel=1e-9)
+    assert R[-1, sd_y] == pytest.approx(math.sqrt(P[ey, ey] + drift ** 2), rel=1e-9)
+    assert drift > 0.5 and R[-1, sd_x] > drift
 
 
 def test_rows_are_finite_and_one_per_conversion(survey):
@@ -192,7 +194,8 @@ def test_a_vehicle_floating_at_rest_keeps_its_depth():
             est.push(_thrust(t, k))
     est.flush()
     last = rows[-1]
-    assert abs(last[3] - surface_depth_m(cfg)) < 0.01 and last[20] < 0.02, (last[3], last[20])
+    z, sd_z = last[lay.ROW_POSITION + 2], last[lay.ROW_SD_POSITION + 2]
+    assert abs(z - surface_depth_m(cfg)) < 0.01 and sd_z < 0.02, (z, sd_z)
     c = est.counts
     assert c.skipped["depth_at_surface"] > 1000 and c.rejected["depth"] == 0 and est.mode == "model"
 

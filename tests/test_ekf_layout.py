@@ -40,13 +40,14 @@ def test_vehicle_state_maps_every_row_field():
     est.row = tuple(float(k) + 0.5 for k in range(lay.ROW_SIZE))
     est.ekf.P[np.diag_indices(lay.ERR_SIZE)] = np.arange(1.0, lay.ERR_SIZE + 1)
     st = est.vehicle_state()
-    r = est.row
+    r = lay.row_in_degrees(est.row)   # the message's angles are degrees, yaw 0..360
+    assert r[lay.ROW_YAW] < 360.0 and r[lay.ROW_EULER] == est.row[lay.ROW_EULER] * lay.DEG_PER_RAD
     assert st.t_s == r[lay.ROW_T] and st.temperature_c == r[lay.ROW_TEMPERATURE]
     for name, field in (("position_ned_m", "position"), ("quaternion_wxyz", "quaternion"), ("euler_deg", "euler"),
                         ("velocity_body_m_s", "velocity"), ("rate_body_rad_s", "rate"),
                         ("sd_position_m", "sd_position"), ("sd_euler_deg", "sd_euler"),
                         ("sd_velocity_body_m_s", "sd_velocity")):
-        assert list(getattr(st, name)) == list(r[lay.ROW[field].slice]), name
+        assert list(getattr(st, name)) == r[lay.ROW[field].slice].tolist(), name
     assert st.sd_rate_body_rad_s == [math.sqrt(lay.ERR_RATE + 1.0 + k) for k in range(3)]
 
 
@@ -66,3 +67,16 @@ def test_the_cache_key_covers_every_kernel_module():
                if "import gateway.kernel_cache" in p.read_text() or "from ekf.kernels.layout import" in p.read_text()
                and "@jit" in p.read_text()}
     assert kernels <= set(kc.KERNEL_SOURCES), kernels - set(kc.KERNEL_SOURCES)
+
+
+def test_rows_are_si_and_the_edge_converts_the_angles_only():
+    row = np.arange(lay.ROW_SIZE, dtype=float) * 0.1
+    row[lay.ROW_YAW] = -math.pi / 2
+    deg = lay.row_in_degrees(row)
+    angles = set(lay.ROW_ANGLE_COLUMNS.tolist())
+    assert angles == {*range(lay.ROW_EULER, lay.ROW_EULER + 3), *range(lay.ROW_SD_EULER, lay.ROW_SD_EULER + 3)}
+    assert deg[lay.ROW_YAW] == 270.0 and deg[lay.ROW_EULER] == row[lay.ROW_EULER] * lay.DEG_PER_RAD
+    assert deg[lay.ROW_SD_EULER + 2] == row[lay.ROW_SD_EULER + 2] * lay.DEG_PER_RAD
+    others = [k for k in range(lay.ROW_SIZE) if k not in angles]
+    assert np.array_equal(deg[others], row[others]) and row[lay.ROW_YAW] == -math.pi / 2   # a copy
+    assert np.array_equal(lay.row_in_degrees(np.stack([row, row])), np.stack([deg, deg]))

@@ -1,15 +1,18 @@
 """The replay's compiled state-CSV writer (tools/replay.py StateCsv, _format_rows) writes the
-bytes ``ROW_FORMAT % row`` gives, for any floats: ordinary values of every magnitude, exact
+bytes ``ROW_FORMAT % row`` gives for the row in degrees (the rows are SI; the CSV is the edge
+that converts, ekf/kernels/layout.py row_in_degrees), for any floats: ordinary values of every magnitude, exact
 binary fractions (rounding ties), -0.0 and what rounds to it, the 2**53 edge, non-finite."""
 from __future__ import annotations
 
 import numpy as np
 
+from ekf.kernels.layout import row_in_degrees
 from tools import replay
 
 
 def _reference(rows) -> bytes:
-    return (",".join(replay.STATE_COLUMNS) + "\n" + "".join(replay.ROW_FORMAT % r + "\n" for r in rows)).encode()
+    return (",".join(replay.STATE_COLUMNS) + "\n"
+            + "".join(replay.ROW_FORMAT % tuple(row_in_degrees(r).tolist()) + "\n" for r in rows)).encode()
 
 
 def _rows(values: np.ndarray) -> list[tuple]:

@@ -9,7 +9,8 @@ to the same decoders the live drivers use (drivers.can_decoder.CanDecoder,
 drivers.tcm2.Tcm2Parser; a chunk of the captures at a time) and the same estimator the
 service runs (ekf/estimator.py). One row per MotionPak conversion, header
 :data:`ekf.estimator.STATE_COLUMNS`, written in blocks by a compiled formatter that gives
-the bytes of ``ROW_FORMAT % row``.
+the bytes of ``ROW_FORMAT % row`` for the row in degrees (ekf/kernels/layout.py
+row_in_degrees: the rows are SI, the CSV is where the angles become degrees).
 
 Bad input: a missing file stops the replay. A line that is not in the capture format (cut,
 NaN, bad hex, not ASCII) or whose receive time jumps away from both its neighbours is counted
@@ -42,6 +43,7 @@ import numpy as np
 
 import gateway.kernel_cache  # noqa: F401  (before any kernel: numba's cache keyed by every kernel source)
 from ekf.estimator import STATE_COLUMNS, Estimator, StateRows
+from ekf.kernels.layout import row_in_degrees
 from drivers import can_kernel as ck
 from ekf import conversion as cv
 from ekf.sample_loop import (DEPTH_CLIPPED, DEPTH_VALID, KIND_DEPTH, KIND_IMU, KIND_THRUST, SAMPLE_FLAGS, SAMPLE_KIND,
@@ -366,7 +368,7 @@ def _format_rows(block, decimals, out):
 
 
 class StateCsv:
-    """The state CSV (header :data:`STATE_COLUMNS`, rows ``ROW_FORMAT % row``) written in
+    """The state CSV (header :data:`STATE_COLUMNS`, rows ``ROW_FORMAT % row_in_degrees(row)``) written in
     blocks of rows by the compiled formatter (the same bytes as ``%``; ~5x cheaper); None:
     count only. The estimator writes into :attr:`sink` (``Estimator(rows=...)``): call
     :meth:`flush` now and then and :meth:`close` at the end."""
@@ -393,12 +395,13 @@ class StateCsv:
             self.write_values(values.reshape(len(part), len(STATE_COLUMNS)))
 
     def write_values(self, values: np.ndarray) -> None:
-        """Rows given as a float64 block."""
+        """Rows given as a float64 block (the estimator's: SI, ekf/kernels/layout.py ROW); the
+        CSV has the angles in degrees (row_in_degrees), the one edge that converts."""
         self.rows += len(values)
         if self._f is None:
             return
         for k in range(0, len(values), _CSV_BLOCK_ROWS):
-            self._write_block(values[k:k + _CSV_BLOCK_ROWS])
+            self._write_block(row_in_degrees(values[k:k + _CSV_BLOCK_ROWS]))
 
     def _write_block(self, block: np.ndarray) -> None:
         done = 0

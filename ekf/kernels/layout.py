@@ -11,6 +11,7 @@ replay's CSV, the VehicleState message) converts, using the row layout's ``unit`
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numba
@@ -19,6 +20,7 @@ import numpy as np
 import gateway.kernel_cache  # noqa: F401  (before any kernel: numba's cache keyed by every kernel source)
 
 jit = numba.njit(cache=True)
+DEG_PER_RAD = 180.0 / math.pi
 
 
 def typed(sig):
@@ -256,11 +258,30 @@ ROW = Layout("state row")
 ROW_T = ROW.add("t", 1, "s", "sensor time", ("t",))
 ROW_POSITION = ROW.add("position", 3, "m", "r, NED", ("x", "y", "z"))
 ROW_QUATERNION = ROW.add("quaternion", 4, "", "q wxyz", ("qw", "qx", "qy", "qz"))
-ROW_EULER = ROW.add("euler", 3, "deg", "Z-Y-X roll, pitch, yaw (yaw 0..360)", ("roll_deg", "pitch_deg", "yaw_deg"))
+ROW_EULER = ROW.add("euler", 3, "rad", "Z-Y-X roll, pitch, yaw; yaw in (-pi, pi] (0..360 in degrees)",
+                    ("roll", "pitch", "yaw"))
 ROW_VELOCITY = ROW.add("velocity", 3, "m/s", "v, {B}", ("u", "v", "w"))
 ROW_RATE = ROW.add("rate", 3, "rad/s", "w, {B}", ("p", "q", "r"))
 ROW_TEMPERATURE = ROW.add("temperature", 1, "degC", "T", ("temp_c",))
 ROW_SD_POSITION = ROW.add("sd_position", 3, "m", "sd of r (with the consider terms)", ("sd_x", "sd_y", "sd_z"))
-ROW_SD_EULER = ROW.add("sd_euler", 3, "deg", "sd of roll, pitch, yaw", ("sd_roll_deg", "sd_pitch_deg", "sd_yaw_deg"))
+ROW_SD_EULER = ROW.add("sd_euler", 3, "rad", "sd of roll, pitch, yaw", ("sd_roll", "sd_pitch", "sd_yaw"))
 ROW_SD_VELOCITY = ROW.add("sd_velocity", 3, "m/s", "sd of v", ("sd_u", "sd_v", "sd_w"))
 ROW_SIZE = ROW.size
+ROW_YAW = ROW_EULER + 2
+ROW_ANGLE_COLUMNS = np.array([i for i, u in enumerate(ROW.units()) if u == "rad"], dtype=np.int64)
+
+
+def row_columns_in_degrees() -> list[str]:
+    """The row's column names with the angles in degrees ("<name>_deg"): the replay CSV's
+    header."""
+    return [c + "_deg" if u == "rad" else c for c, u in zip(ROW.columns(), ROW.units())]
+
+
+def row_in_degrees(values) -> np.ndarray:
+    """A copy of one row or a block of rows (ROW, SI) with the angles ("rad" fields) in
+    degrees and yaw in 0..360: the units of the replay's CSV and of the VehicleState message,
+    the edges that speak degrees."""
+    out = np.array(values, dtype=float)
+    out[..., ROW_ANGLE_COLUMNS] *= DEG_PER_RAD
+    out[..., ROW_YAW] %= 360.0
+    return out
