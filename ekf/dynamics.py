@@ -34,7 +34,9 @@ Both steps first normalise the incoming q (its radial part carries no attitude),
 Jacobians have zero columns in the radial direction of q and zero rows in the radial
 direction of q_{k+1}.
 
-All parameters come from the configuration; g is drivers.icd.G.
+All parameters come from the configuration; g is drivers.icd.G. One implementation: dnu/dt and
+its Jacobian are ekf/kernels/models.py's compiled nu_dot and nu_dot_jacobian (the filter's
+kernels call them too), on the parameter vector this class packs once (:meth:`pack`).
 """
 from __future__ import annotations
 
@@ -43,17 +45,16 @@ import math
 import numpy as np
 
 from drivers.icd import G, thruster_geometry
-from ekf.quat import skew
+from ekf.kernels import models
+from ekf.kernels import quaternion as kq
+from ekf.kernels.layout import (PAR_BUOYANCY, PAR_BUOYANCY_CENTRE, PAR_DRAG_LINEAR, PAR_DRAG_QUADRATIC, PAR_GRAVITY,
+                                PAR_MASS, PAR_MASS_INV, PAR_MASS_INV_THRUST, PAR_NET_WEIGHT, PAR_NUDOT_Q_MAP,
+                                PAR_RESTORING_MAP, PAR_SIZE, PAR_THRUST_MAP)
+from ekf.quat import quat_to_rot, rotate_jacobian, skew
 from ekf.state import IQ, IR, IT, IV, IW, NX
 from gateway.config import Config
 
 _I14 = np.eye(NX)
-
-
-def _k_body(q) -> tuple[float, float, float]:
-    """k = R(q)^T e_z, the inertial down axis in {B} (the third row of R(q))."""
-    w, x, y, z = q.tolist() if isinstance(q, np.ndarray) else q
-    return 2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)
 
 
 def _k_body_jacobian(q) -> np.ndarray:
@@ -92,12 +93,22 @@ class VehicleModel:
         pos, dirs = thruster_geometry(cfg)
         self.B_thr = np.vstack([dirs.T, np.cross(pos, dirs).T])   # 6x5
         self._minv_b = self.M_inv @ self.B_thr
-        self._MD = np.vstack([self.M, self.D_quad])
         basis = np.eye(4)
         self._jq_map = np.stack([(self._minv_gk @ _k_body_jacobian(e)).ravel() for e in basis], axis=1)
-        self._net_weight = self.weight_n - self.buoyancy_n
-        self._rb = self.r_b.tolist()
-        self._dl = self.D_lin.tolist()
+        self.par = np.zeros(PAR_SIZE)                 # the kernels' parameters (model section)
+        self.pack(self.par)
+        self._no_force = np.zeros(5)
+
+    def pack(self, par: np.ndarray) -> None:
+        """The model section of the kernels' parameter vector (ekf/kernels/layout.py PARAMS)."""
+        par[PAR_GRAVITY] = G
+        for off, a in ((PAR_MASS, self.M), (PAR_MASS_INV, self.M_inv), (PAR_MASS_INV_THRUST, self._minv_b),
+                       (PAR_THRUST_MAP, self.B_thr), (PAR_DRAG_QUADRATIC, self.D_quad), (PAR_DRAG_LINEAR, self.D_lin),
+                       (PAR_BUOYANCY_CENTRE, self.r_b), (PAR_RESTORING_MAP, self.G_k), (PAR_NUDOT_Q_MAP, self._jq_map)):
+            a = a.ravel()
+            par[off:off + a.size] = a
+        par[PAR_NET_WEIGHT] = self.weight_n - self.buoyancy_n
+        par[PAR_BUOYANCY] = self.buoyancy_n
 
     # ------------------------------------------------------------------ continuous model
 
@@ -105,64 +116,19 @@ class VehicleModel:
         """Generalised thruster force [F; moment] in {B} from the five forces (N)."""
         return self.B_thr @ np.asarray(force_n, dtype=float)
 
-    def _rest_force(self, nu: list, q) -> list:
-        """-C(nu) nu - D(nu) nu - D_lin nu + g(q): everything but the thrusters (floats: this
-        runs four times per RK4 step, and numpy is slow on 3-vectors)."""
-        pd = (self._MD @ np.array(nu)).tolist()      # [M nu ; D nu]
-        p0, p1, p2, p3, p4, p5, d0, d1, d2, d3, d4, d5 = pd
-        v0, v1, v2, w0, w1, w2 = nu
-        k0, k1, k2 = _k_body(q)
-        wb, bb = self._net_weight, self.buoyancy_n
-        rb0, rb1, rb2 = self._rb
-        l0, l1, l2, l3, l4, l5 = self._dl
-        # C nu = [w x p1 ; w x p2 + v x p1] (module docstring); g(q) = [(mg - rho g V) k ;
-        # r_b x (-rho g V k)]; D(nu) nu = Diag(|nu|) D nu [3.4 "Hydrodynamic drag"] + D_lin nu.
-        return [
-            wb * k0 - (w1 * p2 - w2 * p1) - abs(v0) * d0 - l0 * v0,
-            wb * k1 - (w2 * p0 - w0 * p2) - abs(v1) * d1 - l1 * v1,
-            wb * k2 - (w0 * p1 - w1 * p0) - abs(v2) * d2 - l2 * v2,
-            -bb * (rb1 * k2 - rb2 * k1) - (w1 * p5 - w2 * p4 + v1 * p2 - v2 * p1) - abs(w0) * d3 - l3 * w0,
-            -bb * (rb2 * k0 - rb0 * k2) - (w2 * p3 - w0 * p5 + v2 * p0 - v0 * p2) - abs(w1) * d4 - l4 * w1,
-            -bb * (rb0 * k1 - rb1 * k0) - (w0 * p4 - w1 * p3 + v0 * p1 - v1 * p0) - abs(w2) * d5 - l5 * w2,
-        ]
-
     def nu_dot(self, nu, q, force_n, tau_ext=None) -> np.ndarray:
-        """dnu/dt = M^-1 (tau_thr(u) - C nu - D nu + g(q) + tau_ext), (6,); ``tau_ext``: a
-        generalised force no model holds (the simulator's truth only)."""
-        nu = np.asarray(nu, dtype=float)
-        out = self.M_inv @ self._rest_force(nu.tolist(), q) + self._minv_b @ np.asarray(force_n, dtype=float)
+        """dnu/dt = M^-1 (tau_thr(u) - C nu - D nu + g(q) + tau_ext), (6,) (ekf/kernels/models.py
+        nu_dot); ``tau_ext``: a generalised force no model holds (the simulator's truth only)."""
+        out = np.empty(6)
+        models.nu_dot(self.par, _vector(nu), _vector(q), _vector(force_n), out)
         return out if tau_ext is None else out + self.M_inv @ np.asarray(tau_ext, dtype=float)
 
     def nu_dot_jacobian(self, nu, q, force_n=None) -> tuple[np.ndarray, np.ndarray]:
-        """(d nu_dot/d nu 6x6, d nu_dot/d q 6x4). (d nu_dot/d u = M^-1 B_thr, constant.)"""
-        nu = np.asarray(nu, dtype=float)
-        pd = self._MD @ nu
-        p0, p1, p2, p3, p4, p5 = pd[:6].tolist()
-        v0, v1, v2, w0, w1, w2 = nu.tolist()
-        # d(C nu)/d nu = [[S(w), 0], [S(v), S(w)]] M + [[0, -S(p1)], [-S(p1), -S(p2)]]
-        K = np.array([
-            [0.0, -w2, w1, 0.0, 0.0, 0.0],
-            [w2, 0.0, -w0, 0.0, 0.0, 0.0],
-            [-w1, w0, 0.0, 0.0, 0.0, 0.0],
-            [0.0, -v2, v1, 0.0, -w2, w1],
-            [v2, 0.0, -v0, w2, 0.0, -w0],
-            [-v1, v0, 0.0, -w1, w0, 0.0],
-        ])
-        # d(Diag(|nu|) D nu)/d nu = Diag(sign(nu) D nu) + Diag(|nu|) D; plus D_lin. The diagonal
-        # part rides on P (whose diagonal is zero).
-        g0, g1, g2, g3, g4, g5 = (np.sign(nu) * pd[6:] + self.D_lin).tolist()
-        P = np.array([
-            [g0, 0.0, 0.0, 0.0, p2, -p1],
-            [0.0, g1, 0.0, -p2, 0.0, p0],
-            [0.0, 0.0, g2, p1, -p0, 0.0],
-            [0.0, p2, -p1, g3, p5, -p4],
-            [-p2, 0.0, p0, -p5, g4, p3],
-            [p1, -p0, 0.0, p4, -p3, g5],
-        ])
-        J = K @ self.M + P + np.abs(nu)[:, None] * self.D_quad
-        # d nu_dot/dq = M^-1 G_k dk/dq, and dk/dq is linear in q: a precomputed (24 x 4) map.
-        j_q = (self._jq_map @ np.asarray(q, dtype=float)).reshape(6, 4)
-        return -(self.M_inv @ J), j_q
+        """(d nu_dot/d nu 6x6, d nu_dot/d q 6x4) (ekf/kernels/models.py nu_dot_jacobian).
+        (d nu_dot/d u = M^-1 B_thr, constant.)"""
+        j_nu, j_q = np.empty((6, 6)), np.empty((6, 4))
+        models.nu_dot_jacobian(self.par, _vector(nu), _vector(q), j_nu, j_q)
+        return j_nu, j_q
 
     @property
     def nu_dot_input_jacobian(self) -> np.ndarray:
@@ -191,30 +157,15 @@ class VehicleModel:
         x = np.asarray(x, dtype=float)
         A = np.zeros((NX, NX))
         A[:6, :6], A[:6, IQ] = self.nu_dot_jacobian(x[:6], x[IQ], force_n)
-        qw, qx, qy, qz = x[IQ].tolist()
-        a, b, c, w0, w1, w2 = x[:6].tolist()
-        # dr/dt = R(q) v: d/dv = R(q); d/dq = rotate_jacobian(q, v) (ekf/quat.py), inlined.
-        cx, cy, cz = qy * c - qz * b, qz * a - qx * c, qx * b - qy * a
-        d = qx * a + qy * b + qz * c
-        hw, hx, hy, hz = 0.5 * qw, 0.5 * qx, 0.5 * qy, 0.5 * qz
-        hw0, hw1, hw2 = 0.5 * w0, 0.5 * w1, 0.5 * w2
-        # rows 6-8: [R(q), 0, 0, dRv/dq, 0]; rows 9-12: dq/dt = 1/2 q (x) [0, w]:
-        # d/dw = 1/2 Xi(q), d/dq = 1/2 Omega(w).
-        A[6:13] = [
-            [1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qw * qz), 2 * (qx * qz + qw * qy), 0.0, 0.0, 0.0,
-             0.0, 0.0, 0.0, 2 * cx, 2 * (qx * a + d - 2 * a * qx), 2 * (qw * c + qx * b - 2 * a * qy),
-             2 * (-qw * b + qx * c - 2 * a * qz), 0.0],
-            [2 * (qx * qy + qw * qz), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qw * qx), 0.0, 0.0, 0.0,
-             0.0, 0.0, 0.0, 2 * cy, 2 * (-qw * c + qy * a - 2 * b * qx), 2 * (qy * b + d - 2 * b * qy),
-             2 * (qw * a + qy * c - 2 * b * qz), 0.0],
-            [2 * (qx * qz - qw * qy), 2 * (qy * qz + qw * qx), 1 - 2 * (qx * qx + qy * qy), 0.0, 0.0, 0.0,
-             0.0, 0.0, 0.0, 2 * cz, 2 * (qw * b + qz * a - 2 * c * qx), 2 * (-qw * a + qz * b - 2 * c * qy),
-             2 * (qz * c + d - 2 * c * qz), 0.0],
-            [0.0, 0.0, 0.0, -hx, -hy, -hz, 0.0, 0.0, 0.0, 0.0, -hw0, -hw1, -hw2, 0.0],
-            [0.0, 0.0, 0.0, hw, -hz, hy, 0.0, 0.0, 0.0, hw0, 0.0, hw2, -hw1, 0.0],
-            [0.0, 0.0, 0.0, hz, hw, -hx, 0.0, 0.0, 0.0, hw1, -hw2, 0.0, hw0, 0.0],
-            [0.0, 0.0, 0.0, -hy, hx, hw, 0.0, 0.0, 0.0, hw2, hw1, -hw0, 0.0, 0.0],
-        ]
+        q = x[IQ]
+        qw, qx, qy, qz = q.tolist()
+        hw0, hw1, hw2 = (0.5 * x[IW]).tolist()
+        # dr/dt = R(q) v: d/dv = R(q), d/dq = rotate_jacobian(q, v); dq/dt = 1/2 q (x) [0, w]:
+        # d/dw = 1/2 Xi(q) (= quat_tangent), d/dq = 1/2 Omega(w).
+        A[IR, IV] = quat_to_rot(q)
+        A[IR, IQ] = rotate_jacobian(q, x[IV])
+        A[IQ, IW] = 0.5 * np.array([[-qx, -qy, -qz], [qw, -qz, qy], [qz, qw, -qx], [-qy, qx, qw]])
+        A[IQ, IQ] = [[0.0, -hw0, -hw1, -hw2], [hw0, 0.0, hw2, -hw1], [hw1, -hw2, 0.0, hw0], [hw2, hw1, -hw0, 0.0]]
         return A
 
     # ------------------------------------------------------------------ discrete steps
@@ -270,7 +221,7 @@ class VehicleModel:
             b0, b1, b2 = t1 * a2 - t2 * a1, t2 * a0 - t0 * a2, t0 * a1 - t1 * a0          # theta x (theta x w)
             # dexp^-1_theta(w), truncated at O(theta^2)
             thd = (w0 + 0.5 * a0 + b0 / 12.0, w1 + 0.5 * a1 + b1 / 12.0, w2 + 0.5 * a2 + b2 / 12.0)
-        nd = (self.M_inv @ np.array(self._rest_force(nu, q))).tolist()
+        nd = self.nu_dot(nu, q, self._no_force).tolist()
         nd = [a + b for a, b in zip(nd, bu)]
         return nd, _rotate(q, nu[:3]), thd
 
@@ -316,7 +267,7 @@ class VehicleModel:
     def potential_energy(self, x) -> float:
         """U with dU/dt = -nu^T g(q): -(m g - rho g V) z + rho g V [R(q) r_b]_z, J (z down)."""
         x = np.asarray(x, dtype=float)
-        k = np.array(_k_body(x[IQ]))
+        k = np.array(kq.down_axis(_vector(x[IQ])))
         return -(self.weight_n - self.buoyancy_n) * float(x[8]) + self.buoyancy_n * float(k @ self.r_b)
 
 
@@ -327,32 +278,21 @@ def _quat_norm(q: np.ndarray) -> float:
     return n
 
 
+def _vector(v) -> np.ndarray:
+    """A state or input as the kernels take it: float64, C-contiguous (no copy if it is)."""
+    return np.ascontiguousarray(v, dtype=float)
+
+
 def _rotate(q, v) -> tuple[float, float, float]:
-    """R(q) v = v + 2w (u x v) + 2 u x (u x v), floats."""
-    w, x, y, z = q
+    """R(q) v, floats (R from ekf/kernels/quaternion.py rotation_matrix)."""
+    r = kq.rotation_matrix(_vector(q))
     a, b, c = v
-    c0, c1, c2 = y * c - z * b, z * a - x * c, x * b - y * a
-    d0, d1, d2 = y * c2 - z * c1, z * c0 - x * c2, x * c1 - y * c0
-    return a + 2.0 * (w * c0 + d0), b + 2.0 * (w * c1 + d1), c + 2.0 * (w * c2 + d2)
+    return r[0] * a + r[1] * b + r[2] * c, r[3] * a + r[4] * b + r[5] * c, r[6] * a + r[7] * b + r[8] * c
 
 
 def _qmul_exp(p, theta) -> list:
-    """p (x) quat_exp(theta), floats (quat_exp: rotation vector theta, rad)."""
-    t0, t1, t2 = theta
-    a2 = t0 * t0 + t1 * t1 + t2 * t2
-    if a2 < 1e-16:
-        c, s = 1.0 - a2 / 8.0, 0.5 - a2 / 48.0
-    else:
-        a = math.sqrt(a2)
-        c, s = math.cos(0.5 * a), math.sin(0.5 * a) / a
-    qw, qx, qy, qz = c, s * t0, s * t1, s * t2
-    pw, px, py, pz = p
-    return [
-        pw * qw - px * qx - py * qy - pz * qz,
-        pw * qx + px * qw + py * qz - pz * qy,
-        pw * qy - px * qz + py * qw + pz * qx,
-        pw * qz + px * qy - py * qx + pz * qw,
-    ]
+    """p (x) exp(theta), floats (ekf/kernels/quaternion.py times_exp; rotation vector theta, rad)."""
+    return list(kq.times_exp(_vector(p), float(theta[0]), float(theta[1]), float(theta[2])))
 
 
 def _qdot(q, w) -> list:

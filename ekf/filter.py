@@ -78,7 +78,6 @@ from scipy.stats import chi2
 from drivers.icd import G
 from ekf.kernels import censored_depth as depth_gauge
 from ekf.kernels import layout as lay
-from ekf.kernels import models
 from ekf.kernels import outputs
 from ekf.kernels import propagation as prop
 from ekf.kernels import updates as upd
@@ -225,7 +224,8 @@ class KambaraEKF(ExtendedKalmanFilter):
         """The compiled code's parameter vector (ekf/kernels/layout.py PARAMS), from the configuration."""
         cfg, est, mp = self.cfg, self.cfg.estimator, self.cfg.sensors.motionpak
         par = np.zeros(lay.PAR_SIZE)
-        models.pack_model_and_sensors(par, self.model, self.sensors, G)
+        self.model.pack(par)
+        self.sensors.pack(par, G)
         # Model mode: the model's white acceleration errors drive v and w. Kinematic mode: the
         # IMU's white noise drives v (accelerometer) and theta (gyro).
         par[lay.PAR_NOISE_MODEL_MODE:lay.PAR_NOISE_MODEL_MODE + NE] = self._constant_noise_diagonal(

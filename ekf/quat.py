@@ -1,10 +1,24 @@
 """Quaternion and rotation helpers. Convention (docs/models.md): q = [w, x, y, z] scalar first,
 unit norm, rotating {B} vectors into {I} (NED): v_I = R(q) v_B. Euler angles are Z-Y-X
 (yaw psi about Z, then pitch theta about Y, then roll phi about X).
+
+Where the compiled kernels need a function too (R(q), q (x) exp(r), Xi(q), the Euler angles
+and their Jacobian, d(R^T v)/dq), its one implementation is ekf/kernels/quaternion.py's and
+the function here wraps it; the rest are plain numpy, used from Python only.
 """
 from __future__ import annotations
 
 import numpy as np
+
+from ekf.kernels import quaternion as kq
+
+
+def _q(q) -> np.ndarray:
+    return np.ascontiguousarray(q, dtype=float)
+
+
+_IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
+_UNIT_ROWS = ((1.0, 0.0, 0.0, 0.0), (0.0, 1.0, 0.0, 0.0), (0.0, 0.0, 1.0, 0.0), (0.0, 0.0, 0.0, 1.0))
 
 
 def skew(a: np.ndarray) -> np.ndarray:
@@ -37,12 +51,7 @@ def quat_normalize(q: np.ndarray) -> np.ndarray:
 
 def quat_to_rot(q: np.ndarray) -> np.ndarray:
     """R(q): rotates {B} vectors into {I}."""
-    w, x, y, z = q
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(kq.rotation_matrix(_q(q))).reshape(3, 3)
 
 
 def rot_to_quat(R: np.ndarray) -> np.ndarray:
@@ -65,12 +74,8 @@ def rot_to_quat(R: np.ndarray) -> np.ndarray:
 
 def quat_exp(rotvec: np.ndarray) -> np.ndarray:
     """exp of a rotation vector phi (rad): [cos(|phi|/2), sin(|phi|/2) phi/|phi|]."""
-    rotvec = np.asarray(rotvec, dtype=float)
-    angle = np.linalg.norm(rotvec)
-    if angle < 1e-12:
-        return np.array([1.0, *(0.5 * rotvec)]) / np.sqrt(1.0 + 0.25 * angle * angle)
-    axis = rotvec / angle
-    return np.array([np.cos(angle / 2), *(np.sin(angle / 2) * axis)])
+    r0, r1, r2 = (float(c) for c in rotvec)
+    return np.array(kq.times_exp(_IDENTITY, r0, r1, r2))
 
 
 def quat_log(q: np.ndarray) -> np.ndarray:
@@ -98,11 +103,7 @@ def quat_from_euler(roll: float, pitch: float, yaw: float) -> np.ndarray:
 
 def euler_from_quat(q: np.ndarray) -> np.ndarray:
     """[roll, pitch, yaw] (rad) of q, Z-Y-X; yaw in (-pi, pi]."""
-    w, x, y, z = q
-    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
-    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    return np.array([roll, pitch, yaw])
+    return np.array(kq.euler_angles(_q(q)))
 
 
 # ---------------------------------------------------------------- derivative helpers
@@ -124,9 +125,10 @@ def quat_right(p: np.ndarray) -> np.ndarray:
 
 
 def quat_tangent(q: np.ndarray) -> np.ndarray:
-    """d(q (x) exp(dtheta)) / d dtheta at 0, 4x3 (= 1/2 L(q)[:, 1:], right perturbation in {B})."""
-    w, x, y, z = q
-    return 0.5 * np.array([[-x, -y, -z], [w, -z, y], [z, w, -x], [-y, x, w]])
+    """d(q (x) exp(dtheta)) / d dtheta at 0, 4x3 (= 1/2 L(q)[:, 1:], right perturbation in {B}):
+    its rows are kq.tangent_row of the unit rows."""
+    q = _q(q)
+    return np.array([kq.tangent_row(*e, q) for e in _UNIT_ROWS])
 
 
 def rotate_jacobian(q: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -145,29 +147,15 @@ def rotate_jacobian(q: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 def rotate_inverse_jacobian(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     """d(R(q)^T v)/dq, 3x4. R(q)^T v = v - 2w (u x v) + 2 u x (u x v)."""
-    J = rotate_jacobian(q, v)
-    # R^T(q) = R(q*): the u-part keeps its sign in the quadratic term and flips in the w u x v term.
-    w = q[0]
-    a, b, c = v
-    J[:, 0] = -J[:, 0]
-    J[:, 1:] += 4 * w * np.array([[0.0, -c, b], [c, 0.0, -a], [-b, a, 0.0]])
+    J = np.empty((3, 4))
+    a, b, c = (float(x) for x in v)
+    kq.rotate_inverse_jacobian_into(_q(q), a, b, c, J)
     return J
 
 
 def euler_jacobian(q: np.ndarray) -> np.ndarray:
     """d[roll, pitch, yaw]/dq, 3x4, of euler_from_quat (pitch away from +/-90 deg)."""
-    w, x, y, z = q
-    a_r, b_r = 2 * (w * x + y * z), 1 - 2 * (x * x + y * y)
-    s = 2 * (w * y - z * x)
-    a_y, b_y = 2 * (w * z + x * y), 1 - 2 * (y * y + z * z)
-    nr, ny = a_r * a_r + b_r * b_r, a_y * a_y + b_y * b_y
-    cp = np.sqrt(max(1.0 - s * s, 1e-300))
-    # atan2(a, b)' = (b a' - a b') / (a^2 + b^2)
-    return np.array([
-        [2 * b_r * x / nr, (2 * b_r * w + 4 * a_r * x) / nr, (2 * b_r * z + 4 * a_r * y) / nr, 2 * b_r * y / nr],
-        [2 * y / cp, -2 * z / cp, 2 * w / cp, -2 * x / cp],
-        [2 * b_y * z / ny, 2 * b_y * y / ny, (2 * b_y * x + 4 * a_y * y) / ny, (2 * b_y * w + 4 * a_y * z) / ny],
-    ])
+    return np.array(kq.euler_jacobian_rows(_q(q)))
 
 
 def quat_exp_jacobian(rotvec: np.ndarray) -> np.ndarray:

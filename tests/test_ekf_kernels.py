@@ -1,7 +1,8 @@
-"""The compiled kernels (ekf/kernels/) against their Python references: every model
-function against VehicleModel / SensorModels at random states (a rich vehicle and a
-calibration far from nominal, so that every term counts), the covariance shortcuts against
-the dense products, and the compiled filter against a numpy reading of the same equations."""
+"""The compiled kernels (ekf/kernels/): the Python model API is the kernels (one
+implementation, bit for bit; tests/test_models_*.py check the models and their Jacobians
+against finite differences and independent formulas), the covariance shortcuts against the
+dense products, and the compiled filter against a numpy reading of the same equations, with
+every lever arm and mounting at random (tests/geometry.py)."""
 from __future__ import annotations
 
 import math
@@ -11,16 +12,17 @@ import pytest
 from scipy.linalg.lapack import dgesv
 
 from drivers.icd import G
+from ekf.dynamics import VehicleModel
+from ekf.filter import KambaraEKF
 from ekf.kernels import censored_depth as depth_gauge
 from ekf.kernels import layout as lay
 from ekf.kernels import models
 from ekf.kernels import propagation as prop
 from ekf.kernels import quaternion
 from ekf.kernels import updates as upd
-from ekf.dynamics import VehicleModel
-from ekf.filter import KambaraEKF
 from ekf.quat import quat_tangent
 from ekf.sensors import SensorModels, wrap_pi
+from geometry import random_geometry
 from test_models_dynamics import rich_config as rich_vehicle
 from test_models_sensors import random_states
 from test_models_sensors import rich_config as rich_sensors
@@ -44,8 +46,16 @@ def refs(request):
         cfg = rich_sensors(rich_vehicle(cfg))
     model, sensors = VehicleModel(cfg), SensorModels(cfg)
     par = np.zeros(lay.PAR_SIZE)
-    models.pack_model_and_sensors(par, model, sensors, G)
+    model.pack(par)
+    sensors.pack(par, G)
     return model, sensors, par
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    """The nominal vehicle with every lever arm and mounting drawn at random (y included)."""
+    from gateway.config import load_config
+    return random_geometry(load_config(), seed=21)
 
 
 def states():
@@ -53,37 +63,31 @@ def states():
     return random_states(N, seed=5)
 
 
-def test_nu_dot_and_jacobian(refs):
-    model, _, par = refs
+def test_the_python_models_are_the_kernels(refs):
+    """One implementation: VehicleModel and SensorModels return the kernels' numbers exactly."""
+    model, sm, par = refs
     out, j_nu, j_q = np.empty(6), np.empty((6, 6)), np.empty((6, 4))
-    for x, _, u in states():
-        models.nu_dot(par, x[0:6], x[9:13], u, out)
-        close(out, model.nu_dot(x[0:6], x[9:13], u))
-        models.nu_dot_jacobian(par, x[0:6], x[9:13], j_nu, j_q)
-        r_nu, r_q = model.nu_dot_jacobian(x[0:6], x[9:13], u)
-        close(j_nu, r_nu)
-        close(j_q, r_q)
-
-
-def test_sensor_models(refs):
-    _, sm, par = refs
     h, Hx, Hn = np.empty(3), np.empty((3, 14)), np.empty((3, 6))
     h2, Hx2, Hn2 = np.empty(2), np.empty((2, 14)), np.empty((2, 6))
     H1 = np.empty((1, 14))
-    for x, nd, _ in states():
+    for x, nd, u in states()[:10]:
+        models.nu_dot(par, x[0:6], x[9:13], u, out)
+        assert np.array_equal(out, model.nu_dot(x[0:6], x[9:13], u))
+        models.nu_dot_jacobian(par, x[0:6], x[9:13], j_nu, j_q)
+        for a, b in zip((j_nu, j_q), model.nu_dot_jacobian(x[0:6], x[9:13], u)):
+            assert np.array_equal(a, b)
         models.accelerometer_reading(par, x, nd, h, Hx, Hn)
         for a, b in zip((h, Hx, Hn), sm.accelerometer(x, nd)):
-            close(a, b)
+            assert np.array_equal(a, b)
         models.inclinometer_reading(par, x, nd, h2, Hx2, Hn2)
         for a, b in zip((h2, Hx2, Hn2), sm.tcm2_inclinometer(x, nd)):
-            close(a, b)
+            assert np.array_equal(a, b)
         models.magnetometer_reading(par, x, h, Hx)
         for a, b in zip((h, Hx), sm.magnetometer(x)):
-            close(a, b)
+            assert np.array_equal(a, b)
         d = models.depth_reading(par, x, H1)
         rd, rH = sm.depth(x)
-        close(d, rd[0])
-        close(H1, rH)
+        assert d == rd[0] and np.array_equal(H1, rH)
 
 
 def test_chain_and_error_rows(refs):
@@ -94,8 +98,11 @@ def test_chain_and_error_rows(refs):
         _, Hx, Hn = sm.accelerometer(x, nd)
         j_nu, j_q = model.nu_dot_jacobian(x[0:6], x[9:13], u)
         models.chain_through_model(Hx, Hn, j_nu, j_q, out)
-        ref = SensorModels.chain(Hx, Hn, j_nu, j_q)
+        ref = Hx.copy()
+        ref[:, :6] += Hn @ j_nu
+        ref[:, 9:13] += Hn @ j_q
         close(out, ref)
+        assert np.array_equal(out, SensorModels.chain(Hx, Hn, j_nu, j_q))
         for i in range(3):
             upd.to_error_row(out[i], x[9:13], H, i)
         close(H[:, 0:9], ref[:, 0:9])

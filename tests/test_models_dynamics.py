@@ -11,6 +11,7 @@ from drivers.icd import G
 from ekf.dynamics import VehicleModel
 from ekf.quat import quat_exp, quat_mult
 from ekf.state import IQ, IR, IT, IV, IW, NX, make_state
+from geometry import random_geometry
 
 N_STATES = 60
 H_FD = 1e-6
@@ -19,7 +20,9 @@ RTOL = 1e-6   # |J - J_fd| <= RTOL * (1 + max|J|), elementwise max
 
 def rich_config(cfg, seed=7):
     """The nominal vehicle with full (non-diagonal) added mass and drag and an off-axis r_b,
-    so that every coupling term of the model is exercised."""
+    so that every coupling term of the model is exercised; every thruster's position and
+    direction at random (tests/geometry.py)."""
+    cfg = random_geometry(cfg, seed)
     rng = np.random.default_rng(seed)
     a = rng.normal(0, 8.0, (6, 6))
     ma = np.array(cfg.vehicle.added_mass) + (a + a.T) / 2 * 0.5
@@ -27,7 +30,6 @@ def rich_config(cfg, seed=7):
     d = rng.normal(0, 20.0, (6, 6))
     dq = np.array(cfg.vehicle.drag_quadratic) + (d + d.T) / 2 * 0.3
     veh = dataclasses.replace(cfg.vehicle, added_mass=ma, drag_quadratic=dq,
-                              centre_of_buoyancy_m=np.array([0.02, -0.01, -0.10]),
                               inertia_kg_m2=np.array([[14.0, 0.5, -0.3], [0.5, 12.0, 0.2], [-0.3, 0.2, 16.0]]))
     return cfg.replace(vehicle=veh)
 

@@ -14,6 +14,7 @@ from ekf.quat import euler_from_quat, quat_from_euler, quat_mult, quat_to_rot, r
 from ekf.kernels.censored_depth import gauge_posterior, log_ndtr
 from ekf.sensors import SensorModels, wrap_pi
 from ekf.state import IQ, IT, make_state, to_error_jacobians
+from geometry import random_geometry
 
 N_STATES = 60
 H_FD = 1e-6
@@ -21,7 +22,9 @@ RTOL = 1e-6   # max|H - H_fd| <= RTOL * (1 + max|H_fd|)
 
 
 def rich_config(cfg, seed=11):
-    """Every calibration term away from nominal, the TCM2 mounted rotated in the enclosure."""
+    """Every calibration term away from nominal, every lever arm and mounting at random
+    (tests/geometry.py: y included), the TCM2 mounted rotated in the enclosure."""
+    cfg = random_geometry(cfg, seed)
     rng = np.random.default_rng(seed)
     cal = dataclasses.replace(
         cfg.calibration,
@@ -35,9 +38,7 @@ def rich_config(cfg, seed=11):
         mag_hard_iron_ut=rng.normal(0, 5.0, 3),
         mag_soft_iron=np.eye(3) + rng.normal(0, 0.05, (3, 3)),
     )
-    r_bc = quat_to_rot(quat_from_euler(0.05, -0.08, math.pi / 2))   # module turned 90 deg in yaw
-    tcm2 = dataclasses.replace(cfg.sensors.tcm2, rotation_body_from_module=r_bc)
-    return cfg.replace(calibration=cal, sensors=dataclasses.replace(cfg.sensors, tcm2=tcm2))
+    return cfg.replace(calibration=cal)
 
 
 def random_states(n, seed=1, max_pitch_deg=75.0):

@@ -11,6 +11,8 @@ import math
 import numpy as np
 
 from ekf.kernels.layout import (
+    NOM_POSITION,
+    NOM_QUATERNION,
     NOM_TEMPERATURE,
     PAR_ACCEL_BIAS,
     PAR_ACCEL_LEVER_ARM,
@@ -29,14 +31,16 @@ from ekf.kernels.layout import (
     PAR_MASS_INV_THRUST,
     PAR_NET_WEIGHT,
     PAR_NUDOT_Q_MAP,
-    PAR_RESTORING_MAP,
     PAR_SITE_FIELD,
     PAR_SOFT_IRON,
     PAR_TCM2_POSITION,
     PAR_TCM2_ROTATION,
-    PAR_THRUST_MAP,
+    VEHICLE_STATE_SIZE,
     jit,
 )
+from ekf.kernels.quaternion import down_axis, rotate_inverse_jacobian_into
+
+_DEPTH = NOM_POSITION + 2   # r_z, NED down
 
 
 @jit
@@ -62,8 +66,7 @@ def nu_dot(par, nu, q, force_n, out):
     p = np.empty(6)
     d = np.empty(6)
     _momentum_and_drag(par, nu, p, d)
-    qw, qx, qy, qz = q[0], q[1], q[2], q[3]
-    k0, k1, k2 = 2.0 * (qx * qz - qw * qy), 2.0 * (qy * qz + qw * qx), 1.0 - 2.0 * (qx * qx + qy * qy)
+    k0, k1, k2 = down_axis(q)
     wb, bb = par[PAR_NET_WEIGHT], par[PAR_BUOYANCY]
     rb0, rb1, rb2 = par[PAR_BUOYANCY_CENTRE], par[PAR_BUOYANCY_CENTRE + 1], par[PAR_BUOYANCY_CENTRE + 2]
     dl = PAR_DRAG_LINEAR
@@ -137,10 +140,11 @@ def nu_dot_jacobian(par, nu, q, j_nu, j_q):
 
 @jit
 def specific_force(g, x, nu_dot_, r0, r1, r2, f, dfx):
-    """Specific force at r of the body, in {B} [4.1] (SensorModels._specific_force):
+    """Specific force at r of the body, in {B} [4.1] (SensorModels.specific_force):
     f = (dv/dt + w x v) + dw/dt x r + w x (w x r) - g R(q)^T e_z; dfx = df/dx (3x14)."""
     v0, v1, v2, w0, w1, w2 = x[0], x[1], x[2], x[3], x[4], x[5]
-    qw, qx, qy, qz = x[9], x[10], x[11], x[12]
+    iq = NOM_QUATERNION
+    qw, qx, qy, qz = x[iq], x[iq + 1], x[iq + 2], x[iq + 3]
     a0, a1, a2, b0, b1, b2 = nu_dot_[0], nu_dot_[1], nu_dot_[2], nu_dot_[3], nu_dot_[4], nu_dot_[5]
     wr0, wr1, wr2 = w1 * r2 - w2 * r1, w2 * r0 - w0 * r2, w0 * r1 - w1 * r0   # w x r
     f[0] = a0 + (w1 * v2 - w2 * v1) + (b1 * r2 - b2 * r1) + (w1 * wr2 - w2 * wr1) - g * 2.0 * (qx * qz - qw * qy)
@@ -151,8 +155,9 @@ def specific_force(g, x, nu_dot_, r0, r1, r2, f, dfx):
     wdr = w0 * r0 + w1 * r1 + w2 * r2
     g2, g4 = 2.0 * g, 4.0 * g
     for i in range(3):
-        for j in range(14):
+        for j in range(VEHICLE_STATE_SIZE):
             dfx[i, j] = 0.0
+    # columns: v 0-2, w 3-5, q 9-12 (NOMINAL)
     dfx[0, 1], dfx[0, 2] = -w2, w1
     dfx[0, 3], dfx[0, 4], dfx[0, 5] = wdr - r0 * w0, v2 + w0 * r1 - 2 * r0 * w1, -v1 + w0 * r2 - 2 * r0 * w2
     dfx[0, 9], dfx[0, 10], dfx[0, 11], dfx[0, 12] = g2 * qy, -g2 * qz, g2 * qw, -g2 * qx
@@ -165,70 +170,76 @@ def specific_force(g, x, nu_dot_, r0, r1, r2, f, dfx):
 
 
 @jit
+def nu_dot_row(d0, d1, d2, r0, r1, r2, Hn, i):
+    """Row i of Hn = d [I, -S(r)]: a row d of d h / d f times d f(r) / d nu_dot, the specific
+    force at r's dependence on [dv/dt, dw/dt] (dw/dt x r = -S(r) dw/dt)."""
+    Hn[i, 0], Hn[i, 1], Hn[i, 2] = d0, d1, d2
+    Hn[i, 3] = d2 * r1 - d1 * r2
+    Hn[i, 4] = d0 * r2 - d2 * r0
+    Hn[i, 5] = d1 * r0 - d0 * r1
+
+
+@jit
+def specific_force_nu_dot_jacobian(r0, r1, r2, dfn):
+    """dfn = d f(r) / d nu_dot = [I, -S(r)] (3x6)."""
+    nu_dot_row(1.0, 0.0, 0.0, r0, r1, r2, dfn, 0)
+    nu_dot_row(0.0, 1.0, 0.0, r0, r1, r2, dfn, 1)
+    nu_dot_row(0.0, 0.0, 1.0, r0, r1, r2, dfn, 2)
+
+
+@jit
 def accelerometer_reading(par, x, nu_dot_, h, Hx, Hn):
     """a_m = S_a f(r_a) + k_a T + b_a [4.1] (SensorModels.accelerometer): h (3), H_x (3x14),
     H_nudot (3x6) = S_a [I, -S(r_a)]."""
     f = np.empty(3)
-    dfx = np.empty((3, 14))
+    dfx = np.empty((3, VEHICLE_STATE_SIZE))
     ra = PAR_ACCEL_LEVER_ARM
     r0, r1, r2 = par[ra], par[ra + 1], par[ra + 2]
     specific_force(par[PAR_GRAVITY], x, nu_dot_, r0, r1, r2, f, dfx)
     T = x[NOM_TEMPERATURE]
     for i in range(3):
-        s0, s1, s2 = par[PAR_ACCEL_SENSITIVITY + 3 * i], par[PAR_ACCEL_SENSITIVITY + 3 * i + 1], par[PAR_ACCEL_SENSITIVITY + 3 * i + 2]
+        sa = PAR_ACCEL_SENSITIVITY + 3 * i
+        s0, s1, s2 = par[sa], par[sa + 1], par[sa + 2]
         h[i] = s0 * f[0] + s1 * f[1] + s2 * f[2] + par[PAR_ACCEL_TEMP_COEFF + i] * T + par[PAR_ACCEL_BIAS + i]
-        for j in range(14):
+        for j in range(VEHICLE_STATE_SIZE):
             Hx[i, j] = s0 * dfx[0, j] + s1 * dfx[1, j] + s2 * dfx[2, j]
         Hx[i, NOM_TEMPERATURE] = par[PAR_ACCEL_TEMP_COEFF + i]
-        # d f / d nu_dot = [I, -S(r_a)]
-        Hn[i, 0], Hn[i, 1], Hn[i, 2] = s0, s1, s2
-        Hn[i, 3] = s2 * r1 - s1 * r2
-        Hn[i, 4] = s0 * r2 - s2 * r0
-        Hn[i, 5] = s1 * r0 - s0 * r1
+        nu_dot_row(s0, s1, s2, r0, r1, r2, Hn, i)
 
 
 @jit
 def depth_reading(par, x, H):
     """depth_m = r_z + [R(q) r_d]_z + b_d (SensorModels.depth); H (1x14). Returns h."""
-    w, qx, qy, qz = x[9], x[10], x[11], x[12]
+    iq = NOM_QUATERNION
+    w, qx, qy, qz = x[iq], x[iq + 1], x[iq + 2], x[iq + 3]
     d0, d1, d2 = par[PAR_DEPTH_POSITION], par[PAR_DEPTH_POSITION + 1], par[PAR_DEPTH_POSITION + 2]
-    # [R r_d]_z = k . r_d, k = R^T e_z = [2(xz - wy), 2(yz + wx), 1 - 2(x^2 + y^2)]
-    kd = 2 * (qx * qz - w * qy) * d0 + 2 * (qy * qz + w * qx) * d1 + (1 - 2 * (qx * qx + qy * qy)) * d2
-    for j in range(14):
+    # [R r_d]_z = k . r_d, k = R^T e_z
+    k0, k1, k2 = down_axis(x[iq:iq + 4])
+    kd = k0 * d0 + k1 * d1 + k2 * d2
+    for j in range(VEHICLE_STATE_SIZE):
         H[0, j] = 0.0
-    H[0, 8] = 1.0
-    H[0, 9] = 2 * (qx * d1 - qy * d0)
-    H[0, 10] = 2 * (qz * d0 + w * d1 - 2 * qx * d2)
-    H[0, 11] = 2 * (qz * d1 - w * d0 - 2 * qy * d2)
-    H[0, 12] = 2 * (qx * d0 + qy * d1)
-    return x[8] + kd + par[PAR_DEPTH_BIAS]
+    H[0, _DEPTH] = 1.0
+    H[0, iq] = 2 * (qx * d1 - qy * d0)
+    H[0, iq + 1] = 2 * (qz * d0 + w * d1 - 2 * qx * d2)
+    H[0, iq + 2] = 2 * (qz * d1 - w * d0 - 2 * qy * d2)
+    H[0, iq + 3] = 2 * (qx * d0 + qy * d1)
+    return x[_DEPTH] + kd + par[PAR_DEPTH_BIAS]
 
 
 @jit
 def magnetometer_reading(par, x, h, H):
     """B_m = soft (R(q)^T B_I) + hard, uT, {B} (SensorModels.magnetometer); H (3x14)."""
-    w, qx, qy, qz = x[9], x[10], x[11], x[12]
     a, b, c = par[PAR_SITE_FIELD], par[PAR_SITE_FIELD + 1], par[PAR_SITE_FIELD + 2]
-    # R^T B = B - 2w (u x B) + 2 u x (u x B); its q-derivative as ekf.quat.rotate_inverse_jacobian
-    cx, cy, cz = qy * c - qz * b, qz * a - qx * c, qx * b - qy * a
-    dx, dy, dz = qy * cz - qz * cy, qz * cx - qx * cz, qx * cy - qy * cx
-    d = qx * a + qy * b + qz * c
-    bb = (a - 2 * w * cx + 2 * dx, b - 2 * w * cy + 2 * dy, c - 2 * w * cz + 2 * dz)
     J = np.empty((3, 4))
-    J[0, 0], J[0, 1] = -2 * cx, 2 * (qx * a + d - 2 * a * qx)
-    J[0, 2], J[0, 3] = 2 * (-w * c + qx * b - 2 * a * qy), 2 * (w * b + qx * c - 2 * a * qz)
-    J[1, 0], J[1, 1] = -2 * cy, 2 * (w * c + qy * a - 2 * b * qx)
-    J[1, 2], J[1, 3] = 2 * (qy * b + d - 2 * b * qy), 2 * (-w * a + qy * c - 2 * b * qz)
-    J[2, 0], J[2, 1] = -2 * cz, 2 * (-w * b + qz * a - 2 * c * qx)
-    J[2, 2], J[2, 3] = 2 * (w * a + qz * b - 2 * c * qy), 2 * (qz * c + d - 2 * c * qz)
+    bb = rotate_inverse_jacobian_into(x[NOM_QUATERNION:NOM_QUATERNION + 4], a, b, c, J)
     for i in range(3):
-        for j in range(14):
+        for j in range(VEHICLE_STATE_SIZE):
             H[i, j] = 0.0
     for i in range(3):
         s0, s1, s2 = par[PAR_SOFT_IRON + 3 * i], par[PAR_SOFT_IRON + 3 * i + 1], par[PAR_SOFT_IRON + 3 * i + 2]
         h[i] = s0 * bb[0] + s1 * bb[1] + s2 * bb[2] + par[PAR_HARD_IRON + i]
         for j in range(4):
-            H[i, 9 + j] = s0 * J[0, j] + s1 * J[1, j] + s2 * J[2, j]
+            H[i, NOM_QUATERNION + j] = s0 * J[0, j] + s1 * J[1, j] + s2 * J[2, j]
 
 
 @jit
@@ -237,7 +248,7 @@ def inclinometer_reading(par, x, nu_dot_, h, Hx, Hn):
     roll] of the specific force at r_c in the module's axes f_C = R_BC^T f_B,
     pitch = atan2(fx, hypot(fy, fz)), roll = atan2(-fy, -fz); H_x (2x14), H_nudot (2x6)."""
     fb = np.empty(3)
-    dfx = np.empty((3, 14))
+    dfx = np.empty((3, VEHICLE_STATE_SIZE))
     rc = PAR_TCM2_POSITION
     r0, r1, r2 = par[rc], par[rc + 1], par[rc + 2]
     specific_force(par[PAR_GRAVITY], x, nu_dot_, r0, r1, r2, fb, dfx)
@@ -259,13 +270,9 @@ def inclinometer_reading(par, x, nu_dot_, h, Hx, Hn):
     h[1] = math.atan2(-fy, -fz)
     for i in range(2):
         d0, d1, d2 = dh[i, 0], dh[i, 1], dh[i, 2]
-        for j in range(14):
+        for j in range(VEHICLE_STATE_SIZE):
             Hx[i, j] = d0 * dfx[0, j] + d1 * dfx[1, j] + d2 * dfx[2, j]
-        # d f / d nu_dot = [I, -S(r_c)]
-        Hn[i, 0], Hn[i, 1], Hn[i, 2] = d0, d1, d2
-        Hn[i, 3] = d2 * r1 - d1 * r2
-        Hn[i, 4] = d0 * r2 - d2 * r0
-        Hn[i, 5] = d1 * r0 - d0 * r1
+        nu_dot_row(d0, d1, d2, r0, r1, r2, Hn, i)
 
 
 @jit
@@ -273,7 +280,7 @@ def chain_through_model(Hx, Hn, j_nu, j_q, out):
     """Total dh/dx when nu_dot comes from the process model (SensorModels.chain):
     out = H_x + H_nudot [d nu_dot/d nu, 0, d nu_dot/d q, 0] (rows x 14)."""
     for i in range(Hx.shape[0]):
-        for j in range(14):
+        for j in range(VEHICLE_STATE_SIZE):
             out[i, j] = Hx[i, j]
         for j in range(6):
             s = 0.0
@@ -284,21 +291,4 @@ def chain_through_model(Hx, Hn, j_nu, j_q, out):
             s = 0.0
             for k in range(6):
                 s += Hn[i, k] * j_q[k, j]
-            out[i, 9 + j] += s
-
-
-def pack_model_and_sensors(par: np.ndarray, model, sensors, g: float) -> None:
-    """The model and sensor sections of ``par`` from the Python reference objects
-    (ekf.dynamics.VehicleModel, ekf.sensors.SensorModels): the same numbers, flattened."""
-    par[PAR_GRAVITY] = g
-    for off, a in ((PAR_MASS, model.M), (PAR_MASS_INV, model.M_inv), (PAR_MASS_INV_THRUST, model.nu_dot_input_jacobian), (PAR_THRUST_MAP, model.B_thr),
-                   (PAR_DRAG_QUADRATIC, model.D_quad), (PAR_DRAG_LINEAR, model.D_lin), (PAR_BUOYANCY_CENTRE, model.r_b), (PAR_RESTORING_MAP, model.G_k),
-                   (PAR_NUDOT_Q_MAP, model.nu_dot_q_map),
-                   (PAR_ACCEL_SENSITIVITY, sensors.S_a), (PAR_ACCEL_TEMP_COEFF, sensors.k_a), (PAR_ACCEL_BIAS, sensors.b_a), (PAR_ACCEL_LEVER_ARM, sensors.r_a),
-                   (PAR_DEPTH_POSITION, sensors.r_d), (PAR_TCM2_POSITION, sensors.r_c), (PAR_TCM2_ROTATION, sensors.R_BC),
-                   (PAR_SITE_FIELD, sensors.field_ned_ut), (PAR_SOFT_IRON, sensors.soft_iron), (PAR_HARD_IRON, sensors.hard_iron_ut)):
-        a = np.asarray(a, dtype=float).ravel()
-        par[off:off + a.size] = a
-    par[PAR_NET_WEIGHT] = model.weight_n - model.buoyancy_n
-    par[PAR_BUOYANCY] = model.buoyancy_n
-    par[PAR_DEPTH_BIAS] = sensors.b_d
+            out[i, NOM_QUATERNION + j] += s
