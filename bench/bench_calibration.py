@@ -22,7 +22,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from gateway.cli import main as kambara  # noqa: E402
-from gateway.config import load_config  # noqa: E402
+from gateway.contract.config import load_config  # noqa: E402
 from tools.calibration.pipeline import Options, calibrate  # noqa: E402
 from tools.calibration.transfer import transfer  # noqa: E402
 

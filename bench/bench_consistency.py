@@ -27,7 +27,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.bench_estimator import CONVERGE_S, TARGETS, errors, match, rms  # noqa: E402
-from gateway.config import load_config  # noqa: E402
+from gateway.contract.config import load_config  # noqa: E402
 
 AXES = ("roll", "pitch", "yaw", "x", "y", "z", "u", "v", "w")
 UNITS = {"roll": "deg", "pitch": "deg", "yaw": "deg", "x": "m", "y": "m", "z": "m", "u": "m/s", "v": "m/s",

@@ -34,13 +34,13 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "tests"))
 
-from drivers import icd  # noqa: E402
+from gateway.contract import icd  # noqa: E402
 from drivers.can_decoder import CanDecoder  # noqa: E402
 from drivers.runner import run_can  # noqa: E402
 from drivers.tcm2 import Tcm2Parser  # noqa: E402
-from gateway.bus import Bus  # noqa: E402
-from gateway.config import load_config  # noqa: E402
-from gateway.schema import MotionPakSample, ThrustSample  # noqa: E402
+from gateway.contract.bus import Bus  # noqa: E402
+from gateway.contract.config import load_config  # noqa: E402
+from gateway.contract.schema import MotionPakSample, ThrustSample  # noqa: E402
 from tools.emulators.adc1_node import Adc1Node  # noqa: E402
 from tools.sim.run import simulate  # noqa: E402
 

@@ -29,8 +29,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from ekf.estimator import Estimator  # noqa: E402
 from ekf.quat import euler_from_quat, quat_exp, quat_mult  # noqa: E402
-from gateway.config import load_config  # noqa: E402
-from gateway.schema import DepthSample, MotionPakSample, Tcm2Sample  # noqa: E402
+from gateway.contract.config import load_config  # noqa: E402
+from gateway.contract.schema import DepthSample, MotionPakSample, Tcm2Sample  # noqa: E402
 from tools.replay import Replay, decode_events  # noqa: E402
 from tools.sim.run import simulate  # noqa: E402
 from tools.sim.truth import transducer_depth_m  # noqa: E402
@@ -390,7 +390,7 @@ class TextbookEKF:
 def textbook_comparison(cfg, samples, t_start_s, seconds):
     """Run the fast estimator to t_start, hand its state to the textbook EKF, then run both
     over the next ``seconds`` on the same samples (sensor-time order)."""
-    from gateway.schema import ThrustSample
+    from gateway.contract.schema import ThrustSample
     t0 = samples[0].t_s
     samples = sorted(samples, key=lambda s: s.t_s)
     est = Estimator(cfg)
@@ -449,10 +449,10 @@ def textbook_comparison(cfg, samples, t_start_s, seconds):
 
 def carried_compass(cfg, survey, cold):
     """The same manoeuvre run (same vehicle, same samples) starting from the compass
-    calibration the survey dive learned (tools/calibration/compass.py), as the vehicle runs
+    calibration the survey dive learned (gateway/services/compass_keep.py), as the vehicle runs
     with ``estimator.compass_file``: its compass swing then starts from a known hard iron."""
     import tempfile
-    from tools.calibration import compass
+    from gateway.services import compass_keep as compass
     ekf = survey["replay"].est.ekf
     fit = compass.learned(cfg, ekf, survey["summary"]["estimator"]["fused"].get("magnetometer", 0))
     with tempfile.TemporaryDirectory() as d:

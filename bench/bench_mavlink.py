@@ -32,7 +32,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from gateway.mavlink import mavlink as mav  # noqa: E402  (sets MAVLINK20)
+from gateway.services.mavlink import mavlink as mav  # noqa: E402  (sets MAVLINK20)
 
 STATE_MSGS = (mav.MAVLINK_MSG_ID_ATTITUDE, mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
               mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
@@ -46,9 +46,9 @@ def free_port(kind=socket.SOCK_STREAM) -> int:
 
 
 def _bridge_proc(zenoh_ep: str, udp_port: int, workdir: str, stop, ready) -> None:
-    from gateway.bus import Bus
-    from gateway.config import load_config
-    from gateway.mavlink.bridge import Bridge
+    from gateway.contract.bus import Bus
+    from gateway.contract.config import load_config
+    from gateway.services.mavlink.bridge import Bridge
     cfg = load_config()
     cfg = cfg.replace(mavlink=dataclasses.replace(cfg.mavlink, endpoints=(f"udpout:127.0.0.1:{udp_port}",),
                                                   params_file=f"{workdir}/p.toml"))
@@ -63,9 +63,9 @@ def _bridge_proc(zenoh_ep: str, udp_port: int, workdir: str, stop, ready) -> Non
 
 def _zenoh_echo_proc(zenoh_ep: str, udp_port: int, stop, ready) -> None:
     """Baseline: a Zenoh subscriber that forwards the roll of each state to a UDP socket."""
-    from gateway.bus import Bus
-    from gateway.config import load_config
-    from gateway.schema import VehicleState
+    from gateway.contract.bus import Bus
+    from gateway.contract.config import load_config
+    from gateway.contract.schema import VehicleState
     cfg = load_config()
     bus = Bus.open(cfg.zenoh, listen=[zenoh_ep])
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -76,7 +76,7 @@ def _zenoh_echo_proc(zenoh_ep: str, udp_port: int, stop, ready) -> None:
 
 
 def _state(k: int, roll_deg: float):
-    from gateway.schema import VehicleState
+    from gateway.contract.schema import VehicleState
     return VehicleState(time.time(), [1.0, 2.0, 3.0], [1.0, 0.0, 0.0, 0.0], [roll_deg, 0.0, 90.0],
                         [0.5, 0.0, 0.0], [0.0, 0.0, 0.01], 20.0, [0.1] * 3, [0.1] * 3, [0.01] * 3, [0.001] * 3)
 
@@ -162,8 +162,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seconds", type=float, default=5.0)
     args = ap.parse_args(argv)
 
-    from gateway.bus import Bus
-    from gateway.config import load_config
+    from gateway.contract.bus import Bus
+    from gateway.contract.config import load_config
     import tempfile
 
     cfg = load_config()

@@ -12,12 +12,12 @@ import timeit
 
 import numpy as np
 
-from drivers.icd import G
+from gateway.contract.icd import G
 from ekf.dynamics import VehicleModel
 from ekf.quat import quat_mult, quat_to_rot
 from ekf.sensors import SensorModels
 from ekf.state import IQ, IV, IW, make_state
-from gateway.config import load_config
+from gateway.contract.config import load_config
 
 
 def textbook_nu_dot(vm, nu, q, u):

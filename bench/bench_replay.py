@@ -52,7 +52,7 @@ from drivers.can_decoder import CanDecoder  # noqa: E402
 from drivers.tcm2 import Tcm2Parser  # noqa: E402
 from ekf import filter as ekf_filter  # noqa: E402
 from ekf.estimator import Estimator  # noqa: E402
-from gateway.config import load_config  # noqa: E402
+from gateway.contract.config import load_config  # noqa: E402
 from tools import replay as replay_mod  # noqa: E402
 from tools.replay import merged_captures, replay_files  # noqa: E402
 

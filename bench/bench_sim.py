@@ -11,7 +11,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from gateway.config import load_config
+from gateway.contract.config import load_config
 from tools.sim.cli import write_outputs
 from tools.sim.run import Simulation
 

@@ -67,8 +67,8 @@ class Totals:
 
 class Monitor:
     def __init__(self, bus):
-        from gateway.schema import DriverHealth, EstimatorHealth, VehicleState
-        from gateway.supervisor import ServiceEvent, ServiceHealth
+        from gateway.contract.schema import DriverHealth, EstimatorHealth, VehicleState
+        from gateway.contract.service_kinds import ServiceEvent, ServiceHealth
         self.t0 = time.monotonic()
         self.lock = threading.Lock()
         self.per_minute: dict[int, list] = defaultdict(lambda: [0, 0.0])   # states, worst age
@@ -159,8 +159,8 @@ class Gcs(threading.Thread):
 def bad_samples(bus, injected: Counter) -> None:
     import dataclasses
     import zenoh
-    from gateway.mavlink.messages import ParamChange
-    from gateway.schema import DepthSample, MotionPakSample, ThrustSample
+    from gateway.contract.service_kinds import ParamChange
+    from gateway.contract.schema import DepthSample, MotionPakSample, ThrustSample
     now = time.time()
     thrust = ThrustSample(t_s=now, seq=0, demand_pct=[0] * 5, force_n=[0.0] * 5, enabled=True, emergency_stop=False)
     depth = DepthSample(t_s=now, seq=0, depth_m=1.0, pressure_pa=1e4, excitation_v=5.0, valid=True)
@@ -188,7 +188,7 @@ def bad_samples(bus, injected: Counter) -> None:
 
 def flood(bus, injected: Counter, n: int = 20000) -> None:
     import zenoh
-    from gateway.schema import ThrustSample
+    from gateway.contract.schema import ThrustSample
     key, enc = f"{bus.prefix}/{ThrustSample.KEY}", zenoh.Encoding(ThrustSample.encoding())
     for _ in range(n):   # BLOCK: each one delivered, so the count can be compared
         bus.session.put(key, b"{", encoding=enc, congestion_control=zenoh.CongestionControl.BLOCK)
@@ -216,10 +216,9 @@ def main() -> int:
     args = p.parse_args()
     if not os.environ.get(NS_FLAG):
         return _reexec_in_namespace(args)
-    from gateway.bus import Bus
-    from gateway.config import load_config
-    from gateway.recorder import import_kinds
-    import_kinds()
+    from gateway.contract.bus import Bus
+    from gateway.contract.config import load_config
+    import gateway.contract.service_kinds  # noqa: F401  (registers the services' kinds)
     rec, log_path = Path(args.rec), Path(tempfile.mkdtemp(prefix="kambara-soak-log-")) / "stack.log"
     stack = subprocess.Popen([sys.executable, "-m", "gateway.cli", "run", "--sim", "--record", str(rec)],
                              cwd=REPO, process_group=0, stderr=open(log_path, "w"))

@@ -44,10 +44,10 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from gateway.bus import Bus  # noqa: E402
-from gateway.config import load_config  # noqa: E402
-from gateway.schema import MotionPakSample, VehicleState  # noqa: E402
-from gateway.supervisor import ServiceHealth  # noqa: E402
+from gateway.contract.bus import Bus  # noqa: E402
+from gateway.contract.config import load_config  # noqa: E402
+from gateway.contract.schema import MotionPakSample, VehicleState  # noqa: E402
+from gateway.contract.service_kinds import ServiceHealth  # noqa: E402
 
 CPU_BUDGET_PCT = 100.0
 MEM_BUDGET_MB = 1024.0

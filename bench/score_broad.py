@@ -99,7 +99,7 @@ def replay_trial(trial: Path, until_s: float | None = None, cli: bool = False, o
                         "--out", str(out), "--summary", str(sj), "--no-progress"], check=True, stdout=subprocess.DEVNULL)
         summary = json.loads(sj.read_text())
     else:
-        from gateway.config import load_config
+        from gateway.contract.config import load_config
         from tools.replay import replay_files
         summary = replay_files(load_config(FIXTURE), can_log, tcm2_log, out, progress=False)
     t, q = load_state_csv(out)

@@ -12,7 +12,7 @@ import time
 from collections import Counter
 from typing import Any, Callable
 
-from gateway.schema import DriverHealth
+from gateway.contract.schema import DriverHealth
 
 log = logging.getLogger("drivers")
 

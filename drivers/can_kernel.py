@@ -7,12 +7,12 @@ duplicate frames, restarts, validity, clipping and calibration in drivers/motion
 the depth formula, surface zero and DEPTH gaps in drivers/depth.py; the thrust model in
 drivers/thrust.py; the heartbeat and the frame checks in drivers/can_decoder.py. Those
 modules turn the configuration into the parameter arrays here and the output rows into
-gateway.schema samples.
+gateway.contract.schema samples.
 
 Everything is in flat arrays (numba caches plain functions, not classes), passed as
 ``S, F, P, Q, T, TF, R, RF, O, OF, E, EF, C`` (each function takes the ones it uses):
 
-- ``P`` / ``Q``: float / int parameters, set from the configuration and drivers.icd (ICD
+- ``P`` / ``Q``: float / int parameters, set from the configuration and gateway.contract.icd (ICD
   constants included, so that a cached compile never holds a stale one); ``S`` / ``F``:
   int / float scalar state;
 - ``T``, ``TF``: the conversions still open, pending (frames in, not yet published) and
@@ -42,7 +42,7 @@ import numpy as np
 from numba import njit
 from numba import types as nt
 
-import gateway.kernel_cache  # noqa: F401  (before any kernel: numba's cache keyed by every kernel source)
+import gateway.contract.kernel_cache  # noqa: F401  (before any kernel: numba's cache keyed by every kernel source)
 
 # ---------------------------------------------------------------- codes shared with Python
 
@@ -214,7 +214,7 @@ def _out(S, O, kind, seq):
 
 @_jit(b1, i8, i8)
 def _rail(count, cmax):
-    """At full scale: +/-32767 or -32768 (drivers.icd.at_full_scale)."""
+    """At full scale: +/-32767 or -32768 (gateway.contract.icd.at_full_scale)."""
     return count >= cmax or count <= -cmax
 
 
@@ -617,7 +617,7 @@ def _depth_add(S, F, P, Q, T, TF, R, RF, O, OF, E, EF, C, seq, p_counts, e_count
         return
     cmax = Q[Q_COUNT_MAX]
     clipped = _rail(p_counts, cmax) or _rail(e_counts, cmax) or (status & Q[Q_ST_CLIPPED]) != 0
-    # p = 5 bar * (V_p * 5.0 / (2 * V_exc) - 0.5) / 4.0, ratiometric (drivers.icd)
+    # p = 5 bar * (V_p * 5.0 / (2 * V_exc) - 0.5) / 4.0, ratiometric (gateway.contract.icd)
     ratio = p_v * P[P_D_NOMINAL_EXC] / (P[P_D_DIVIDER] * exc_v)
     pressure_pa = P[P_D_FS_PA] * (ratio - 0.5) / 4.0
     out_v = 4.0 * pressure_pa / P[P_D_FS_PA] + P[P_D_MIN_V]

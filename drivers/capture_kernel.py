@@ -14,7 +14,7 @@ import numpy as np
 from numba import njit
 from numba import types as nt
 
-import gateway.kernel_cache  # noqa: F401  (before any kernel: numba's cache keyed by every kernel source)
+import gateway.contract.kernel_cache  # noqa: F401  (before any kernel: numba's cache keyed by every kernel source)
 from drivers.can_kernel import OPTIONS
 
 _POW10 = np.array([10.0 ** k for k in range(23)])  # exact doubles up to 1e22

@@ -3,7 +3,7 @@ pressure -> depth of the transducer below the surface zero. Pure: frames in, sam
 Runs compiled in drivers/can_kernel.py (the depth section); this module sets its parameters
 (:func:`kernel_params`) and turns its output rows into samples (:func:`samples`).
 
-    p = 5 bar * (V_p * 5.0 / (2 * V_exc) - 0.5) / 4.0        (ICD section 1, drivers.icd)
+    p = 5 bar * (V_p * 5.0 / (2 * V_exc) - 0.5) / 4.0        (ICD section 1, gateway.contract.icd)
     depth_m = p / (rho g) - zero - b_d                      (MODELS.md 3: depth after the surface zero)
 
 Decided here (the ICD says only "the surface reading captured at start"):
@@ -28,9 +28,9 @@ from __future__ import annotations
 import numpy as np
 
 from drivers import can_kernel as k
-from drivers import icd
-from gateway.config import Config
-from gateway.schema import DepthSample
+from gateway.contract import icd
+from gateway.contract.config import Config
+from gateway.contract.schema import DepthSample
 
 
 def kernel_params(cfg: Config, P: np.ndarray, Q: np.ndarray, apply_calibration: bool = True) -> None:

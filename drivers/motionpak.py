@@ -42,9 +42,9 @@ import math
 import numpy as np
 
 from drivers import can_kernel as k
-from drivers import icd
-from gateway.config import Config
-from gateway.schema import MotionPakSample
+from gateway.contract import icd
+from gateway.contract.config import Config
+from gateway.contract.schema import MotionPakSample
 
 GYRO, ACCEL, AUX = 0, 1, 2
 FRAME_KIND = {icd.MP_GYRO: GYRO, icd.MP_ACCEL: ACCEL, icd.MP_AUX: AUX}
@@ -87,7 +87,7 @@ def kernel_params(cfg: Config, P: np.ndarray, Q: np.ndarray, apply_calibration: 
     P[k.P_TIMEOUT] = mp.group_timeout_s
     P[k.P_LATENCY] = mp.latency_s
     P[k.P_SAME_CONV_S] = 0.5 * icd.SEQ_MODULO * period_s   # the same seq a wrap later is another conversion
-    # The nominal transfers of drivers.icd are linear (affine for temperature): their slopes
+    # The nominal transfers of gateway.contract.icd are linear (affine for temperature): their slopes
     # once here, so a conversion costs a few multiplications.
     P[k.P_K_GYRO] = float(icd.gyro_counts_to_rad_s(1, cfg.icd))
     P[k.P_K_ACCEL] = float(icd.accel_counts_to_m_s2(1, cfg.icd))

@@ -13,7 +13,7 @@ clock (so partial conversions expire and a lost ADC1 is reported live too, whate
 the timestamps are on). A put on ``<prefix>/cmd/depth/zero`` retakes the depth surface zero.
 
 TCM2: opens ``port`` (default ``cfg.sensors.tcm2.port``) at ``cfg.sensors.tcm2.baudrate``
-8N1, sends the ICD start-up sequence (drivers.icd.tcm2_startup_commands) one command at a
+8N1, sends the ICD start-up sequence (gateway.contract.icd.tcm2_startup_commands) one command at a
 time, each reply checked (``:`` expected; ``:E<err>`` or no reply within
 ``restart_silence_s`` fails the attempt), and sends it again after ``restart_silence_s``
 without a word. Lines are stamped at the arrival of their LF. The first line after opening
@@ -32,11 +32,11 @@ import time
 import can
 import serial
 
-from drivers import icd
+from gateway.contract import icd
 from drivers.base import Counters, DriverRuntime, health, log
 from drivers.can_decoder import CanDecoder
 from drivers.tcm2 import Tcm2Parser
-from gateway.config import Config
+from gateway.contract.config import Config
 
 DEPTH_ZERO_KEY = "cmd/depth/zero"
 _POLL_S = 0.02          # how long a read waits before the loop looks at time and stop

@@ -8,7 +8,7 @@ field is left out, the letters keep their order. Also accepted: the NMEA form of
   that fails it, or any other framing, syntax or range check, is rejected (None) and counted
   by reason in ``counters.rejects``. Replies to commands (``:...``) are not words: they are
   counted (``replies``), kept in ``last_reply`` and return None without a reject.
-- E code -> named flags (drivers.icd.tcm2_error_flags). What each flag invalidates, and an
+- E code -> named flags (gateway.contract.icd.tcm2_error_flags). What each flag invalidates, and an
   invalid quantity is published as None with its ``*_valid`` False:
     inclinometer_out_of_range -> heading and tilt (the ICD says so);
     magnetometer_out_of_range -> field and heading (heading comes from the field);
@@ -40,10 +40,10 @@ import re
 
 import numpy as np
 
-from drivers import icd
+from gateway.contract import icd
 from drivers.base import Counters
-from gateway.config import Config
-from gateway.schema import Tcm2Sample
+from gateway.contract.config import Config
+from gateway.contract.schema import Tcm2Sample
 
 _NUM = r"[+-]?\d{1,4}(?:\.\d{1,3})?"
 _WORD = re.compile("".join(f"(?:{k}(?P<{k}>{_NUM}))?" for k in icd.TCM2_FIELDS)

@@ -1,5 +1,5 @@
 """THRUST_CMD -> the five thruster forces through the static thrust model (ICD section 1,
-drivers.icd.thrust_from_demand). Pure: frames in, samples out. Runs compiled in
+gateway.contract.icd.thrust_from_demand). Pure: frames in, samples out. Runs compiled in
 drivers/can_kernel.py (the thrust section); this module sets its parameters and turns its
 output rows into samples.
 
@@ -15,13 +15,13 @@ from __future__ import annotations
 import numpy as np
 
 from drivers import can_kernel as k
-from drivers import icd
-from gateway.config import Config
-from gateway.schema import ThrustSample
+from gateway.contract import icd
+from gateway.contract.config import Config
+from gateway.contract.schema import ThrustSample
 
 
 def kernel_params(cfg: Config, P: np.ndarray, Q: np.ndarray) -> None:
-    # The static model of drivers.icd.thrust_from_demand: F = F_fwd c|c| (c >= 0), F_rev c|c|.
+    # The static model of gateway.contract.icd.thrust_from_demand: F = F_fwd c|c| (c >= 0), F_rev c|c|.
     P[k.P_F_FWD] = cfg.thrusters.forward_thrust_n
     P[k.P_F_REV] = cfg.thrusters.reverse_thrust_n
     Q[k.Q_T_MIN], Q[k.Q_T_MAX] = icd.THRUST_PCT_MIN, icd.THRUST_PCT_MAX

@@ -21,8 +21,8 @@ import math
 import numba
 import numpy as np
 
-import gateway.kernel_cache  # noqa: F401  (before any kernel: numba's cache keyed by every kernel source)
-from drivers.icd import G
+import gateway.contract.kernel_cache  # noqa: F401  (before any kernel: numba's cache keyed by every kernel source)
+from gateway.contract.icd import G
 from ekf import kernels as kn
 from ekf.kernels import _Layout
 

@@ -34,7 +34,7 @@ Both steps first normalise the incoming q (its radial part carries no attitude),
 Jacobians have zero columns in the radial direction of q and zero rows in the radial
 direction of q_{k+1}.
 
-All parameters come from the configuration; g is drivers.icd.G.
+All parameters come from the configuration; g is gateway.contract.icd.G.
 """
 from __future__ import annotations
 
@@ -42,10 +42,10 @@ import math
 
 import numpy as np
 
-from drivers.icd import G, thruster_geometry
+from gateway.contract.icd import G, thruster_geometry
 from ekf.quat import skew
 from ekf.state import IQ, IR, IT, IV, IW, NX
-from gateway.config import Config
+from gateway.contract.config import Config
 
 _I14 = np.eye(NX)
 

@@ -1,6 +1,6 @@
 """The estimator around the filter: sensor-time ordering, modes, pseudo-measurements, the
 NaN/PD guard and the bookkeeping that health reports. The same object runs live
-(gateway/estimator_service.py) and offline (tools/replay.py).
+(gateway/services/estimator_service.py) and offline (tools/replay.py).
 
 Its per-sample work is compiled (ekf/sample_loop.py: the reorder buffer, THRUST_CMD, depth;
 ekf/conversion.py: a MotionPak conversion); this class drives that loop and does what it
@@ -30,15 +30,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from drivers.icd import G
+from gateway.contract.icd import G
 from ekf import conversion as cv
 from ekf import kernels as kn
 from ekf import sample_loop as sl
 from ekf.compass import OK, RELEARNING, CompassGuard
 from ekf.filter import (_HEALTH, Innovation, _mask3, KambaraEKF, attitude_from_gravity_and_field,
                         tilt_compensated_heading)
-from gateway.config import Config, ConfigError
-from gateway.schema import (DepthSample, EstimatorHealth, MotionPakSample, Tcm2Sample, ThrustSample,
+from gateway.contract.config import Config, ConfigError
+from gateway.contract.schema import (DepthSample, EstimatorHealth, MotionPakSample, Tcm2Sample, ThrustSample,
                             VehicleState)
 
 log = logging.getLogger(__name__)

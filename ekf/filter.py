@@ -75,13 +75,13 @@ import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 from scipy.stats import chi2
 
-from drivers.icd import G
+from gateway.contract.icd import G
 from ekf import kernels as kn
 from ekf.dynamics import VehicleModel
 from ekf.quat import euler_from_quat, quat_from_euler, quat_tangent, quat_to_rot
 from ekf.sensors import SensorModels, wrap_pi
 from ekf.state import IQ, IT, NX
-from gateway.config import Calibration, Config
+from gateway.contract.config import Calibration, Config
 
 # ---------------------------------------------------------------- error-state layout
 # (the offsets are ekf/kernels.py's, where the compiled code needs them as constants)

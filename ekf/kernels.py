@@ -46,7 +46,7 @@ import numba
 import numpy as np
 from numba import types as nt
 
-import gateway.kernel_cache  # noqa: F401  (before any kernel: numba's cache keyed by every kernel source)
+import gateway.contract.kernel_cache  # noqa: F401  (before any kernel: numba's cache keyed by every kernel source)
 
 jit = numba.njit(cache=True)
 

@@ -1,6 +1,6 @@
 """Live retuning: a running filter takes a new configuration without losing its state.
 
-A parameter set over MAVLink (gateway/mavlink/params.py, published as ParamChange on
+A parameter set over MAVLink (gateway/services/mavlink/params.py, published as ParamChange on
 ``<prefix>/params``) must apply live. Rather than keeping a hand-written list of which
 attributes come from which keys (a list that would rot as the filter grows), the values
 derived from the configuration are found by construction: build the object fresh from the

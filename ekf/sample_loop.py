@@ -25,7 +25,7 @@ import math
 import numba
 import numpy as np
 
-import gateway.kernel_cache  # noqa: F401  (before any kernel: numba's cache keyed by every kernel source)
+import gateway.contract.kernel_cache  # noqa: F401  (before any kernel: numba's cache keyed by every kernel source)
 from drivers import can_kernel as ck
 from ekf import conversion as cv
 from ekf import kernels as kn

@@ -17,10 +17,10 @@ import math
 
 import numpy as np
 
-from drivers.icd import G
+from gateway.contract.icd import G
 from ekf.quat import quat_right, rot_to_quat, skew
 from ekf.state import IQ, IT, IW, NX
-from gateway.config import Config
+from gateway.contract.config import Config
 
 TWO_PI = 2.0 * math.pi
 

@@ -9,31 +9,19 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
-import math
 import sys
 
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "sim": ("tools.sim.cli", "run the simulated Kambara and write captures and truth"),
-    "bridge": ("gateway.mavlink.cli", "serve MAVLink 2 (QGroundControl, MAVProxy, MAVSDK) from the state on Zenoh"),
+    "bridge": ("gateway.services.mavlink.cli", "serve MAVLink 2 (QGroundControl, MAVProxy, MAVSDK) from the state on Zenoh"),
     "calibrate": ("tools.calibration.cli", "fit MotionPak bias and sensitivity against robot-arm poses (paper section 5)"),
-    "run": ("gateway.service", "run the onboard gateway (drivers, estimator, MAVLink bridge); --sim on the simulator"),
-    "router": ("gateway.router", "run the surface Zenoh router for the tether"),
-    "record": ("gateway.recorder", "record every sample, state and health message to MCAP"),
-    "echo": ("gateway.surface", "decode and print the messages on a key"),
-    "status": ("gateway.surface", "live view of drivers, estimator, supervisor and ground-station links"),
+    "run": ("gateway.services.service", "run the onboard gateway (drivers, estimator, MAVLink bridge); --sim on the simulator"),
+    "router": ("gateway.services.router", "run the surface Zenoh router for the tether"),
+    "record": ("gateway.services.recorder", "record every sample, state and health message to MCAP"),
+    "echo": ("gateway.services.surface", "decode and print the messages on a key"),
+    "status": ("gateway.services.surface", "live view of drivers, estimator, supervisor and ground-station links"),
     "replay": ("tools.replay", "run the decoders and the estimator over CAN/TCM2 captures to a state CSV"),
 }
-
-
-def finite_float(text: str) -> float:
-    """argparse type: a finite number (float() also takes nan and inf, which no option means)."""
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a number") from None
-    if not math.isfinite(v):
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number")
-    return v
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -52,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    from gateway.config import ConfigError
+    from gateway.contract.config import ConfigError
     try:
         return int(args._run(args) or 0)
     except ConfigError as e:

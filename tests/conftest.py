@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from gateway.config import load_config
+from gateway.contract.config import load_config
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
@@ -28,7 +28,7 @@ def cfg():
 @pytest.fixture
 def zenoh_pair(cfg):
     """Two Zenoh peers on loopback (explicit endpoints, scouting off): (listener, connector, endpoint)."""
-    from gateway.bus import Bus
+    from gateway.contract.bus import Bus
     import time
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"

@@ -16,9 +16,9 @@ import time
 
 import zenoh
 
-from gateway.bus import zenoh_config
-from gateway.config import load_config
-from gateway.schema import KINDS
+from gateway.contract.bus import zenoh_config
+from gateway.contract.config import load_config
+from gateway.contract.schema import KINDS
 
 
 def main() -> int:

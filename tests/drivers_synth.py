@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 
-from drivers import icd
+from gateway.contract import icd
 from tools.emulators.frames import (AdcConversion, Tcm2Reading, encode_conversion, encode_heartbeat,
                                     encode_thrust, tcm2_end_of_line_s, tcm2_line)
 

@@ -9,8 +9,8 @@ import sys
 import time
 from pathlib import Path
 
-from gateway.config import load_config
-from gateway.recorder import McapRecorder, read_mcap
+from gateway.contract.config import load_config
+from gateway.services.recorder import McapRecorder, read_mcap
 
 
 def main(out: Path) -> dict:

@@ -5,7 +5,7 @@ import os
 import signal
 import time
 
-from gateway.schema import DriverHealth
+from gateway.contract.schema import DriverHealth
 
 
 def ticker(cfg, bus, stop, name: str = "ticker", rate_hz: float = 50.0) -> None:

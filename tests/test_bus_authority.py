@@ -8,11 +8,11 @@ import tempfile
 import time
 
 from conftest import free_port
-from gateway.bus import Bus
-from gateway.estimator_service import EstimatorService
-from gateway.mavlink.messages import ParamChange
-from gateway.service import bus_authority
-from gateway.supervisor import Component
+from gateway.contract.bus import Bus
+from gateway.services.estimator_service import EstimatorService
+from gateway.contract.service_kinds import ParamChange
+from gateway.services.service import bus_authority
+from gateway.services.supervisor import Component
 
 
 def _change(key: str, name: str, value: float) -> ParamChange:

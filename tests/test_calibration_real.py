@@ -10,7 +10,7 @@ import json
 import pytest
 
 from gateway.cli import main as kambara
-from gateway.config import load_config
+from gateway.contract.config import load_config
 from tools.calibration.pipeline import Options, calibrate
 from tools.calibration.transfer import transfer
 

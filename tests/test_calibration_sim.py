@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from gateway.cli import main as kambara
-from gateway.config import load_config
+from gateway.contract.config import load_config
 from tools.calibration.inputs import InputError, read_motionpak
 from tools.calibration.pipeline import Options, calibrate
 from tools.calibration.transfer import transfer

@@ -8,7 +8,7 @@ import logging
 import pytest
 
 from gateway.cli import main
-from gateway.config import load_config
+from gateway.contract.config import load_config
 from tests.conftest import FIXTURES, free_port
 from tools.captures import CaptureError, TRUTH_COLUMNS, read_truth
 
@@ -58,9 +58,9 @@ def test_a_bad_mavlink_endpoint_is_refused_at_start(capsys):
 
 
 def test_run_warns_when_signing_is_off_beyond_loopback(caplog):
-    from gateway.service import check_mavlink_endpoints
+    from gateway.services.service import check_mavlink_endpoints
     cfg = load_config()
-    caplog.set_level(logging.WARNING, "gateway.service")
+    caplog.set_level(logging.WARNING, "gateway.services.service")
     check_mavlink_endpoints(cfg)                        # udpout:127.0.0.1:14550: no warning
     assert not caplog.records
     mav = cfg.mavlink.__class__(**{**cfg.mavlink.__dict__, "endpoints": ("udpin:0.0.0.0:14550",)})

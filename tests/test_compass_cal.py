@@ -1,4 +1,4 @@
-"""The compass calibration carried from one dive to the next (tools/calibration/compass.py):
+"""The compass calibration carried from one dive to the next (gateway/services/compass_keep.py):
 the algebra against the drivers' inversion, the refusals, the overlay as a configuration,
 and a simulated dive with turns that learns the truth vehicle's hard iron."""
 from __future__ import annotations
@@ -11,8 +11,8 @@ import pytest
 
 from drivers.tcm2 import Tcm2Parser
 from ekf.filter import EBM, ESI, NBM, NSI, KambaraEKF
-from gateway.config import load_config
-from tools.calibration import compass
+from gateway.contract.config import load_config
+from gateway.services import compass_keep as compass
 
 
 def _filter_with_residuals(cfg, b_m, e, sd_bm=0.05, sd_e=0.001):
@@ -125,12 +125,12 @@ def test_a_dive_without_turns_writes_no_calibration(tmp_path, capsys):
 def test_the_live_estimator_keeps_what_it_learned_and_the_next_start_applies_it(tmp_path, zenoh_pair, caplog):
     """estimator.compass_file: the estimator service, at its stop, writes the calibration its
     run learned (60 s of the manoeuvre, which turns), and `kambara run` starts the next run
-    with it (gateway/service.py with_kept_compass): the truth vehicle's hard iron, narrower
+    with it (gateway/services/service.py with_kept_compass): the truth vehicle's hard iron, narrower
     priors, nothing else changed. A run that learned nothing keeps the file as it was; a file
     that is not a compass overlay is logged and left out."""
-    from gateway.config import load_raw
-    from gateway.estimator_service import EstimatorService
-    from gateway.service import with_kept_compass
+    from gateway.contract.config import load_raw
+    from gateway.services.estimator_service import EstimatorService
+    from gateway.services.service import with_kept_compass
     from tools.replay import decode_events
     from tools.sim.run import Simulation
     keep = tmp_path / "state" / "compass.toml"

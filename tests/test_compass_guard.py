@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from ekf.compass import DISTURBED, OK, RELEARNING, CompassGuard
-from gateway.config import load_config
+from gateway.contract.config import load_config
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench import score_broad  # noqa: E402

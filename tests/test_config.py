@@ -4,7 +4,7 @@ import tomllib
 import numpy as np
 import pytest
 
-from gateway.config import VEHICLES_DIR, ConfigError, from_dict, load_config
+from gateway.contract.config import VEHICLES_DIR, ConfigError, from_dict, load_config
 
 
 def nominal_tables():

@@ -36,10 +36,10 @@ import pytest
 import drivers_synth as syn
 from conftest import SHARED
 from drivers import can_kernel as ck
-from drivers import icd
+from gateway.contract import icd
 from drivers.can_decoder import CanDecoder, decode_capture
 from drivers.tcm2 import Tcm2Parser
-from gateway.config import load_config
+from gateway.contract.config import load_config
 from reference_decoders.can_decoder import CanDecoder as RefCanDecoder
 from reference_decoders.tcm2 import Tcm2Parser as RefTcm2Parser
 from tools import captures

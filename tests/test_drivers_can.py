@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 import drivers_synth as syn
-from drivers import icd
+from gateway.contract import icd
 from drivers.can_decoder import CanDecoder
-from gateway.schema import DepthSample, MotionPakSample, ThrustSample
+from gateway.contract.schema import DepthSample, MotionPakSample, ThrustSample
 from tools.emulators.frames import AdcConversion, encode_conversion, encode_heartbeat, encode_thrust
 
 LAT = 0.0008

@@ -1,11 +1,11 @@
-"""The project's DBC (drivers/kambara-can.dbc) is the ICD's (../shared/spec/kambara-can.dbc):
+"""The project's DBC (gateway/contract/kambara-can.dbc) is the ICD's (../shared/spec/kambara-can.dbc):
 same frames, ids, DLC and signal layout. Skipped only when the shared spec is absent."""
 from __future__ import annotations
 
 import cantools
 import pytest
 
-from drivers import icd
+from gateway.contract import icd
 from conftest import SHARED
 
 SPEC_DBC = SHARED / "spec" / "kambara-can.dbc"

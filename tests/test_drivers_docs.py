@@ -1,11 +1,11 @@
 """docs/zenoh.md names every published kind's key and fields (its tables are generated from
-gateway/schema.py: ``python -m tools.zenoh_doc --write`` after changing a kind)."""
+gateway/contract/schema.py: ``python -m tools.zenoh_doc --write`` after changing a kind)."""
 from __future__ import annotations
 
 import dataclasses
 
 from conftest import REPO
-from gateway.schema import KINDS
+from gateway.contract.schema import KINDS
 from tools import zenoh_doc
 
 

@@ -20,8 +20,8 @@ from conftest import REPO, free_port
 from drivers.can_decoder import CanDecoder
 from drivers.runner import run_can, run_tcm2
 from drivers.tcm2 import Tcm2Parser
-from gateway.bus import Bus
-from gateway.schema import DepthSample, DriverHealth, MotionPakSample, Tcm2Sample, ThrustSample
+from gateway.contract.bus import Bus
+from gateway.contract.schema import DepthSample, DriverHealth, MotionPakSample, Tcm2Sample, ThrustSample
 from tools.emulators.adc1_node import Adc1Node
 from tools.emulators.tcm2_device import Tcm2Device
 

@@ -24,13 +24,13 @@ import numpy as np
 import pytest
 
 from conftest import FIXTURES, SHARED
-from drivers import icd
+from gateway.contract import icd
 from drivers.can_decoder import CanDecoder
 from drivers.runner import run_can, run_tcm2
 from drivers.tcm2 import Tcm2Parser
 from ekf.quat import euler_from_quat, quat_to_rot
-from gateway.bus import Bus
-from gateway.schema import DepthSample, DriverHealth, MotionPakSample, Tcm2Sample, ThrustSample
+from gateway.contract.bus import Bus
+from gateway.contract.schema import DepthSample, DriverHealth, MotionPakSample, Tcm2Sample, ThrustSample
 from tools import captures
 from tools.emulators.tcm2_device import Tcm2Device
 
@@ -100,7 +100,7 @@ def play(cfg, can_msgs, tcm2_lines, timeout_s=60.0):
 
 @pytest.fixture(scope="module")
 def zero_error_run():
-    from gateway.config import load_config
+    from gateway.contract.config import load_config
     from tools.sim.run import simulate
     from tools.sim.truth import Perturbation
     cfg = load_config()

@@ -10,11 +10,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import drivers_synth as syn
-from drivers import icd
+from gateway.contract import icd
 from drivers.can_decoder import CanDecoder
 from drivers.tcm2 import Tcm2Parser
-from gateway.config import load_config
-from gateway.schema import DepthSample, MotionPakSample, ThrustSample
+from gateway.contract.config import load_config
+from gateway.contract.schema import DepthSample, MotionPakSample, ThrustSample
 from tools.emulators.frames import AdcConversion, Tcm2Reading, encode_conversion, tcm2_line
 
 CFG = load_config()

@@ -12,11 +12,11 @@ import pytest
 import serial
 
 import drivers_synth as syn
-from drivers import icd
+from gateway.contract import icd
 from drivers.runner import run_can, run_tcm2
 from drivers.tcm2 import Tcm2Parser
-from gateway.bus import Bus
-from gateway.schema import DriverHealth, MotionPakSample, Tcm2Sample
+from gateway.contract.bus import Bus
+from gateway.contract.schema import DriverHealth, MotionPakSample, Tcm2Sample
 from tools.emulators.adc1_node import Adc1Node
 from tools.emulators.tcm2_device import Tcm2Device
 

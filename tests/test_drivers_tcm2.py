@@ -6,7 +6,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from drivers import icd
+from gateway.contract import icd
 from drivers.tcm2 import Tcm2Parser
 from tools.emulators.frames import Tcm2Reading, tcm2_line
 

@@ -11,10 +11,10 @@ import time
 import pytest
 import zenoh
 
-from gateway import estimator_service
-from gateway.schema import (DepthSample, EstimatorHealth, MotionPakSample, SchemaError, Tcm2Sample,
+from gateway.services import estimator_service
+from gateway.contract.schema import (DepthSample, EstimatorHealth, MotionPakSample, SchemaError, Tcm2Sample,
                             ThrustSample, VehicleState)
-from gateway.validation import Limits, implausible, stale_or_future
+from gateway.services.validation import Limits, implausible, stale_or_future
 from tools.replay import decode_events
 from tools.sim.run import simulate
 
@@ -156,7 +156,7 @@ def _service(cfg, duration_s=3.0):
 
 
 def test_an_implausible_state_is_published_invalid_and_the_filter_restarts(cfg):
-    from gateway.mavlink.world import World
+    from gateway.services.mavlink.world import World
     svc, samples, clock = _service(cfg)
     assert svc.published > 200 and svc.est.counts.resets == 0
     mp = [s for s in samples if isinstance(s, MotionPakSample)]

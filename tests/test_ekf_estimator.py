@@ -11,8 +11,8 @@ import pytest
 
 from ekf.estimator import Estimator
 from ekf.quat import euler_from_quat
-from gateway.config import load_config
-from gateway.schema import DepthSample, MotionPakSample, Tcm2Sample, ThrustSample
+from gateway.contract.config import load_config
+from gateway.contract.schema import DepthSample, MotionPakSample, Tcm2Sample, ThrustSample
 from tools.faults import Fault
 from tools.replay import Replay
 from tools.sim.run import simulate

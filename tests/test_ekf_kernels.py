@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy.linalg.lapack import dgesv
 
-from drivers.icd import G
+from gateway.contract.icd import G
 from ekf import kernels as kn
 from ekf.dynamics import VehicleModel
 from ekf.filter import KambaraEKF
@@ -33,7 +33,7 @@ def close(a, b, tol=TOL):
 
 @pytest.fixture(scope="module", params=["nominal", "rich"])
 def refs(request):
-    from gateway.config import load_config
+    from gateway.contract.config import load_config
     cfg = load_config()
     if request.param == "rich":
         cfg = rich_sensors(rich_vehicle(cfg))

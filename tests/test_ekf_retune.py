@@ -6,9 +6,9 @@ import time
 import numpy as np
 
 from conftest import FIXTURES
-from gateway.estimator_service import EstimatorService
-from gateway.mavlink.messages import ParamChange
-from gateway.mavlink.params import apply_change
+from gateway.services.estimator_service import EstimatorService
+from gateway.contract.service_kinds import ParamChange
+from gateway.services.mavlink.params import apply_change
 from tools.replay import Replay
 from tools.captures import read_can_log, read_serial_log
 
@@ -62,7 +62,7 @@ def test_param_change_on_zenoh_is_applied_by_the_service(cfg, zenoh_pair):
 
 
 def test_a_retune_that_raises_is_counted_and_the_service_keeps_its_config(cfg):
-    from gateway.mavlink.messages import ParamChange
+    from gateway.contract.service_kinds import ParamChange
 
     class _NoBus:
         def publish(self, msg, **names):
@@ -83,7 +83,7 @@ def test_a_retune_keeps_the_compass_guards_state_and_takes_its_tolerances():
     import dataclasses
     from ekf.compass import RELEARNING
     from ekf.estimator import Estimator
-    from gateway.config import load_config
+    from gateway.contract.config import load_config
     cfg = load_config()
     est = Estimator(cfg)
     est.compass.start_relearning("norm")

@@ -11,9 +11,9 @@ import time
 
 import numpy as np
 
-from gateway import estimator_service
+from gateway.services import estimator_service
 from ekf import sample_loop as sl
-from gateway.schema import DepthSample, EstimatorHealth, MotionPakSample, Tcm2Sample, ThrustSample, VehicleState
+from gateway.contract.schema import DepthSample, EstimatorHealth, MotionPakSample, Tcm2Sample, ThrustSample, VehicleState
 from tools.replay import decode_events
 from tools.sim.run import simulate
 

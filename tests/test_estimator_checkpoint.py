@@ -8,8 +8,8 @@ import re
 
 import numpy as np
 
-from gateway.estimator_service import EstimatorService
-from gateway.schema import VehicleState
+from gateway.services.estimator_service import EstimatorService
+from gateway.contract.schema import VehicleState
 from tools.replay import decode_events
 from tools.sim.run import simulate
 

@@ -13,7 +13,7 @@ import numpy as np
 
 from ekf import conversion as cv
 from ekf import sample_loop as sl
-from gateway.config import load_config
+from gateway.contract.config import load_config
 
 KINDS = (sl.K_THRUST, sl.K_IMU, sl.K_DEPTH, sl.K_TCM2)
 

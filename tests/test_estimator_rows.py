@@ -13,7 +13,7 @@ from conftest import FIXTURES
 from ekf import conversion
 from ekf import estimator as est_mod
 from ekf.estimator import Estimator, StateRows
-from gateway.config import load_config
+from gateway.contract.config import load_config
 from tools.replay import Replay, merged_captures
 
 

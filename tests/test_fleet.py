@@ -13,11 +13,11 @@ import time
 from pathlib import Path
 
 from conftest import free_port
-from gateway.bus import Bus
-from gateway.config import load_config
-from gateway.mavlink import mavlink as mav
-from gateway.mavlink.gcs import BridgeHarness
-from gateway.mavlink.messages import ParamChange
+from gateway.contract.bus import Bus
+from gateway.contract.config import load_config
+from gateway.services.mavlink import mavlink as mav
+from tools.ground_station import BridgeHarness
+from gateway.contract.service_kinds import ParamChange
 
 REPO = Path(__file__).resolve().parents[1]
 FLEET = {"kambara/alpha": 1, "kambara/bravo": 2}

@@ -6,7 +6,7 @@ import struct
 import numpy as np
 import pytest
 
-from drivers import icd
+from gateway.contract import icd
 from tools.emulators import frames
 from tools.emulators.frames import AdcConversion, Tcm2Reading
 

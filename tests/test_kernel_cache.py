@@ -1,4 +1,4 @@
-"""gateway/kernel_cache.py: numba's cache directory is keyed by the kernel sources, so a
+"""gateway/contract/kernel_cache.py: numba's cache directory is keyed by the kernel sources, so a
 change to a module that another kernel inlines (ekf/conversion.py into the sample loop) can
 never leave stale machine code behind (numba itself checks only a function's own file)."""
 from __future__ import annotations
@@ -10,7 +10,7 @@ from pathlib import Path
 import numba
 import pytest
 
-from gateway import kernel_cache as kc
+from gateway.contract import kernel_cache as kc
 
 
 def _tree(tmp_path: Path) -> Path:

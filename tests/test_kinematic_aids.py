@@ -14,7 +14,7 @@ import pytest
 from ekf import kernels as kn
 from ekf.filter import KambaraEKF
 from ekf.quat import quat_from_euler
-from gateway.config import load_config
+from gateway.contract.config import load_config
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench import score_broad  # noqa: E402

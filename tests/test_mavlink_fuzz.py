@@ -12,11 +12,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from conftest import free_port
-from gateway.config import load_config
-from gateway.mavlink import mavlink as mav
-from gateway.mavlink.bridge import Bridge
-from gateway.mavlink.gcs import BridgeHarness, GroundStation
-from gateway.mavlink.params import DEFS, INT_LIMITS, Params, get_key, key_range
+from gateway.contract.config import load_config
+from gateway.services.mavlink import mavlink as mav
+from gateway.services.mavlink.bridge import Bridge
+from tools.ground_station import BridgeHarness, GroundStation
+from gateway.services.mavlink.params import DEFS, INT_LIMITS, Params, get_key, key_range
 
 UDP = socket.SOCK_DGRAM
 MESSAGE_CLASSES = sorted({c for c in mav.mavlink_map.values()}, key=lambda c: c.id)

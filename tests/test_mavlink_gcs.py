@@ -13,18 +13,18 @@ import numpy as np
 import pytest
 
 from conftest import free_port
-from gateway.mavlink import mavlink as mav
-from gateway.mavlink.commands import CAPABILITIES
-from gateway.mavlink.gcs import BridgeHarness, GroundStation
-from gateway.mavlink.messages import GcsLink, ParamChange
-from gateway.schema import DriverHealth, VehicleState
+from gateway.services.mavlink import mavlink as mav
+from gateway.services.mavlink.commands import CAPABILITIES
+from tools.ground_station import BridgeHarness, GroundStation
+from gateway.contract.service_kinds import GcsLink, ParamChange
+from gateway.contract.schema import DriverHealth, VehicleState
 
 UDP = socket.SOCK_DGRAM
 
 
 @pytest.fixture(scope="module")
 def h(tmp_path_factory):
-    from gateway.config import load_config
+    from gateway.contract.config import load_config
     ports = {"udpin": free_port(UDP), "tcpin": free_port(), "udpout": free_port(UDP)}
     listener = GroundStation(f"udpin:127.0.0.1:{ports['udpout']}")  # the udpout endpoint's GCS
     harness = BridgeHarness(load_config(), endpoints=[f"udpin:127.0.0.1:{ports['udpin']}",
@@ -69,7 +69,7 @@ def expected_hz(cfg) -> dict[str, float]:
 
 
 def test_default_rates_are_ardusubs():
-    from gateway.config import load_config
+    from gateway.contract.config import load_config
     m = load_config().mavlink
     # ArduSub's SR0_* defaults (libraries/GCS_MAVLink/GCS_MAVLink_Parameters.cpp)
     assert (m.raw_sensors_rate_hz, m.extended_status_rate_hz, m.position_rate_hz, m.attitude_rate_hz,
@@ -277,7 +277,7 @@ def test_statustext_on_sensor_loss_mode_change_and_reset(h, gcs):
         h.source.last_reset_reason = "innovation divergence"
         h.source.resets += 1
         assert until("Estimator reset: innovation divergence", 2.5) is not None
-        from gateway.supervisor import ServiceEvent
+        from gateway.contract.service_kinds import ServiceEvent
         h.bus.publish(ServiceEvent(time.time(), mav.MAV_SEVERITY_ERROR, "tcm2", "exited", "tcm2 exited (1), restart 1"))
         ev = until("tcm2 exited (1), restart 1", 2.0)                 # supervisor events forwarded
         assert ev is not None and ev.severity == mav.MAV_SEVERITY_ERROR
@@ -324,7 +324,7 @@ def test_attitude_matches_the_state_on_zenoh(h, gcs):
 # ----------------------------------------------------------------------------- own harnesses
 
 def test_gcs_that_goes_away_and_comes_back_is_served_again(tmp_path):
-    from gateway.config import load_config
+    from gateway.contract.config import load_config
     port_in, port_out, port_tcp = free_port(UDP), free_port(UDP), free_port()
     tcp_gcs = GroundStation(f"tcpin:127.0.0.1:{port_tcp}")
     with BridgeHarness(load_config(), endpoints=[f"udpin:127.0.0.1:{port_in}", f"udpout:127.0.0.1:{port_out}",
@@ -368,7 +368,7 @@ def test_gcs_that_goes_away_and_comes_back_is_served_again(tmp_path):
 
 
 def test_serial_endpoint_over_a_pty(tmp_path):
-    from gateway.config import load_config
+    from gateway.contract.config import load_config
     master, slave = os.openpty()
     name = os.ttyname(slave)
     with BridgeHarness(load_config(), endpoints=[f"serial:{name}:115200"], workdir=tmp_path,
@@ -399,12 +399,12 @@ def test_serial_endpoint_over_a_pty(tmp_path):
 
 
 def test_tlog_of_the_gcs_link(tmp_path):
-    from gateway.config import load_config
+    from gateway.contract.config import load_config
     from pymavlink import mavutil
     port = free_port(UDP)
     tlog = tmp_path / "gcs.tlog"
     with BridgeHarness(load_config(), endpoints=[f"udpin:127.0.0.1:{port}"], workdir=tmp_path,
-                       zenoh_port=free_port(), tlog=tlog) as h:
+                       zenoh_port=free_port(), tlog=tlog):
         g = GroundStation(f"udpout:127.0.0.1:{port}")
         assert g.wait("ATTITUDE", 3.0) is not None
         assert g.command(mav.MAV_CMD_REQUEST_MESSAGE, 148).result == 0

@@ -14,8 +14,8 @@ pexpect = pytest.importorskip("pexpect")
 pytest.importorskip("MAVProxy")
 
 from conftest import free_port  # noqa: E402
-from gateway.config import load_config  # noqa: E402
-from gateway.mavlink.gcs import BridgeHarness  # noqa: E402
+from gateway.contract.config import load_config  # noqa: E402
+from tools.ground_station import BridgeHarness  # noqa: E402
 
 FALSE_ALARMS = ("fence breach", "Arming checks disabled", "Failed to set SR0_EXTRA1")
 

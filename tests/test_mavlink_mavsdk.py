@@ -15,11 +15,11 @@ import pytest
 mavsdk = pytest.importorskip("mavsdk")
 
 from conftest import free_port  # noqa: E402
-from gateway.config import load_config  # noqa: E402
-from gateway.mavlink.bridge import Bridge  # noqa: E402
-from gateway.mavlink.gcs import BridgeHarness  # noqa: E402
-from gateway.mavlink.messages import ParamChange  # noqa: E402
-from gateway.schema import VehicleState  # noqa: E402
+from gateway.contract.config import load_config  # noqa: E402
+from gateway.services.mavlink.bridge import Bridge  # noqa: E402
+from tools.ground_station import BridgeHarness  # noqa: E402
+from gateway.contract.service_kinds import ParamChange  # noqa: E402
+from gateway.contract.schema import VehicleState  # noqa: E402
 
 MAVSDK_SYSID = 245   # MAVSDK's default ground-station system id
 

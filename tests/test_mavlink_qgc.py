@@ -21,9 +21,9 @@ import numpy as np
 import pytest
 
 from conftest import free_port
-from gateway.config import load_config
-from gateway.mavlink import mavlink as mav
-from gateway.mavlink.gcs import BridgeHarness, GroundStation
+from gateway.contract.config import load_config
+from gateway.services.mavlink import mavlink as mav
+from tools.ground_station import BridgeHarness, GroundStation
 
 UDP = socket.SOCK_DGRAM
 QGC_SYSID, QGC_COMPID = 255, 190
@@ -150,7 +150,7 @@ def test_qgc_connect_sequence_is_answered_and_its_ardusub_pages_find_their_param
 def test_an_uncalibrated_unit_is_reported_as_one():
     """The nominal file's calibration is all zero: QGC's Sensors page then asks for calibration,
     which is the truth; no battery given, its Power page asks for the pack."""
-    from gateway.mavlink.params import Params
+    from gateway.services.mavlink.params import Params
     cfg = load_config()
     cfg = cfg.replace(mavlink=dataclasses.replace(cfg.mavlink, params_file=""))
     p = Params(cfg)

@@ -7,9 +7,9 @@ import time
 import pytest
 
 from conftest import free_port
-from gateway.config import load_config
-from gateway.mavlink import mavlink as mav
-from gateway.mavlink.gcs import BridgeHarness, GroundStation
+from gateway.contract.config import load_config
+from gateway.services.mavlink import mavlink as mav
+from tools.ground_station import BridgeHarness, GroundStation
 
 UDP = socket.SOCK_DGRAM
 KEY = bytes(range(100, 132))

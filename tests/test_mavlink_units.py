@@ -9,14 +9,14 @@ import tomllib
 import numpy as np
 import pytest
 
-from gateway.config import ConfigError, load_config
-from gateway.mavlink import mavlink as mav
-from gateway.mavlink.commands import CAPABILITIES, Protocol
-from gateway.mavlink.links import EndpointError, parse_endpoint
-from gateway.mavlink.params import DEFS, Params, get_key, key_range, with_key
-from gateway.mavlink.signing import Security, load_key
-from gateway.mavlink.telemetry import SPECS, Scheduler, Telemetry, ned_to_lat_lon
-from gateway.mavlink.world import World
+from gateway.contract.config import ConfigError, load_config
+from gateway.services.mavlink import mavlink as mav
+from gateway.services.mavlink.commands import CAPABILITIES, Protocol
+from gateway.services.mavlink.links import EndpointError, parse_endpoint
+from gateway.services.mavlink.params import DEFS, Params, get_key, key_range, with_key
+from gateway.services.mavlink.signing import Security, load_key
+from gateway.services.mavlink.telemetry import SPECS, Scheduler, Telemetry, ned_to_lat_lon
+from gateway.services.mavlink.world import World
 from tools.state_source import StateSource, Trajectory
 
 
@@ -281,7 +281,7 @@ def test_ftp_open_is_nak_file_not_found_and_reset_is_ack(tmp_path):
 
 def test_a_non_finite_number_on_the_bus_is_refused_at_decode():
     # Python's json reads NaN/Infinity; a NaN state must not reach the bridge's builders.
-    from gateway.schema import SchemaError, VehicleState
+    from gateway.contract.schema import SchemaError, VehicleState
     st = StateSource(load_config(), bus=None, trajectory=Trajectory()).state(1.0)
     good = st.to_bytes()
     assert VehicleState.from_bytes(good).euler_deg == pytest.approx(st.euler_deg)
@@ -296,8 +296,8 @@ def test_a_malformed_state_is_counted_and_the_bridge_keeps_serving(tmp_path):
     # upstream) must still not raise out of the bridge's loop (a crash per state).
     import json
 
-    from gateway.mavlink.bridge import Bridge
-    from gateway.schema import SchemaError, VehicleState
+    from gateway.services.mavlink.bridge import Bridge
+    from gateway.contract.schema import SchemaError, VehicleState
     cfg = _cfg(tmp_path, endpoints=(), tlog_file="")
     d = StateSource(cfg, bus=None, trajectory=Trajectory()).state(1.0).to_dict()
     d["euler_deg"] = [0.0, 0.0]
@@ -314,8 +314,8 @@ def test_a_malformed_state_is_counted_and_the_bridge_keeps_serving(tmp_path):
 
 
 def test_an_input_with_fields_of_the_wrong_type_is_counted_not_fatal(tmp_path):
-    from gateway.mavlink.bridge import Bridge
-    from gateway.supervisor import ServiceEvent
+    from gateway.services.mavlink.bridge import Bridge
+    from gateway.contract.service_kinds import ServiceEvent
     cfg = _cfg(tmp_path, endpoints=(), tlog_file="")
     b = Bridge(cfg)
     sent = []
@@ -335,7 +335,7 @@ def test_depth_is_the_same_in_every_message_within_the_transducer_lever_arm(tmp_
     # must give the transducer's depth as fused (depth_m), GLOBAL_POSITION_INT and VFR_HUD the
     # centre of mass's: the two differ by exactly (R r_d)_z.
     from ekf.quat import quat_to_rot
-    from gateway.schema import DepthSample
+    from gateway.contract.schema import DepthSample
     cfg = _cfg(tmp_path)
     w = World(cfg)
     tel = Telemetry(cfg, w, boot_s=0.0)

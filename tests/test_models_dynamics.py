@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from drivers.icd import G
+from gateway.contract.icd import G
 from ekf.dynamics import VehicleModel
 from ekf.quat import quat_exp, quat_mult
 from ekf.state import IQ, IR, IT, IV, IW, NX, make_state

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from drivers.icd import G
+from gateway.contract.icd import G
 from ekf.dynamics import VehicleModel
 from ekf.quat import euler_from_quat, quat_from_euler, quat_mult, quat_to_rot, rot_to_quat
 from ekf.kernels import gauge_posterior, log_ndtr

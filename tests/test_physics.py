@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 
-from drivers.icd import G
+from gateway.contract.icd import G
 from ekf.dynamics import VehicleModel
 from ekf.quat import euler_from_quat, quat_from_euler
 from ekf.sensors import SensorModels

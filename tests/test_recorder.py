@@ -14,8 +14,8 @@ from pathlib import Path
 
 from mcap.reader import make_reader
 
-from gateway.recorder import McapRecorder, read_mcap
-from gateway.schema import DriverHealth, MotionPakSample, VehicleState, json_schema
+from gateway.services.recorder import McapRecorder, read_mcap
+from gateway.contract.schema import DriverHealth, MotionPakSample, VehicleState, json_schema
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -101,8 +101,8 @@ def test_killed_recorder_loses_at_most_flush_s(tmp_path):
     # up to within flush_s (0.5 s nominal) + a margin of the kill.
     script = textwrap.dedent(f"""
         import time, json
-        from gateway.config import load_config
-        from gateway.recorder import McapRecorder
+        from gateway.contract.config import load_config
+        from gateway.services.recorder import McapRecorder
         rec = McapRecorder({str(tmp_path)!r}, load_config().recorder).start()
         print("ready", flush=True)
         while True:
@@ -144,7 +144,7 @@ def test_a_writer_that_fails_is_counted_and_ends_the_recording(cfg, tmp_path):
     import errno
     import threading
 
-    from gateway import recorder as recorder_mod
+    from gateway.services import recorder as recorder_mod
 
     def no_space(self):
         raise OSError(errno.EIO, "Input/output error")

@@ -22,10 +22,10 @@ import numpy as np
 import pytest
 from can.io.canutils import CanutilsLogReader
 
-from drivers import icd
+from gateway.contract import icd
 from drivers.can_decoder import CanDecoder, struct_layout
 from drivers.tcm2 import Tcm2Parser
-from gateway.config import load_config
+from gateway.contract.config import load_config
 from tools import captures, replay
 
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"

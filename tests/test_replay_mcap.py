@@ -5,7 +5,7 @@ import csv
 import numpy as np
 
 from conftest import FIXTURES
-from gateway.recorder import McapRecorder
+from gateway.services.recorder import McapRecorder
 from tools.replay import Replay, replay_files, replay_mcap
 from tools.captures import read_can_log, read_serial_log
 from gateway.cli import main

@@ -4,7 +4,6 @@ router; without them it gets no session, or a session with nothing in it."""
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import subprocess
 import sys
@@ -14,10 +13,10 @@ from pathlib import Path
 
 import pytest
 
-from gateway.bus import Bus
-from gateway.config import ConfigError, load_config
-from gateway.router import open_router, tether_extra
-from gateway.schema import VehicleState
+from gateway.contract.bus import Bus
+from gateway.contract.config import ConfigError, load_config
+from gateway.services.router import open_router, tether_extra
+from gateway.contract.schema import VehicleState
 from conftest import free_port
 
 REPO = Path(__file__).resolve().parents[1]

@@ -19,8 +19,8 @@ from drivers.can_decoder import CanDecoder, decode_capture, decode_capture_array
 from drivers.tcm2 import Tcm2Parser
 from ekf import sample_loop as sl
 from ekf.estimator import Estimator, StateRows
-from gateway.config import load_config
-from gateway.schema import Tcm2Sample
+from gateway.contract.config import load_config
+from gateway.contract.schema import Tcm2Sample
 from tools.captures import read_capture
 
 

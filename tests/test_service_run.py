@@ -11,9 +11,9 @@ import time
 from pathlib import Path
 
 from conftest import free_port
-from gateway.bus import Bus
-from gateway.config import load_config
-from gateway.schema import MotionPakSample, Tcm2Sample
+from gateway.contract.bus import Bus
+from gateway.contract.config import load_config
+from gateway.contract.schema import MotionPakSample, Tcm2Sample
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -48,7 +48,7 @@ def test_authenticated_hub_json_logs_and_sigint(tmp_path):
                              "--without", "bridge", "--log-format", "json"],
                             cwd=REPO, stderr=subprocess.PIPE, text=True, process_group=0)
     try:
-        from gateway.router import tether_extra
+        from gateway.services.router import tether_extra
         surface = load_config(tmp_path / "surface.toml")
         bus = None
         for _ in range(40):

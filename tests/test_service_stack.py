@@ -17,7 +17,6 @@ import socket
 import subprocess
 import sys
 import textwrap
-import threading
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -27,11 +26,11 @@ from mcap.reader import make_reader
 from pymavlink import mavutil
 
 from conftest import free_port
-from gateway.bus import Bus
-from gateway.mavlink.messages import GcsLink
-from gateway.recorder import read_mcap
-from gateway.schema import VehicleState
-from gateway.supervisor import ServiceEvent, ServiceHealth
+from gateway.contract.bus import Bus
+from gateway.contract.service_kinds import GcsLink
+from gateway.services.recorder import read_mcap
+from gateway.contract.schema import VehicleState
+from gateway.contract.service_kinds import ServiceEvent, ServiceHealth
 
 REPO = Path(__file__).resolve().parents[1]
 P = "kambara/kambara"
@@ -43,8 +42,8 @@ RATES = {"sensors/motionpak": 100.0, "sensors/depth": 20.0, "sensors/thrust": 20
 
 SUBSCRIBER = textwrap.dedent("""
     import json, sys, time, zenoh
-    from gateway.config import load_config
-    from gateway.bus import Bus
+    from gateway.contract.config import load_config
+    from gateway.contract.bus import Bus
     cfg = load_config()
     bus = Bus.open(cfg.zenoh, mode="client", connect=[sys.argv[1]], listen=[])
     seen = {}
@@ -78,7 +77,7 @@ def test_whole_stack_in_sim(tmp_path):
     gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{mport}", source_system=255, source_component=190)
     router, pids = None, set()
     try:
-        from gateway.config import load_config
+        from gateway.contract.config import load_config
         cfg = load_config()
         bus = _wait(lambda: _try_open(cfg, zenoh_ep), 20)
         assert bus, "the stack's Zenoh endpoint never came up"

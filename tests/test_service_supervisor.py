@@ -13,9 +13,10 @@ from pathlib import Path
 
 import pytest
 
-from gateway.bus import Bus
-from gateway.schema import DriverHealth
-from gateway.supervisor import Component, ServiceEvent, ServiceHealth, Supervisor
+from gateway.contract.bus import Bus
+from gateway.contract.schema import DriverHealth
+from gateway.contract.service_kinds import ServiceEvent, ServiceHealth
+from gateway.services.supervisor import Component, Supervisor
 
 TESTS = Path(__file__).resolve().parent
 
@@ -31,7 +32,7 @@ def hub(cfg):
 
 def _supervisor(cfg, hub, comps, **svc):
     bus, ep = hub
-    from gateway.config import load_raw
+    from gateway.contract.config import load_raw
     service = dataclasses.replace(cfg.service, **svc)
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")]))
     return Supervisor(comps, config_tables=load_raw(cfg.source), config_source=cfg.source,

@@ -13,12 +13,12 @@ from pathlib import Path
 import pytest
 
 from conftest import free_port
-from gateway.config import load_config
-from gateway.bus import Bus
-from gateway.mavlink.messages import GcsLink
-from gateway.schema import DriverHealth, EstimatorHealth, MotionPakSample
-from gateway.supervisor import ServiceEvent, ServiceHealth
-from gateway.surface import StatusModel
+from gateway.contract.config import load_config
+from gateway.contract.bus import Bus
+from gateway.contract.service_kinds import GcsLink
+from gateway.contract.schema import DriverHealth, EstimatorHealth, MotionPakSample
+from gateway.contract.service_kinds import ServiceEvent, ServiceHealth
+from gateway.services.surface import StatusModel
 
 REPO = Path(__file__).resolve().parents[1]
 P = "kambara/kambara"
@@ -95,8 +95,8 @@ def test_status_says_only_what_a_pilot_can_act_on():
 def test_the_bridge_is_announced_once():
     import dataclasses
 
-    from gateway.config import load_config
-    from gateway.mavlink.bridge import Bridge
+    from gateway.contract.config import load_config
+    from gateway.services.mavlink.bridge import Bridge
     ep = f"tcp/127.0.0.1:{free_port()}"
     c = load_config()
     c = c.replace(mavlink=dataclasses.replace(c.mavlink, endpoints=(), params_file=""))
@@ -176,7 +176,7 @@ def test_status_command_shows_rates_and_counters(publisher):
 
 
 def test_record_command_writes_what_it_receives(publisher, tmp_path):
-    from gateway.recorder import read_mcap
+    from gateway.services.recorder import read_mcap
     ep, sent = publisher
     r = _kambara("record", "--out", str(tmp_path), "--connect", ep, "--duration", "2")
     assert r.returncode == 0, r.stderr

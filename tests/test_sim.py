@@ -10,7 +10,7 @@ import math
 import numpy as np
 import pytest
 
-from drivers import icd
+from gateway.contract import icd
 from ekf.quat import euler_from_quat, quat_from_euler
 from ekf.sensors import SensorModels
 from ekf.state import make_state
@@ -265,7 +265,7 @@ def test_tcm2_module_heading_tilt_and_range(cfg):
 
 @pytest.fixture(scope="module")
 def faulty_run(tmp_path_factory):
-    from gateway.config import load_config
+    from gateway.contract.config import load_config
     from tools.faults import Fault
     d = tmp_path_factory.mktemp("faults")
     # the scenario's plan and a magnet put beside the TCM2 (not in the scenario: a test of its own)
@@ -312,7 +312,7 @@ def test_can_counts_match_can_log(faulty_run, cfg):
     thr = by_id[icd.THRUST_CMD]
     assert sum(1 for m in thr if not m.data[7] & icd.FLAG_ENABLED) == c["thrust"]["commands_disabled_delivered"] > 0
     # conversions with no MotionPak frame at all show up as seq gaps (the restart resets seq)
-    seqs, gaps, prev = [], 0, None
+    gaps, prev = 0, None
     boot_t = boots[1].timestamp
     for m in msgs:
         if m.arbitration_id in (icd.MP_GYRO, icd.MP_ACCEL, icd.MP_AUX):

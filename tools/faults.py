@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
-from drivers import icd
+from gateway.contract import icd
 
 KINDS = ("can_drop", "can_reorder", "adc_restart", "ref_fault", "clipping", "serial_corrupt",
          "tcm2_silent", "mag_disturbance", "magnet", "depth_spike", "thrusters_disabled")

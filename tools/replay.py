@@ -18,7 +18,7 @@ stops the replay with the file and line named (tools.captures.CaptureError), onc
 before it are written (a bad serial line: up to the last good one, CAN frames after it left
 out). Frames and words that are in the format but corrupt (checksum, DLC, lost conversions,
 out-of-range values) are counted by the decoders and the estimator; decoded samples outside
-the vehicle's physical limits (gateway/validation.py, as the live service) are refused and
+the vehicle's physical limits (gateway/services/validation.py, as the live service) are refused and
 counted (``rejected_samples``); all of it in the summary (printed, and written as JSON with
 --summary).
 """
@@ -40,11 +40,11 @@ from typing import Callable, Iterable, Iterator
 import numba
 import numpy as np
 
-import gateway.kernel_cache  # noqa: F401  (before any kernel: numba's cache keyed by every kernel source)
+import gateway.contract.kernel_cache  # noqa: F401  (before any kernel: numba's cache keyed by every kernel source)
 from ekf.estimator import STATE_COLUMNS, Estimator, StateRows
 from ekf.sample_loop import K_DEPTH, K_IMU, K_THRUST, R_KIND, R_V, rows_from_decoder
-from gateway.config import Config, load_config
-from gateway.validation import Limits, implausible, stale_or_future
+from gateway.contract.config import Config, load_config
+from gateway.services.validation import Limits, implausible, stale_or_future
 
 ROW_FORMAT = ",".join(["%.6f"] + ["%.6f"] * 3 + ["%.8f"] * 4 + ["%.4f"] * 3 + ["%.5f"] * 3 + ["%.6f"] * 3
                       + ["%.3f"] + ["%.5f"] * 3 + ["%.4f"] * 3 + ["%.5f"] * 3)
@@ -84,7 +84,7 @@ class Replay:
         self._queue: list = []
 
     def plausible(self, samples) -> list:
-        """The samples within the vehicle's limits (gateway/validation.py); the rest counted."""
+        """The samples within the vehicle's limits (gateway/services/validation.py); the rest counted."""
         lim = self.limits
         out = []
         for s in samples:
@@ -456,8 +456,8 @@ def replay_mcap(cfg: Config, mcap_path, out_path=None, *, on_finish: Callable[["
     (with ``cfg``, which may differ from the configuration the vehicle ran): the same
     Estimator the service runs, fed in recorded (arrival) order through its reorder buffer.
     """
-    from gateway.recorder import read_mcap
-    from gateway.schema import DepthSample, MotionPakSample, Tcm2Sample, ThrustSample
+    from gateway.services.recorder import read_mcap
+    from gateway.contract.schema import DepthSample, MotionPakSample, Tcm2Sample, ThrustSample
     if not Path(mcap_path).exists():
         raise FileNotFoundError(f"recording not found: {mcap_path}")
     out = StateCsv(out_path)
@@ -531,7 +531,7 @@ def add_arguments(p) -> None:
                    help="stop at the first bad capture line (default: count it, skip it, go on)")
     p.add_argument("--compass-out", default=None,
                    help="also write the compass calibration this dive learned, as a config overlay "
-                        "for the next one (tools/calibration/compass.py)")
+                        "for the next one (gateway/services/compass_keep.py)")
 
 
 def run(args) -> int:
@@ -564,7 +564,7 @@ def run(args) -> int:
 
 def _write_compass(cfg: Config, rep: "Replay", extends: str, path: str) -> int:
     """--compass-out: the learned hard/soft iron as an overlay, or why this dive cannot say."""
-    from tools.calibration import compass
+    from gateway.services import compass_keep as compass
     try:
         fit = compass.learned(cfg, rep.est.ekf, rep.est.counts.fused.get("magnetometer", 0))
     except compass.CompassCalError as e:

@@ -1,6 +1,6 @@
 """A simulated estimator on Zenoh: a smooth, self-consistent trajectory as VehicleState.
 
-Stands in for the estimator (gateway.estimator_service) in the MAVLink bridge's tests, bench and
+Stands in for the estimator (gateway.services.estimator_service) in the MAVLink bridge's tests, bench and
 ``kambara bridge --fake-state``: the same kinds on the same keys (``state`` at ``rate_hz``,
 ``estimator/health`` at 1 Hz) and, with ``samples=True``, consistent MotionPak / depth / TCM2 /
 thrust samples and DriverHealth, so that every MAVLink message has its source.
@@ -28,8 +28,8 @@ import numpy as np
 
 from ekf.quat import quat_from_euler, quat_to_rot
 from tools.emulators.background import BackgroundThread
-from gateway.config import Config
-from gateway.schema import (DepthSample, DriverHealth, EstimatorHealth, MotionPakSample, Tcm2Sample,
+from gateway.contract.config import Config
+from gateway.contract.schema import (DepthSample, DriverHealth, EstimatorHealth, MotionPakSample, Tcm2Sample,
                             ThrustSample, VehicleState)
 
 log = logging.getLogger(__name__)
@@ -166,8 +166,8 @@ class StateSource(BackgroundThread):
 
 
 def main(argv: list[str] | None = None) -> int:
-    from gateway.bus import Bus
-    from gateway.config import load_config
+    from gateway.contract.bus import Bus
+    from gateway.contract.config import load_config
 
     ap = argparse.ArgumentParser(description="publish a simulated vehicle state on Zenoh")
     ap.add_argument("--config", default=None)

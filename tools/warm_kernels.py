@@ -5,7 +5,7 @@ gateway start, so that no service process compiles while it should be serving da
 
 The kernels (drivers/can_kernel.py, drivers/capture_kernel.py, ekf/kernels.py,
 ekf/conversion.py, ekf/sample_loop.py and the replay's CSV kernel) are cached by numba in
-``__pycache__/numba-<hash of their sources>`` (gateway/kernel_cache.py: a kernel inlines the
+``__pycache__/numba-<hash of their sources>`` (gateway/contract/kernel_cache.py: a kernel inlines the
 others, so a change to any of them starts a fresh cache). In a fresh clone nothing is
 cached: the first use compiles for about a minute on this 2-core machine, and a service
 process doing that at start-up misses its first seconds of data (the drivers' start-up test
@@ -25,7 +25,7 @@ FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "faults_20s"
 def main() -> int:
     t0 = time.perf_counter()
     logging.disable(logging.WARNING)     # the fixture's injected faults are expected
-    from gateway.config import load_config
+    from gateway.contract.config import load_config
     from tools.replay import Replay, replay_files
     cfg = load_config()
     if (FIXTURE / "can.log").is_file():

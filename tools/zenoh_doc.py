@@ -1,10 +1,10 @@
-"""The field tables of docs/zenoh.md, generated from gateway/schema.py (the source).
+"""The field tables of docs/zenoh.md, generated from gateway/contract/schema.py (the source).
 
     python -m tools.zenoh_doc            # print the generated section
     python -m tools.zenoh_doc --write    # replace it in docs/zenoh.md
 
 Each kind's fields come from its dataclass (type from the JSON Schema of
-:func:`gateway.schema.json_schema`, description from the comment on the field's line).
+:func:`gateway.contract.schema.json_schema`, description from the comment on the field's line).
 """
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ import re
 import sys
 from pathlib import Path
 
-from gateway.schema import KINDS, Message, json_schema
+from gateway.contract.schema import KINDS, Message, json_schema
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "zenoh.md"
 BEGIN, END = "<!-- fields:begin (python -m tools.zenoh_doc --write) -->", "<!-- fields:end -->"
@@ -68,12 +68,7 @@ def table(cls: type[Message]) -> str:
 
 
 def section() -> str:
-    # Import the modules that register kinds of their own, so their tables are included too.
-    for mod in ("gateway.mavlink.messages", "gateway.supervisor"):
-        try:
-            __import__(mod)
-        except Exception:
-            pass
+    import gateway.contract.service_kinds  # noqa: F401  (registers the services' kinds)
     return "\n\n".join(table(k) for k in KINDS.values())
 
 

@@ -2,7 +2,7 @@
 
 Pure (no I/O): frames in (``can.Message`` with its receive ``timestamp``), samples out, so
 the live runner, the replay and the calibration tool all decode the same way. Frames are
-decoded through the project's DBC (drivers.icd.database()): its layout is turned into a
+decoded through the project's DBC (gateway.contract.icd.database()): its layout is turned into a
 ``struct`` format at start-up (:func:`struct_layout`; cantools' own decode for a frame whose
 layout is not plain, or with ``frame_decoder="cantools"``), then handed by id to
 :mod:`drivers.motionpak`, :mod:`drivers.depth` and :mod:`drivers.thrust`; the ADC1
@@ -29,13 +29,13 @@ import struct
 import can
 import cantools
 
-from drivers import icd
+from gateway.contract import icd
 from drivers.base import Counters
 from reference_decoders.depth import DepthDecoder
 from reference_decoders.motionpak import MotionPakAssembler
 from reference_decoders.thrust import ThrustDecoder
-from gateway.config import Config
-from gateway.schema import Message
+from gateway.contract.config import Config
+from gateway.contract.schema import Message
 
 NMT_NAMES = {icd.NMT_BOOT_UP: "boot_up", icd.NMT_OPERATIONAL: "operational",
              icd.NMT_PRE_OPERATIONAL: "pre_operational"}

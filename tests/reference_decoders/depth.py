@@ -1,7 +1,7 @@
 """Depth transducer (DEPTH frame, ADC1 ch8 pressure, ch9 excitation): ratiometric gauge
 pressure -> depth of the transducer below the surface zero. Pure: frames in, samples out.
 
-    p = 5 bar * (V_p * 5.0 / (2 * V_exc) - 0.5) / 4.0        (ICD section 1, drivers.icd)
+    p = 5 bar * (V_p * 5.0 / (2 * V_exc) - 0.5) / 4.0        (ICD section 1, gateway.contract.icd)
     depth_m = p / (rho g) - zero - b_d                      (MODELS.md 3: depth after the surface zero)
 
 Decided here (the ICD says only "the surface reading captured at start"):
@@ -23,13 +23,12 @@ Decided here (the ICD says only "the surface reading captured at start"):
 """
 from __future__ import annotations
 
-import math
 
-from drivers import icd
+from gateway.contract import icd
 from drivers.base import Counters
 from reference_decoders.motionpak import seq_advance
-from gateway.config import Config
-from gateway.schema import DepthSample
+from gateway.contract.config import Config
+from gateway.contract.schema import DepthSample
 
 
 class DepthDecoder:

@@ -38,10 +38,10 @@ from collections import OrderedDict
 
 import numpy as np
 
-from drivers import icd
+from gateway.contract import icd
 from drivers.base import Counters
-from gateway.config import Config
-from gateway.schema import MotionPakSample
+from gateway.contract.config import Config
+from gateway.contract.schema import MotionPakSample
 
 GYRO, ACCEL, AUX = 0, 1, 2
 FRAME_KIND = {icd.MP_GYRO: GYRO, icd.MP_ACCEL: ACCEL, icd.MP_AUX: AUX}
@@ -103,7 +103,7 @@ class ImuCalibration:
 
 
 def _rail(count: int) -> bool:
-    """At full scale: +/-32767 or -32768 (drivers.icd.at_full_scale, for one int)."""
+    """At full scale: +/-32767 or -32768 (gateway.contract.icd.at_full_scale, for one int)."""
     return count >= icd.COUNT_MAX or count <= -icd.COUNT_MAX
 
 
@@ -132,7 +132,7 @@ class MotionPakAssembler:
         # How many conversions back a frame may still belong to (reordering within the timeout).
         self.window = max(2, math.ceil(self.timeout_s / self.period_s) + 1)
         self.cal = ImuCalibration(cfg, apply_calibration)
-        # The nominal transfers of drivers.icd are linear (affine for temperature): their
+        # The nominal transfers of gateway.contract.icd are linear (affine for temperature): their
         # slopes once here, so a conversion costs a few multiplications.
         self._k_gyro = float(icd.gyro_counts_to_rad_s(1, cfg.icd))
         self._k_accel = float(icd.accel_counts_to_m_s2(1, cfg.icd))

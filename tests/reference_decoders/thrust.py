@@ -1,5 +1,5 @@
 """THRUST_CMD -> the five thruster forces through the static thrust model (ICD section 1,
-drivers.icd.thrust_from_demand). Pure: frames in, samples out.
+gateway.contract.icd.thrust_from_demand). Pure: frames in, samples out.
 
 - Demands t1..t5 in percent, -100..100; a frame with any demand outside is rejected whole
   (``thrust_out_of_range``) and not published: half a command is not a command.
@@ -12,10 +12,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from drivers import icd
+from gateway.contract import icd
 from drivers.base import Counters
-from gateway.config import Config
-from gateway.schema import ThrustSample
+from gateway.contract.config import Config
+from gateway.contract.schema import ThrustSample
 
 
 class ThrustDecoder:

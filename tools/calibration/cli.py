@@ -13,8 +13,8 @@ import math
 import sys
 from pathlib import Path
 
-from gateway.cli import finite_float
-from gateway.config import load_config
+from gateway.contract.config import finite_float
+from gateway.contract.config import load_config
 from tools.calibration import lsq
 from tools.calibration.differentiator import METHODS
 from tools.calibration.inputs import InputError

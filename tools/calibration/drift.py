@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from drivers.icd import G
+from gateway.contract.icd import G
 from tools.calibration.kinematics import (E_Z, PlateMotion, attitude_error_rad, continuous_sign, euler_from_quats,
                                           qconj, qmul, resample_linear, rotation, to_world)
 

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gateway.config import Config
+from gateway.contract.config import Config
 from tools.calibration.kinematics import quats_from_euler
 
 POSE_COLUMNS = ("t", "x", "y", "z", "roll_deg", "pitch_deg", "yaw_deg")
@@ -129,7 +129,7 @@ def read_motionpak(path, cfg: Config, *, apply_config_calibration: bool = False,
     """
     from drivers.can_decoder import CanDecoder
     from tools.captures import CaptureError, read_can_log
-    from gateway.schema import MotionPakSample
+    from gateway.contract.schema import MotionPakSample
 
     path = Path(path)
     if not path.is_file():

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from drivers.icd import G
+from gateway.contract.icd import G
 from ekf.quat import quat_from_euler
 from tools.calibration.differentiator import Differentiator
 

@@ -15,23 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from gateway.config import Config, ConfigError, load_config
+from gateway.contract.config import Config, ConfigError, load_config, toml_array
 from tools.calibration.lsq import TriadFit
-
-
-def _num(x: float) -> str:
-    x = float(x)
-    if not math.isfinite(x):
-        raise ValueError(f"a fitted value is not finite: {x}")
-    s = f"{x:.10g}"
-    return s if any(c in s for c in ".eE") else s + ".0"
-
-
-def _toml_value(a) -> str:
-    a = np.asarray(a, dtype=float)
-    if a.ndim == 1:
-        return "[" + ", ".join(_num(v) for v in a) + "]"
-    return "[" + ", ".join(_toml_value(r) for r in a) + "]"
 
 
 def calibration_toml(accel: TriadFit, gyro: TriadFit, lever_arm_m, lever_fitted: bool, extends: str,
@@ -44,12 +29,12 @@ def calibration_toml(accel: TriadFit, gyro: TriadFit, lever_arm_m, lever_fitted:
         f"extends = {json.dumps(extends)}",
         "",
         "[calibration]",
-        f"accel_sensitivity = {_toml_value(accel.sensitivity)}",
-        f"accel_temp_coeff_m_s2_per_c = {_toml_value(accel.temp_coeff)}",
-        f"accel_bias_m_s2 = {_toml_value(accel.bias)}" + ("   # at 0 C" if accel.temp_fitted else ""),
-        f"gyro_sensitivity = {_toml_value(gyro.sensitivity)}",
-        f"gyro_temp_coeff_rad_s_per_c = {_toml_value(gyro.temp_coeff)}",
-        f"gyro_bias_rad_s = {_toml_value(gyro.bias)}" + ("   # at 0 C" if gyro.temp_fitted else ""),
+        f"accel_sensitivity = {toml_array(accel.sensitivity)}",
+        f"accel_temp_coeff_m_s2_per_c = {toml_array(accel.temp_coeff)}",
+        f"accel_bias_m_s2 = {toml_array(accel.bias)}" + ("   # at 0 C" if accel.temp_fitted else ""),
+        f"gyro_sensitivity = {toml_array(gyro.sensitivity)}",
+        f"gyro_temp_coeff_rad_s_per_c = {toml_array(gyro.temp_coeff)}",
+        f"gyro_bias_rad_s = {toml_array(gyro.bias)}" + ("   # at 0 C" if gyro.temp_fitted else ""),
     ]
     if lever_fitted:
         lines += [
@@ -57,7 +42,7 @@ def calibration_toml(accel: TriadFit, gyro: TriadFit, lever_arm_m, lever_fitted:
             "[sensors.motionpak]",
             "# Fitted on the rig: the MotionPak from the plate origin, plate frame. It is the vehicle's",
             "# r_a only if the plate origin was the centre of mass; otherwise drop this table.",
-            f"lever_arm_m = {_toml_value(lever_arm_m)}",
+            f"lever_arm_m = {toml_array(lever_arm_m)}",
         ]
     return "\n".join(lines) + "\n"
 

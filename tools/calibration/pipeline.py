@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from gateway.config import Config
+from gateway.contract.config import Config
 from tools.calibration import align, drift, lsq
 from tools.calibration.differentiator import Differentiator
 from tools.calibration.inputs import ImuStream, InputError, Poses, Tcm2Stream, read_motionpak, read_poses, read_tcm2

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from gateway.config import Config, load_config
+from gateway.contract.config import Config, load_config
 from tools.calibration import align
 from tools.calibration.differentiator import Differentiator
 from tools.calibration.inputs import read_motionpak, read_poses

@@ -1,6 +1,6 @@
 """ICD encoders: one ADC1 conversion -> its CAN frames, the motion controller's THRUST_CMD,
 the ADC1 heartbeat, and one TCM2 reading -> its output word. The frame layout comes from the
-DBC through cantools (drivers.icd.database()), the TCM2 word from drivers.icd; nothing here
+DBC through cantools (gateway.contract.icd.database()), the TCM2 word from gateway.contract.icd; nothing here
 knows a byte offset.
 
 Timestamps of the returned ``can.Message`` are *receive* times: the conversion's sample time
@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
-from drivers import icd
+from gateway.contract import icd
 
 FRAME_SPACING_S = 0.25e-3  # one classic frame with 8 data bytes on a 500 kbit/s bus (~125 bits + stuffing)
 CHANNEL = "can0"
@@ -30,7 +30,7 @@ _MP_SIGNALS = {
 
 @dataclass
 class AdcConversion:
-    """One simultaneous conversion of ADC1's ten channels (order: drivers.icd.ADC_CHANNELS)."""
+    """One simultaneous conversion of ADC1's ten channels (order: gateway.contract.icd.ADC_CHANNELS)."""
     t_s: float                  # sample time (s)
     seq: int                    # 0..255
     counts: np.ndarray          # 10 int16 counts

@@ -37,7 +37,7 @@ import tty
 from pathlib import Path
 from typing import Iterable
 
-from drivers import icd
+from gateway.contract import icd
 from tools.emulators.background import BackgroundThread
 from tools.emulators.frames import Tcm2Reading, tcm2_line
 

@@ -27,8 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers import icd
-from gateway.config import Config, load_config
+from gateway.contract import icd
+from gateway.contract.config import Config, load_config
 from tools.calibration.kinematics import euler_from_quats, quats_from_euler, to_body
 from tools.emulators.frames import AdcConversion, encode_conversion, encode_heartbeat, tcm2_end_of_line_s, tcm2_line
 from tools.sim.sensors import MotionPakAdc, Tcm2Module

@@ -17,9 +17,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from drivers import icd
+from gateway.contract import icd
 from ekf.quat import euler_from_quat, quat_to_rot
-from gateway.config import Config
+from gateway.contract.config import Config
 
 _ROWS = (0, 2, 3, 4, 5)  # X, Z, K, M, N of the 6-vector [X Y Z K M N]; the vehicle cannot sway
 

@@ -12,8 +12,8 @@ import sys
 import time
 from pathlib import Path
 
-from gateway.cli import finite_float
-from gateway.config import load_config
+from gateway.contract.config import finite_float
+from gateway.contract.config import load_config
 from tools.captures import can_log_line, serial_log_line, truth_row_text, TRUTH_COLUMNS
 from tools.faults import plan_from_json
 from tools.sim.run import T0_S, Simulation

@@ -24,8 +24,8 @@ from typing import Callable, Iterator
 
 import numpy as np
 
-from drivers import icd
-from gateway.config import Config, load_config
+from gateway.contract import icd
+from gateway.contract.config import Config, load_config
 from tools.emulators.frames import (FRAME_SPACING_S, encode_conversion, encode_heartbeat, encode_thrust,
                                     tcm2_end_of_line_s, tcm2_line)
 from tools.faults import KINDS, Fault, FaultInjector

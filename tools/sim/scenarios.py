@@ -27,7 +27,7 @@ import numpy as np
 
 from ekf.quat import quat_from_euler
 from ekf.state import make_state
-from gateway.config import Config
+from gateway.contract.config import Config
 from tools.faults import Fault
 from tools.sim.autopilot import SetPoint
 

@@ -8,7 +8,7 @@ of them this module adds what the models leave to a filter's noise:
 - slow bias drift per axis: a first-order Gauss-Markov process (sigma = bias instability,
   correlation time ``DRIFT_TAU_S``) plus a random walk (the configured density);
 - the ADC: nominal ICD transfer to volts, then 16-bit rounding and clipping at full scale
-  (drivers.icd.volts_to_counts), an excitation and a reference that are not exactly nominal;
+  (gateway.contract.icd.volts_to_counts), an excitation and a reference that are not exactly nominal;
 - depth: the transducer's own offset (the driver's surface zero removes it) and span, gauge
   pressure never below zero (the transducer out of the water reads zero), noise in metres;
 - TCM2, as the module does it: tilt from the direction of the specific force it feels at
@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivers import icd
+from gateway.contract import icd
 from ekf.quat import quat_to_rot
 from ekf.sensors import SensorModels
 from tools.emulators.frames import AdcConversion, Tcm2Reading

@@ -33,10 +33,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivers import icd
+from gateway.contract import icd
 from ekf.dynamics import VehicleModel
 from ekf.state import IT
-from gateway.config import Config
+from gateway.contract.config import Config
 
 MIN_RATE_HZ = 500.0
 REF_TEMP_C = 21.0           # the data sheet's bias temperature

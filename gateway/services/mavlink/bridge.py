@@ -21,14 +21,14 @@ import time
 from collections import Counter, deque
 from pathlib import Path
 
-from gateway.config import Config
-from gateway.schema import (DepthSample, DriverHealth, EstimatorHealth, MotionPakSample, Tcm2Sample,
+from gateway.contract.config import Config
+from gateway.contract.schema import (DepthSample, DriverHealth, EstimatorHealth, MotionPakSample, Tcm2Sample,
                             ThrustSample, VehicleState)
 
 from . import mavlink as mav
 from .commands import Protocol
 from .links import Link, make_links
-from .messages import GcsLink, ParamChange
+from gateway.contract.service_kinds import GcsLink, ParamChange, ServiceEvent
 from .params import ParamDef, Params
 from .signing import Security
 from .telemetry import GROUPS, Scheduler, Telemetry
@@ -36,12 +36,8 @@ from .world import World
 
 log = logging.getLogger(__name__)
 
-try:  # the supervisor's operator events (gateway/supervisor.py), forwarded as STATUSTEXT
-    from gateway.supervisor import ServiceEvent
-    EXTRA_KINDS: tuple = (ServiceEvent,)
-except ImportError:  # pragma: no cover - the bridge also runs without the service package
-    ServiceEvent = None
-    EXTRA_KINDS = ()
+# The supervisor's operator events (gateway/services/supervisor.py), forwarded as STATUSTEXT.
+EXTRA_KINDS: tuple = (ServiceEvent,)
 
 STATUSTEXT_PER_S = 5          # at most this many STATUSTEXT events a second; the rest are counted
 REPLY_TEXT_PER_S = 20         # ... and this many refusal explanations (a GCS fuzzing us gets no more)
@@ -354,7 +350,7 @@ class Bridge:
         elif isinstance(msg, DriverHealth):
             if msg.driver != "mavlink":
                 w.on_driver(msg, rx)
-        elif ServiceEvent is not None and isinstance(msg, ServiceEvent):
+        elif isinstance(msg, ServiceEvent):
             # The supervisor's events (component started, crashed, restarted) are written
             # for STATUSTEXT: MAV_SEVERITY and at most 50 characters.
             w.events.append((max(0, min(7, int(msg.severity))), msg.text))

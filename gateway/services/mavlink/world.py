@@ -21,8 +21,8 @@ import time
 from collections import deque
 from dataclasses import dataclass
 
-from gateway.config import Config
-from gateway.schema import (DepthSample, DriverHealth, EstimatorHealth, MotionPakSample, Tcm2Sample,
+from gateway.contract.config import Config
+from gateway.contract.schema import (DepthSample, DriverHealth, EstimatorHealth, MotionPakSample, Tcm2Sample,
                             ThrustSample, VehicleState)
 
 from . import mavlink as mav
@@ -34,7 +34,7 @@ ALIASES = {
     "depth": ("depth", "pressure"),
     "tcm2": ("tcm2", "compass", "heading", "mag", "tilt", "inclin", "euler"),
 }
-# DriverHealth is published at 1 Hz (gateway.schema): three missed reports mean the driver is gone.
+# DriverHealth is published at 1 Hz (gateway.contract.schema): three missed reports mean the driver is gone.
 HEALTH_PERIOD_S = 1.0
 HEALTH_STALE_S = 3 * HEALTH_PERIOD_S
 # A state stamped further ahead of the wall clock than this is a clock fault, not news.

@@ -34,8 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gateway.config import Config, _merge, write_text_atomic
-from tools.calibration.output import _num, _toml_value as _vec
+from gateway.contract.config import Config, _merge, toml_array, toml_number, write_text_atomic
 
 # Floors on the carried priors: the hard iron of a vehicle drifts (battery currents,
 # magnetised tools); 0.05 uT is 0.12 deg of heading here.
@@ -109,19 +108,19 @@ def compass_toml(fit: CompassFit, extends: str, by: str = "`kambara replay --com
     heading_deg = math.degrees(fit.hard_sd_ut / fit.horizontal_field_ut)
     return "\n".join([
         f"# Written by {by} ({when}): the residual hard and soft iron the",
-        "# filter learned in that dive, folded into the calibration (tools/calibration/compass.py).",
-        f"# Learned residual b_m = {_vec(fit.residual_hard_ut)} uT, sd {_vec(fit.sd_hard_ut)} uT;",
-        f"# soft iron E = {_vec(fit.residual_soft)}, sd {_vec(fit.sd_soft)}.",
+        "# filter learned in that dive, folded into the calibration (gateway/services/compass_keep.py).",
+        f"# Learned residual b_m = {toml_array(fit.residual_hard_ut)} uT, sd {toml_array(fit.sd_hard_ut)} uT;",
+        f"# soft iron E = {toml_array(fit.residual_soft)}, sd {toml_array(fit.sd_soft)}.",
         f"extends = {json.dumps(extends)}",
         "",
         "[calibration]",
-        f"mag_hard_iron_ut = {_vec(fit.hard_iron_ut)}",
-        f"mag_soft_iron = {_vec(fit.soft_iron)}",
+        f"mag_hard_iron_ut = {toml_array(fit.hard_iron_ut)}",
+        f"mag_soft_iron = {toml_array(fit.soft_iron)}",
         "",
         "[estimator]",
-        f"mag_bias_sd_ut = {_num(fit.hard_sd_ut)}      # was {_num(fit.prior_hard_sd_ut)}; "
+        f"mag_bias_sd_ut = {toml_number(fit.hard_sd_ut)}      # was {toml_number(fit.prior_hard_sd_ut)}; "
         f"about {heading_deg:.2f} deg of heading at {fit.horizontal_field_ut:.0f} uT horizontal",
-        f"mag_soft_iron_sd = {_num(fit.soft_sd)}   # was {_num(fit.prior_soft_sd)}",
+        f"mag_soft_iron_sd = {toml_number(fit.soft_sd)}   # was {toml_number(fit.prior_soft_sd)}",
         "",
     ])
 
@@ -147,9 +146,9 @@ def write(fit: CompassFit, path, extends: str, by: str = "`kambara replay --comp
 
 
 def apply_kept(tables: dict, path) -> dict:
-    """``tables`` (gateway.config load_raw) with the calibration a compass overlay at ``path``
+    """``tables`` (gateway.contract.config load_raw) with the calibration a compass overlay at ``path``
     keeps (KEPT_KEYS only: its ``extends`` and anything else are not read). ValueError if the
-    file is not such an overlay; the caller validates the result (gateway.config from_dict)."""
+    file is not such an overlay; the caller validates the result (gateway.contract.config from_dict)."""
     with open(os.path.expanduser(str(path)), "rb") as f:
         data = tomllib.load(f)
     for section, keys in KEPT_KEYS.items():

@@ -1,7 +1,7 @@
 """Surface tools: `kambara echo KEY` and `kambara status`.
 
 Both are Zenoh clients (of the surface router, or directly of a vehicle or `run --sim`
-on this machine) and decode with the documented schemas (gateway/schema.py and the
+on this machine) and decode with the documented schemas (gateway/contract/schema.py and the
 kinds registered by the supervisor and the MAVLink bridge): a sample is shown by the
 kind its Zenoh encoding names, never guessed from the key.
 
@@ -19,8 +19,9 @@ import threading
 import time
 from typing import Any
 
-from gateway.cli import finite_float
-from gateway.schema import DriverHealth, EstimatorHealth, Message, VehicleState
+from gateway.contract import service_kinds  # noqa: F401  (registers the services' kinds)
+from gateway.contract.config import finite_float
+from gateway.contract.schema import DriverHealth, EstimatorHealth, Message, VehicleState
 
 log = logging.getLogger(__name__)
 
@@ -32,8 +33,8 @@ def surface_endpoints(cfg, connect=None) -> list[str]:
 
 def open_surface_bus(cfg, connect=None):
     """A client Bus with this side's [tether] credentials, or None (error printed)."""
-    from gateway.bus import Bus
-    from gateway.router import tether_extra
+    from gateway.contract.bus import Bus
+    from gateway.services.router import tether_extra
     endpoints = surface_endpoints(cfg, connect)
     try:
         return Bus.open(cfg.zenoh, mode="client", connect=endpoints, listen=[],
@@ -47,7 +48,7 @@ def open_surface_bus(cfg, connect=None):
 def run_surface_client(args, body) -> int:
     """Load --config, connect a surface client (--connect), stop on SIGINT/SIGTERM, and run
     ``body(cfg, bus, stop) -> exit code``; the bus is closed however body ends."""
-    from gateway.config import load_config
+    from gateway.contract.config import load_config
     cfg = load_config(args.config)
     stop = threading.Event()
     for s in (signal.SIGINT, signal.SIGTERM):
@@ -281,7 +282,7 @@ def _status_args(p) -> None:
 def status(args, cfg, bus, stop: threading.Event) -> int:
     import zenoh
 
-    from gateway.bus import Bus
+    from gateway.contract.bus import Bus
     prefixes = list(dict.fromkeys(getattr(args, "prefix", None) or [bus.prefix]))
     models = [StatusModel(p) for p in prefixes]
     alive_subs = []
@@ -322,8 +323,6 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from gateway.recorder import import_kinds
-    import_kinds()
     if args.command == "echo":
         return run_surface_client(args, lambda cfg, bus, stop: echo(args, bus, stop))
     return run_surface_client(args, lambda cfg, bus, stop: status(args, cfg, bus, stop))

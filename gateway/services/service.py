@@ -3,16 +3,16 @@
     kambara run [--config FILE] [--sim] [--duration S] [--record DIR]
                 [--zenoh-listen EP]... [--zenoh-connect EP]... [--mavlink EP]...
 
-Components, each its own process (why: gateway/supervisor.py):
+Components, each its own process (why: gateway/services/supervisor.py):
 
 =========  ===============================================  =========================
 name       entry point                                      in --sim
 =========  ===============================================  =========================
 can        drivers.runner.run_can                           on the sim CAN wire
 tcm2       drivers.runner.run_tcm2                          on the emulator's pty
-estimator  gateway.estimator_service.run
-bridge     gateway.mavlink.bridge.run                       udpout 127.0.0.1:14550
-recorder   gateway.recorder.run_component (--record DIR)
+estimator  gateway.services.estimator_service.run
+bridge     gateway.services.mavlink.bridge.run                       udpout 127.0.0.1:14550
+recorder   gateway.services.recorder.run_component (--record DIR)
 world      (--sim only) the simulator's event stream        ADC1 node + TCM2 device
            through tools.emulators' Adc1Node / Tcm2Device
 =========  ===============================================  =========================
@@ -34,15 +34,14 @@ import os
 import secrets
 import shutil
 import signal
-import sys
 import tempfile
 import threading
 import time
 from pathlib import Path
 
-from gateway.cli import finite_float
-from gateway.config import ConfigError, from_dict, load_raw, _merge, _resolve, NOMINAL
-from gateway.supervisor import Component, Supervisor, configure_logging
+from gateway.contract.config import finite_float
+from gateway.contract.config import ConfigError, from_dict, load_raw, _merge, _resolve, NOMINAL
+from gateway.services.supervisor import Component, Supervisor, configure_logging
 
 log = logging.getLogger(__name__)
 
@@ -90,7 +89,7 @@ def _auth(cfg, rundir: Path) -> tuple[dict, dict]:
     If the hub requires user-password authentication, the components authenticate with
     a user made up for this run, added to a private copy of the dictionary.
     """
-    from gateway.router import _path, tether_extra
+    from gateway.services.router import _path, tether_extra
     hub = tether_extra(cfg)
     child: dict = {}
     if cfg.tether.dictionary_file:
@@ -119,7 +118,7 @@ PROGRESS_KEYS = {
 # Links of anything outside this machine's components (which reach the hub on its Unix socket).
 TETHER_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "serial", "unixpipe", "vsock")
 # Only the bridge publishes parameter changes (the keys exposed as MAVLink parameters;
-# the estimator checks that too: gateway/estimator_service.py).
+# the estimator checks that too: gateway/services/estimator_service.py).
 PARAM_WRITERS = ("bridge",)
 
 
@@ -150,22 +149,22 @@ def components(args, rundir: Path) -> list[Component]:
     comps: list[Component] = []
     keys = PROGRESS_KEYS
     if args.record:
-        comps.append(Component("recorder", "gateway.recorder:run_component",
+        comps.append(Component("recorder", "gateway.services.recorder:run_component",
                                {"out_dir": str(Path(args.record).resolve())}, stop_last=True,
                                progress_keys=keys["recorder"]))
     if "estimator" not in args.without:
         # systemd's StateDirectory= keeps it across service restarts; else across this run's
-        comps.append(Component("estimator", "gateway.estimator_service:run",
+        comps.append(Component("estimator", "gateway.services.estimator_service:run",
                                {"checkpoint": str(Path(os.environ.get("STATE_DIRECTORY") or rundir)
                                                   / "estimator-checkpoint.npz")},
                                progress_keys=keys["estimator"]))
     if "bridge" not in args.without:
-        comps.append(Component("bridge", "gateway.mavlink.bridge:run", progress_keys=keys["bridge"]))
+        comps.append(Component("bridge", "gateway.services.mavlink.bridge:run", progress_keys=keys["bridge"]))
     if args.sim:
         wire, pty_link = str(rundir / "can-wire"), str(rundir / "tcm2")
         if "can" not in args.without:
-            comps.append(Component("can", "gateway.service:sim_can", {"wire": wire}, progress_keys=keys["can"]))
-        comps.append(Component("world", "gateway.service:sim_world",
+            comps.append(Component("can", "gateway.services.service:sim_can", {"wire": wire}, progress_keys=keys["can"]))
+        comps.append(Component("world", "gateway.services.service:sim_world",
                                {"wire": wire, "tcm2_link": pty_link, "scenario": args.scenario,
                                 "seed": args.seed}, stop_last=True))
         if "tcm2" not in args.without:
@@ -184,7 +183,7 @@ def with_kept_compass(tables: dict, cfg):
     (estimator.compass_file, written by the estimator at its stop), when there is one. A file
     that is not such an overlay, or fails validation, is logged and left out: the vehicle
     starts on its configured calibration."""
-    from tools.calibration import compass
+    from gateway.services import compass_keep as compass
     path = cfg.estimator.compass_file
     if not path or not Path(os.path.expanduser(path)).is_file():
         return tables, cfg
@@ -204,7 +203,7 @@ def check_mavlink_endpoints(cfg) -> None:
     looked healthy), and warn when one reaches past this machine without signing: any sender
     that claims a ground station's system id may then command the vehicle and set its
     parameters (README, "MAVLink trust")."""
-    from gateway.mavlink.links import EndpointError, parse_endpoint
+    from gateway.services.mavlink.links import EndpointError, parse_endpoint
     open_to = []
     for ep in cfg.mavlink.endpoints:
         try:
@@ -255,7 +254,7 @@ def run(args) -> int:
 
 
 def _run(args, cfg, tables, source, rundir: Path, stop: threading.Event) -> int:
-    from gateway.bus import Bus
+    from gateway.contract.bus import Bus
     hub_extra, child_extra = _auth(cfg, rundir)
     comps = components(args, rundir)
     hub_extra["access_control"] = bus_authority(cfg.zenoh.prefix, comps)
@@ -286,9 +285,9 @@ def _run(args, cfg, tables, source, rundir: Path, stop: threading.Event) -> int:
 # ----------------------------------------------------------------------------- --sim parts
 
 def sim_can(cfg, bus, stop, wire: str) -> None:
-    """The CAN driver on the simulated wire (gateway/simwire.py) instead of can0."""
+    """The CAN driver on the simulated wire (gateway/services/simwire.py) instead of can0."""
     from drivers.runner import run_can
-    from gateway.simwire import WireBus
+    from gateway.services.simwire import WireBus
     can_bus = WireBus(wire)
     try:
         run_can(cfg, bus, stop, can_bus=can_bus)
@@ -300,7 +299,7 @@ def sim_world(cfg, bus, stop, wire: str, tcm2_link: str, scenario: str | None, s
     """The simulated vehicle as hardware: the simulator's live event stream
     (tools.sim.run.stream) drives the ADC1 node (frames on the sim CAN wire) and the TCM2
     device (a pty; ``tcm2_link`` points at it for the driver). Real time, until ``stop``."""
-    from gateway.simwire import WireBus
+    from gateway.services.simwire import WireBus
     from tools.emulators.adc1_node import Adc1Node
     from tools.emulators.tcm2_device import Tcm2Device
     from tools.sim.run import stream
@@ -400,8 +399,3 @@ class _Split:
                     if delay > 0 and self._stop.wait(delay):
                         return
             yield ev
-
-
-if __name__ == "__main__":  # pragma: no cover
-    from gateway.cli import main
-    sys.exit(main(["run", *sys.argv[1:]]))

@@ -7,13 +7,12 @@ SI values inside; ICD units (counts, volts, percent, degrees, uT) only at this b
 from __future__ import annotations
 
 import functools
-import math
 from pathlib import Path
 
 import cantools
 import numpy as np
 
-from gateway.config import Config, Icd, Thrusters
+from gateway.contract.config import Config, Icd, Thrusters
 
 G = 9.80665  # m/s^2, the ICD's g
 DBC_PATH = Path(__file__).with_name("kambara-can.dbc")

@@ -2,14 +2,14 @@
 
     run(cfg, bus, stop)   # blocks until ``stop`` (threading.Event) is set
 
-Subscribes to ``<prefix>/sensors/{motionpak,depth,tcm2,thrust}`` (gateway.schema samples),
+Subscribes to ``<prefix>/sensors/{motionpak,depth,tcm2,thrust}`` (gateway.contract.schema samples),
 hands them in arrival order to ekf.estimator.Estimator (the same object ``kambara replay``
 runs), and publishes
 
-- ``<prefix>/state`` — :class:`gateway.schema.VehicleState` after every fused MotionPak
+- ``<prefix>/state`` — :class:`gateway.contract.schema.VehicleState` after every fused MotionPak
   conversion (the IMU rate): the whole state, Euler angles, standard deviations, biases,
   mode, and the sensor time of the conversion (``t_s``);
-- ``<prefix>/estimator/health`` — :class:`gateway.schema.EstimatorHealth` at 1 Hz (wall
+- ``<prefix>/estimator/health`` — :class:`gateway.contract.schema.EstimatorHealth` at 1 Hz (wall
   clock): innovation test ratios per sensor (1 = at the gate), fused and gated counts,
   late drops, resets with the last reason, per-sensor freshness, mode.
 
@@ -21,8 +21,8 @@ so samples are never processed concurrently and a slow step cannot block Zenoh. 
 makes the estimator raise is counted and logged (rate-limited), never fatal.
 
 The edge. Every sample is checked on receipt: the schema's types, shapes and finite numbers
-(gateway/schema.py), the vehicle's physical limits and the window of this clock its sensor
-time must lie in (gateway/validation.py). A refused sample never reaches the filter; it is
+(gateway/contract/schema.py), the vehicle's physical limits and the window of this clock its sensor
+time must lie in (gateway/services/validation.py). A refused sample never reaches the filter; it is
 counted per ``<kind>/<reason>`` in EstimatorHealth.input_rejected and logged rate-limited.
 
 The state. A state faster than ``validation.max_speed_m_s`` or further than
@@ -33,7 +33,7 @@ the checks let through still breaks the filter: the inputs are set aside one at 
 the resets stop, each for ``quarantine_s``, reported in EstimatorHealth.quarantined.
 
 Restarts. Given a checkpoint file (``kambara run`` gives one), the state is written there
-every second and a new process resumes from it (gateway/checkpoint.py): position, heading
+every second and a new process resumes from it (gateway/services/checkpoint.py): position, heading
 and biases continue, their sds grown for the gap, and the restart counts as a reset.
 EstimatorHealth.started says which: a resume and its gap, or a cold start and why.
 """
@@ -47,11 +47,11 @@ import time
 from collections import deque
 
 from ekf.estimator import Estimator, warm_up
-from gateway.config import Config
-from gateway.mavlink.messages import ParamChange
-from gateway.mavlink.params import DEFS, apply_change
-from gateway.schema import DepthSample, MotionPakSample, Tcm2Sample, ThrustSample
-from gateway.validation import Limits, Rejections, implausible, stale_or_future
+from gateway.contract.config import Config
+from gateway.contract.service_kinds import ParamChange
+from gateway.services.mavlink.params import DEFS, apply_change
+from gateway.contract.schema import DepthSample, MotionPakSample, Tcm2Sample, ThrustSample
+from gateway.services.validation import Limits, Rejections, implausible, stale_or_future
 
 log = logging.getLogger(__name__)
 INPUTS = (MotionPakSample, DepthSample, Tcm2Sample, ThrustSample)
@@ -175,7 +175,7 @@ class EstimatorService:
         """The filter's first start: resume from the checkpoint if there is one to resume
         from. True when it did (the start's own row, at the origin, is then not published)."""
         self._resume_pending = False
-        from gateway import checkpoint
+        from gateway.services import checkpoint
         if not self.checkpoint_file:
             self.started = "cold start (no checkpoint file)"
             return False
@@ -194,7 +194,7 @@ class EstimatorService:
     def save_checkpoint(self) -> None:
         if not self.checkpoint_file:
             return
-        from gateway import checkpoint
+        from gateway.services import checkpoint
         try:
             checkpoint.save(self.est, self.checkpoint_file)
         except OSError as e:
@@ -240,11 +240,11 @@ class EstimatorService:
 
     def keep_compass(self) -> None:
         """At stop: the compass calibration this run learned to estimator.compass_file, for
-        the next start (gateway/service.py with_kept_compass), when the run calibrated it."""
+        the next start (gateway/services/service.py with_kept_compass), when the run calibrated it."""
         path = self.cfg.estimator.compass_file
         if not path:
             return
-        from tools.calibration import compass
+        from gateway.services import compass_keep as compass
         try:
             fit = compass.learned(self.cfg, self.est.ekf, self.est.counts.fused.get("magnetometer", 0))
             compass.write(fit, path, self.cfg.source or "kambara", by="the live estimator (kambara run)")
@@ -272,7 +272,7 @@ class EstimatorService:
 
 def run(cfg: Config, bus, stop: threading.Event, checkpoint: str = "") -> None:
     """Run the estimator service on ``bus`` until ``stop`` is set (``checkpoint``: the file
-    to keep its state in and resume from, gateway/checkpoint.py)."""
+    to keep its state in and resume from, gateway/services/checkpoint.py)."""
     warm_up(cfg)   # the kernels loaded before the first sample, not while samples queue
     svc = EstimatorService(cfg, bus, checkpoint_file=checkpoint)
     token = None

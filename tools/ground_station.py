@@ -16,10 +16,10 @@ import threading
 import time
 from pathlib import Path
 
-from . import mavlink as mav  # noqa: F401 - sets MAVLINK20 before mavutil is imported
+from gateway.services.mavlink import mavlink as mav  # noqa: F401 - sets MAVLINK20 before mavutil is imported
 from pymavlink import mavutil  # noqa: E402
 
-from gateway.config import Config  # noqa: E402
+from gateway.contract.config import Config  # noqa: E402
 
 
 class GroundStation:
@@ -120,10 +120,10 @@ class BridgeHarness:
     def __init__(self, cfg: Config, *, endpoints: list[str], workdir: str | Path, zenoh_port: int,
                  state: bool = True, samples: bool = True, state_rate_hz: float = 100.0,
                  tlog: str | Path | None = None, source_mode: str = "peer", **mavlink):
-        from gateway.bus import Bus
+        from gateway.contract.bus import Bus
         from tools.state_source import StateSource
 
-        from .bridge import Bridge
+        from gateway.services.mavlink.bridge import Bridge
 
         self.workdir = Path(workdir)
         mavlink.setdefault("params_file", str(self.workdir / "mavlink-params.toml"))

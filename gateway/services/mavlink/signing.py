@@ -22,7 +22,7 @@ import time
 from collections import Counter
 from pathlib import Path
 
-from gateway.config import ConfigError, Mavlink
+from gateway.contract.config import ConfigError, Mavlink
 
 from . import mavlink as mav
 

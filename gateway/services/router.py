@@ -32,8 +32,8 @@ import threading
 import time
 from pathlib import Path
 
-from gateway.cli import finite_float
-from gateway.config import Config, ConfigError
+from gateway.contract.config import finite_float
+from gateway.contract.config import Config, ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -104,7 +104,7 @@ def add_arguments(p) -> None:
 
 def open_router(cfg: Config, listen=None, connect=None):
     """The router session (zenoh.Session) on the given or configured endpoints."""
-    from gateway.bus import open_session
+    from gateway.contract.bus import open_session
     return open_session(cfg.zenoh, mode="router",
                         listen=list(listen or cfg.tether.router_listen),
                         connect=list(connect or cfg.tether.router_connect),
@@ -112,7 +112,7 @@ def open_router(cfg: Config, listen=None, connect=None):
 
 
 def run(args) -> int:
-    from gateway.config import load_config
+    from gateway.contract.config import load_config
     cfg = load_config(args.config)
     stop = threading.Event()
     for s in (signal.SIGINT, signal.SIGTERM):

@@ -14,9 +14,9 @@ hub: it listens on a private Unix socket for its children (clients) and on the
 configured endpoints for the tether, so the onboard data path does not depend on the
 tether (a peer routes for its clients; a client could not). python-can's ``virtual``
 bus is in-process only, so in --sim the CAN "wire" between the simulated ADC1 and the
-CAN driver is :mod:`gateway.simwire`.
+CAN driver is :mod:`gateway.services.simwire`.
 
-A child runs ``python -m gateway.supervisor`` with its spec as JSON on stdin: the
+A child runs ``python -m gateway.services.supervisor`` with its spec as JSON on stdin: the
 validated configuration tables, the hub endpoint and ``target`` = "module:function",
 called as ``function(cfg, bus, stop, **kwargs)`` and expected to block until ``stop``.
 Child exit codes: 0 stopped when asked, 1 raised, 3 returned without being asked, 2 bad
@@ -43,7 +43,6 @@ bridge forwards it as a STATUSTEXT) and started again at once.
 from __future__ import annotations
 
 import ctypes
-import dataclasses
 import importlib
 import json
 import logging
@@ -56,9 +55,10 @@ import time
 import traceback
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any, Callable, ClassVar
+from typing import Any, Callable
 
-from gateway.schema import Message, register
+from gateway.contract.schema import Message
+from gateway.contract.service_kinds import ServiceEvent, ServiceHealth
 
 log = logging.getLogger(__name__)
 
@@ -71,35 +71,6 @@ EXIT_STOPPED, EXIT_RAISED, EXIT_BAD_SPEC, EXIT_RETURNED = 0, 1, 2, 3
 EXIT_SPAWN_FAILED = 127   # (the supervisor's own record: the process never started)
 # Output "flowing": FAST_COUNT messages within FAST_COUNT / FAST_HZ seconds.
 FAST_COUNT, FAST_HZ = 10, 5.0
-
-
-# ----------------------------------------------------------------------------- messages
-
-@register
-@dataclass
-class ServiceEvent(Message):
-    """Something an operator should see (a STATUSTEXT): component start, exit, restart."""
-    KIND: ClassVar[str] = "service_event"
-    KEY: ClassVar[str] = "service/event"
-    t_s: float                  # wall-clock time
-    severity: int               # MAV_SEVERITY: 3 error (crash), 4 warning, 6 info
-    component: str
-    event: str                  # started | exited | stopped | killed | hung
-    text: str                   # <= 50 characters: fits one STATUSTEXT
-    exit_code: int | None = None
-    restarts: int = 0
-
-
-@register
-@dataclass
-class ServiceHealth(Message):
-    """The supervisor's view of every component, at service.health_rate_hz."""
-    KIND: ClassVar[str] = "service_health"
-    KEY: ClassVar[str] = "service/health"
-    t_s: float
-    uptime_s: float
-    sim: bool
-    components: dict[str, dict[str, Any]]  # name -> state, pid, restarts, up_s, last_exit
 
 
 # ----------------------------------------------------------------------------- logging
@@ -220,7 +191,7 @@ class Supervisor:
                 "zenoh_extra": {**self._child_extra, **child.spec.zenoh_extra}, "log_format": self._log_format,
                 "log_level": logging.getLogger().getEffectiveLevel(), "parent": os.getpid()}
         try:
-            proc = subprocess.Popen([sys.executable, "-m", "gateway.supervisor", child.spec.name],
+            proc = subprocess.Popen([sys.executable, "-m", "gateway.services.supervisor", child.spec.name],
                                     stdin=subprocess.PIPE, env=self._env, process_group=0)
         except OSError as e:  # out of processes or memory: try again after the back-off
             log.error("%s: cannot start a process: %s", child.spec.name, e)
@@ -394,12 +365,12 @@ def child_main(name: str) -> int:
     try:
         spec = json.loads(sys.stdin.read())
     except json.JSONDecodeError as e:
-        print(f"gateway.supervisor {name}: bad spec on stdin: {e}", file=sys.stderr)
+        print(f"gateway.services.supervisor {name}: bad spec on stdin: {e}", file=sys.stderr)
         return EXIT_BAD_SPEC
     _die_with_parent(spec["parent"])
     configure_logging(spec["log_format"], name, spec.get("log_level", logging.INFO))
-    from gateway.bus import Bus
-    from gateway.config import from_dict
+    from gateway.contract.bus import Bus
+    from gateway.contract.config import from_dict
     cfg = from_dict(spec["config"], spec["source"])
     try:
         fn = resolve(spec["target"])

@@ -5,7 +5,7 @@ component of the onboard service) both use :class:`McapRecorder`:
 
 * one MCAP channel per Zenoh key (the topic is the full key, e.g.
   ``kambara/kambara/sensors/motionpak``), message encoding ``json`` (the payload exactly
-  as it travelled), schema encoding ``jsonschema`` with :func:`gateway.schema.json_schema`
+  as it travelled), schema encoding ``jsonschema`` with :func:`gateway.contract.schema.json_schema`
   of the kind named by the sample's Zenoh encoding. Foxglove plots the fields directly.
   Samples of an unknown encoding are kept too, on a schemaless channel.
 * log time = arrival at the recorder, publish time = the sample's Zenoh (HLC) timestamp,
@@ -42,26 +42,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Iterator, NamedTuple
 
-from gateway.cli import finite_float
-from gateway.schema import KINDS, Message, SchemaError, json_schema
+from gateway.contract import service_kinds  # noqa: F401  (registers the services' kinds)
+from gateway.contract.config import finite_float
+from gateway.contract.schema import KINDS, Message, SchemaError, json_schema
 
 log = logging.getLogger(__name__)
 
 _STOP = object()
-# Modules that define message kinds outside gateway/schema.py (registered on import).
-KIND_MODULES = ("gateway.supervisor", "gateway.mavlink.messages")
-
-
-def import_kinds() -> None:
-    """Register every kind the gateway publishes, so it is recorded with its schema."""
-    import importlib
-    for mod in KIND_MODULES:
-        try:
-            importlib.import_module(mod)
-        except Exception as e:  # a recorder must work even without the bridge installed
-            log.debug("kinds of %s not available: %s", mod, e)
-
-
 def zenoh_time_ns(ts) -> int | None:
     """A sample's Zenoh (HLC) timestamp as Unix nanoseconds, None if it has none."""
     return None if ts is None else ts.get_time_as_ntp64().as_nanos()
@@ -86,7 +73,6 @@ class McapRecorder:
                  on_event=None):
         """``on_event(severity, text)``: what an operator should see (MAV_SEVERITY, <= 50 chars)."""
         from mcap.writer import CompressionType
-        import_kinds()
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.rc = rc
@@ -320,7 +306,6 @@ def read_mcap(path: str | Path, kinds: Iterable[type[Message]] | None = None) ->
     """
     from mcap.exceptions import McapError
     from mcap.reader import NonSeekingReader
-    import_kinds()
     wanted = None if kinds is None else {k.schema_name() for k in kinds}
     by_schema = {k.schema_name(): k for k in KINDS.values()}
     for f in _mcap_files(path):
@@ -367,8 +352,8 @@ def device_of(path: Path) -> tuple[str, str]:
 def record(cfg, bus, stop: threading.Event, out_dir: str, key_expr: str | None = None,
            duration_s: float | None = None) -> RecorderStats:
     """Record ``<prefix>/<key_expr>`` from ``bus`` into ``out_dir`` until ``stop``."""
-    from gateway.schema import DriverHealth
-    from gateway.supervisor import ServiceEvent
+    from gateway.contract.schema import DriverHealth
+    from gateway.contract.service_kinds import ServiceEvent
 
     def on_event(severity: int, text: str) -> None:
         try:
@@ -418,7 +403,7 @@ def record(cfg, bus, stop: threading.Event, out_dir: str, key_expr: str | None =
 
 
 def run_component(cfg, bus, stop, out_dir: str) -> None:
-    """The `run --record DIR` component (gateway/supervisor.py runs it in its own process)."""
+    """The `run --record DIR` component (gateway/services/supervisor.py runs it in its own process)."""
     record(cfg, bus, stop, out_dir)
 
 
@@ -432,7 +417,7 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from gateway.surface import run_surface_client
+    from gateway.services.surface import run_surface_client
 
     def body(cfg, bus, stop) -> int:
         stats = record(cfg, bus, stop, args.out, args.key, args.duration)

@@ -1,6 +1,6 @@
 """The Zenoh bus: session set-up from the configuration and typed publish/subscribe.
 
-Keys are ``<prefix>/<Kind.KEY>``; payloads are :mod:`gateway.schema` messages with their
+Keys are ``<prefix>/<Kind.KEY>``; payloads are :mod:`gateway.contract.schema` messages with their
 encoding declared on every sample. Sessions default to peer mode with explicit endpoints
 and multicast scouting off; Zenoh timestamping is on so that every sample also carries
 the bus's own HLC time next to the sensor time in the payload.
@@ -14,8 +14,8 @@ from typing import Callable, Iterable
 
 import zenoh
 
-from gateway.config import Zenoh as ZenohConfig
-from gateway.schema import KINDS, Message, SchemaError
+from gateway.contract.config import Zenoh as ZenohConfig
+from gateway.contract.schema import KINDS, Message, SchemaError
 
 log = logging.getLogger(__name__)
 

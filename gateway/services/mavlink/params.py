@@ -15,7 +15,7 @@ counted, logged) when the name is unknown (no PARAM_VALUE: there is no current v
 parameter is read-only, the value is not finite, not an integer for an integer type, out of the
 configuration's range, or the resulting configuration fails its cross-checks. An accepted set is
 applied live: the new Config goes to the bridge's own users (stream rates, timeouts), a
-:class:`~gateway.mavlink.messages.ParamChange` goes out on ``<prefix>/params`` for the estimator
+:class:`~gateway.contract.service_kinds.ParamChange` goes out on ``<prefix>/params`` for the estimator
 and drivers (:func:`apply_change`), and the value is written to the overlay file
 (``mavlink.params_file``), a configuration file that ``extends`` the vehicle file, re-read at
 start-up (and usable as ``--config`` by every service).
@@ -36,11 +36,11 @@ from typing import Any, Callable
 
 import numpy as np
 
-from gateway.config import Config, ConfigError, from_dict, write_text_atomic
+from gateway.contract.config import Config, ConfigError, from_dict, write_text_atomic
 
 from . import mavlink as mav
 from .ardusub import ARDUSUB_DEFS
-from .messages import ParamChange
+from gateway.contract.service_kinds import ParamChange
 from .paramdef import INT16, INT_LIMITS, REAL32, ParamDef
 
 log = logging.getLogger(__name__)

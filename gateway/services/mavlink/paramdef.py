@@ -4,7 +4,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Callable
 
-from gateway.config import Config
+from gateway.contract.config import Config
 
 from . import mavlink as mav
 

@@ -1,18 +1,25 @@
-"""Zenoh kinds published by the MAVLink bridge (registered with gateway.schema).
+"""Zenoh kinds published by the services (registered with gateway.contract.schema).
+
+The MAVLink bridge's:
 
 - ``<prefix>/params`` :class:`ParamChange`: a parameter set over MAVLink (or restored from the
   overlay file at start-up) that the owner of the setting should apply live. ``key`` is the
   dotted configuration key (``estimator.gate_probability``), ``value`` is in the
   configuration's units (``site.declination_deg`` in degrees even though COMPASS_DEC is
-  radians on MAVLink). Apply it with :func:`gateway.mavlink.params.apply_change`.
+  radians on MAVLink). Apply it with :func:`gateway.services.mavlink.params.apply_change`.
 - ``<prefix>/mavlink/links`` :class:`GcsLink`: a ground station connected or lost.
+
+The supervisor's (gateway/services/supervisor.py):
+
+- ``<prefix>/service/event`` :class:`ServiceEvent`: a component started, exited or hung.
+- ``<prefix>/service/health`` :class:`ServiceHealth`: every component's state.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import Any, ClassVar
 
-from gateway.schema import Message, register
+from gateway.contract.schema import Message, register
 
 
 @register
@@ -42,3 +49,30 @@ class GcsLink(Message):
     connected: bool
     event: str              # "connected" | "lost"
     gcs_connected: int      # ground stations connected after this event
+
+
+@register
+@dataclass
+class ServiceEvent(Message):
+    """Something an operator should see (a STATUSTEXT): component start, exit, restart."""
+    KIND: ClassVar[str] = "service_event"
+    KEY: ClassVar[str] = "service/event"
+    t_s: float                  # wall-clock time
+    severity: int               # MAV_SEVERITY: 3 error (crash), 4 warning, 6 info
+    component: str
+    event: str                  # started | exited | stopped | killed | hung
+    text: str                   # <= 50 characters: fits one STATUSTEXT
+    exit_code: int | None = None
+    restarts: int = 0
+
+
+@register
+@dataclass
+class ServiceHealth(Message):
+    """The supervisor's view of every component, at service.health_rate_hz."""
+    KIND: ClassVar[str] = "service_health"
+    KEY: ClassVar[str] = "service/health"
+    t_s: float
+    uptime_s: float
+    sim: bool
+    components: dict[str, dict[str, Any]]  # name -> state, pid, restarts, up_s, last_exit

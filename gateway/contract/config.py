@@ -11,6 +11,8 @@ and unit) and the key to ``kambara.toml``. No parameter lives anywhere else.
 """
 from __future__ import annotations
 
+import argparse
+
 import dataclasses
 import math
 import os
@@ -22,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-VEHICLES_DIR = Path(__file__).with_name("vehicles")
+VEHICLES_DIR = Path(__file__).parents[1] / "vehicles"
 NOMINAL = "kambara"
 
 
@@ -263,7 +265,7 @@ class Mavlink:
 
 @dataclass(frozen=True)
 class Service:
-    """`kambara run` supervision (gateway/supervisor.py)."""
+    """`kambara run` supervision (gateway/services/supervisor.py)."""
     sim_listen: tuple[str, ...]             # Zenoh listen endpoints of `run --sim`
     restart_backoff_s: float = param(0.01, 60.0)      # first restart delay, doubled per crash
     restart_backoff_max_s: float = param(0.01, 3600.0)
@@ -278,7 +280,7 @@ class Service:
 
 @dataclass(frozen=True)
 class Recorder:
-    """MCAP recording (gateway/recorder.py)."""
+    """MCAP recording (gateway/services/recorder.py)."""
     key_expr: str                            # under the prefix; "**" is everything
     rotate_size_mb: float = param(0.001, 1e6)
     rotate_s: float = param(1.0, 1e6)
@@ -290,7 +292,7 @@ class Recorder:
 
 @dataclass(frozen=True)
 class Tether:
-    """Zenoh link security across the tether (gateway/router.py). Empty string: off.
+    """Zenoh link security across the tether (gateway/services/router.py). Empty string: off.
     Relative paths are relative to the configuration file."""
     credentials_file: str                    # one line "user:password" this side presents
     dictionary_file: str                     # zenoh usrpwd dictionary this side requires
@@ -304,8 +306,8 @@ class Tether:
 
 @dataclass(frozen=True)
 class Validation:
-    """What a receiver refuses (gateway/validation.py) and how the estimator service
-    defends the state (gateway/estimator_service.py)."""
+    """What a receiver refuses (gateway/services/validation.py) and how the estimator service
+    defends the state (gateway/services/estimator_service.py)."""
     sample_future_s: float = param(0.01, 3600.0)   # a sensor time further ahead of the clock is refused
     sample_past_s: float = param(0.1, 3600.0)      # ... and one further behind
     reset_storm_n: int = param(2, 1000)            # this many resets within
@@ -491,3 +493,31 @@ def _check(cfg: Config) -> None:
         raise ConfigError(f"service.restart_backoff_s = {cfg.service.restart_backoff_s}: above restart_backoff_max_s")
     if cfg.recorder.compression not in ("zstd", "lz4", "none"):
         raise ConfigError(f"recorder.compression = {cfg.recorder.compression!r}: expected zstd, lz4 or none")
+
+
+def finite_float(text: str) -> float:
+    """argparse type: a finite number (float() also takes nan and inf, which no option means)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a number") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number")
+    return v
+
+
+def toml_number(x: float) -> str:
+    """A fitted or learned number as TOML: 10 significant digits, always a float."""
+    x = float(x)
+    if not math.isfinite(x):
+        raise ValueError(f"a fitted value is not finite: {x}")
+    s = f"{x:.10g}"
+    return s if any(c in s for c in ".eE") else s + ".0"
+
+
+def toml_array(a) -> str:
+    """A vector or matrix of numbers as a TOML array (of arrays), each by toml_number."""
+    a = np.asarray(a, dtype=float)
+    if a.ndim == 1:
+        return "[" + ", ".join(toml_number(v) for v in a) + "]"
+    return "[" + ", ".join(toml_array(r) for r in a) + "]"

@@ -29,9 +29,9 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from gateway.bus import Bus
-    from gateway.config import load_config
-    from gateway.mavlink.bridge import Bridge
+    from gateway.contract.bus import Bus
+    from gateway.contract.config import load_config
+    from gateway.services.mavlink.bridge import Bridge
 
     cfg = load_config(args.config)
     if args.endpoint:

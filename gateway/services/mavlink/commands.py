@@ -37,7 +37,7 @@ from typing import Callable
 from pymavlink import mavftp_op as ftp
 from pymavlink.mavftp import FtpError
 
-from gateway.config import Config
+from gateway.contract.config import Config
 
 from . import mavlink as mav
 from .params import Params

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numba
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 KERNEL_SOURCES = ("drivers/can_kernel.py", "drivers/capture_kernel.py", "ekf/kernels.py",
                   "ekf/conversion.py", "ekf/sample_loop.py")
 

@@ -33,7 +33,7 @@ import re
 
 import numpy as np
 
-from gateway.config import Config
+from gateway.contract.config import Config
 
 from . import mavlink as mav
 from .paramdef import INT32, REAL32, ParamDef

@@ -1,6 +1,6 @@
 """Plausibility of the samples a receiver takes in: what the schema cannot say.
 
-The schema (gateway/schema.py) refuses a payload of the wrong types, shapes or non-finite
+The schema (gateway/contract/schema.py) refuses a payload of the wrong types, shapes or non-finite
 numbers. A well-formed sample can still be physically impossible for this vehicle: here are
 the limits the configuration implies, and the window of the receiver's clock a sensor time
 must lie in (a far-future stamp would otherwise move the estimator's reorder horizon and make
@@ -24,8 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gateway.config import Config
-from gateway.schema import DepthSample, MotionPakSample, Tcm2Sample, ThrustSample
+from gateway.contract.config import Config
+from gateway.contract.schema import DepthSample, MotionPakSample, Tcm2Sample, ThrustSample
 
 MARGIN = 1.25
 # A reading of the compensated field beyond this is no magnetometer's (the earth's is < 70 uT).

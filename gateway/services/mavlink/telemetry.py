@@ -30,8 +30,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ekf.quat import quat_to_rot
-from gateway.config import Config, Mavlink
-from gateway.schema import DepthSample, MotionPakSample, Tcm2Sample
+from gateway.contract.config import Config, Mavlink
+from gateway.contract.schema import DepthSample, MotionPakSample, Tcm2Sample
 
 from . import mavlink as mav
 from .world import World
