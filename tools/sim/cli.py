@@ -60,7 +60,9 @@ def write_outputs(sim: Simulation, out: Path) -> dict:
 
 
 def run(args) -> int:
-    if args.scenario == "arm_rig": from tools.sim.arm_rig import run_cli; return run_cli(args)  # kinematic rig, poses.csv too
+    if args.scenario == "arm_rig":  # the kinematic rig writes poses.csv too
+        from tools.sim.arm_rig import run_cli
+        return run_cli(args)
     cfg = load_config(args.config)
     try:
         extra = plan_from_json(json.loads(args.faults.read_text())) if args.faults else None

@@ -176,9 +176,9 @@ def perturb(cfg: Config, rng: np.random.Generator, p: Perturbation = Perturbatio
 
     soft = np.array(cal.mag_soft_iron, dtype=float) + np.diag(u(p.mag_soft_iron, 3))
     off = u(p.mag_soft_iron / 2, 3)
-    soft[0, 1] += off[0]; soft[1, 0] += off[0]
-    soft[0, 2] += off[1]; soft[2, 0] += off[1]
-    soft[1, 2] += off[2]; soft[2, 1] += off[2]
+    for (i, j), o in zip(((0, 1), (0, 2), (1, 2)), off, strict=True):  # symmetric off-diagonal
+        soft[i, j] += o
+        soft[j, i] += o
     # The data sheet gives the bias at 21 degC; the sensor model's b is at 0 degC (b + k T).
     ka = u(p.accel_temp_coeff_m_s2_per_c, 3)
     kg = u(p.gyro_temp_coeff_rad_s_per_c, 3)
