@@ -34,7 +34,7 @@ Both steps first normalise the incoming q (its radial part carries no attitude),
 Jacobians have zero columns in the radial direction of q and zero rows in the radial
 direction of q_{k+1}.
 
-All parameters come from the configuration; g is drivers.icd.G. One implementation: dnu/dt and
+All parameters come from the configuration; g is gateway.contract.icd.G. One implementation: dnu/dt and
 its Jacobian are ekf/kernels/models.py's compiled nu_dot and nu_dot_jacobian (the filter's
 kernels call them too), on the parameter vector this class packs once (:meth:`pack`).
 """
@@ -44,7 +44,7 @@ import math
 
 import numpy as np
 
-from drivers.icd import G, thruster_geometry
+from gateway.contract.icd import G, thruster_geometry
 from ekf.kernels import models
 from ekf.kernels import quaternion as kq
 from ekf.kernels.layout import (PAR_BUOYANCY, PAR_BUOYANCY_CENTRE, PAR_DRAG_LINEAR, PAR_DRAG_QUADRATIC, PAR_GRAVITY,
@@ -52,7 +52,7 @@ from ekf.kernels.layout import (PAR_BUOYANCY, PAR_BUOYANCY_CENTRE, PAR_DRAG_LINE
                                 PAR_RESTORING_MAP, PAR_SIZE, PAR_THRUST_MAP)
 from ekf.quat import quat_to_rot, rotate_jacobian, skew
 from ekf.state import IQ, IR, IT, IV, IW, NX
-from gateway.config import Config
+from gateway.contract.config import Config
 
 _I14 = np.eye(NX)
 

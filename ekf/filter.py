@@ -75,7 +75,7 @@ import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 from scipy.stats import chi2
 
-from drivers.icd import G
+from gateway.contract.icd import G
 from ekf.kernels import censored_depth as depth_gauge
 from ekf.kernels import layout as lay
 from ekf.kernels import outputs
@@ -85,7 +85,7 @@ from ekf.dynamics import VehicleModel
 from ekf.quat import euler_from_quat, quat_from_euler, quat_tangent, quat_to_rot
 from ekf.sensors import SensorModels, wrap_pi
 from ekf.state import IQ, IT, NX
-from gateway.config import Calibration, Config
+from gateway.contract.config import Calibration, Config
 
 # ---------------------------------------------------------------- layouts (ekf/kernels/layout.py)
 _err, _nom = lay.ERROR.slice, lay.NOMINAL.slice

@@ -25,7 +25,7 @@ import math
 import numba
 import numpy as np
 
-import gateway.kernel_cache  # noqa: F401  (before any kernel: numba's cache keyed by every kernel source)
+import gateway.contract.kernel_cache  # noqa: F401  (before any kernel: numba's cache keyed by every kernel source)
 from ekf import conversion as cv
 from ekf.kernels import censored_depth as depth_gauge
 from ekf.kernels import layout as lay

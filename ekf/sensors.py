@@ -21,7 +21,7 @@ import math
 
 import numpy as np
 
-from drivers.icd import G
+from gateway.contract.icd import G
 from ekf.kernels import models
 from ekf.kernels import quaternion as kq
 from ekf.kernels.layout import (PAR_ACCEL_BIAS, PAR_ACCEL_LEVER_ARM, PAR_ACCEL_SENSITIVITY, PAR_ACCEL_TEMP_COEFF,
@@ -29,7 +29,7 @@ from ekf.kernels.layout import (PAR_ACCEL_BIAS, PAR_ACCEL_LEVER_ARM, PAR_ACCEL_S
                                 PAR_SIZE, PAR_SOFT_IRON, PAR_TCM2_POSITION, PAR_TCM2_ROTATION)
 from ekf.quat import quat_right, rot_to_quat
 from ekf.state import IQ, IT, IW, NX
-from gateway.config import Config
+from gateway.contract.config import Config
 
 TWO_PI = 2.0 * math.pi
 

@@ -12,8 +12,8 @@ import pytest
 from ekf.estimator import Estimator
 from ekf.kernels import layout as lay
 from ekf.quat import euler_from_quat
-from gateway.config import load_config
-from gateway.schema import DepthSample, MotionPakSample, Tcm2Sample, ThrustSample
+from gateway.contract.config import load_config
+from gateway.contract.schema import DepthSample, MotionPakSample, Tcm2Sample, ThrustSample
 from tools.faults import Fault
 from tools.replay import Replay
 from tools.sim.run import simulate
@@ -113,7 +113,7 @@ def test_depth_spikes_are_gated_and_counted():
 def test_leaving_the_water_and_coming_back_is_fused_not_gated():
     """Thrusters disabled for 30 s early in the dive: the buoyant vehicle rises 3.4 m out of
     the water (the simulator has no free surface), the gauge reads zero, and it dives back in
-    at 42.7 s. The censored update (ekf/kernels.py gauge_posterior) keeps the depth sd as wide
+    at 42.7 s. The censored update (ekf/kernels/censored_depth.py gauge_posterior) keeps the depth sd as wide
     as the flight left it, so the readings as it re-enters are fused; pinning the state to zero
     at the first reading, as before, collapsed the sd and gated the 9 readings after it."""
     cfg = load_config()

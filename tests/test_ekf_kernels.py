@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from scipy.linalg.lapack import dgesv
 
-from drivers.icd import G
+from gateway.contract.icd import G
 from ekf.dynamics import VehicleModel
 from ekf.filter import KambaraEKF
 from ekf.kernels import censored_depth as depth_gauge
@@ -40,7 +40,7 @@ def close(a, b, tol=TOL):
 
 @pytest.fixture(scope="module", params=["nominal", "rich"])
 def refs(request):
-    from gateway.config import load_config
+    from gateway.contract.config import load_config
     cfg = load_config()
     if request.param == "rich":
         cfg = rich_sensors(rich_vehicle(cfg))
@@ -54,7 +54,7 @@ def refs(request):
 @pytest.fixture(scope="module")
 def cfg():
     """The nominal vehicle with every lever arm and mounting drawn at random (y included)."""
-    from gateway.config import load_config
+    from gateway.contract.config import load_config
     return random_geometry(load_config(), seed=21)
 
 

@@ -9,8 +9,8 @@ import numpy as np
 
 from ekf.estimator import STATE_COLUMNS, Estimator
 from ekf.kernels import layout as lay
-from gateway import kernel_cache as kc
-from gateway.config import load_config
+from gateway.contract import kernel_cache as kc
+from gateway.contract.config import load_config
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -61,10 +61,10 @@ def test_site_field_has_one_home():
 
 
 def test_the_cache_key_covers_every_kernel_module():
-    """Every module that defines compiled code (it imports gateway.kernel_cache first) is a
+    """Every module that defines compiled code (it imports gateway.contract.kernel_cache first) is a
     source of the cache key: numba checks only a function's own file."""
     kernels = {str(p.relative_to(REPO)) for d in ("ekf", "drivers") for p in (REPO / d).rglob("*.py")
-               if "import gateway.kernel_cache" in p.read_text() or "from ekf.kernels.layout import" in p.read_text()
+               if "import gateway.contract.kernel_cache" in p.read_text() or "from ekf.kernels.layout import" in p.read_text()
                and "@jit" in p.read_text()}
     assert kernels <= set(kc.KERNEL_SOURCES), kernels - set(kc.KERNEL_SOURCES)
 

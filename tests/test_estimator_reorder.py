@@ -13,7 +13,7 @@ import numpy as np
 
 from ekf import conversion as cv
 from ekf import sample_loop as sl
-from gateway.config import load_config
+from gateway.contract.config import load_config
 
 KINDS = (sl.KIND_THRUST, sl.KIND_IMU, sl.KIND_DEPTH, sl.KIND_TCM2)
 

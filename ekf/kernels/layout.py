@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-import gateway.kernel_cache  # noqa: F401  (before any kernel: numba's cache keyed by every kernel source)
+import gateway.contract.kernel_cache  # noqa: F401  (before any kernel: numba's cache keyed by every kernel source)
 
 jit = numba.njit(cache=True)
 DEG_PER_RAD = 180.0 / math.pi

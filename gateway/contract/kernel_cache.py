@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numba
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 KERNEL_SOURCES = ("drivers/can_kernel.py", "drivers/capture_kernel.py", "ekf/kernels/layout.py",
                   "ekf/kernels/quaternion.py", "ekf/kernels/models.py", "ekf/kernels/sparse.py",
                   "ekf/kernels/propagation.py", "ekf/kernels/updates.py", "ekf/kernels/censored_depth.py",
