@@ -71,11 +71,17 @@ GROUPS = {
         tests=("tests/test_can_decoder_icd.py", "tests/test_capture_reader.py", "tests/test_drivers_can.py"),
         module_level=False),
     "models": Group(
-        sources=("ekf/sensors.py", "ekf/dynamics.py", "ekf/quat.py"),
-        tests=("tests/test_models_sensors.py", "tests/test_models_dynamics.py", "tests/test_frames.py")),
+        # the one implementation of the models (ekf/kernels/models.py, quaternion.py) and the
+        # Python API that packs their parameters and calls them
+        sources=("ekf/kernels/models.py", "ekf/kernels/quaternion.py", "ekf/sensors.py", "ekf/dynamics.py",
+                 "ekf/quat.py"),
+        tests=("tests/test_models_sensors.py", "tests/test_models_dynamics.py", "tests/test_ekf_kernels.py")),
     "kernels": Group(
-        sources=("ekf/kernels.py", "ekf/kernels/*.py"),
-        tests=("tests/test_ekf_kernels.py",),
+        sources=("ekf/kernels/propagation.py", "ekf/kernels/updates.py", "ekf/kernels/censored_depth.py",
+                 "ekf/kernels/outputs.py", "ekf/kernels/sparse.py"),
+        tests=("tests/test_ekf_kernels.py", "tests/test_models_sensors.py::test_gauge_posterior_is_the_censored_likelihood_times_the_prior",
+               "tests/test_models_sensors.py::test_gauge_posterior_far_below_is_the_ordinary_update",
+               "tests/test_models_sensors.py::test_log_ndtr_matches_scipy_into_the_far_tail", "tests/test_ekf_layout.py"),
         module_level=False),
 }
 
