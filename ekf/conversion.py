@@ -276,7 +276,7 @@ def thrust_fresh(conf, held, t):
 @jit
 def predict_to(par, mem, held, t, tf, tol, model):
     """Predict to t unless it is within ``tol`` after the filter time tf (the depth frame
-    follows its conversion by 0.75 carry): model mode on the thrust command, kinematic mode on the
+    follows its conversion by 0.75 ms): model mode on the thrust command, kinematic mode on the
     last reading. Returns the filter time."""
     if t <= tf + tol:
         return tf

@@ -8,7 +8,7 @@ stops for: the TCM2 words, the start and resets, mode changes, the guard's secon
 
 Timing. Samples are pushed in arrival order; a buffer ordered on sensor time releases them
 once the newest sensor time seen is ``reorder_window_s`` ahead (so a TCM2 word, whose sample time
-is ~55 carry before its last byte arrives, still goes in before the IMU samples after it). The
+is ~55 ms before its last byte arrives, still goes in before the IMU samples after it). The
 filter predicts to each released sample's time; one older than the filter's time (it came
 later than the window allows) is counted in ``late_dropped`` and dropped.
 

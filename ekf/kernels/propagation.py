@@ -187,7 +187,7 @@ def predict_model(par, xn, P, F, A, carry, work, dt, f0, f1, f2, f3, f4):
         d(dr)/dt  = R dv - R S(v) dth,   d(dth)/dt = -S(w) dth + dw,   dd: Gauss-Markov.
 
     The model Jacobian (and the model errors' force-scaled spread) is re-linearised every
-    PAR_JACOBIAN_EVERY steps: it changes on the vehicle's time scales, not 10 carry."""
+    PAR_JACOBIAN_EVERY steps: it changes on the vehicle's time scales, not 10 ms."""
     thrust_lag(par, carry, f0, f1, f2, f3, f4, dt)
     force = carry[CARRY_FORCE:CARRY_FORCE + 5]
     nd = carry[CARRY_NUDOT:CARRY_NUDOT + 6]
