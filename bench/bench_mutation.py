@@ -75,7 +75,8 @@ GROUPS = {
         # Python API that packs their parameters and calls them
         sources=("ekf/kernels/models.py", "ekf/kernels/quaternion.py", "ekf/sensors.py", "ekf/dynamics.py",
                  "ekf/quat.py"),
-        tests=("tests/test_models_sensors.py", "tests/test_models_dynamics.py", "tests/test_ekf_kernels.py")),
+        tests=("tests/test_models_sensors.py", "tests/test_models_dynamics.py", "tests/test_models_quat.py",
+               "tests/test_ekf_kernels.py")),
     "kernels": Group(
         sources=("ekf/kernels/propagation.py", "ekf/kernels/updates.py", "ekf/kernels/censored_depth.py",
                  "ekf/kernels/outputs.py", "ekf/kernels/sparse.py"),

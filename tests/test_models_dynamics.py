@@ -195,3 +195,12 @@ def test_f_layout(cfg):
     np.testing.assert_allclose(d[IR], [np.cos(0.6), np.sin(0.6), 0.0], atol=1e-12)
     np.testing.assert_allclose(d[IQ], 0.5 * quat_mult(q, np.array([0.0, 0.0, 0.0, 0.2])), atol=1e-15)
     assert d[IT] == 0.0
+
+
+def test_an_external_force_adds_m_inverse_tau(model):
+    """The simulator's tau_ext: M (nu_dot(tau) - nu_dot(0)) = tau."""
+    rng = np.random.default_rng(8)
+    for x, u in random_states(5, seed=9):
+        tau = rng.normal(0, 20.0, 6)
+        d = model.nu_dot(x[0:6], x[9:13], u, tau) - model.nu_dot(x[0:6], x[9:13], u)
+        assert np.allclose(model.M @ d, tau, rtol=1e-10, atol=1e-9)

@@ -266,3 +266,15 @@ def test_log_ndtr_matches_scipy_into_the_far_tail():
     from scipy.special import log_ndtr as ref
     for x in (-60.0, -38.0, -25.0, -20.5, -19.5, -8.0, -1.0, 0.0, 0.7, 5.0, 12.0):
         assert log_ndtr(x) == pytest.approx(float(ref(x)), rel=1e-9, abs=1e-15), x
+
+
+def test_specific_force_shapes_and_the_accelerometer_at_nominal_calibration(cfg):
+    """specific_force returns f (3), df/dx (3x14), df/dnu_dot (3x6); with a nominal calibration
+    the accelerometer reads f at r_a."""
+    from ekf.filter import nominal_calibration
+    sm = SensorModels(nominal_calibration(random_geometry(cfg, 4)))
+    for x, nd, _ in random_states(5, seed=6):
+        f, dfx, dfn = sm.specific_force(x, nd, sm.r_a)
+        assert f.shape == (3,) and dfx.shape == (3, 14) and dfn.shape == (3, 6)
+        h, Hx, Hn = sm.accelerometer(x, nd)
+        assert np.array_equal(h, f) and np.array_equal(Hn, dfn)

@@ -26,6 +26,7 @@ from gateway.contract import icd
 from drivers.can_decoder import CanDecoder, struct_layout
 from drivers.tcm2 import Tcm2Parser
 from gateway.contract.config import load_config
+from ekf.kernels.layout import row_in_degrees
 from tools import captures, replay
 
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
@@ -144,7 +145,8 @@ def test_replay_files_equals_the_reference_path(tmp_path):
         ref.run_events(heapq.merge((("can", m.timestamp, m) for m in CanutilsLogReader(f)),
                                    (("tcm2", t, None, x) for t, x in captures.read_serial_log(d / "tcm2.log")),
                                    key=lambda e: e[1]))
-    fmt = replay.ROW_FORMAT + "\n"
-    assert out.read_text() == ",".join(replay.STATE_COLUMNS) + "\n" + "".join(fmt % r for r in rows)
+    fmt = replay.ROW_FORMAT + "\n"   # the rows are SI, the CSV in degrees (row_in_degrees)
+    assert out.read_text() == ",".join(replay.STATE_COLUMNS) + "\n" + "".join(
+        fmt % tuple(row_in_degrees(r).tolist()) for r in rows)
     s_ref = ref.summary()
     assert {k: s[k] for k in s_ref} == s_ref and s["rows_written"] == len(rows) > 1000

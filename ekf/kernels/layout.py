@@ -283,5 +283,6 @@ def row_in_degrees(values) -> np.ndarray:
     the edges that speak degrees."""
     out = np.array(values, dtype=float)
     out[..., ROW_ANGLE_COLUMNS] *= DEG_PER_RAD
-    out[..., ROW_YAW] %= 360.0
+    with np.errstate(invalid="ignore"):   # a non-finite yaw stays NaN, as Python's % leaves it
+        out[..., ROW_YAW] %= 360.0
     return out

@@ -1,0 +1,72 @@
+"""ekf/quat.py: the rotation helpers the models, the simulator and the calibration share,
+against their definitions (the Hamilton product, R(q) v = q (x) [0, v] (x) q*), on every
+branch of the conversions."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from ekf.quat import (quat_conj, quat_exp, quat_left, quat_log, quat_mult, quat_right, quat_to_rot, rot_to_quat,
+                      skew)
+
+rng = np.random.default_rng(17)
+
+
+def _unit(v) -> np.ndarray:
+    v = np.asarray(v, dtype=float)
+    return v / np.linalg.norm(v)
+
+
+def _same_rotation(p, q) -> bool:
+    return np.allclose(p, q, atol=1e-12) or np.allclose(p, -q, atol=1e-12)
+
+
+def test_rotation_matrix_rotates_as_the_product():
+    for _ in range(20):
+        q, v = _unit(rng.normal(size=4)), rng.normal(size=3)
+        rotated = quat_mult(quat_mult(q, np.r_[0.0, v]), quat_conj(q))
+        assert np.allclose(quat_to_rot(q) @ v, rotated[1:], atol=1e-12) and abs(rotated[0]) < 1e-12
+
+
+@pytest.mark.parametrize("axis", [[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 0.2, -0.1], [0.1, 1, 0.3], [-0.2, 0.1, 1],
+                                  [1, 1, 1]])
+@pytest.mark.parametrize("angle_deg", [0.0, 30.0, 120.0, 170.0, 180.0])
+def test_rot_to_quat_inverts_quat_to_rot_on_every_branch(axis, angle_deg):
+    """Shepperd's four branches: trace > 0 (small angles), then the largest diagonal entry
+    (x, y, z: angles near 180 deg about each axis)."""
+    n, a = _unit(axis), math.radians(angle_deg)
+    q = np.r_[math.cos(a / 2), math.sin(a / 2) * n]
+    q = q if q[0] >= 0 else -q
+    got = rot_to_quat(quat_to_rot(q))
+    assert _same_rotation(got, q), (got, q)
+    assert got[0] >= 0.0 and np.allclose(quat_to_rot(got), quat_to_rot(q), atol=1e-12)
+
+
+def test_rot_to_quat_of_the_identity():
+    assert rot_to_quat(np.eye(3)).tolist() == [1.0, 0.0, 0.0, 0.0]
+
+
+def test_exp_and_log_are_inverse():
+    for r in [rng.normal(0, 1.0, 3) for _ in range(20)] + [np.array([3e-13, -1e-13, 2e-13]), np.zeros(3)]:
+        if np.linalg.norm(r) >= math.pi:
+            continue
+        q = quat_exp(r)
+        assert abs(np.linalg.norm(q) - 1.0) < 1e-12
+        assert np.allclose(quat_log(q), r, atol=1e-12)
+    # the shorter way round: a quaternion and its negative are the same rotation
+    q = quat_exp(np.array([0.0, 0.0, 2.5]))
+    assert np.allclose(quat_log(-q), [0.0, 0.0, 2.5], atol=1e-12)
+
+
+def test_left_and_right_product_matrices():
+    for _ in range(10):
+        p, q = rng.normal(size=4), rng.normal(size=4)
+        assert np.allclose(quat_left(q) @ p, quat_mult(q, p), atol=1e-12)
+        assert np.allclose(quat_right(p) @ q, quat_mult(q, p), atol=1e-12)
+
+
+def test_skew_is_the_cross_product():
+    a, b = rng.normal(size=3), rng.normal(size=3)
+    assert np.allclose(skew(a) @ b, np.cross(a, b), atol=1e-12)
