@@ -1,4 +1,4 @@
-"""Real-data cross-validation of `kambara calibrate` (issue 7, item 5) and its run time.
+"""Real-data cross-validation of `kambara calibrate` and its run time.
 
 Two runs of a real MEMS IMU on an industrial robot (../shared/data/arm, see its README):
 fit on one run with `kambara calibrate`, apply the written calibration.toml to the other

@@ -1,10 +1,10 @@
-"""The estimator's targets (issue 4) on the simulator, with comparison rows and speed.
+"""The estimator's targets on the simulator, with comparison rows and speed.
 
     .venv/bin/python bench/bench_estimator.py [--scenarios survey,manoeuvre,survey_faults]
         [--duration S] [--seed N] [--skip-textbook]
 
-For each scenario (truth parameters perturbed +/-20 %, full sensor error model; H2's
-tools/sim): the captures' events go through H3's decoders and the estimator exactly as
+For each scenario (truth parameters perturbed +/-20 %, full sensor error model;
+tools/sim): the captures' events go through the drivers' decoders and the estimator exactly as
 ``kambara replay`` runs them; errors are truth - estimate after 30 s of convergence.
 
 Rows: roll/pitch/heading (deg), depth (m), body velocity (m/s): RMS and max; consistency

@@ -3,7 +3,7 @@
     .venv/bin/python bench/bench_models.py
 
 Prints microseconds per call, the ratio against a textbook numpy version of the same model
-(np.cross, quat_to_rot, MODELS.md term by term) and how a 100 Hz filter cycle compares with
+(np.cross, quat_to_rot, docs/models.md term by term) and how a 100 Hz filter cycle compares with
 the 500x replay budget (20 us per 10 ms sample). Figures vary with machine load.
 """
 from __future__ import annotations

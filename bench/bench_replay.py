@@ -1,4 +1,4 @@
-"""Replay speed, stage by stage (issue 4, "speed": the full replay >= 500x real time on one
+"""Replay speed, stage by stage (target: the full replay >= 500x real time on one
 core, i.e. < 20 us per 100 Hz MotionPak conversion all-in).
 
 Stages, each in us per conversion (best of ``--repeat``):

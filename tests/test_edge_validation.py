@@ -75,7 +75,7 @@ def test_limits_follow_the_configuration(cfg):
 
 
 def test_hostile_samples_are_refused_and_the_state_keeps_flowing(cfg, zenoh_pair):
-    """The three ways in which a well-formed sample used to stop or poison the state: a null
+    """The three ways in which a well-formed sample could stop or poison the state: a null
     thrust and depth (NaN: 100 resets a second, for good), implausible thrust and depth
     (fused, published as valid), one MotionPak sample far in the future (every TCM2 word
     after it late)."""

@@ -1,4 +1,4 @@
-"""Physics of the process model (issue 2, 3): what the nominal Kambara does when simulated.
+"""Physics of the process model: what the nominal Kambara does when simulated.
 Expected values are derived in each test from the configuration, not typed in."""
 from __future__ import annotations
 

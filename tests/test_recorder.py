@@ -139,8 +139,8 @@ def test_offer_never_blocks_the_data_path(cfg, tmp_path):
 
 def test_a_writer_that_fails_is_counted_and_ends_the_recording(cfg, tmp_path):
     # The file system failing when the file opens (not a full disk, which the recorder waits
-    # out: tests/test_recorder_full_disk.py): the writer thread used to die with errors == 0
-    # and record() went on "recording" nothing, so `run --record` never restarted it.
+    # out: tests/test_recorder_full_disk.py) must not let the writer thread die with
+    # errors == 0 while record() goes on "recording" nothing, never restarted by `run --record`.
     import errno
     import threading
 

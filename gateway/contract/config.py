@@ -134,7 +134,7 @@ class Sensors:
 
 @dataclass(frozen=True)
 class Calibration:
-    """Per-unit sensor errors, MODELS.md section 3: reading = S true + k T + b."""
+    """Per-unit sensor errors, docs/models.md section 3: reading = S true + k T + b."""
     accel_sensitivity: Vec = param(-10.0, 10.0, (3, 3))
     accel_temp_coeff_m_s2_per_c: Vec = param(-10.0, 10.0, (3,))
     accel_bias_m_s2: Vec = param(-50.0, 50.0, (3,))
@@ -188,7 +188,7 @@ class Estimator:
     thrust_stale_s: float = param(0.01, 60.0)
     sensor_lost_s: float = param(0.05, 600.0)
     process_noise_scale: float = param(1e-6, 1e6)
-    # ekf/filter.py, ekf/estimator.py, docs/estimator.md (H4)
+    # ekf/filter.py, ekf/estimator.py, docs/estimator.md
     tcm2_fusion: str                                                # "vector" | "euler"
     compass_file: str    # "": off; else the compass calibration `kambara run` keeps between runs
     imu_gate_scale: float = param(1.0, 1e6)

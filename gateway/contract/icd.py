@@ -184,7 +184,7 @@ def wrap_heading_deg(h: float) -> float:
     return 0.0 if h >= 360.0 else h
 
 
-# ---------------------------------------------------------------- driver-side plausibility (H3)
+# ---------------------------------------------------------------- driver-side plausibility
 # The transducer's output span (ICD: "ratiometric 0.5-4.5 V"); a reading beyond it by more
 # than the margin (after the ratiometric rescale) is out of range, not a depth.
 DEPTH_OUTPUT_MIN_V, DEPTH_OUTPUT_MAX_V, DEPTH_OUTPUT_MARGIN_V = 0.5, 4.5, 0.1

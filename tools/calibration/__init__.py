@@ -1,4 +1,4 @@
-"""`kambara calibrate`: the paper's dynamic sensor testing (section 5, MODELS.md section 4).
+"""`kambara calibrate`: the paper's dynamic sensor testing (section 5, docs/models.md section 4).
 
 differentiator  the 4th-order Butterworth differentiator (causal and zero-phase) and Savitzky-Golay
 kinematics      arm poses -> quaternions -> body rate and specific force at the sensor

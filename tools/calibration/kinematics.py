@@ -1,4 +1,4 @@
-"""Arm poses to what the sensors should read (paper 5.2, MODELS.md sections 2-3).
+"""Arm poses to what the sensors should read (paper 5.2, docs/models.md sections 2-3).
 
 The arm reports the plate's position in its world frame {W} (Z down, gravity along +Z) and
 Z-Y-X Euler angles of the plate {B} in {W}. Steps:
@@ -13,7 +13,7 @@ Z-Y-X Euler angles of the plate {B} in {W}. Steps:
 3. Kinematics [3.1, 3.2]: dq/dt = 1/2 q (x) [0, w], hence w = 2 vec(q* (x) dq/dt) and
    dw/dt = 2 vec(q* (x) d2q/dt2) (the scalar part of q* (x) dq/dt is zero for a unit q, so
    the product rule leaves only this term's vector part).
-4. Specific force at the sensor, at lever arm r from the plate origin (MODELS.md section 3):
+4. Specific force at the sensor, at lever arm r from the plate origin (docs/models.md section 3):
        f = R^T (a_W - g e_z) + dw/dt x r + w x (w x r)
    with a_W the plate origin's acceleration in {W}. It is linear in r: f = f0 + K r with
    K = S(dw/dt) + S(w) S(w), which lets the least squares fit r with the biases.

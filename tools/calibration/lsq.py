@@ -14,7 +14,7 @@ still linear in the unknowns:
   three axes.
 
 This "correction" form (true = S' m + k' T + b') is what a driver applies. The report and
-the configuration use the sensor-model convention of MODELS.md section 3,
+the configuration use the sensor-model convention of docs/models.md section 3,
 reading = S true + k T + b, so S = S'^-1, k = -S'^-1 k', b = -S'^-1 b' (b is the bias at
 0 C when k is fitted). Standard errors go through the same map (delta method).
 

@@ -3,7 +3,7 @@ DIR/report.json.
 
 calibration.toml extends the configuration the run used ("kambara" by default) and
 overrides the six MotionPak keys of [calibration], plus [sensors.motionpak] lever_arm_m
-when the lever arm was fitted. Convention (MODELS.md section 3): reading = S true + k T + b;
+when the lever arm was fitted. Convention (docs/models.md section 3): reading = S true + k T + b;
 the drivers invert it (true = S^-1 (reading - k T - b)).
 """
 from __future__ import annotations
@@ -24,7 +24,7 @@ def calibration_toml(accel: TriadFit, gyro: TriadFit, lever_arm_m, lever_fitted:
     when = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     lines = [
         f"# Written by `kambara calibrate` ({when}). {note}".rstrip(),
-        "# MotionPak calibration, MODELS.md section 3: reading = S true + k T + b (T in deg C);",
+        "# MotionPak calibration, docs/models.md section 3: reading = S true + k T + b (T in deg C);",
         "# the drivers invert it. Fitted on nominal-transfer readings against the arm's truth.",
         f"extends = {json.dumps(extends)}",
         "",

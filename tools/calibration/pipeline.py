@@ -172,7 +172,7 @@ def _calibrate(poses, imu, tcm2, diff, cfg, opt, truth_path, can_path, tcm2_path
 
     warnings = [w for f in (fa, fg) for w in f.warnings]
     report = {
-        "convention": "reading = S true + k T + b (MODELS.md section 3); SI units; {B} = the plate frame",
+        "convention": "reading = S true + k T + b (docs/models.md section 3); SI units; {B} = the plate frame",
         "form": opt.form,
         "accel_bias": fa.bias.tolist(), "accel_bias_se": fa.se_bias.tolist(),
         "accel_sensitivity": fa.sensitivity.tolist(), "accel_sensitivity_se": fa.se_sensitivity.tolist(),
