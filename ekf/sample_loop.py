@@ -23,7 +23,6 @@ from __future__ import annotations
 import math
 
 import numba
-import numpy as np
 
 import gateway.contract.kernel_cache  # noqa: F401  (before any kernel: numba's cache keyed by every kernel source)
 from ekf import conversion as cv
