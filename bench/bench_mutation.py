@@ -80,7 +80,8 @@ GROUPS = {
     "kernels": Group(
         sources=("ekf/kernels/propagation.py", "ekf/kernels/updates.py", "ekf/kernels/censored_depth.py",
                  "ekf/kernels/outputs.py", "ekf/kernels/sparse.py"),
-        tests=("tests/test_ekf_kernels.py", "tests/test_models_sensors.py::test_gauge_posterior_is_the_censored_likelihood_times_the_prior",
+        tests=("tests/test_ekf_kernels.py", "tests/test_ekf_kernel_rows.py",
+               "tests/test_models_sensors.py::test_gauge_posterior_is_the_censored_likelihood_times_the_prior",
                "tests/test_models_sensors.py::test_gauge_posterior_far_below_is_the_ordinary_update",
                "tests/test_models_sensors.py::test_log_ndtr_matches_scipy_into_the_far_tail", "tests/test_ekf_layout.py"),
         module_level=False),
@@ -228,8 +229,8 @@ def run_group(name: str, group: Group, run_dir: Path, jobs: int, limit: int | No
                     db.set_result(item.job_id, WorkResult(output=reason, worker_outcome=WorkerOutcome.SKIPPED))
     with use_db(str(db_path), WorkDB.Mode.open) as db:
         pending = list(db.pending_work_items)
-        if rerun_survivors:
-            pending += [item for item, r in db.completed_work_items if r.test_outcome == TestOutcome.SURVIVED]
+        if rerun_survivors:   # only the survivors: what is still pending stays for a later --resume
+            pending = [item for item, r in db.completed_work_items if r.test_outcome == TestOutcome.SURVIVED]
         if sample is not None and sample < len(pending):
             pending = random.Random(seed).sample(pending, sample)
         if limit is not None:
@@ -296,7 +297,7 @@ def main() -> int:
     ap.add_argument("--run-dir", type=Path, help="keep the trees and sessions here (default: a temporary one)")
     ap.add_argument("--resume", action="store_true", help="continue the group's session in --run-dir")
     ap.add_argument("--rerun-survivors", action="store_true",
-                    help="with --resume: run the survivors again (after the tests were strengthened)")
+                    help="with --resume: run only the survivors again (after the tests were strengthened)")
     ap.add_argument("--report", action="store_true", help="only print the sessions in --run-dir")
     a = ap.parse_args()
     run_dir = a.run_dir or Path(tempfile.mkdtemp(prefix="kambara-mutation-"))

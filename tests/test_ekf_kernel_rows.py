@@ -1,0 +1,196 @@
+"""The compiled measurement rows and the kinematic predict against their definitions, at a
+random moving state of a vehicle with every lever arm and mounting at random: each row's
+H against finite differences of its h on the error state (q (x) exp(dtheta), the rest
+additive), y = z - h(x), its R; the Euler outputs and their sds; the kinematic step's mean
+equations and covariance bookkeeping."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from ekf.filter import KambaraEKF
+from ekf.kernels import layout as lay
+from ekf.kernels import outputs
+from ekf.kernels import propagation as prop
+from ekf.kernels import updates as upd
+from ekf.quat import euler_from_quat, quat_exp, quat_mult, quat_to_rot
+from gateway.contract.config import load_config
+from geometry import random_geometry
+
+H_FD = 1e-6
+
+
+@pytest.fixture(scope="module")
+def ekf():
+    rng = np.random.default_rng(31)
+    f = KambaraEKF(random_geometry(load_config(), seed=33))
+    q = rng.normal(size=4)
+    f.initialise(0.0, q / np.linalg.norm(q))
+    f.xn[0:6] = rng.normal(0, 0.4, 6)
+    f.xn[lay.NOM_GYRO_BIAS:] = rng.normal(0, 0.02, lay.NOM_SIZE - lay.NOM_GYRO_BIAS)
+    a = rng.normal(size=(lay.ERR_SIZE, lay.ERR_SIZE))
+    f.P = 0.5 * (a @ a.T + (a @ a.T).T) * 1e-3 + np.eye(lay.ERR_SIZE) * 1e-4
+    return f
+
+
+def _perturbed(xn, k, h):
+    x = xn.copy()
+    dx = np.zeros(lay.ERR_SIZE)
+    dx[k] = h
+    upd.inject(x, dx)
+    return x
+
+
+def _fd_rows(hfun, xn, cols):
+    """d h / d(error state) by central differences, the columns ``cols``."""
+    out = {}
+    for k in cols:
+        out[k] = (np.asarray(hfun(_perturbed(xn, k, H_FD))) - np.asarray(hfun(_perturbed(xn, k, -H_FD)))) / (2 * H_FD)
+    return out
+
+
+def _rows(ekf, m):
+    w = ekf._work
+    return (w[lay.WORK_H:lay.WORK_H + m * lay.ERR_SIZE].reshape(m, lay.ERR_SIZE).copy(),
+            w[lay.WORK_Y:lay.WORK_Y + m].copy(), w[lay.WORK_R:lay.WORK_R + m].copy())
+
+
+def test_magnetometer_rows_are_the_vector_model_and_its_jacobian(ekf):
+    par, xn = ekf.par, ekf.xn
+
+    def h(x):
+        e = x[lay.NOM_SOFT_IRON:lay.NOM_SOFT_IRON + 6]
+        E = np.array([[e[0], e[3], e[4]], [e[3], e[1], e[5]], [e[4], e[5], e[2]]])
+        b = quat_to_rot(x[lay.NOM_QUATERNION:lay.NOM_QUATERNION + 4]).T @ lay.site_field(par)
+        return (np.eye(3) + E) @ b + x[lay.NOM_MAG_BIAS:lay.NOM_MAG_BIAS + 3]
+
+    z = h(xn) + np.array([0.3, -0.2, 0.5])
+    upd.magnetometer_rows(par, xn, ekf._work, *z)
+    H, y, R = _rows(ekf, 3)
+    assert np.allclose(y, [0.3, -0.2, 0.5], atol=1e-9) and np.all(R == par[lay.PAR_MAG_VAR])
+    for k, col in _fd_rows(h, xn, range(lay.ERR_SIZE)).items():
+        assert np.allclose(H[:, k], col, atol=1e-6 * (1 + np.abs(col).max())), k
+
+
+def test_gravity_rows_are_the_reference_and_its_weight(ekf):
+    par, xn = ekf.par, ekf.xn
+    g, ra = par[lay.PAR_GRAVITY], ekf.sensors.r_a
+    w = xn[lay.NOM_RATE:lay.NOM_RATE + 3]
+
+    def h(x):
+        k = quat_to_rot(x[lay.NOM_QUATERNION:lay.NOM_QUATERNION + 4])[2]
+        return -g * k + x[lay.NOM_ACCEL_BIAS:lay.NOM_ACCEL_BIAS + 3] + np.cross(w, np.cross(w, ra))
+
+    s = h(xn) + np.array([0.2, -0.1, 0.05])
+    upd.gravity_rows(par, xn, ekf._work, *s)
+    H, y, R = _rows(ekf, 3)
+    assert np.allclose(y, [0.2, -0.1, 0.05], atol=1e-9)
+    cols = [*range(lay.ERR_ATTITUDE, lay.ERR_ATTITUDE + 3), *range(lay.ERR_ACCEL_BIAS, lay.ERR_ACCEL_BIAS + 3)]
+    for k, col in _fd_rows(h, xn, cols).items():
+        assert np.allclose(H[:, k], col, atol=1e-6 * (1 + np.abs(col).max())), k
+    others = [k for k in range(lay.ERR_SIZE) if k not in cols]
+    assert not H[:, others].any()
+    c = par[lay.PAR_GRAVITY_REF_GAIN]
+    var = par[lay.PAR_GRAVITY_REF_SD] ** 2 + c * c * ((np.linalg.norm(s) - g) ** 2 + y @ y)
+    assert np.allclose(R, var, rtol=1e-12)
+
+
+def test_euler_outputs_and_their_sds(ekf):
+    xn, P = ekf.xn, ekf.P
+    out = np.empty(6)
+    outputs.euler_and_sd(xn, P, out)
+    q = xn[lay.NOM_QUATERNION:lay.NOM_QUATERNION + 4]
+    assert np.allclose(out[:3], euler_from_quat(q), atol=1e-14)
+    J = np.empty((3, 3))
+    for j in range(3):
+        dq = np.zeros(3)
+        dq[j] = H_FD
+        J[:, j] = (euler_from_quat(quat_mult(q, quat_exp(dq))) - euler_from_quat(quat_mult(q, quat_exp(-dq)))) / (2 * H_FD)
+    th = slice(lay.ERR_ATTITUDE, lay.ERR_ATTITUDE + 3)
+    assert np.allclose(out[3:], np.sqrt(np.diag(J @ P[th, th] @ J.T)), rtol=1e-6)
+    roll, pitch, yaw = outputs.euler_deg(xn)
+    e = euler_from_quat(q) * lay.DEG_PER_RAD
+    assert (roll, pitch) == pytest.approx((e[0], e[1]), abs=1e-12) and 0.0 <= yaw < 360.0
+    assert yaw == pytest.approx(e[2] % 360.0, abs=1e-12)
+    assert ekf.euler_deg_and_sd()[0][2] == pytest.approx(yaw, abs=1e-12)
+
+
+def test_the_kinematic_step_is_its_mean_equations(ekf):
+    """dv/dt = f - w x (w x r_a) + g k - w x v, dr/dt = R v (trapezoid), q <- q (x) exp(w dt),
+    w = gyro - b_g, f = specific force - b_a; the rate rows of P are -b_g's plus one sample's
+    gyro noise."""
+    f = KambaraEKF(ekf.cfg)
+    f.initialise(0.0, ekf.xn[lay.NOM_QUATERNION:lay.NOM_QUATERNION + 4].copy())
+    f.xn[:] = ekf.xn
+    f.P = ekf.P
+    x0 = f.xn.copy()
+    gyro, sf, dt = np.array([0.3, -0.5, 0.8]), np.array([0.4, -0.3, -9.5]), 0.01
+    f.predict_kinematic(dt, gyro, sf)
+    bg, ba = x0[lay.NOM_GYRO_BIAS:lay.NOM_GYRO_BIAS + 3], x0[lay.NOM_ACCEL_BIAS:lay.NOM_ACCEL_BIAS + 3]
+    w = gyro - bg
+    v0 = x0[0:3]
+    R = quat_to_rot(x0[lay.NOM_QUATERNION:lay.NOM_QUATERNION + 4])
+    ra, g = f.sensors.r_a, f.par[lay.PAR_GRAVITY]
+    a = sf - ba - np.cross(w, np.cross(w, ra)) + g * R[2] - np.cross(w, v0)
+    v1 = v0 + a * dt
+    assert np.allclose(f.xn[0:3], v1, atol=1e-12) and np.allclose(f.xn[3:6], w, atol=1e-15)
+    assert np.allclose(f.xn[6:9], x0[6:9] + R @ (0.5 * (v0 + v1)) * dt, atol=1e-12)
+    q1 = quat_mult(x0[lay.NOM_QUATERNION:lay.NOM_QUATERNION + 4], quat_exp(w * dt))
+    assert np.allclose(f.xn[lay.NOM_QUATERNION:lay.NOM_QUATERNION + 4], q1 if q1[0] >= 0 else -q1, atol=1e-12)
+    P = f.P
+    ew, ebg = slice(lay.ERR_RATE, lay.ERR_RATE + 3), slice(lay.ERR_GYRO_BIAS, lay.ERR_GYRO_BIAS + 3)
+    rest = [k for k in range(lay.ERR_SIZE) if not lay.ERR_RATE <= k < lay.ERR_RATE + 3]
+    assert np.array_equal(P[ew][:, rest], -P[ebg][:, rest])
+    assert np.allclose(P[ew, ew], P[ebg, ebg] + np.eye(3) * f.par[lay.PAR_GYRO_SAMPLE_VAR], rtol=1e-12)
+
+
+def test_a_clipped_gyro_axis_grows_its_angle_variance_with_the_run(ekf):
+    """n clipped steps in a row: (2n - 1) (sd dt)^2 on the n-th, n^2 (sd dt)^2 in all; an
+    unclipped reading ends the run."""
+    f = KambaraEKF(ekf.cfg)
+    f.initialise(0.0, np.array([1.0, 0.0, 0.0, 0.0]))
+    dt, qc = 0.01, f.par[lay.PAR_CLIPPED_RATE_VAR]
+    grown = []
+    for k in range(1, 4):
+        before = f.P[lay.ERR_ATTITUDE + 1, lay.ERR_ATTITUDE + 1]
+        base = KambaraEKF(ekf.cfg)
+        base.initialise(0.0, np.array([1.0, 0.0, 0.0, 0.0]))
+        base.xn[:], base.P, base.t = f.xn, f.P, f.t
+        base._carry[:] = f._carry
+        base.predict_kinematic(f.t + dt, [0.0, 3.0, 0.0], [0.0, 0.0, -9.8])
+        f.predict_kinematic(f.t + dt, [0.0, 3.0, 0.0], [0.0, 0.0, -9.8], clipped=(False, True, False))
+        grown.append(f.P[lay.ERR_ATTITUDE + 1, lay.ERR_ATTITUDE + 1] - base.P[lay.ERR_ATTITUDE + 1, lay.ERR_ATTITUDE + 1])
+        assert f._carry[lay.CARRY_CLIP_RUN + 1] == k and before > 0
+    assert np.allclose(grown, [(2 * k - 1) * qc * dt * dt for k in (1, 2, 3)], rtol=1e-9)
+    f.predict_kinematic(f.t + dt, [0.0, 3.0, 0.0], [0.0, 0.0, -9.8])
+    assert f._carry[lay.CARRY_CLIP_RUN + 1] == 0.0
+
+
+def test_a_non_finite_rate_row_is_kept_for_the_guard(ekf):
+    f = KambaraEKF(ekf.cfg)
+    f.initialise(0.0, np.array([1.0, 0.0, 0.0, 0.0]))
+    f.P[lay.ERR_RATE + 1, 5] = f.P[5, lay.ERR_RATE + 1] = math.inf
+    f.predict_kinematic(0.01, [0.0, 0.1, 0.0], [0.0, 0.0, -9.8])
+    assert math.isnan(f.P[lay.ERR_RATE, lay.ERR_RATE]) and f.healthy()
+
+
+def test_the_update_entry_fuses_the_gravity_rows_as_three(ekf):
+    f = KambaraEKF(ekf.cfg)
+    f.initialise(0.0, np.array([1.0, 0.0, 0.0, 0.0]))
+    m, nis, thr, ok = upd.update(upd.UPDATE_GRAVITY, f.par, f._mem, 0.1, -0.2, -9.7, 0.0, 0.0, 0.0, 0.0, 0, False)
+    assert (m, ok) == (3, True) and f._carry[lay.CARRY_LAST_ROWS] == 3
+
+
+def test_the_model_jacobian_is_renewed_every_jacobian_every_steps(ekf):
+    f = KambaraEKF(ekf.cfg)
+    f.initialise(0.0, np.array([1.0, 0.0, 0.0, 0.0]))
+    f.enter_model_mode()
+    every = f.par[lay.PAR_JACOBIAN_EVERY]
+    assert f._carry[lay.CARRY_JAC_AGE] == 0.0
+    ages = []
+    for k in range(int(every) + 1):
+        f.predict_model(0.01 * (k + 1), [5.0, 0.0, 0.0, 0.0, 0.0])
+        ages.append(f._carry[lay.CARRY_JAC_AGE])
+    assert ages == [float(k) for k in range(1, int(every) + 1)] + [1.0]
