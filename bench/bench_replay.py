@@ -8,7 +8,7 @@ Stages, each in us per conversion (best of ``--repeat``):
   or merged_captures);
 - decode: the merged captures through CanDecoder / Tcm2Parser (drivers.can_decoder
   decode_capture_arrays: the compiled decoder over whole chunks, the CAN samples as rows,
-  ekf/sample_loop.py rows_from_decoder; in older trees sample objects, decode_capture, or a
+  tools/replay.py rows_from_decoder; in older trees sample objects, decode_capture, or a
   frame at a time);
 - estimator loop: what of the estimator is not in the filter: the Python around the
   compiled loop (its stops: TCM2 words, starts, mode changes) and, in older trees, the Python
@@ -69,6 +69,8 @@ try:   # the compiled sample loop, where the tree has it
     from ekf import sample_loop  # noqa: E402
 except ImportError:
     sample_loop = None
+# The decoder's rows as the loop's samples: tools/replay.py's (in older trees the sample loop's).
+rows_from_decoder = getattr(replay_mod, "rows_from_decoder", None) or getattr(sample_loop, "rows_from_decoder", None)
 
 BROAD = Path(__file__).resolve().parents[2] / "shared" / "data" / "broad" / "05_undisturbed_slow_rotation_with_breaks_B"
 
@@ -130,7 +132,7 @@ def decode_chunks(cfg, chunks):
     for ch in chunks:
         if decode_capture_arrays is not None:
             (O, OF), words, before = decode_capture_arrays(can, tcm, ch)
-            out.append((sample_loop.rows_from_decoder(O, OF), words, before))
+            out.append((rows_from_decoder(O, OF), words, before))
         else:
             out += decode_capture(can, tcm, ch)
     return out + can.flush()
