@@ -10,7 +10,7 @@ others, so a change to any of them starts a fresh cache). In a fresh clone nothi
 cached: the first use compiles for about a minute on this 2-core machine, and a service
 process doing that at start-up misses its first seconds of data (the drivers' start-up test
 saw it). Later runs load the cache in about 2 s. This replays the fault fixture, which passes through every decoder path and both
-estimator modes; ``scripts/test.sh`` and ``scripts/sim.sh`` call it.
+estimator modes, and runs a second of the simulator (the models' Python entries); ``scripts/test.sh`` and ``scripts/sim.sh`` call it.
 """
 from __future__ import annotations
 
@@ -37,6 +37,11 @@ def main() -> int:
         rep.run_events(simulate("survey_faults", seed=1, duration_s=20.0).events)
         rep.finish()
         s, what = rep.summary(), "20 s of simulated survey_faults"
+    # The models' Python API (ekf/dynamics.py, ekf/sensors.py) calls the model kernels
+    # directly: a second of the simulator compiles (or loads) those entries for the --sim
+    # services and the tools.
+    from tools.sim.run import simulate
+    simulate("survey", seed=1, duration_s=1.0)
     modes = sorted(s["estimator"]["time_in_mode_s"])
     print(f"kernels ready in {time.perf_counter() - t0:.1f} s ({what}, estimator modes {', '.join(modes)})")
     return 0
