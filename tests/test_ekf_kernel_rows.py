@@ -194,3 +194,11 @@ def test_the_model_jacobian_is_renewed_every_jacobian_every_steps(ekf):
         f.predict_model(0.01 * (k + 1), [5.0, 0.0, 0.0, 0.0, 0.0])
         ages.append(f._carry[lay.CARRY_JAC_AGE])
     assert ages == [float(k) for k in range(1, int(every) + 1)] + [1.0]
+
+
+@pytest.mark.parametrize("yaw_deg", [-170.0, -100.0, -0.5, 0.0, 45.0, 179.5])
+def test_the_yaw_in_degrees_is_the_true_heading_0_to_360(ekf, yaw_deg):
+    from ekf.quat import quat_from_euler
+    xn = ekf.xn.copy()
+    xn[lay.NOM_QUATERNION:lay.NOM_QUATERNION + 4] = quat_from_euler(0.1, -0.2, math.radians(yaw_deg))
+    assert outputs.euler_deg(xn)[2] == pytest.approx(yaw_deg % 360.0, abs=1e-9)
