@@ -1,28 +1,30 @@
-"""The whole onboard stack at nominal rates (`kambara run --sim`): CPU (% of one core) and
-peak memory per component and in total, and the end-to-end latency from a CAN frame's
-arrival to the MAVLink ATTITUDE that reflects it (p50, p99).
+"""The whole onboard stack at nominal rates (`kambara run --sim`), run twice in one
+invocation: the baseline (today's design) and this tree. Per component and in total: CPU
+(% of one core), resident memory (RSS, and PSS: shared pages split among the processes that
+share them, so the sum is what the stack takes); the age of the state on Zenoh and of the
+MAVLink ATTITUDE and ODOMETRY at 50, 25 and 10 Hz requested.
 
-    .venv/bin/python bench/bench_stack.py [--seconds 180] [--record]
+    .venv/bin/python bench/bench_stack.py [--seconds 90] [--baseline-tree DIR] [--record]
 
-CPU and memory come from /proc (utime+stime, VmRSS, VmHWM) of the supervisor and each
-component process, sampled every second after start-up. "stack" is everything that runs
-on the vehicle; "world" (the simulator and its ADC1/TCM2 emulators, the hardware's
+Baseline: by default this tree with ``estimator.output_predictor = false`` (the fused state
+on the reorder window's horizon as ``<prefix>/state``); ``--baseline-tree DIR`` runs another
+checkout's ``kambara run`` instead (e.g. a ``git worktree`` of the commit before a change).
+
+CPU and memory come from /proc (utime+stime, VmRSS, Pss of smaps_rollup) of the supervisor
+and each component process, sampled every second after start-up. "stack" is everything that
+runs on the vehicle; "world" (the simulator and its ADC1/TCM2 emulators, the hardware's
 stand-in) is shown apart and left out of the stack's total.
 
-Latency: the ATTITUDE carries the state's body rates unchanged (float32), so each ATTITUDE
-is matched to the VehicleState it was built from (the bench subscribes to the state too),
-and the state's ``t_s`` is the sensor time of the MotionPak conversion it fused: the
-kernel receive time of that conversion's first CAN frame less the configured latency.
-latency = ATTITUDE arrival (bench's UDP socket, wall clock) - (t_s + motionpak.latency_s).
-The state's own latency (Zenoh, bench as a client of the vehicle's hub) is shown too.
+Ages. A state's ``t_s`` is the sensor time of its MotionPak conversion: the receive time of
+the conversion's first CAN frame less ``motionpak.latency_s`` (the emulator sends a
+conversion's three frames in one burst, so first and last frame are within microseconds).
+age = arrival (this process, wall clock) - (t_s + latency_s). ATTITUDE carries the state's
+body rates unchanged (float32), so each is matched to its VehicleState (this bench subscribes
+to the state too); ODOMETRY carries the state's t_s as time_usec. The rate is asked for with
+MAV_CMD_SET_MESSAGE_INTERVAL, as a ground station does.
 
-The estimator holds every sample ``estimator.reorder_window_s`` (100 ms) to fuse the late
-TCM2 words in sensor-time order, so that window is the floor of the latency; the breakdown
-shows the driver's part and the state's.
-
-Ratios are to budgets of the vehicle computer (2 cores): the stack within one core
-(CPU_BUDGET_PCT), 1 GB of memory (MEM_BUDGET_MB), and frame to ATTITUDE at p99 within the
-reorder window + 20 ms (LATENCY_MARGIN_S); below 1 is within the budget.
+Targets (issue "the live path"): state on Zenoh p99 <= 2 ms; ATTITUDE and ODOMETRY p99 <=
+15 ms at any rate up to 50 Hz; the stack <= 10 % of one core and <= 250 MB.
 """
 from __future__ import annotations
 
@@ -49,11 +51,13 @@ from gateway.config import load_config  # noqa: E402
 from gateway.schema import MotionPakSample, VehicleState  # noqa: E402
 from gateway.supervisor import ServiceHealth  # noqa: E402
 
-CPU_BUDGET_PCT = 100.0
-MEM_BUDGET_MB = 1024.0
-LATENCY_MARGIN_S = 0.020     # beyond the estimator's reorder window: two MotionPak periods
+TARGET_STATE_P99_MS = 2.0
+TARGET_MAVLINK_P99_MS = 15.0
+TARGET_CPU_PCT = 10.0
+TARGET_MEM_MB = 250.0
+RATES_HZ = (50.0, 25.0, 10.0)
 CLK_TCK = os.sysconf("SC_CLK_TCK")
-PAGE_KB = os.sysconf("SC_PAGE_SIZE") / 1024
+BASELINE_OVERLAY = 'extends = "kambara"\n\n[estimator]\noutput_predictor = false\n'
 
 
 def free_port(kind=socket.SOCK_STREAM) -> int:
@@ -76,45 +80,81 @@ def cpu_s(pid: int) -> float | None:
 
 
 def mem_kb(pid: int) -> tuple[float, float]:
-    """(VmRSS, VmHWM) in kB."""
-    rss = hwm = 0.0
+    """(VmRSS, Pss) in kB."""
+    rss = pss = 0.0
     try:
         for line in Path(f"/proc/{pid}/status").read_text().splitlines():
             if line.startswith("VmRSS:"):
                 rss = float(line.split()[1])
-            elif line.startswith("VmHWM:"):
-                hwm = float(line.split()[1])
+        for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
+            if line.startswith("Pss:"):
+                pss = float(line.split()[1])
     except OSError:
         pass
-    return rss, hwm
+    return rss, pss
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--seconds", type=float, default=180.0, help="measurement window after start-up")
-    ap.add_argument("--record", action="store_true", help="with --record (MCAP) as well")
-    ap.add_argument("--without", action="append", default=[], help="leave a component out (kambara run --without)")
-    args = ap.parse_args()
+def pct(a, q) -> float:
+    return float(np.percentile(a, q)) if len(a) else float("nan")
+
+
+class Gcs:
+    """The bench's ground station: a UDP socket the bridge sends to (udpout), which asks for
+    message rates with SET_MESSAGE_INTERVAL once it knows the bridge's address."""
+
+    def __init__(self):
+        from pymavlink.dialects.v20 import common as mav
+        self.mav = mav
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.port = self.sock.getsockname()[1]
+        self.parser = mav.MAVLink(None)
+        self.parser.robust_parsing = True
+        self.enc = mav.MAVLink(None, srcSystem=255, srcComponent=190)
+        self.peer = None
+
+    def recv(self, timeout: float):
+        self.sock.settimeout(timeout)
+        try:
+            data, self.peer = self.sock.recvfrom(65536)
+        except socket.timeout:
+            return time.time(), []
+        return time.time(), self.parser.parse_buffer(data) or []
+
+    def drain(self) -> None:
+        self.sock.setblocking(False)
+        try:
+            while True:
+                _, self.peer = self.sock.recvfrom(65536)
+        except BlockingIOError:
+            pass
+
+    def set_rate(self, msgid: int, hz: float) -> None:
+        mav = self.mav
+        m = mav.MAVLink_command_long_message(1, 1, mav.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msgid, 1e6 / hz,
+                                             0, 0, 0, 0, 0)
+        self.sock.sendto(m.pack(self.enc), self.peer)
+
+
+def measure(tree: Path, config: str | None, args, label: str) -> dict:
     cfg = load_config()
     zep = f"tcp/127.0.0.1:{free_port()}"
-    mport = free_port(socket.SOCK_DGRAM)
+    gcs = Gcs()
     rec = tempfile.mkdtemp(prefix="bench-stack-")
     cmd = [sys.executable, "-m", "gateway.cli", "run", "--sim", "--zenoh-listen", zep,
-           "--mavlink", f"udpout:127.0.0.1:{mport}"] + (["--record", rec] if args.record else []) + \
-        [a for w in args.without for a in ("--without", w)]
-    gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    gcs.bind(("127.0.0.1", mport))
-    gcs.settimeout(0.2)
-    stack = subprocess.Popen(cmd, cwd=REPO, stderr=subprocess.DEVNULL, process_group=0)
+           "--mavlink", f"udpout:127.0.0.1:{gcs.port}"] + (["--config", config] if config else []) + \
+        (["--record", rec] if args.record else []) + [a for w in args.without for a in ("--without", w)]
+    env = {**os.environ, "PYTHONPATH": str(tree)}
+    stack = subprocess.Popen(cmd, cwd=tree, env=env, stderr=subprocess.DEVNULL, process_group=0)
     try:
-        run(args, cfg, stack, zep, gcs)
+        return _measure(args, cfg, stack, zep, gcs, label)
     finally:
         stack.send_signal(signal.SIGTERM)
         stack.wait(10)
 
 
-def run(args, cfg, stack, zep, gcs) -> None:
-    from pymavlink.dialects.v20 import common as mav
+def _measure(args, cfg, stack, zep, gcs: Gcs, label: str) -> dict:
+    mav = gcs.mav
     bus = None
     for _ in range(100):
         try:
@@ -127,123 +167,175 @@ def run(args, cfg, stack, zep, gcs) -> None:
     states: dict[tuple, tuple[float, float]] = {}   # float32 roll, pitch, rates -> (t_s, arrival)
     lock = threading.Lock()
     lat_sample: list[float] = []
+    lat_state: list[float] = []
     measuring = threading.Event()
+    lag = cfg.sensors.motionpak.latency_s
 
     def on_state(s: VehicleState) -> None:
+        now = time.time()
         key = _key(math.radians(s.euler_deg[0]), math.radians(s.euler_deg[1]), *s.rate_body_rad_s)
         with lock:
-            states[key] = (s.t_s, time.time())
+            states[key] = (s.t_s, now)
+        if measuring.is_set():
+            lat_state.append(now - (s.t_s + lag))
 
     def on_sample(m: MotionPakSample) -> None:
         if measuring.is_set():
-            lat_sample.append(time.time() - m.t_s)
+            lat_sample.append(time.time() - (m.t_s + lag))
 
     bus.subscribe(VehicleState, on_state)
     bus.subscribe(MotionPakSample, on_sample)
     t0 = time.monotonic()
     while not (health and len(health[-1].components) >= 5 - len(args.without) and
                all(c["state"] == "running" for c in health[-1].components.values())):
-        if time.monotonic() - t0 > 60:
-            raise SystemExit("the stack did not start")
+        if time.monotonic() - t0 > 90:
+            raise SystemExit(f"{label}: the stack did not start")
         time.sleep(0.2)
     time.sleep(5.0)   # imports done, filters converged
     pids = {name: c["pid"] for name, c in health[-1].components.items()}
     pids["supervisor"] = stack.pid
-    print(f"stack up in {time.monotonic() - t0:.1f} s; measuring {args.seconds:.0f} s "
-          f"({', '.join(f'{n} {p}' for n, p in sorted(pids.items()))})")
+    print(f"[{label}] stack up in {time.monotonic() - t0:.1f} s; measuring {args.seconds:.0f} s "
+          f"({', '.join(f'{n} {p}' for n, p in sorted(pids.items()))})", flush=True)
 
-    parser = mav.MAVLink(None)
-    parser.robust_parsing = True
-    lat_att, lat_state, n_att, unmatched = [], [], 0, 0
-    pending: list[tuple[float, tuple]] = []    # ATTITUDE that came before the bench saw its state
-    lag = cfg.sensors.motionpak.latency_s
-    gcs.setblocking(False)
-    try:
-        while gcs.recv(65536):   # what queued up during start-up is not latency
-            pass
-    except BlockingIOError:
-        pass
-    gcs.settimeout(0.2)
+    att: dict[float, list[float]] = {hz: [] for hz in RATES_HZ}
+    odo: dict[float, list[float]] = {hz: [] for hz in RATES_HZ}
+    unmatched = 0
+    pending: list[tuple[float, float, tuple]] = []    # ATTITUDE that came before the bench saw its state
+    gcs.drain()
     measuring.set()
     c0 = {n: cpu_s(p) for n, p in pids.items()}
     w0 = time.monotonic()
-    peak_total_kb = {"stack": 0.0, "world": 0.0}
+    peak = {"stack": [0.0, 0.0], "world": [0.0, 0.0]}
     next_sample = w0
+    seg_s = args.seconds / len(RATES_HZ)
+    seg = -1
     while time.monotonic() - w0 < args.seconds:
-        try:
-            data = gcs.recv(65536)
-            t_rx = time.time()
-        except socket.timeout:
-            data = b""
-        for m in (parser.parse_buffer(data) or []) if data else []:
-            if m.get_type() == "ATTITUDE":
-                n_att += 1
-                pending.append((t_rx, _key(m.roll, m.pitch, m.rollspeed, m.pitchspeed, m.yawspeed)))
+        k = min(len(RATES_HZ) - 1, int((time.monotonic() - w0) / seg_s))
+        if k != seg and gcs.peer is not None:
+            seg = k
+            for mid in (mav.MAVLINK_MSG_ID_ATTITUDE, mav.MAVLINK_MSG_ID_ODOMETRY):
+                gcs.set_rate(mid, RATES_HZ[seg])
+            settle = time.monotonic() + 0.5
+        t_rx, msgs = gcs.recv(0.2)
+        if seg >= 0 and time.monotonic() >= settle:
+            hz = RATES_HZ[seg]
+            for m in msgs:
+                typ = m.get_type()
+                if typ == "ATTITUDE":
+                    pending.append((hz, t_rx, _key(m.roll, m.pitch, m.rollspeed, m.pitchspeed, m.yawspeed)))
+                elif typ == "ODOMETRY":
+                    odo[hz].append(t_rx - (m.time_usec * 1e-6 + lag))
         still = []
-        for t_a, key in pending:
+        for hz, t_a, key in pending:
             with lock:
                 hit = states.get(key)
             if hit is not None:
-                lat_att.append(t_a - (hit[0] + lag))
-                lat_state.append(hit[1] - (hit[0] + lag))
+                att[hz].append(t_a - (hit[0] + lag))
             elif time.time() - t_a < 0.5:
-                still.append((t_a, key))
+                still.append((hz, t_a, key))
             else:
                 unmatched += 1
         pending = still
         if time.monotonic() >= next_sample:
             next_sample += 1.0
-            tot = {"stack": 0.0, "world": 0.0}
+            tot = {"stack": [0.0, 0.0], "world": [0.0, 0.0]}
             for n, p in pids.items():
-                tot["world" if n == "world" else "stack"] += mem_kb(p)[0]
-            for k in tot:
-                peak_total_kb[k] = max(peak_total_kb[k], tot[k])
+                rss, pss = mem_kb(p)
+                t = tot["world" if n == "world" else "stack"]
+                t[0] += rss
+                t[1] += pss
+            for k2 in tot:
+                peak[k2] = [max(a, b) for a, b in zip(peak[k2], tot[k2])]
             with lock:   # keep the match table small
                 if len(states) > 5000:
-                    for k in list(states)[:-2000]:
-                        del states[k]
+                    for k2 in list(states)[:-2000]:
+                        del states[k2]
     wall = time.monotonic() - w0
     measuring.clear()
     restarts = {n: c["restarts"] for n, c in health[-1].components.items() if c["restarts"]}
     bus.close()
-
-    print(f"\n{'component':<12}{'CPU % core':>11}{'RSS MB':>9}{'peak MB':>9}")
-    total_cpu = world_cpu = 0.0
+    procs = {}
     for n, p in sorted(pids.items()):
         c1 = cpu_s(p)
-        pct = 100.0 * (c1 - c0[n]) / wall if c1 is not None and c0[n] is not None else float("nan")
-        rss, hwm = mem_kb(p)
-        print(f"{n:<12}{pct:>11.1f}{rss / 1024:>9.1f}{hwm / 1024:>9.1f}")
-        if n == "world":
-            world_cpu += pct
-        else:
-            total_cpu += pct
-    stack_mb = peak_total_kb["stack"] / 1024
-    print(f"{'stack':<12}{total_cpu:>11.1f}{'':>9}{stack_mb:>9.1f}   (peak of the summed RSS, world excluded)")
-    print(f"{'world (sim)':<12}{world_cpu:>11.1f}{'':>9}{peak_total_kb['world'] / 1024:>9.1f}")
-    print(f"\nCPU   {total_cpu:.1f} % of one core   ratio vs {CPU_BUDGET_PCT:.0f} % budget: "
-          f"{total_cpu / CPU_BUDGET_PCT:.2f}")
-    print(f"memory peak {stack_mb:.0f} MB   ratio vs {MEM_BUDGET_MB:.0f} MB budget: {stack_mb / MEM_BUDGET_MB:.2f}")
-    window_ms = cfg.estimator.reorder_window_s * 1e3
-    budget_ms = window_ms + LATENCY_MARGIN_S * 1e3
-    if lat_att:
-        a, st = np.array(lat_att) * 1e3, np.array(lat_state) * 1e3
-        d = (np.array(lat_sample) - lag) * 1e3
-        p50, p99 = np.percentile(a, [50, 99])
-        print(f"\nCAN frame -> MAVLink ATTITUDE: p50 {p50:.1f} ms  p99 {p99:.1f} ms  max {a.max():.1f} ms "
-              f"({len(a)} of {n_att} ATTITUDE matched to their state, {unmatched} not)")
-        print(f"  of which  CAN frame -> MotionPakSample on Zenoh (driver): p50 {np.percentile(d, 50):.2f} ms"
-              f"  p99 {np.percentile(d, 99):.2f} ms")
-        print(f"            CAN frame -> VehicleState on Zenoh: p50 {np.percentile(st, 50):.1f} ms  p99 "
-              f"{np.percentile(st, 99):.1f} ms  (estimator.reorder_window_s = {window_ms:.0f} ms holds "
-              f"every sample that long, for the TCM2's {cfg.sensors.tcm2.latency_s * 1e3:.0f} ms)")
-        print(f"  ratio p99 vs budget (reorder window + {LATENCY_MARGIN_S * 1e3:.0f} ms = {budget_ms:.0f} ms): "
-              f"{p99 / budget_ms:.2f};  processing beyond the window p50 {p50 - window_ms:.1f} ms "
-              f"p99 {p99 - window_ms:.1f} ms")
-    else:
-        print(f"no ATTITUDE matched a state ({n_att} received)")
-    if restarts:
-        print(f"restarts during the run: {json.dumps(restarts)}")
+        cpu = 100.0 * (c1 - c0[n]) / wall if c1 is not None and c0[n] is not None else float("nan")
+        rss, pss = mem_kb(p)
+        procs[n] = (cpu, rss / 1024, pss / 1024)
+    return {"procs": procs, "peak_mb": {k: [v / 1024 for v in peak[k]] for k in peak},
+            "state_ms": np.array(lat_state) * 1e3, "sample_ms": np.array(lat_sample) * 1e3,
+            "att_ms": {hz: np.array(v) * 1e3 for hz, v in att.items()},
+            "odo_ms": {hz: np.array(v) * 1e3 for hz, v in odo.items()},
+            "unmatched": unmatched, "restarts": restarts}
+
+
+def report(results: dict[str, dict]) -> None:
+    labels = list(results)
+    names = sorted({n for r in results.values() for n in r["procs"]})
+    head = "".join(f"{lb + ' CPU %':>16}{'RSS MB':>9}{'PSS MB':>9}" for lb in labels)
+    print(f"\n{'component':<12}{head}")
+    tot = {}
+    for n in names:
+        line = f"{n:<12}"
+        for lb in labels:
+            cpu, rss, pss = results[lb]["procs"].get(n, (float("nan"),) * 3)
+            line += f"{cpu:>16.1f}{rss:>9.1f}{pss:>9.1f}"
+            if n != "world" and math.isfinite(cpu):
+                t = tot.setdefault(lb, [0.0, 0.0, 0.0])
+                t[0] += cpu
+        print(line)
+    line = f"{'stack':<12}"
+    for lb in labels:
+        pk = results[lb]["peak_mb"]["stack"]
+        line += f"{tot.get(lb, [math.nan])[0]:>16.1f}{pk[0]:>9.1f}{pk[1]:>9.1f}"
+    print(line + "   (stack: world excluded; memory the peak of the 1 s sums)")
+    for lb in labels:
+        r = results[lb]
+        cpu, (rss, pss) = tot.get(lb, [math.nan])[0], r["peak_mb"]["stack"]
+        print(f"  {lb:<9} CPU {cpu:.1f} % of one core (target <= {TARGET_CPU_PCT:.0f}: ratio "
+              f"{cpu / TARGET_CPU_PCT:.2f}); memory RSS {rss:.0f} MB, PSS {pss:.0f} MB (target <= "
+              f"{TARGET_MEM_MB:.0f}: ratio RSS {rss / TARGET_MEM_MB:.2f}, PSS {pss / TARGET_MEM_MB:.2f})")
+    print(f"\n{'age, ms':<34}" + "".join(f"{lb + ' p50':>14}{'p99':>8}" for lb in labels))
+
+    def row(title, pick, target=None):
+        line = f"{title:<34}"
+        for lb in labels:
+            a = pick(results[lb])
+            line += f"{pct(a, 50):>14.1f}{pct(a, 99):>8.1f}"
+        if target is not None:
+            a = pick(results[labels[-1]])
+            line += f"   {labels[-1]} p99 vs {target:g} ms: {pct(a, 99) / target:.2f}"
+        print(line)
+
+    row("CAN frame -> MotionPakSample", lambda r: r["sample_ms"])
+    row("CAN frame -> state on Zenoh", lambda r: r["state_ms"], TARGET_STATE_P99_MS)
+    for hz in RATES_HZ:
+        row(f"CAN frame -> ATTITUDE at {hz:.0f} Hz", lambda r, hz=hz: r["att_ms"][hz], TARGET_MAVLINK_P99_MS)
+        row(f"CAN frame -> ODOMETRY at {hz:.0f} Hz", lambda r, hz=hz: r["odo_ms"][hz], TARGET_MAVLINK_P99_MS)
+    for lb in labels:
+        r = results[lb]
+        n = {hz: (len(r["att_ms"][hz]), len(r["odo_ms"][hz])) for hz in RATES_HZ}
+        print(f"  {lb}: ATTITUDE/ODOMETRY received per rate {n}, {r['unmatched']} ATTITUDE not matched"
+              + (f"; restarts during the run: {json.dumps(r['restarts'])}" if r["restarts"] else ""))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--seconds", type=float, default=90.0, help="measurement window per stack after start-up")
+    ap.add_argument("--baseline-tree", help="the baseline is this checkout's kambara run (default: this tree "
+                                            "with estimator.output_predictor = false)")
+    ap.add_argument("--only", choices=("baseline", "new"), help="run one of the two")
+    ap.add_argument("--record", action="store_true", help="with --record (MCAP) as well")
+    ap.add_argument("--without", action="append", default=[], help="leave a component out (kambara run --without)")
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory() as d:
+        overlay = Path(d) / "baseline.toml"
+        overlay.write_text(BASELINE_OVERLAY)
+        runs = {"baseline": (Path(args.baseline_tree).resolve(), None) if args.baseline_tree else (REPO, str(overlay)),
+                "new": (REPO, None)}
+        results = {}
+        for label, (tree, config) in runs.items():
+            if args.only in (None, label):
+                results[label] = measure(tree, config, args, label)
+        report(results)
 
 
 if __name__ == "__main__":

@@ -41,21 +41,35 @@ class Checkpoint:
 
 def save(est, path: str | Path) -> bool:
     """The estimator's state to ``path`` (written whole or not at all); False before a start."""
+    data = encode(est)
+    if data is None:
+        return False
+    write(data, path)
+    return True
+
+
+def encode(est) -> bytes | None:
+    """The checkpoint's bytes (an .npz), None before a start: cheap, for the thread that owns
+    the estimator; :func:`write` (the disk and its fsync) may run in another."""
     ekf = est.ekf
     if not est.initialised or not est.heading_known or ekf.t is None:
-        return False
+        return None
     meta = {"t_s": float(ekf.t), "yaw_rad": math.radians(float(ekf.euler_deg()[2])),
             "yaw_sd_rad": ekf.heading_sd_rad(), "resets": est._counts.resets}
     buf = io.BytesIO()
     np.savez(buf, xn=ekf.xn, P=ekf.P, meta=np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8))
+    return buf.getvalue()
+
+
+def write(data: bytes, path: str | Path) -> None:
+    """:func:`encode`'s bytes to ``path`` atomically (a temporary file, fsynced, renamed)."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "wb") as f:
-        f.write(buf.getvalue())
+        f.write(data)
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
-    return True
 
 
 def load(path: str | Path, now_s: float, max_age_s: float) -> tuple[Checkpoint | None, str]:

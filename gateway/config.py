@@ -182,6 +182,10 @@ class Zenoh:
 @dataclass(frozen=True)
 class Estimator:
     reorder_window_s: float = param(0.0, 5.0)
+    # ekf/output_predictor.py: the state published at the newest conversion, not the horizon's
+    output_predictor: bool
+    output_velocity_tau_s: float = param(0.01, 10.0)
+    output_position_tau_s: float = param(0.01, 10.0)
     gate_probability: float = param(0.5, 1.0)
     thrust_stale_s: float = param(0.01, 60.0)
     sensor_lost_s: float = param(0.05, 600.0)

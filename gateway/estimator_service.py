@@ -6,9 +6,13 @@ Subscribes to ``<prefix>/sensors/{motionpak,depth,tcm2,thrust}`` (gateway.schema
 hands them in arrival order to ekf.estimator.Estimator (the same object ``kambara replay``
 runs), and publishes
 
-- ``<prefix>/state`` — :class:`gateway.schema.VehicleState` after every fused MotionPak
-  conversion (the IMU rate): the whole state, Euler angles, standard deviations, biases,
-  mode, and the sensor time of the conversion (``t_s``);
+- ``<prefix>/state`` — :class:`gateway.schema.VehicleState` with every MotionPak
+  conversion (the IMU rate), as soon as it arrives: the fused state carried forward to that
+  conversion's time ``t_s`` by the output predictor (ekf/output_predictor.py; the whole
+  state, Euler angles, the fused state's standard deviations and biases, mode);
+- ``<prefix>/state/delayed`` — :class:`gateway.schema.DelayedVehicleState`, the fused state
+  itself after every fused conversion, ``estimator.reorder_window_s`` later (with
+  ``estimator.output_predictor = false`` this is what ``<prefix>/state`` carries instead);
 - ``<prefix>/estimator/health`` — :class:`gateway.schema.EstimatorHealth` at 1 Hz (wall
   clock): innovation test ratios per sensor (1 = at the gate), fused and gated counts,
   late drops, resets with the last reason, per-sensor freshness, mode.
@@ -16,9 +20,14 @@ runs), and publishes
 It also subscribes to ``<prefix>/params`` (ParamChange, from the MAVLink bridge) and applies
 each change live with ``Estimator.retune`` (state and covariance kept).
 
-Zenoh callbacks only check and enqueue; one worker (this function's thread) runs the filter,
+Zenoh callbacks check and enqueue; one worker (this function's thread) runs the filter,
 so samples are never processed concurrently and a slow step cannot block Zenoh. A sample that
-makes the estimator raise is counted and logged (rate-limited), never fatal.
+makes the estimator raise is counted and logged (rate-limited), never fatal. The output
+predictor steps in the callback of each MotionPak sample (under a lock it shares with the
+worker's fused states): the current state does not wait behind a TCM2 update, a health report
+or a checkpoint in the worker. The checkpoint's file is written and fsynced by a thread of its
+own. The interpreter switches threads every 0.5 ms (``sys.setswitchinterval``) rather than 5:
+the callback gets the GIL from the worker that soon.
 
 The edge. Every sample is checked on receipt: the schema's types, shapes and finite numbers
 (gateway/schema.py), the vehicle's physical limits and the window of this clock its sensor
@@ -42,15 +51,17 @@ from __future__ import annotations
 import logging
 import math
 import queue
+import sys
 import threading
 import time
 from collections import deque
 
 from ekf.estimator import Estimator, warm_up
+from ekf.output_predictor import PredictedStates
 from gateway.config import Config
 from gateway.mavlink.messages import ParamChange
 from gateway.mavlink.params import DEFS, apply_change
-from gateway.schema import DepthSample, MotionPakSample, Tcm2Sample, ThrustSample
+from gateway.schema import DelayedVehicleState, DepthSample, MotionPakSample, Tcm2Sample, ThrustSample
 from gateway.validation import Limits, Rejections, implausible, stale_or_future
 
 log = logging.getLogger(__name__)
@@ -70,6 +81,13 @@ class EstimatorService:
         self.started = ""
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
         self.est = Estimator(cfg, on_state=self._on_row)
+        self.predicted = PredictedStates(self.est) if cfg.estimator.output_predictor else None
+        self._fused_valid: tuple[bool, str] = (True, "")   # the last fused state's plausibility
+        # The output predictor runs in the receiving (Zenoh) thread, the fusion in the worker.
+        self._predict_lock = threading.Lock()
+        self._ck_cond = threading.Condition()
+        self._ck_data: bytes | None = None
+        self._ck_thread: threading.Thread | None = None
         self.limits = Limits.from_config(cfg)
         self.rejections = Rejections(log, "estimator service")
         self.quarantine: dict[type, float] = {}   # kind -> clock time it is taken again
@@ -122,6 +140,12 @@ class EstimatorService:
         if why is not None:
             self.rejections.add(name, why, f"t_s={sample.t_s!r}")
             return
+        if self.predicted is not None and kind is MotionPakSample:
+            try:
+                with self._predict_lock:
+                    self._predict(sample)   # here, not behind the worker: the current state at once
+            except Exception as e:  # the fused state must outlive a predictor fault
+                self._error(f"output predictor at t={sample.t_s}: {e!r}")
         self.inbox.put(sample)
 
     def _undecodable(self, key: str, e: Exception) -> None:
@@ -192,13 +216,44 @@ class EstimatorService:
         return True
 
     def save_checkpoint(self) -> None:
+        """The state to the checkpoint file, now."""
         if not self.checkpoint_file:
             return
         from gateway import checkpoint
-        try:
-            checkpoint.save(self.est, self.checkpoint_file)
-        except OSError as e:
-            self._error(f"checkpoint not written to {self.checkpoint_file}: {e}")
+        data = checkpoint.encode(self.est)
+        if data is not None:
+            try:
+                checkpoint.write(data, self.checkpoint_file)
+            except OSError as e:
+                self._error(f"checkpoint not written to {self.checkpoint_file}: {e}")
+
+    def queue_checkpoint(self) -> None:
+        """The state encoded here; written (and fsynced) by the checkpoint thread, the newest
+        only: a disk that stalls delays the file, never a sample."""
+        if not self.checkpoint_file:
+            return
+        from gateway import checkpoint
+        data = checkpoint.encode(self.est)
+        if data is None:
+            return
+        if self._ck_thread is None:
+            self._ck_thread = threading.Thread(target=self._write_checkpoints, name="checkpoint", daemon=True)
+            self._ck_thread.start()
+        with self._ck_cond:
+            self._ck_data = data
+            self._ck_cond.notify()
+
+    def _write_checkpoints(self) -> None:
+        from gateway import checkpoint
+        while True:
+            with self._ck_cond:
+                while self._ck_data is None:
+                    self._ck_cond.wait()
+                data, self._ck_data = self._ck_data, None
+            try:
+                checkpoint.write(data, self.checkpoint_file)
+            except OSError as e:
+                self._error(f"checkpoint not written to {self.checkpoint_file}: {e}")
 
     def _on_row(self, row) -> None:
         if self._resume_pending and self.est.initialised and self._start():
@@ -215,6 +270,26 @@ class EstimatorService:
             msg.valid, msg.invalid_reason = False, why
             self.invalid_states += 1
             self.est.reset(f"implausible state: {why}")
+        if self.predicted is not None:
+            with self._predict_lock:
+                self._fused_valid = (msg.valid, msg.invalid_reason)
+                if msg.valid:
+                    self.predicted.fused()
+                else:   # the filter was reset, and the output with it: tell the state's readers
+                    self.predicted.predictor.reset()
+                    self._publish(msg)
+            msg = DelayedVehicleState(**vars(msg))
+        self._publish(msg)
+
+    def _predict(self, sample: MotionPakSample) -> None:
+        """The output predictor at a new conversion: its state published at once."""
+        if not self.predicted.imu(sample) or not self.est.initialised or self._resume_pending:
+            return
+        msg = self.predicted.vehicle_state()
+        msg.valid, msg.invalid_reason = self._fused_valid
+        self._publish(msg)
+
+    def _publish(self, msg) -> None:
         try:
             self.bus.publish(msg)
             self.published += 1
@@ -274,6 +349,7 @@ def run(cfg: Config, bus, stop: threading.Event, checkpoint: str = "") -> None:
     """Run the estimator service on ``bus`` until ``stop`` is set (``checkpoint``: the file
     to keep its state in and resume from, gateway/checkpoint.py)."""
     warm_up(cfg)   # the kernels loaded before the first sample, not while samples queue
+    sys.setswitchinterval(0.0005)
     svc = EstimatorService(cfg, bus, checkpoint_file=checkpoint)
     token = None
     try:
@@ -295,7 +371,7 @@ def run(cfg: Config, bus, stop: threading.Event, checkpoint: str = "") -> None:
                 pass
             if time.monotonic() >= next_health:
                 svc.publish_health()
-                svc.save_checkpoint()
+                svc.queue_checkpoint()
                 next_health += HEALTH_PERIOD_S
     finally:
         svc.keep_compass()

@@ -286,17 +286,13 @@ class DriverHealth(Message):
 # ----------------------------------------------------------------------------- state
 
 @dataclass
-class VehicleState(Message):
-    """The estimator's vehicle state at the IMU rate. ``valid`` False: the filter's numbers
-    are implausible (``invalid_reason`` says which); shown, never to be navigated on."""
-    KIND: ClassVar[str] = "state"
-    KEY: ClassVar[str] = "state"
-    VERSION: ClassVar[int] = 2
+class StateFields(Message):
+    """The fields of a vehicle state: :class:`VehicleState`, :class:`DelayedVehicleState`."""
     SHAPES: ClassVar[dict[str, int]] = {
         "position_ned_m": 3, "quaternion_wxyz": 4, "euler_deg": 3, "velocity_body_m_s": 3, "rate_body_rad_s": 3,
         "sd_position_m": 3, "sd_euler_deg": 3, "sd_velocity_body_m_s": 3, "sd_rate_body_rad_s": 3,
         "gyro_bias_rad_s": 3, "accel_bias_m_s2": 3}
-    t_s: float                          # sensor time of the last fused MotionPak conversion
+    t_s: float                          # sensor time of the MotionPak conversion the state is at
     position_ned_m: Vec3                # centre of mass; x,y from the start, z depth
     quaternion_wxyz: list[float]        # {B} to NED, scalar first
     euler_deg: Vec3                     # roll, pitch, yaw (true heading, 0..360)
@@ -313,6 +309,25 @@ class VehicleState(Message):
     valid: bool = True                  # False: implausible numbers, never to navigate on
     invalid_reason: str = ""            # why not valid (speed, range, depth)
 
+
+
+@dataclass
+class VehicleState(StateFields):
+    """The estimator's vehicle state at the IMU rate. ``valid`` False: the filter's numbers
+    are implausible (``invalid_reason`` says which); shown, never to be navigated on."""
+    KIND: ClassVar[str] = "state"
+    KEY: ClassVar[str] = "state"
+    VERSION: ClassVar[int] = 2
+
+
+@dataclass
+class DelayedVehicleState(StateFields):
+    """The fused state on the estimator's delayed horizon: every MotionPak conversion once
+    fused, ``estimator.reorder_window_s`` behind the newest sample. ``state`` is this state
+    carried forward to the newest conversion (ekf/output_predictor.py); same fields."""
+    KIND: ClassVar[str] = "state_delayed"
+    KEY: ClassVar[str] = "state/delayed"
+    VERSION: ClassVar[int] = 2
 
 @dataclass
 class EstimatorHealth(Message):
@@ -339,7 +354,7 @@ class EstimatorHealth(Message):
 
 KINDS: dict[str, type[Message]] = {
     c.KIND: c for c in (MotionPakSample, DepthSample, Tcm2Sample, ThrustSample, DriverHealth,
-                        VehicleState, EstimatorHealth)
+                        VehicleState, DelayedVehicleState, EstimatorHealth)
 }
 
 

@@ -110,7 +110,7 @@ def _auth(cfg, rundir: Path) -> tuple[dict, dict]:
 PROGRESS_KEYS = {
     "can": ("sensors/motionpak", "sensors/depth", "sensors/thrust", "health/can"),
     "tcm2": ("sensors/tcm2", "health/tcm2"),
-    "estimator": ("state", "estimator/health"),
+    "estimator": ("state", "state/delayed", "estimator/health"),
     "bridge": ("health/mavlink",),
     "recorder": ("health/recorder",),
 }

@@ -12,8 +12,8 @@ import pytest
 import zenoh
 
 from gateway import estimator_service
-from gateway.schema import (DepthSample, EstimatorHealth, MotionPakSample, SchemaError, Tcm2Sample,
-                            ThrustSample, VehicleState)
+from gateway.schema import (DelayedVehicleState, DepthSample, EstimatorHealth, MotionPakSample, SchemaError,
+                            Tcm2Sample, ThrustSample, VehicleState)
 from gateway.validation import Limits, implausible, stale_or_future
 from tools.replay import decode_events
 from tools.sim.run import simulate
@@ -155,8 +155,10 @@ def _service(cfg, duration_s=3.0):
     return svc, samples, clock
 
 
-def test_an_implausible_state_is_published_invalid_and_the_filter_restarts(cfg):
+@pytest.mark.parametrize("predictor", [False, True])
+def test_an_implausible_state_is_published_invalid_and_the_filter_restarts(cfg, predictor):
     from gateway.mavlink.world import World
+    cfg = cfg.replace(estimator=dataclasses.replace(cfg.estimator, output_predictor=predictor))
     svc, samples, clock = _service(cfg)
     assert svc.published > 200 and svc.est.counts.resets == 0
     mp = [s for s in samples if isinstance(s, MotionPakSample)]
@@ -168,6 +170,9 @@ def test_an_implausible_state_is_published_invalid_and_the_filter_restarts(cfg):
         svc.receive(s)
         svc.handle(svc.inbox.get())
     out = [m for m in svc.bus.msgs[n:] if isinstance(m, VehicleState)]
+    if predictor:   # predictions from before the corrupt state was fused come first
+        out = out[next(k for k, m in enumerate(out) if not m.valid):]
+        assert any(isinstance(m, DelayedVehicleState) and not m.valid for m in svc.bus.msgs[n:])
     assert not out[0].valid and "speed" in out[0].invalid_reason
     assert svc.est.counts.resets == 1 and svc.invalid_states == 1
     assert len(out) >= 80 and all(m.valid for m in out[1:])    # restarted from the next conversion

@@ -529,6 +529,9 @@ def add_arguments(p) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--strict", action="store_true",
                    help="stop at the first bad capture line (default: count it, skip it, go on)")
+    p.add_argument("--predicted-out", default=None,
+                   help="also write the state the live service publishes (the fused state carried forward to "
+                        "every conversion by the output predictor, tools/predicted_replay.py), same columns")
     p.add_argument("--compass-out", default=None,
                    help="also write the compass calibration this dive learned, as a config overlay "
                         "for the next one (tools/calibration/compass.py)")
@@ -555,6 +558,10 @@ def run(args) -> int:
         print(f"kambara replay: bad capture: {e}{kept}", file=sys.stderr)
         return 1
     print(format_summary(s))
+    if args.predicted_out:
+        from tools.predicted_replay import write_predicted
+        n = write_predicted(cfg, args.predicted_out, can_path=args.can, tcm2_path=args.tcm2, mcap_path=args.mcap)
+        print(f"predicted state: {n} rows in {args.predicted_out}")
     if args.summary:
         Path(args.summary).write_text(json.dumps(s, indent=2, default=_plain) + "\n")
     if args.compass_out:

@@ -21,6 +21,16 @@ BEGIN, END = "<!-- fields:begin (python -m tools.zenoh_doc --write) -->", "<!-- 
 
 
 def _comments(cls: type) -> dict[str, str]:
+    """Field descriptions from the comments in the class's source and its bases' (a kind that
+    only renames another, DelayedVehicleState, keeps its base's)."""
+    out: dict[str, str] = {}
+    for base in reversed(cls.__mro__[:-1]):
+        if dataclasses.is_dataclass(base) and base is not Message:
+            out.update({k: v for k, v in _own_comments(base).items() if v or k not in out})
+    return out
+
+
+def _own_comments(cls: type) -> dict[str, str]:
     out, last = {}, None
     for line in inspect.getsource(cls).splitlines():
         m = re.match(r"\s+(\w+): [^=#]+(?:=[^#]*)?(?:#\s*(.*))?$", line)

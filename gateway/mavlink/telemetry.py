@@ -19,6 +19,8 @@ SET_MESSAGE_INTERVAL overrides one message's rate. Messages made from the state 
 new state arrives and the message is due, so a message carries a state at most one processing
 delay old (no resampling, no repeats: above the state rate a message goes at the state rate).
 SCALED_IMU follows the MotionPak samples and SCALED_PRESSURE the depth samples the same way.
+Their time fields (time_boot_ms; ODOMETRY's time_usec, Unix time) are the sensor time of
+the state or sample they carry, on the vehicle's clock, not the time of sending.
 """
 from __future__ import annotations
 
@@ -110,6 +112,7 @@ class Telemetry:
         self.cfg = cfg
         self.world = world
         self.boot_s = time.monotonic() if boot_s is None else boot_s
+        self.boot_wall_s = time.time() - (time.monotonic() - self.boot_s)   # boot on the sensors' clock
         self.load_pct = 0.0          # bridge loop busy fraction, set by the bridge
         self.comm_errors = 0         # corrupt packets received, set by the bridge
         self.comm_total = 0
@@ -117,6 +120,11 @@ class Telemetry:
 
     def boot_ms(self, now: float) -> int:
         return int((now - self.boot_s) * 1000.0) & 0xFFFFFFFF
+
+    def sensor_boot_ms(self, t_s: float) -> int:
+        """A sensor time (the vehicle's wall clock, s) as time_boot_ms: what a message built
+        from a state or a sample carries, so a receiver can tell how old its content is."""
+        return int(max(0.0, t_s - self.boot_wall_s) * 1000.0) & 0xFFFFFFFF
 
     def _state(self, now: float):
         w = self.world
@@ -232,13 +240,13 @@ class Telemetry:
         if st is None:
             return None
         r, p, y = (math.radians(a) for a in st.euler_deg)
-        return mav.MAVLink_attitude_message(self.boot_ms(now), r, p, wrap_pi(y), *st.rate_body_rad_s)
+        return mav.MAVLink_attitude_message(self.sensor_boot_ms(st.t_s), r, p, wrap_pi(y), *st.rate_body_rad_s)
 
     def attitude_quaternion(self, now: float):
         st = self._state(now)
         if st is None:
             return None
-        return mav.MAVLink_attitude_quaternion_message(self.boot_ms(now), *st.quaternion_wxyz,
+        return mav.MAVLink_attitude_quaternion_message(self.sensor_boot_ms(st.t_s), *st.quaternion_wxyz,
                                                        *st.rate_body_rad_s, [0.0, 0.0, 0.0, 0.0])
 
     def _velocity_ned(self, st) -> np.ndarray:
@@ -252,7 +260,7 @@ class Telemetry:
         if st is None:
             return None
         v = self._velocity_ned(st)
-        return mav.MAVLink_local_position_ned_message(self.boot_ms(now), *st.position_ned_m, *v)
+        return mav.MAVLink_local_position_ned_message(self.sensor_boot_ms(st.t_s), *st.position_ned_m, *v)
 
     def global_position_int(self, now: float):
         st = self._state(now)
@@ -264,7 +272,7 @@ class Telemetry:
         v = self._velocity_ned(st)
         hdg = int(round(st.euler_deg[2] * 100.0)) % 36000
         return mav.MAVLink_global_position_int_message(
-            self.boot_ms(now), int(round(lat * 1e7)), int(round(lon * 1e7)),
+            self.sensor_boot_ms(st.t_s), int(round(lat * 1e7)), int(round(lon * 1e7)),
             int(round((s.altitude_m - depth) * 1000.0)), int(round(-depth * 1000.0)),
             *(int(round(c * 100.0)) for c in v), hdg)
 
@@ -315,7 +323,7 @@ class Telemetry:
         temp = 0  # MAVLink: 0 = no temperature; a real 0.00 degC is sent as 1
         if s.temperature_c is not None:
             temp = int(round(s.temperature_c * 100.0)) or 1
-        return mav.MAVLink_scaled_imu_message(self.boot_ms(now), *_i16(acc), *_i16(gyr), *_i16(mag), temp)
+        return mav.MAVLink_scaled_imu_message(self.sensor_boot_ms(s.t_s), *_i16(acc), *_i16(gyr), *_i16(mag), temp)
 
     def _depth_pressure_hpa(self) -> tuple[float, float] | None:
         """(absolute, gauge) hPa of the depth transducer's reading: the pressure of its depth
@@ -328,12 +336,16 @@ class Telemetry:
         gauge_pa = s.depth_m * self.cfg.vehicle.water_density_kg_m3 * G0_M_S2
         return (self.cfg.mavlink.surface_pressure_pa + gauge_pa) / 100.0, gauge_pa / 100.0
 
+    def _depth_boot_ms(self, now: float) -> int:
+        s = self.world.samples.get("depth")
+        return self.sensor_boot_ms(s.t_s) if isinstance(s, DepthSample) else self.boot_ms(now)
+
     def scaled_pressure(self, now: float):
         p = self._depth_pressure_hpa()
         if p is None:
             return None
         # The transducer has no temperature channel: temperature 0 = not available.
-        return mav.MAVLink_scaled_pressure_message(self.boot_ms(now), p[0], p[1], 0, 0)
+        return mav.MAVLink_scaled_pressure_message(self._depth_boot_ms(now), p[0], p[1], 0, 0)
 
     def scaled_pressure2(self, now: float):
         # ArduSub sends its external depth sensor as SCALED_PRESSURE2 (SCALED_PRESSURE is the
@@ -341,7 +353,7 @@ class Telemetry:
         p = self._depth_pressure_hpa()
         if p is None:
             return None
-        return mav.MAVLink_scaled_pressure2_message(self.boot_ms(now), p[0], p[1], 0, 0)
+        return mav.MAVLink_scaled_pressure2_message(self._depth_boot_ms(now), p[0], p[1], 0, 0)
 
     def build(self, msgid: int, now: float):
         return getattr(self, SPECS[msgid].build)(now)
