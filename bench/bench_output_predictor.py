@@ -23,7 +23,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.bench_estimator import errors, match, rms  # noqa: E402
-from gateway.config import load_config  # noqa: E402
+from gateway.contract.config import load_config  # noqa: E402
 from tools.predicted_replay import predicted_rows  # noqa: E402
 from tools.replay import decode_events  # noqa: E402
 from tools.sim.run import simulate  # noqa: E402

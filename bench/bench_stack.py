@@ -46,10 +46,10 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from gateway.bus import Bus  # noqa: E402
-from gateway.config import load_config  # noqa: E402
-from gateway.schema import MotionPakSample, VehicleState  # noqa: E402
-from gateway.supervisor import ServiceHealth  # noqa: E402
+from gateway.contract.bus import Bus  # noqa: E402
+from gateway.contract.config import load_config  # noqa: E402
+from gateway.contract.schema import MotionPakSample, VehicleState  # noqa: E402
+from gateway.contract.service_kinds import ServiceHealth  # noqa: E402
 
 TARGET_STATE_P99_MS = 2.0
 TARGET_MAVLINK_P99_MS = 15.0

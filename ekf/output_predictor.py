@@ -239,7 +239,7 @@ class PredictedStates:
         self._sd_rate = [0.0, 0.0, 0.0]
 
     def imu(self, s) -> bool:
-        """A MotionPak sample (gateway.schema.MotionPakSample): True when there is an output
+        """A MotionPak sample (gateway.contract.schema.MotionPakSample): True when there is an output
         at its time. A sample without both triads is not integrated (the next one bridges it)."""
         if self.est._counts.resets != self._resets:   # the fused state went: so does the output
             self._resets = self.est._counts.resets
@@ -280,8 +280,8 @@ class PredictedStates:
                 *p.w_body.tolist(), temp, *fused[18:27])
 
     def vehicle_state(self):
-        """:meth:`row` as a gateway.schema.VehicleState (the fused state's mode, biases, rate sds)."""
-        from gateway.schema import VehicleState
+        """:meth:`row` as a gateway.contract.schema.VehicleState (the fused state's mode, biases, rate sds)."""
+        from gateway.contract.schema import VehicleState
         r = self.row()
         p = self.predictor
         return VehicleState(

@@ -14,9 +14,9 @@ from typing import Iterable
 
 from ekf.estimator import Estimator
 from ekf.output_predictor import PredictedStates
-from gateway.config import Config
-from gateway.schema import MotionPakSample
-from gateway.validation import Limits, implausible
+from gateway.contract.config import Config
+from gateway.contract.schema import MotionPakSample
+from gateway.services.validation import Limits, implausible
 
 
 def predicted_rows(cfg: Config, samples: Iterable) -> tuple[list[tuple], list[tuple]]:
@@ -43,8 +43,8 @@ def capture_samples(cfg: Config, can_path, tcm2_path):
 
 
 def mcap_samples(mcap_path):
-    from gateway.recorder import read_mcap
-    from gateway.schema import DepthSample, Tcm2Sample, ThrustSample
+    from gateway.services.recorder import read_mcap
+    from gateway.contract.schema import DepthSample, Tcm2Sample, ThrustSample
     for r in read_mcap(mcap_path, kinds=(MotionPakSample, DepthSample, Tcm2Sample, ThrustSample)):
         if r.msg is not None:
             yield r.msg
