@@ -7,8 +7,9 @@ MAVLink ATTITUDE and ODOMETRY at 50, 25 and 10 Hz requested.
     .venv/bin/python bench/bench_stack.py [--seconds 90] [--baseline-tree DIR] [--record]
 
 Baseline: by default this tree with ``estimator.output_predictor = false`` (the fused state
-on the reorder window's horizon as ``<prefix>/state``); ``--baseline-tree DIR`` runs another
-checkout's ``kambara run`` instead (e.g. a ``git worktree`` of the commit before a change).
+on the reorder window's horizon as ``<prefix>/state``) and ``service.fork_server = false``
+(every component a fresh interpreter); ``--baseline-tree DIR`` runs another checkout's
+``kambara run`` instead (e.g. a ``git worktree`` of the commit before a change).
 
 CPU and memory come from /proc (utime+stime, VmRSS, Pss of smaps_rollup) of the supervisor
 and each component process, sampled every second after start-up. "stack" is everything that
@@ -57,7 +58,7 @@ TARGET_CPU_PCT = 10.0
 TARGET_MEM_MB = 250.0
 RATES_HZ = (50.0, 25.0, 10.0)
 CLK_TCK = os.sysconf("SC_CLK_TCK")
-BASELINE_OVERLAY = 'extends = "kambara"\n\n[estimator]\noutput_predictor = false\n'
+BASELINE_OVERLAY = 'extends = "kambara"\n\n[estimator]\noutput_predictor = false\n\n[service]\nfork_server = false\n'
 
 
 def free_port(kind=socket.SOCK_STREAM) -> int:
@@ -92,6 +93,24 @@ def mem_kb(pid: int) -> tuple[float, float]:
     except OSError:
         pass
     return rss, pss
+
+
+def descendants(root: int) -> list[int]:
+    """Every process below ``root`` (from /proc's parent pids)."""
+    parent = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                parent[int(d.name)] = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, ValueError, IndexError):
+                pass
+    out, todo = [], [root]
+    while todo:
+        p = todo.pop()
+        kids = [c for c, pp in parent.items() if pp == p]
+        out += kids
+        todo += kids
+    return out
 
 
 def pct(a, q) -> float:
@@ -194,6 +213,10 @@ def _measure(args, cfg, stack, zep, gcs: Gcs, label: str) -> dict:
     time.sleep(5.0)   # imports done, filters converged
     pids = {name: c["pid"] for name, c in health[-1].components.items()}
     pids["supervisor"] = stack.pid
+    for pid in descendants(stack.pid):   # a process that is no component: the fork server
+        if pid not in pids.values():
+            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+            pids[cmd[2].decode().rsplit(".", 1)[-1] if len(cmd) > 2 else str(pid)] = pid
     print(f"[{label}] stack up in {time.monotonic() - t0:.1f} s; measuring {args.seconds:.0f} s "
           f"({', '.join(f'{n} {p}' for n, p in sorted(pids.items()))})", flush=True)
 

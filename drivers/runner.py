@@ -25,6 +25,7 @@ and retries every ``reconnect_interval_s`` until it opens again, then restarts t
 from __future__ import annotations
 
 import math
+import sys
 import termios
 import threading
 import time
@@ -61,6 +62,9 @@ def _publish(bus, c: Counters, samples) -> int:
 
 def run_can(cfg: Config, bus, stop: threading.Event, can_bus: can.BusABC | None = None,
             name: str = "can") -> None:
+    # Threads switch every 0.5 ms, not 5: a frame read while the health thread or a Zenoh
+    # callback holds the GIL is decoded and published that much sooner.
+    sys.setswitchinterval(0.0005)
     dec = CanDecoder(cfg, name=name)
     c = dec.counters
     lock = threading.Lock()

@@ -189,3 +189,46 @@ def test_a_stopped_component_is_caught_as_hung_and_restarted(cfg, hub):
     # silent hang_s after its last report, which came up to 1 s before the stop
     assert cfg.service.hang_s - 1.1 < t_slow_hung - t_slow < cfg.service.hang_s + 0.3
     assert sup.children["a"].hangs == 1 and sup.health().components["a"]["hangs"] == 1
+
+
+def _ppid(pid: int) -> int:
+    return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+
+
+def test_forked_components_restart_within_a_second_and_alone(cfg, hub):
+    """With the fork server (service.fork_server): components are its children, a SIGKILLed
+    one is forked again and publishes within 1 s of its restart while the other goes on; when
+    the server itself dies its children go with it and come back as new interpreters."""
+    col = Collector(hub[0])
+    sup = _supervisor(cfg, hub, [Component("a", "service_components:ticker", {"name": "a"}),
+                                 Component("b", "service_components:ticker", {"name": "b"})],
+                      restart_backoff_s=0.2)
+    stop = threading.Event()
+    sup.start_fork_server(stop)
+    server = sup._fork._proc.pid
+    t = threading.Thread(target=sup.run, args=(stop,))
+    t.start()
+    try:
+        assert _wait(lambda: {m.driver for _, m in col.health} >= {"a", "b"}, 20)
+        pids = {n: c["pid"] for n, c in sup.health().components.items()}
+        assert all(_ppid(p) == server for p in pids.values())
+        os.kill(pids["a"], signal.SIGKILL)
+        t_kill = time.monotonic()
+        assert _wait(lambda: any(m.driver == "a" and m.extra["pid"] != pids["a"] and t > t_kill
+                                 for t, m in col.health), 5)
+        back = min(t for t, m in col.health if m.driver == "a" and m.extra["pid"] != pids["a"] and t > t_kill)
+        new_a = sup.health().components["a"]["pid"]
+        assert _ppid(new_a) == server
+        assert back - t_kill < 0.2 + 1.0          # the back-off, then at most a second
+        b_during = [t for t, m in col.health if m.driver == "b" and t_kill < t < back]
+        assert len(b_during) >= 0.5 * (back - t_kill) * 50 and sup.children["b"].restarts == 0
+        os.kill(server, signal.SIGKILL)
+        t_server = time.monotonic()
+        assert _wait(lambda: all(c["pid"] and c["pid"] not in (new_a, pids["b"])
+                                 for c in sup.health().components.values()), 10)
+        assert _wait(lambda: {m.driver for t, m in col.health if t > t_server + 0.5} >= {"a", "b"}, 20)
+        assert all(_ppid(c["pid"]) == os.getpid() for c in sup.health().components.values())
+    finally:
+        stop.set()
+        t.join(5)
+    assert not t.is_alive()

@@ -280,6 +280,7 @@ class Service:
     hang_fast_s: float = param(0.1, 60.0)    # output that flowed stops this long: hung, restarted
     hang_s: float = param(1.1, 600.0)        # no output at all (not even 1 Hz health) this long: hung
     checkpoint_max_age_s: float = param(0.0, 86400.0)  # an older estimator checkpoint is not resumed from
+    fork_server: bool                        # components forked from a process that imported them
 
 
 @dataclass(frozen=True)

@@ -222,10 +222,14 @@ class EstimatorService:
         from gateway.services import checkpoint
         data = checkpoint.encode(self.est)
         if data is not None:
-            try:
-                checkpoint.write(data, self.checkpoint_file)
-            except OSError as e:
-                self._error(f"checkpoint not written to {self.checkpoint_file}: {e}")
+            self._write_checkpoint(data)
+
+    def _write_checkpoint(self, data: bytes) -> None:
+        from gateway.services import checkpoint
+        try:
+            checkpoint.write(data, self.checkpoint_file)
+        except OSError as e:
+            self._error(f"checkpoint not written to {self.checkpoint_file}: {e}")
 
     def queue_checkpoint(self) -> None:
         """The state encoded here; written (and fsynced) by the checkpoint thread, the newest
@@ -244,16 +248,12 @@ class EstimatorService:
             self._ck_cond.notify()
 
     def _write_checkpoints(self) -> None:
-        from gateway.services import checkpoint
         while True:
             with self._ck_cond:
                 while self._ck_data is None:
                     self._ck_cond.wait()
                 data, self._ck_data = self._ck_data, None
-            try:
-                checkpoint.write(data, self.checkpoint_file)
-            except OSError as e:
-                self._error(f"checkpoint not written to {self.checkpoint_file}: {e}")
+            self._write_checkpoint(data)
 
     def _on_row(self, row) -> None:
         if self._resume_pending and self.est.initialised and self._start():

@@ -109,7 +109,7 @@ def _auth(cfg, rundir: Path) -> tuple[dict, dict]:
 PROGRESS_KEYS = {
     "can": ("sensors/motionpak", "sensors/depth", "sensors/thrust", "health/can"),
     "tcm2": ("sensors/tcm2", "health/tcm2"),
-    "estimator": ("state", "state/delayed", "estimator/health"),
+    "estimator": ("state", "estimator/health"),
     "bridge": ("health/mavlink",),
     "recorder": ("health/recorder",),
 }
@@ -271,6 +271,8 @@ def _run(args, cfg, tables, source, rundir: Path, stop: threading.Event) -> int:
                      hub_endpoint=hub_ep, child_zenoh_extra=child_extra, service_cfg=cfg.service,
                      log_format=args.log_format or cfg.service.log_format, publish=hub.publish,
                      sim=args.sim)
+    if cfg.service.fork_server:
+        sup.start_fork_server(stop)
     cut = len(hub.prefix) + 1
     watch = hub.session.declare_subscriber(f"{hub.prefix}/**", lambda s: sup.observe(str(s.key_expr)[cut:]))
     try:

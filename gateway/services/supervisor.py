@@ -154,6 +154,7 @@ class Supervisor:
         self._t0 = time.monotonic()
         self.events: list[ServiceEvent] = []
         self.clean_stop = True
+        self._fork = None   # gateway/services/forkserver.py, with service.fork_server
 
     # -- reporting
     def _event(self, child: _Child, event: str, severity: str, text: str, code: int | None = None):
@@ -190,19 +191,26 @@ class Supervisor:
                 "config": self._tables, "source": self._source, "hub": self._hub,
                 "zenoh_extra": {**self._child_extra, **child.spec.zenoh_extra}, "log_format": self._log_format,
                 "log_level": logging.getLogger().getEffectiveLevel(), "parent": os.getpid()}
-        try:
-            proc = subprocess.Popen([sys.executable, "-m", "gateway.services.supervisor", child.spec.name],
-                                    stdin=subprocess.PIPE, env=self._env, process_group=0)
-        except OSError as e:  # out of processes or memory: try again after the back-off
-            log.error("%s: cannot start a process: %s", child.spec.name, e)
-            child.started_mono = time.monotonic()
-            self._on_exit(child, EXIT_SPAWN_FAILED)
-            return
-        try:
-            proc.stdin.write(json.dumps(spec).encode())
-            proc.stdin.close()
-        except BrokenPipeError:
-            pass  # it died at once; poll() reports it
+        proc = None
+        if self._fork is not None and self._fork.ready():
+            try:
+                proc = self._fork.spawn(spec)
+            except OSError as e:   # the server went: a fresh interpreter, as without it
+                log.warning("%s: fork server: %s; starting a new interpreter", child.spec.name, e)
+        if proc is None:
+            try:
+                proc = subprocess.Popen([sys.executable, "-m", "gateway.services.supervisor", child.spec.name],
+                                        stdin=subprocess.PIPE, env=self._env, process_group=0)
+            except OSError as e:  # out of processes or memory: try again after the back-off
+                log.error("%s: cannot start a process: %s", child.spec.name, e)
+                child.started_mono = time.monotonic()
+                self._on_exit(child, EXIT_SPAWN_FAILED)
+                return
+            try:
+                proc.stdin.write(json.dumps(spec).encode())
+                proc.stdin.close()
+            except BrokenPipeError:
+                pass  # it died at once; poll() reports it
         child.proc, child.started_mono, child.state = proc, time.monotonic(), "running"
         child.last_progress = None
         child.recent.clear()
@@ -280,6 +288,19 @@ class Supervisor:
             elif now >= child.next_start:
                 self._start_due(child, now)
 
+    def start_fork_server(self, stop: threading.Event, timeout_s: float = 120.0) -> None:
+        """Start the fork server and wait until it has loaded (what every first start would
+        have spent importing anyway); without it by then, components start as new interpreters."""
+        from gateway.services.forkserver import ForkServer
+        first = {"config": self._tables, "source": self._source, "parent": os.getpid(),
+                 "log_format": self._log_format, "log_level": logging.getLogger().getEffectiveLevel()}
+        self._fork = ForkServer(first, self._env).start()
+        deadline = time.monotonic() + timeout_s
+        while not stop.is_set() and time.monotonic() < deadline and self._fork.alive():
+            if self._fork.ready(0.1):
+                return
+        log.warning("fork server not ready: components start as new interpreters")
+
     def run(self, stop: threading.Event, duration_s: float | None = None, poll_s: float = 0.05) -> None:
         deadline = None if duration_s is None else time.monotonic() + duration_s
         period = 1.0 / self._svc.health_rate_hz
@@ -336,6 +357,8 @@ class Supervisor:
                 c.last_exit = c.proc.returncode
             c.proc, c.state = None, "stopped"
         self._send(self.health())
+        if self._fork is not None:
+            self._fork.close()
         self.clean_stop = clean
         return clean
 
@@ -359,14 +382,20 @@ def resolve(target: str) -> Callable:
 
 
 def child_main(name: str) -> int:
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the supervisor decides; it sends SIGTERM
     try:
         spec = json.loads(sys.stdin.read())
     except json.JSONDecodeError as e:
         print(f"gateway.services.supervisor {name}: bad spec on stdin: {e}", file=sys.stderr)
         return EXIT_BAD_SPEC
+    return run_spec(spec)
+
+
+def run_spec(spec: dict) -> int:
+    """A component's process from its spec (a fresh interpreter's, or a fork server's child)."""
+    name = spec["name"]
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the supervisor decides; it sends SIGTERM
     _die_with_parent(spec["parent"])
     configure_logging(spec["log_format"], name, spec.get("log_level", logging.INFO))
     from gateway.contract.bus import Bus

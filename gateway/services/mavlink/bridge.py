@@ -16,6 +16,7 @@ import logging
 import os
 import select
 import struct
+import sys
 import threading
 import time
 from collections import Counter, deque
@@ -481,5 +482,7 @@ class Bridge:
 
 
 def run(cfg: Config, bus, stop: threading.Event, **kw) -> None:
-    """Serve MAVLink until ``stop`` is set (the service entry point)."""
+    """Serve MAVLink until ``stop`` is set (the service entry point). Threads switch every
+    0.5 ms, not 5: a state that Zenoh's thread queued is sent without waiting for the GIL."""
+    sys.setswitchinterval(0.0005)
     Bridge(cfg, bus, **kw).serve(stop)
