@@ -22,15 +22,25 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.bench_estimator import errors, match, rms  # noqa: E402
+from bench.bench_estimator import CONVERGE_S, errors, match, rms  # noqa: E402
 from gateway.contract.config import load_config  # noqa: E402
 from tools.predicted_replay import predicted_rows  # noqa: E402
 from tools.replay import decode_events  # noqa: E402
 from tools.sim.run import simulate  # noqa: E402
 
 TARGET_RATIO = 1.10
-QUANTITIES = ("roll", "pitch", "yaw", "depth", "u", "v", "w")
-UNITS = {"roll": "deg", "pitch": "deg", "yaw": "deg", "depth": "m", "u": "m/s", "v": "m/s", "w": "m/s"}
+QUANTITIES = ("roll", "pitch", "yaw", "north", "east", "depth", "u", "v", "w")
+UNITS = {"roll": "deg", "pitch": "deg", "yaw": "deg", "north": "m", "east": "m", "depth": "m", "u": "m/s", "v": "m/s",
+         "w": "m/s"}
+
+
+def horizontal(T, R, t0, r_d) -> dict:
+    """bench_estimator's errors, and the horizontal position's (north, east: dead reckoned)."""
+    e, Tm = errors(T, R, t0, r_d)
+    m = (T[:, 0] - t0) >= CONVERGE_S
+    for j, n in enumerate(("north", "east")):
+        e[n] = (T[m, 1 + j] - R[m, 1 + j], R[m, 18 + j])
+    return e
 
 
 def main() -> int:
@@ -48,8 +58,7 @@ def main() -> int:
         pred, fused = predicted_rows(cfg, samples)
         wall = time.perf_counter() - w0
         r_d = cfg.sensors.depth.position_m
-        e_f, _ = errors(*match(fused, out.truth, out.t0_s), out.t0_s, r_d)
-        e_p, _ = errors(*match(pred, out.truth, out.t0_s), out.t0_s, r_d)
+        e_f, e_p = (horizontal(*match(rows, out.truth, out.t0_s), out.t0_s, r_d) for rows in (fused, pred))
         print(f"\n== {name} (seed {args.seed}, {args.duration:.0f} s; {len(pred)} predicted, {len(fused)} fused "
               f"rows; {wall / max(1, len(fused)) * 1e6:.0f} us per conversion, filter and predictor) ==")
         print(f"{'quantity':10s}{'fused RMS':>11s}{'pred RMS':>11s}{'ratio':>7s}{'fused max':>11s}{'pred max':>11s}"

@@ -172,15 +172,30 @@ def measure(tree: Path, config: str | None, args, label: str) -> dict:
         stack.wait(10)
 
 
-def _measure(args, cfg, stack, zep, gcs: Gcs, label: str) -> dict:
-    mav = gcs.mav
-    bus = None
+def connect(cfg, zep: str) -> Bus:
+    """A client session on the stack's hub, once it listens."""
     for _ in range(100):
         try:
-            bus = Bus.open(cfg.zenoh, mode="client", connect=[zep], listen=[])
-            break
+            return Bus.open(cfg.zenoh, mode="client", connect=[zep], listen=[])
         except Exception:
             time.sleep(0.2)
+    raise SystemExit(f"no Zenoh hub on {zep}")
+
+
+def wait_running(health: list, n: int, label: str, timeout_s: float = 90.0) -> float:
+    """Until the last ServiceHealth shows ``n`` components running; the seconds it took."""
+    t0 = time.monotonic()
+    while not (health and len(health[-1].components) >= n and
+               all(c["state"] == "running" for c in health[-1].components.values())):
+        if time.monotonic() - t0 > timeout_s:
+            raise SystemExit(f"{label}: the stack did not start")
+        time.sleep(0.2)
+    return time.monotonic() - t0
+
+
+def _measure(args, cfg, stack, zep, gcs: Gcs, label: str) -> dict:
+    mav = gcs.mav
+    bus = connect(cfg, zep)
     health: list[ServiceHealth] = []
     bus.subscribe(ServiceHealth, health.append)
     states: dict[tuple, tuple[float, float]] = {}   # float32 roll, pitch, rates -> (t_s, arrival)
@@ -204,12 +219,7 @@ def _measure(args, cfg, stack, zep, gcs: Gcs, label: str) -> dict:
 
     bus.subscribe(VehicleState, on_state)
     bus.subscribe(MotionPakSample, on_sample)
-    t0 = time.monotonic()
-    while not (health and len(health[-1].components) >= 5 - len(args.without) and
-               all(c["state"] == "running" for c in health[-1].components.values())):
-        if time.monotonic() - t0 > 90:
-            raise SystemExit(f"{label}: the stack did not start")
-        time.sleep(0.2)
+    up_s = wait_running(health, 5 - len(args.without), label)
     time.sleep(5.0)   # imports done, filters converged
     pids = {name: c["pid"] for name, c in health[-1].components.items()}
     pids["supervisor"] = stack.pid
@@ -217,7 +227,7 @@ def _measure(args, cfg, stack, zep, gcs: Gcs, label: str) -> dict:
         if pid not in pids.values():
             cmd = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
             pids[cmd[2].decode().rsplit(".", 1)[-1] if len(cmd) > 2 else str(pid)] = pid
-    print(f"[{label}] stack up in {time.monotonic() - t0:.1f} s; measuring {args.seconds:.0f} s "
+    print(f"[{label}] stack up in {up_s:.1f} s; measuring {args.seconds:.0f} s "
           f"({', '.join(f'{n} {p}' for n, p in sorted(pids.items()))})", flush=True)
 
     att: dict[float, list[float]] = {hz: [] for hz in RATES_HZ}

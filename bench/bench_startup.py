@@ -23,8 +23,8 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -48,8 +48,16 @@ def kambara(tree: Path, *argv: str) -> list[str]:
     return [sys.executable, "-m", "gateway.cli", *argv]
 
 
-def timed(tree: Path, argv: list[str], watch: Path | None = None, header_bytes: int = 0) -> tuple[float, float]:
-    """(seconds to exit, seconds until ``watch`` grew past ``header_bytes``; nan if never)."""
+def _children_cpu_s() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def timed(tree: Path, argv: list[str], watch: Path | None = None,
+          header_bytes: int = 0) -> tuple[float, float, float]:
+    """(seconds to exit, seconds until ``watch`` grew past ``header_bytes`` (nan if never),
+    CPU seconds of the process: on a shared machine the wall clock also holds others' work)."""
+    c0 = _children_cpu_s()
     t0 = time.perf_counter()
     p = subprocess.Popen(kambara(tree, *argv), cwd=tree, env=_env(tree), stdout=subprocess.DEVNULL,
                          stderr=subprocess.DEVNULL)
@@ -67,7 +75,7 @@ def timed(tree: Path, argv: list[str], watch: Path | None = None, header_bytes: 
         raise SystemExit(f"{' '.join(argv)} in {tree}: exit {p.returncode}")
     if watch is not None and first != first and watch.stat().st_size > header_bytes:
         first = total
-    return total, first
+    return total, first, _children_cpu_s() - c0
 
 
 def first_second(src: Path, out: Path) -> Path:
@@ -93,24 +101,21 @@ def one_shots(tree: Path, args, work: Path) -> dict[str, float]:
                                  "--out", str(out), "--no-progress"], watch=out, header_bytes=header))
     res["replay_exit"] = min(r[0] for r in runs)
     res["replay_first_row"] = min(r[1] for r in runs)
+    res["replay_cpu"] = min(r[2] for r in runs)
     for key, cap in (("dive", args.dive), ("hour", args.hour)):
         if cap is None:
             continue
         o = work / f"{key}-{tree.name}.csv"
-        res[key] = min(timed(tree, ["replay", "--can", str(cap / "can.log"), "--tcm2", str(cap / "tcm2.log"),
-                                    "--out", str(o), "--no-progress"])[0] for _ in range(args.repeat))
+        runs = [timed(tree, ["replay", "--can", str(cap / "can.log"), "--tcm2", str(cap / "tcm2.log"),
+                             "--out", str(o), "--no-progress"]) for _ in range(args.repeat)]
+        res[key] = min(r[0] for r in runs)
+        res[key + "_cpu"] = min(r[2] for r in runs)
     return res
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def restarts(tree: Path) -> dict[str, tuple[float, float]]:
     """component -> (kill to first output, restart to first output), s."""
-    from gateway.contract.bus import Bus
+    from bench.bench_stack import connect, free_port, wait_running
     from gateway.contract.config import load_config
     from gateway.contract.service_kinds import ServiceEvent, ServiceHealth
     cfg = load_config()
@@ -121,13 +126,7 @@ def restarts(tree: Path) -> dict[str, tuple[float, float]]:
                              stderr=subprocess.DEVNULL, process_group=0)
     out: dict[str, tuple[float, float]] = {}
     try:
-        bus = None
-        for _ in range(100):
-            try:
-                bus = Bus.open(cfg.zenoh, mode="client", connect=[zep], listen=[])
-                break
-            except Exception:
-                time.sleep(0.2)
+        bus = connect(cfg, zep)
         health: list = []
         started: dict[str, float] = {}
         seen: dict[str, float] = {}
@@ -147,12 +146,7 @@ def restarts(tree: Path) -> dict[str, tuple[float, float]]:
                 seen[str(s.key_expr)[cut:]] = time.time()
 
         sub = bus.session.declare_subscriber(f"{bus.prefix}/**", on_any)
-        t0 = time.monotonic()
-        while not (health and len(health[-1].components) >= 5
-                   and all(c["state"] == "running" for c in health[-1].components.values())):
-            if time.monotonic() - t0 > 90:
-                raise SystemExit("the stack did not start")
-            time.sleep(0.2)
+        wait_running(health, 5, str(tree))
         time.sleep(5.0)
         for name in ("can", "tcm2", "estimator", "bridge"):
             pid = health[-1].components[name]["pid"]
@@ -204,8 +198,9 @@ def main() -> int:
     labels = list(trees)
     print(f"\n{'seconds':<34}" + "".join(f"{lb:>12}" for lb in labels) + "   target")
     rows = (("kambara --help", "help"), ("replay 1 s: first row", "replay_first_row"),
-            ("replay 1 s: exit", "replay_exit"), ("replay 10-min dive end to end", "dive"),
-            ("replay one hour end to end", "hour"))
+            ("replay 1 s: exit", "replay_exit"), ("  its CPU seconds", "replay_cpu"),
+            ("replay 10-min dive end to end", "dive"), ("  its CPU seconds", "dive_cpu"),
+            ("replay one hour end to end", "hour"), ("  its CPU seconds", "hour_cpu"))
     for title, key in rows:
         line = f"{title:<34}" + "".join(f"{res[lb].get(key, float('nan')):>12.2f}" for lb in labels)
         if key in TARGETS_S:

@@ -32,8 +32,11 @@ at the head of the data ("the output state"):
   (k: ``estimator.output_velocity_tau_s`` / ``output_position_tau_s``; the integral term
   removes a steady offset from an accelerometer bias the fused state has not learned yet).
 
-A reset of the filter, a gap in the conversions longer than ``MAX_GAP_S`` or a start re-aligns
-the output on the fused state, integrated forward over the conversions it has not fused yet.
+A reset of the filter, a gap in the conversions longer than ``MAX_GAP_S``, a start, or a step
+of the fused state beyond ``STEP_RAD`` / ``STEP_M`` (its heading seeded from the first field,
+a depth fix after a lock-out: a discontinuity, not a drift to be smoothed; EKF2 applies its
+resets to the output the same way) re-aligns the output on the fused state, integrated
+forward over the conversions it has not fused yet.
 """
 from __future__ import annotations
 
@@ -45,6 +48,8 @@ import numpy as np
 from ekf.quat import quat_mult, quat_to_rot
 
 MAX_GAP_S = 0.1        # a longer gap between conversions: re-align rather than integrate across it
+STEP_RAD = math.radians(5.0)   # fused attitude this far from the output's: a step, taken at once
+STEP_M = 0.5                   # and position
 _BUFFER_S = 2.0        # output states kept for the fused horizon (far more than the reorder window)
 
 
@@ -183,6 +188,13 @@ class OutputPredictor:
         v_d, r_d = v_d + self._dv, r_d + self._dr
         e = quat_mult(np.array([q_d[0], -q_d[1], -q_d[2], -q_d[3]]), q)
         dth = (2.0 if e[0] >= 0.0 else -2.0) * e[1:]
+        if dth @ dth > STEP_RAD ** 2 or np.abs(r_ned - r_d).max() > STEP_M:
+            # a step of the fused state, not a drift: its heading seeded from the first field
+            # (a start, up to 180 deg), a depth fix after a lock-out: the output takes it at once
+            self.reset()
+            self.realignments += 1
+            self._align(t_d, q, v_ned, r_ned)
+            return
         self.w_corr = dth / (2.0 * max(self.t - t_d, dt_fuse, 1e-3))
         if dt_fuse <= 0.0:
             return

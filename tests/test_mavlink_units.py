@@ -83,6 +83,29 @@ def test_telemetry_is_the_state(tmp_path):
     assert tel.attitude(1.0 + cfg.mavlink.state_timeout_s + 0.01) is None
 
 
+def test_time_fields_are_the_state_sensor_time_not_the_sending_time(tmp_path):
+    """time_boot_ms of the state's messages is its sensor time on the vehicle's clock (less the
+    bridge's boot), ODOMETRY's time_usec the sensor time in Unix us: sent 0.3 s later, they
+    still say when the state was."""
+    import time as _time
+    cfg = _cfg(tmp_path)
+    w = World(cfg)
+    boot = _time.monotonic() - 50.0       # the bridge booted 50 s ago
+    tel = Telemetry(cfg, w, boot_s=boot)
+    st = StateSource(cfg, bus=None, trajectory=Trajectory()).state(37.0)
+    st = dataclasses.replace(st, t_s=_time.time() - 0.3)   # a state 0.3 s old
+    w.wall_clock = lambda: st.t_s
+    w.on_state(st, now=_time.monotonic())
+    now = _time.monotonic()
+    sensor_ms = (st.t_s - tel.boot_wall_s) * 1000.0
+    assert abs(sensor_ms - (50.0 - 0.3) * 1000.0) < 20.0
+    for m in (tel.attitude(now), tel.attitude_quaternion(now), tel.local_position_ned(now),
+              tel.global_position_int(now)):
+        assert abs(m.time_boot_ms - sensor_ms) <= 1.0, m.get_type()
+        assert tel.boot_ms(now) - m.time_boot_ms >= 290       # not the time of sending
+    assert tel.odometry(now).time_usec == int(st.t_s * 1e6)
+
+
 def test_sys_status_bits_follow_samples_and_silence(tmp_path):
     cfg = _cfg(tmp_path)
     w = World(cfg)

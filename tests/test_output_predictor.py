@@ -137,3 +137,81 @@ def test_a_gap_or_a_reset_realigns_on_the_fused_state():
     p.reset()
     assert not p.aligned
     assert p.imu(t + DT, *h.imu(t + DT)) is False
+
+
+class _Bus:
+    def __init__(self):
+        self.msgs = []
+
+    def publish(self, msg, **names):
+        self.msgs.append(msg)
+
+
+@pytest.mark.parametrize("predictor", [True, False])
+def test_the_service_publishes_the_current_state_and_the_fused_one_apart(cfg, predictor):
+    """With the predictor each MotionPak sample is answered at once by a state at its own
+    sensor time, the fused state going out on state/delayed a reorder window later; without
+    it the state is the fused one, as before."""
+    import dataclasses
+
+    from gateway.contract.schema import DelayedVehicleState, MotionPakSample, VehicleState
+    from gateway.services.estimator_service import EstimatorService
+    from tools.replay import decode_events
+    from tools.sim.run import simulate
+    cfg = cfg.replace(estimator=dataclasses.replace(cfg.estimator, output_predictor=predictor))
+    samples = decode_events(cfg, simulate("manoeuvre", seed=5, duration_s=8.0).events)
+    svc = EstimatorService(cfg, _Bus())
+    fused_kind = DelayedVehicleState if predictor else VehicleState
+    lags, answered, imu = [], 0, 0     # lags: newest conversion less the fused state's time
+    for s in samples:
+        svc.clock = lambda t=s.t_s: t
+        n = len(svc.bus.msgs)
+        svc.receive(s)
+        if isinstance(s, MotionPakSample):
+            imu += 1
+            now = svc.bus.msgs[n:]
+            if now:
+                answered += 1
+                assert type(now[-1]) is VehicleState and now[-1].t_s == s.t_s   # at once, at its time
+        n = len(svc.bus.msgs)
+        while not svc.inbox.empty():
+            svc.handle(svc.inbox.get())
+        if isinstance(s, MotionPakSample):
+            lags += [s.t_s - m.t_s for m in svc.bus.msgs[n:] if type(m) is fused_kind]
+    delayed = [m for m in svc.bus.msgs if type(m) is DelayedVehicleState]
+    window = cfg.estimator.reorder_window_s
+    if predictor:
+        assert answered >= imu - 20 and delayed        # every conversion after the first fused one
+        assert min(lags) >= window - 0.011             # the fused state: a window behind
+    else:
+        assert answered == 0 and not delayed           # the state comes from the worker, fused
+        assert min(lags) >= window - 0.011
+
+
+def test_replay_writes_the_predicted_state_beside_the_fused_one(tmp_path):
+    """kambara replay --predicted-out: the same columns, a row per conversion at its own time;
+    --out stays the fused state, the same bytes as without the option."""
+    from pathlib import Path
+
+    from gateway.cli import main
+    fx = Path(__file__).resolve().parents[1] / "fixtures" / "manoeuvre_20s"
+    args = ["replay", "--can", str(fx / "can.log"), "--tcm2", str(fx / "tcm2.log"), "--no-progress"]
+    assert main([*args, "--out", str(tmp_path / "plain.csv")]) == 0
+    assert main([*args, "--out", str(tmp_path / "fused.csv"), "--predicted-out", str(tmp_path / "pred.csv")]) == 0
+    assert (tmp_path / "plain.csv").read_bytes() == (tmp_path / "fused.csv").read_bytes()
+    fused = (tmp_path / "fused.csv").read_text().splitlines()
+    pred = (tmp_path / "pred.csv").read_text().splitlines()
+    assert pred[0] == fused[0]
+    t_f = [float(r.split(",")[0]) for r in fused[1:]]
+    t_p = [float(r.split(",")[0]) for r in pred[1:]]
+    assert len(t_f) - 20 <= len(t_p) <= len(t_f) and set(t_p) <= set(t_f)
+    f = np.array([[float(x) for x in r.split(",")] for r in fused[1:]])
+    p = np.array([[float(x) for x in r.split(",")] for r in pred[1:]])
+    at = {t: k for k, t in enumerate(t_f)}
+    same = f[[at[t] for t in t_p]]
+    # after the start (heading seeded, filter converging): the same vehicle as the fused state
+    # at the same time, within what 0.1 s more of measurements teaches the filter
+    on = p[:, 0] - t_f[0] > 5.0
+    assert np.abs(p[on, 1:4] - same[on, 1:4]).max() < 0.25
+    assert np.abs((p[on, 8:11] - same[on, 8:11] + 180.0) % 360.0 - 180.0).max() < 1.0
+    assert np.abs(p[on, 11:14] - same[on, 11:14]).max() < 0.1
