@@ -24,7 +24,11 @@ body rates unchanged (float32), so each is matched to its VehicleState (this ben
 to the state too); ODOMETRY carries the state's t_s as time_usec. The rate is asked for with
 MAV_CMD_SET_MESSAGE_INTERVAL, as a ground station does.
 
-Targets (issue "the live path"): state on Zenoh p99 <= 2 ms; ATTITUDE and ODOMETRY p99 <=
+Memory over the run: the summed RSS and PSS at the end of each minute; growth from the second
+minute to the last (``--only new --seconds 3600`` is the one-hour soak's figure, without
+bench_soak's fault injector).
+
+Targets: state on Zenoh p99 <= 2 ms; ATTITUDE and ODOMETRY p99 <=
 15 ms at any rate up to 50 Hz; the stack <= 10 % of one core and <= 250 MB.
 """
 from __future__ import annotations
@@ -239,6 +243,7 @@ def _measure(args, cfg, stack, zep, gcs: Gcs, label: str) -> dict:
     c0 = {n: cpu_s(p) for n, p in pids.items()}
     w0 = time.monotonic()
     peak = {"stack": [0.0, 0.0], "world": [0.0, 0.0]}
+    per_minute: dict[int, list[float]] = {}   # the stack's RSS, PSS (kB) at the end of each minute
     next_sample = w0
     seg_s = args.seconds / len(RATES_HZ)
     seg = -1
@@ -279,6 +284,8 @@ def _measure(args, cfg, stack, zep, gcs: Gcs, label: str) -> dict:
                 t[1] += pss
             for k2 in tot:
                 peak[k2] = [max(a, b) for a, b in zip(peak[k2], tot[k2])]
+            minute = int((time.monotonic() - w0) // 60)
+            per_minute[minute] = tot["stack"]          # the minute's last sample
             with lock:   # keep the match table small
                 if len(states) > 5000:
                     for k2 in list(states)[:-2000]:
@@ -294,6 +301,7 @@ def _measure(args, cfg, stack, zep, gcs: Gcs, label: str) -> dict:
         rss, pss = mem_kb(p)
         procs[n] = (cpu, rss / 1024, pss / 1024)
     return {"procs": procs, "peak_mb": {k: [v / 1024 for v in peak[k]] for k in peak},
+            "per_minute_mb": {m: [v / 1024 for v in t] for m, t in sorted(per_minute.items())},
             "state_ms": np.array(lat_state) * 1e3, "sample_ms": np.array(lat_sample) * 1e3,
             "att_ms": {hz: np.array(v) * 1e3 for hz, v in att.items()},
             "odo_ms": {hz: np.array(v) * 1e3 for hz, v in odo.items()},
@@ -326,6 +334,12 @@ def report(results: dict[str, dict]) -> None:
         print(f"  {lb:<9} CPU {cpu:.1f} % of one core (target <= {TARGET_CPU_PCT:.0f}: ratio "
               f"{cpu / TARGET_CPU_PCT:.2f}); memory RSS {rss:.0f} MB, PSS {pss:.0f} MB (target <= "
               f"{TARGET_MEM_MB:.0f}: ratio RSS {rss / TARGET_MEM_MB:.2f}, PSS {pss / TARGET_MEM_MB:.2f})")
+        pm = r["per_minute_mb"]
+        if len(pm) >= 3:   # a soak's figure: growth from the second minute to the last
+            first, last = pm[min(pm) + 1], pm[max(pm)]
+            print(f"  {lb:<9} memory over the run: minute 1 RSS {first[0]:.0f} PSS {first[1]:.0f} MB, minute "
+                  f"{max(pm)} RSS {last[0]:.0f} PSS {last[1]:.0f} MB: growth RSS {100 * (last[0] / first[0] - 1):+.1f} %"
+                  f", PSS {100 * (last[1] / first[1] - 1):+.1f} % (target <= 5 %)")
     print(f"\n{'age, ms':<34}" + "".join(f"{lb + ' p50':>14}{'p99':>8}" for lb in labels))
 
     def row(title, pick, target=None):
