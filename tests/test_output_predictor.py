@@ -16,6 +16,8 @@ from ekf.quat import euler_from_quat, quat_conj, quat_exp, quat_mult, quat_to_ro
 G = 9.81
 DT = 0.01
 DELAY_S = 0.1
+NO_BIAS = np.zeros(3)
+NO_BIAS.flags.writeable = False
 
 
 class Helix:
@@ -50,7 +52,7 @@ class Helix:
             self._r[k] = r + np.trapezoid(vs, dx=self._fine, axis=0)
         return self._r[k]
 
-    def imu(self, t, b_g=np.zeros(3), b_a=np.zeros(3)):
+    def imu(self, t, b_g=NO_BIAS, b_a=NO_BIAS):
         w = self.w(t)
         R = quat_to_rot(self.q(t))
         f = (np.cross(w, self.v_b) + np.cross(self.alpha * self.u, self.r_a) + np.cross(w, np.cross(w, self.r_a))
@@ -58,12 +60,12 @@ class Helix:
         return w + b_g, f + b_a
 
 
-def fused_args(h: Helix, t, b_g=np.zeros(3), b_a=np.zeros(3), dr=np.zeros(3), dq=None):
+def fused_args(h: Helix, t, b_g=NO_BIAS, b_a=NO_BIAS, dr=NO_BIAS, dq=None):
     q = h.q(t) if dq is None else quat_mult(h.q(t), dq)
     return t, q, quat_to_rot(q).T @ h.v_ned(t), h.r_ned(t) + dr, b_g, b_a
 
 
-def run(h, n, p, t_fused_from=0, b_g=np.zeros(3), b_a=np.zeros(3), fused_kw=None):
+def run(h, n, p, t_fused_from=0, b_g=NO_BIAS, b_a=NO_BIAS, fused_kw=None):
     """n conversions; the fused state (truth, or truth with fused_kw's offsets) 100 ms late."""
     lag = int(round(DELAY_S / DT))
     outs = []
