@@ -6,7 +6,7 @@ must be current, so, as PX4's EKF2 and ArduPilot's EKF3 do, a second, IMU-only s
 at the head of the data ("the output state"):
 
 - every conversion advances it with the kinematic-mode mean equations of the filter
-  (MODELS.md [3.1, 3.2] and the accelerometer [4.1] solved for the acceleration; the same
+  (docs/models.md [3.1, 3.2] and the accelerometer [4.1] solved for the acceleration; the same
   as ekf/kernels.py predict_kinematic without its covariance), with the fused state's
   gyro and accelerometer biases:
 
