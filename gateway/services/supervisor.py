@@ -22,7 +22,12 @@ called as ``function(cfg, bus, stop, **kwargs)`` and expected to block until ``s
 Child exit codes: 0 stopped when asked, 1 raised, 3 returned without being asked, 2 bad
 spec; negative numbers are the signal that killed it. Children live in their own process
 group (a terminal's Ctrl-C reaches only the supervisor, which stops them in order) and
-get SIGTERM if the supervisor dies (PR_SET_PDEATHSIG).
+get SIGTERM if the supervisor dies (PR_SET_PDEATHSIG). With :meth:`Supervisor.start_fork_server`
+(``service.fork_server``) the same spec runs in a child forked from
+gateway/services/forkserver.py, which has the components' modules and kernels loaded (a
+restart serves within a second); it falls back to a fresh interpreter while the server is
+not there. The server is not restarted if it dies: its children go with it and come back as
+fresh interpreters.
 
 Each exit is reported as a :class:`ServiceEvent` (severity as MAVLink's MAV_SEVERITY,
 text short enough for one STATUSTEXT) and every component's state, pid and restart count
