@@ -184,6 +184,10 @@ class Zenoh:
 @dataclass(frozen=True)
 class Estimator:
     reorder_window_s: float = param(0.0, 5.0)
+    # ekf/output_predictor.py: the state published at the newest conversion, not the horizon's
+    output_predictor: bool
+    output_velocity_tau_s: float = param(0.01, 10.0)
+    output_position_tau_s: float = param(0.01, 10.0)
     gate_probability: float = param(0.5, 1.0)
     thrust_stale_s: float = param(0.01, 60.0)
     sensor_lost_s: float = param(0.05, 600.0)
@@ -276,6 +280,7 @@ class Service:
     hang_fast_s: float = param(0.1, 60.0)    # output that flowed stops this long: hung, restarted
     hang_s: float = param(1.1, 600.0)        # no output at all (not even 1 Hz health) this long: hung
     checkpoint_max_age_s: float = param(0.0, 86400.0)  # an older estimator checkpoint is not resumed from
+    fork_server: bool                        # components forked from a process that imported them
 
 
 @dataclass(frozen=True)
