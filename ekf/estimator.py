@@ -103,6 +103,20 @@ class Counts:
     last_reset_reason: str = ""
 
 
+def state_message(row, sd_rate_body_rad_s: list, mode: str, gyro_bias_rad_s: list,
+                  accel_bias_m_s2: list) -> VehicleState:
+    """A state row (ekf/kernels/layout.py ROW, SI) as a VehicleState, in the message's units
+    (gateway/contract/schema.py: the angles in degrees)."""
+    deg = lay.row_in_degrees(row)
+    col = {f.name: deg[f.slice].tolist() for f in lay.ROW.fields.values()}
+    return VehicleState(
+        t_s=row[lay.ROW_T], position_ned_m=col["position"], quaternion_wxyz=col["quaternion"],
+        euler_deg=col["euler"], velocity_body_m_s=col["velocity"], rate_body_rad_s=col["rate"],
+        temperature_c=row[lay.ROW_TEMPERATURE], sd_position_m=col["sd_position"], sd_euler_deg=col["sd_euler"],
+        sd_velocity_body_m_s=col["sd_velocity"], sd_rate_body_rad_s=sd_rate_body_rad_s, mode=mode,
+        gyro_bias_rad_s=gyro_bias_rad_s, accel_bias_m_s2=accel_bias_m_s2)
+
+
 class Estimator:
     """Feed it driver samples (:meth:`push`); it calls ``on_state(row)`` once per MotionPak
     conversion with the values of :data:`STATE_COLUMNS` (a tuple of floats), or, given
@@ -527,15 +541,8 @@ class Estimator:
         if r is None:
             return None
         xn, d = self.ekf.xn, self.ekf.P.diagonal()
-        deg = lay.row_in_degrees(r)   # the message's units (gateway/schema.py VehicleState)
-        col = {f.name: deg[f.slice].tolist() for f in lay.ROW.fields.values()}
-        return VehicleState(
-            t_s=r[lay.ROW_T], position_ned_m=col["position"], quaternion_wxyz=col["quaternion"],
-            euler_deg=col["euler"], velocity_body_m_s=col["velocity"], rate_body_rad_s=col["rate"],
-            temperature_c=r[lay.ROW_TEMPERATURE], sd_position_m=col["sd_position"], sd_euler_deg=col["sd_euler"],
-            sd_velocity_body_m_s=col["sd_velocity"],
-            sd_rate_body_rad_s=[math.sqrt(v) for v in d[EW].tolist()], mode=self.mode,
-            gyro_bias_rad_s=xn[NBG].tolist(), accel_bias_m_s2=xn[NBA].tolist())
+        return state_message(r, [math.sqrt(v) for v in d[EW].tolist()], self.mode,
+                             xn[NBG].tolist(), xn[NBA].tolist())
 
     def sensors_ok(self, t: float) -> dict[str, bool]:
         lost = self.cfg.estimator.sensor_lost_s

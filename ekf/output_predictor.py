@@ -7,7 +7,7 @@ at the head of the data ("the output state"):
 
 - every conversion advances it with the kinematic-mode mean equations of the filter
   (docs/models.md [3.1, 3.2] and the accelerometer [4.1] solved for the acceleration; the same
-  as ekf/kernels.py predict_kinematic without its covariance), with the fused state's
+  as ekf/kernels/propagation.py predict_kinematic without its covariance), with the fused state's
   gyro and accelerometer biases:
 
       w = w_m - b_g,   f = a_m - b_a - dw/dt x r_a - w x (w x r_a)
@@ -45,7 +45,8 @@ from collections import deque
 
 import numpy as np
 
-from ekf.quat import quat_mult, quat_to_rot
+from ekf.kernels import layout as lay
+from ekf.quat import euler_from_quat, quat_mult, quat_to_rot
 
 MAX_GAP_S = 0.1        # a longer gap between conversions: re-align rather than integrate across it
 STEP_RAD = math.radians(5.0)   # fused attitude this far from the output's: a step, taken at once
@@ -239,10 +240,9 @@ class PredictedStates:
     :meth:`vehicle_state` are the output at the newest conversion."""
 
     def __init__(self, est):
-        from ekf import kernels as kn
         cfg = est.cfg
         self.est = est
-        self.predictor = OutputPredictor(float(est.ekf.par[kn.P_G]), cfg.sensors.motionpak.lever_arm_m,
+        self.predictor = OutputPredictor(float(est.ekf.par[lay.PAR_GRAVITY]), cfg.sensors.motionpak.lever_arm_m,
                                          cfg.estimator.output_velocity_tau_s, cfg.estimator.output_position_tau_s)
         self._resets = est._counts.resets
         self._temperature_c = math.nan
@@ -276,29 +276,28 @@ class PredictedStates:
         # another thread than the one that fuses (gateway/estimator_service.py)
         d = est.ekf.P.diagonal()
         self._fused_row, self._mode = row, est.mode
-        self._sd_rate = [math.sqrt(d[3]), math.sqrt(d[4]), math.sqrt(d[5])]
-        p.fused(row[0], xn[9:13], xn[0:3], xn[6:9], xn[14:17], xn[17:20])
+        self._sd_rate = np.sqrt(d[lay.ERROR.slice("rate")]).tolist()
+        p.fused(row[lay.ROW_T], xn[lay.NOMINAL.slice("quaternion")], xn[lay.NOMINAL.slice("velocity")],
+                xn[lay.NOMINAL.slice("position")], xn[lay.NOMINAL.slice("gyro_bias")],
+                xn[lay.NOMINAL.slice("accel_bias")])
 
     def row(self) -> tuple:
-        """The output as :data:`ekf.estimator.STATE_COLUMNS` values: the predicted t, position,
+        """The output as a state row (ekf/kernels/layout.py ROW, SI): the predicted t, position,
         attitude, velocity, rates (gyro less bias), temperature (the sample's); the fused sds."""
-        from ekf.quat import euler_from_quat
-        p, fused = self.predictor, self._fused_row
-        q = p.q
-        roll, pitch, yaw = np.degrees(euler_from_quat(q))
-        v = p.body_velocity()
-        temp = self._temperature_c if math.isfinite(self._temperature_c) else fused[17]
-        return (p.t, *p.r_ned.tolist(), *q.tolist(), float(roll), float(pitch), float(yaw % 360.0), *v.tolist(),
-                *p.w_body.tolist(), temp, *fused[18:27])
+        p = self.predictor
+        out = np.array(self._fused_row, dtype=float)
+        out[lay.ROW_T] = p.t
+        out[lay.ROW.slice("position")] = p.r_ned
+        out[lay.ROW.slice("quaternion")] = p.q
+        out[lay.ROW.slice("euler")] = euler_from_quat(p.q)
+        out[lay.ROW.slice("velocity")] = p.body_velocity()
+        out[lay.ROW.slice("rate")] = p.w_body
+        if math.isfinite(self._temperature_c):
+            out[lay.ROW_TEMPERATURE] = self._temperature_c
+        return tuple(out.tolist())
 
     def vehicle_state(self):
         """:meth:`row` as a gateway.contract.schema.VehicleState (the fused state's mode, biases, rate sds)."""
-        from gateway.contract.schema import VehicleState
-        r = self.row()
+        from ekf.estimator import state_message
         p = self.predictor
-        return VehicleState(
-            t_s=r[0], position_ned_m=list(r[1:4]), quaternion_wxyz=list(r[4:8]), euler_deg=list(r[8:11]),
-            velocity_body_m_s=list(r[11:14]), rate_body_rad_s=list(r[14:17]), temperature_c=r[17],
-            sd_position_m=list(r[18:21]), sd_euler_deg=list(r[21:24]), sd_velocity_body_m_s=list(r[24:27]),
-            sd_rate_body_rad_s=self._sd_rate, mode=self._mode,
-            gyro_bias_rad_s=p.b_g.tolist(), accel_bias_m_s2=p.b_a.tolist())
+        return state_message(self.row(), self._sd_rate, self._mode, p.b_g.tolist(), p.b_a.tolist())

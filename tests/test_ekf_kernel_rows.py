@@ -13,7 +13,6 @@ import pytest
 from ekf.filter import KambaraEKF
 from ekf.kernels import layout as lay
 from ekf.kernels import outputs
-from ekf.kernels import propagation as prop
 from ekf.kernels import updates as upd
 from ekf.quat import euler_from_quat, quat_exp, quat_mult, quat_to_rot
 from gateway.contract.config import load_config
