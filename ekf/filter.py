@@ -1,5 +1,5 @@
 """The Kambara error-state EKF: the paper's vehicle model and sensor models (ekf/dynamics.py,
-ekf/sensors.py) in an extended Kalman filter built on filterpy's ExtendedKalmanFilter.
+ekf/sensors.py) in an error-state extended Kalman filter.
 
 Nominal state (what is published): x = [v, w, r, q, T] of docs/models.md 1 (ekf/state.py), plus
 these additions (docs/estimator.md says why each pays):
@@ -60,10 +60,10 @@ Two process models (the ``mode``):
 Speed: the 100 Hz path is compiled (ekf/kernels/, numba): one kernel call per predict and
 one per update, on the nominal state ``xn``, ``P``, ``F``, the mode's ``A``, the model-mode
 state ``_carry`` and a work array (all views of one buffer ``_mem``) and a parameter vector
-``par`` packed once from the configuration. filterpy's P, F, y, S, SI and K stay current (y
-and S are views of the work array, SI and K computed from it when read) so that its
-``mahalanobis`` and friends work, but its generic ``update`` (deepcopy, scipy inv) is not on
-the 100 Hz path; the state is ``xn``, not filterpy's x. bench/bench_replay.py times the
+``par`` packed once from the configuration. The last update's y, S, SI, K and
+``mahalanobis`` keep filterpy's names (y and S are views of the work array, SI and K computed
+from it when read), so a reader of filterpy finds them; the filter is not a filterpy subclass:
+none of filterpy's predict/update would run on this state. bench/bench_replay.py times the
 filter stage of the replay, bench/bench_estimator.py compares with a textbook filterpy EKF.
 """
 from __future__ import annotations
@@ -72,8 +72,7 @@ import dataclasses
 import math
 
 import numpy as np
-from filterpy.kalman import ExtendedKalmanFilter
-from scipy.stats import chi2
+from scipy.special import chdtri   # chi2.ppf(p, k) = chdtri(k, 1 - p); scipy.stats costs 1 s to import
 
 from gateway.contract.icd import G
 from ekf.kernels import censored_depth as depth_gauge
@@ -154,11 +153,13 @@ def _record(ekf: KambaraEKF, sensor: str, m: int, nis: float, thr: float, accept
     return inn
 
 
-class KambaraEKF(ExtendedKalmanFilter):
+class KambaraEKF:
     """Error-state EKF over [v, w, r, q, T] and the additions of the module docstring."""
 
     def __init__(self, cfg: Config):
-        super().__init__(dim_x=NE, dim_z=7)
+        # y, S, SI, K before the first update (filterpy's initial values for dim_z = 7)
+        self._y0, self._S0, self._SI0 = np.zeros((7, 1)), np.zeros((7, 7)), np.zeros((7, 7))
+        self._K0 = np.zeros((NE, 7))
         self.cfg = cfg
         est, mp = cfg.estimator, cfg.sensors.motionpak
         self.model = VehicleModel(cfg)
@@ -295,7 +296,7 @@ class KambaraEKF(ExtendedKalmanFilter):
     def gate(self, dof: int) -> float:
         g = self._gate.get(dof)
         if g is None:
-            g = self._gate[dof] = float(chi2.ppf(self.gate_p, dof))
+            g = self._gate[dof] = float(chdtri(dof, 1.0 - self.gate_p))
         return g
 
     def initialise(self, t_s: float, q: np.ndarray, *, depth_m: float = 0.0, temperature_c: float = 20.0,
@@ -473,6 +474,12 @@ class KambaraEKF(ExtendedKalmanFilter):
     @K.setter
     def K(self, value) -> None:
         self._K0 = value
+
+    @property
+    def mahalanobis(self) -> float:
+        """sqrt(y^T S^-1 y) of the last update (filterpy's name)."""
+        y = np.asarray(self.y, dtype=float).reshape(-1)
+        return math.sqrt(float(y @ self.SI @ y))
 
     def fuse(self, sensor: str, y: np.ndarray, H: np.ndarray, Rdiag: np.ndarray, *, gate: bool = True,
              gate_scale: float = 1.0) -> Innovation:

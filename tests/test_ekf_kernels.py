@@ -192,8 +192,8 @@ def test_fuse_is_the_textbook_update(m):
     assert not ok and math.isnan(nis) and np.array_equal(P, -P0)
 
 
-def test_filterpy_attributes_after_an_update(cfg):
-    """y, S, SI and K of the last update, as filterpy names them (mahalanobis works)."""
+def test_last_update_attributes(cfg):
+    """y, S, SI, K and mahalanobis of the last update (filterpy's names)."""
     ekf = KambaraEKF(cfg)
     ekf.initialise(0.0, np.array([1.0, 0.0, 0.0, 0.0]))
     P0 = ekf.P.copy()
