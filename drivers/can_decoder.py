@@ -118,8 +118,9 @@ def _signal_layout(mdef, want: tuple[str, ...]) -> list[tuple[int, int, int]]:
 
 _NO_SIGNALS = (0,) * 7
 # The kernel's compiled entry (numba's dispatcher would look up the argument types on every
-# call, a good part of a live frame's cost; the types are fixed here).
-_run = next(iter(ck.run.overloads.values())).entry_point
+# call, a good part of a live frame's cost; the types are fixed here). With NUMBA_DISABLE_JIT
+# (the mutation bench) ``run`` is the Python function itself.
+_run = next(iter(ck.run.overloads.values())).entry_point if hasattr(ck.run, "overloads") else ck.run
 _SAMPLE = {ck.O_MP: motionpak.sample, ck.O_DEPTH: depth.sample, ck.O_THRUST: thrust.sample}
 _ROWS_MAX = 16  # output rows up to this many are made samples a row at a time, more by columns
 _REASONS = {ck.RESTART_STATUS_BIT: "status bit2 (first conversion after node start)",

@@ -27,6 +27,7 @@ I1, F1, U2, i8 = nt.int64[::1], nt.float64[::1], nt.uint8[:, ::1], nt.int64
 
 @njit(i8(i8), **OPTIONS)
 def _hex(c):
+    c = int(c)  # (run as Python, with NUMBA_DISABLE_JIT, a buffer byte is a numpy uint8 that wraps)
     if 48 <= c <= 57:
         return c - 48
     if 65 <= c <= 70:

@@ -1,0 +1,317 @@
+"""Mutation testing (cosmic-ray) of the decoders, the models and the kernels: how many small
+code changes (mutants) the selected tests notice.
+
+    .venv/bin/pip install -e '.[mutation]'
+    .venv/bin/python bench/bench_mutation.py --group decoders [--jobs 2] [--limit N] [--sample N]
+
+Per group: its source files, and the test files that should kill its mutants (the ICD-derived
+decoder tests, the model tests, the kernel tests). Each mutant is one cosmic-ray mutation of
+one source file; the group's tests run on it (``pytest -x``, fail fast) and
+
+- killed: a test failed; timeout: the tests ran past the limit (4 x the clean run, at least
+  60 s); both count as killed;
+- survived: every test passed; a survivor judged equivalent (it cannot change behaviour)
+  is listed in bench/mutation_equivalent.txt with its reason, and is not counted;
+- incompetent: the mutant could not be run (cosmic-ray's own error).
+
+kill rate = (killed + timeout) / (mutants - equivalent - incompetent); the target is 0.90.
+
+The numba kernels run as Python (NUMBA_DISABLE_JIT=1): a compile per mutant would take
+minutes, and numba's decorators are then the identity, so removing one is not a mutant.
+Each worker mutates its own copy of the tree (cosmic-ray edits the file in place), under a
+run directory of its own, with NUMBA_CACHE_DIR there: gateway/kernel_cache.py prunes the
+other source keys' caches in its base directory, and a mutated source is another key, so
+the tree's own cache (``__pycache__/numba-*``, the vehicle's /var/lib/kambara) is never
+touched.
+
+Operators: cosmic-ray's core set, with each binary operator replaced by its nearest
+counterpart only (+ by -, * by /, & by |, ...), each comparison by its boundary and its
+negation (< by <= and >=), a number by number + 1, and the unary operators deleted rather
+than swapped; the full
+set gives ~12 mutants per arithmetic operator, nearly all killed by the same test as the
+nearest one. Module-level statements (array layouts, codes, signatures) are not mutated
+for groups that declare them layout-only (``module_level=False``): a renumbered layout
+constant is either a crash at import or the same program.
+
+Results stay in ``<run dir>/<group>.sqlite`` (a cosmic-ray session: ``cr-report`` reads it);
+``--resume`` continues a session, running only what has no result yet.
+"""
+from __future__ import annotations
+
+import argparse
+import concurrent.futures as cf
+import dataclasses
+import glob
+import multiprocessing
+import os
+import random
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+EQUIVALENT_FILE = REPO / "bench" / "mutation_equivalent.txt"
+TARGET = 0.90
+
+
+@dataclasses.dataclass(frozen=True)
+class Group:
+    sources: tuple[str, ...]     # repository paths or globs of the files to mutate
+    tests: tuple[str, ...]       # pytest paths (node ids allowed) that should kill the mutants
+    module_level: bool = True    # mutate module-level statements too
+
+
+GROUPS = {
+    "decoders": Group(
+        sources=("drivers/can_kernel.py", "drivers/capture_kernel.py"),
+        tests=("tests/test_can_decoder_icd.py", "tests/test_capture_reader.py", "tests/test_drivers_can.py"),
+        module_level=False),
+    "models": Group(
+        sources=("ekf/sensors.py", "ekf/dynamics.py", "ekf/quat.py"),
+        tests=("tests/test_models_sensors.py", "tests/test_models_dynamics.py", "tests/test_frames.py")),
+    "kernels": Group(
+        sources=("ekf/kernels.py", "ekf/kernels/*.py"),
+        tests=("tests/test_ekf_kernels.py",),
+        module_level=False),
+}
+
+# Which replacements of each operator are tried (cosmic-ray names).
+_BINARY = {"Add": ("Sub",), "Sub": ("Add",), "Mul": ("Div",), "Div": ("Mul",), "FloorDiv": ("Div",),
+           "Mod": ("FloorDiv",), "Pow": ("Mul",), "LShift": ("RShift",), "RShift": ("LShift",),
+           "BitAnd": ("BitOr",), "BitOr": ("BitAnd",), "BitXor": ("BitOr",), "MatMul": ("Mul",)}
+_COMPARISON = {"Lt": ("LtE", "GtE"), "LtE": ("Lt", "Gt"), "Gt": ("GtE", "LtE"), "GtE": ("Gt", "Lt"),
+               "Eq": ("NotEq",), "NotEq": ("Eq",), "Is": ("IsNot",), "IsNot": ("Is",), "In": ("NotIn",),
+               "NotIn": ("In",)}
+_NUMBA_DECORATOR = re.compile(r"\s*@(njit|jit|_jit|_entry|numba\.)")
+
+
+def kept_operator(name: str) -> bool:
+    """Whether an operator (cosmic-ray's name) is in the bench's set."""
+    op = name.removeprefix("core/")
+    m = re.fullmatch(r"ReplaceBinaryOperator_(\w+?)_(\w+)", op)
+    if m:
+        return m.group(2) in _BINARY.get(m.group(1), ())
+    m = re.fullmatch(r"ReplaceComparisonOperator_(\w+?)_(\w+)", op)
+    if m:
+        return m.group(2) in _COMPARISON.get(m.group(1), ())
+    if op.startswith("ReplaceUnaryOperator_"):
+        return op.startswith("ReplaceUnaryOperator_Delete_")
+    return True
+
+
+def group_sources(group: Group, root: Path = REPO) -> list[str]:
+    out = []
+    for pattern in group.sources:
+        out += sorted(str(Path(p).relative_to(root)) for p in glob.glob(str(root / pattern)))
+    return list(dict.fromkeys(out))
+
+
+def load_equivalent(path: Path = EQUIVALENT_FILE) -> dict[tuple[str, str, str], str]:
+    """(file, operator, original source line stripped) -> reason, from the equivalence list:
+    ``file | operator | source line | reason`` a line, # comments."""
+    out = {}
+    if not path.exists():
+        return out
+    for ln in path.read_text().splitlines():
+        if not ln.strip() or ln.lstrip().startswith("#"):
+            continue
+        parts = [p.strip() for p in ln.split(" | ")]
+        if len(parts) != 4:
+            raise ValueError(f"{path}: expected 'file | operator | source line | reason': {ln!r}")
+        out[tuple(parts[:3])] = parts[3]
+    return out
+
+
+# ------------------------------------------------------------------ the run
+
+def _copy_tree(dst: Path) -> None:
+    """The working tree as it is (tracked and new files, not the ignored ones), and ../shared
+    beside it as the tests expect."""
+    files = subprocess.run(["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard"], cwd=REPO,
+                           check=True, capture_output=True).stdout.decode().split("\0")
+    for rel in filter(None, files):
+        src = REPO / rel
+        if src.is_file():
+            (dst / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src, dst / rel)
+    shared = REPO.parent / "shared"
+    if shared.exists() and not (dst.parent / "shared").exists():
+        (dst.parent / "shared").symlink_to(shared.resolve())
+
+
+def _test_env(tree: Path, cache: Path) -> dict:
+    env = dict(os.environ)
+    env.update(PYTHONPATH=str(tree), NUMBA_DISABLE_JIT="1", NUMBA_CACHE_DIR=str(cache),
+               PYTHONDONTWRITEBYTECODE="1")
+    return env
+
+
+def _worker_init(trees, cache: str) -> None:
+    tree = Path(trees.get())
+    os.chdir(tree)
+    os.environ.update(_test_env(tree, Path(cache)))
+
+
+def _work(job_id: str, mutations, command: str, timeout: float):
+    from cosmic_ray.mutating import mutate_and_test
+    t = time.monotonic()
+    return job_id, mutate_and_test(mutations, command, timeout), time.monotonic() - t
+
+
+def _skip_reason(mutation, group: Group, lines: dict[str, list[str]]) -> str | None:
+    if not kept_operator(mutation.operator_name):
+        return "operator not in the bench's set"
+    if mutation.operator_name.endswith("NumberReplacer") and mutation.occurrence % 2:
+        return "number - 1 (the bench tries number + 1)"  # cosmic-ray: occurrence 2n is +1, 2n + 1 is -1
+    if not group.module_level and mutation.definition_name is None:
+        return "module-level declaration"
+    if mutation.operator_name.endswith("RemoveDecorator"):
+        src = lines[str(mutation.module_path)][mutation.start_pos[0] - 1]
+        if _NUMBA_DECORATOR.match(src):
+            return "numba decorator (the identity with NUMBA_DISABLE_JIT)"
+    return None
+
+
+def run_group(name: str, group: Group, run_dir: Path, jobs: int, limit: int | None, sample: int | None,
+              seed: int, resume: bool, rerun_survivors: bool = False) -> dict:
+    from cosmic_ray.commands.init import init
+    from cosmic_ray.work_db import WorkDB, use_db
+    from cosmic_ray.work_item import TestOutcome, WorkerOutcome, WorkResult
+
+    sources = group_sources(group)
+    if not sources:
+        raise SystemExit(f"{name}: none of {group.sources} exists")
+    trees = [run_dir / f"w{j}" / REPO.name for j in range(jobs)]
+    for tree in trees:
+        if not tree.exists():
+            _copy_tree(tree)
+    cache = run_dir / "numba-cache"
+    tests = [t for t in group.tests if (trees[0] / t.split("::")[0]).exists()]
+    command = (f"{sys.executable} -m pytest -x -q -p no:cacheprovider --timeout 600 "
+               + " ".join(tests))
+    # The clean run: the tests must pass on the unmutated tree, as Python.
+    t0 = time.monotonic()
+    clean = subprocess.run(command.split(), cwd=trees[0], env=_test_env(trees[0], cache), capture_output=True,
+                           text=True)
+    clean_s = time.monotonic() - t0
+    if clean.returncode != 0:
+        raise SystemExit(f"{name}: the tests fail on the unmutated tree:\n{clean.stdout[-4000:]}")
+    timeout = max(60.0, 4.0 * clean_s)
+    print(f"{name}: {', '.join(sources)}; tests {' '.join(tests)}; clean run {clean_s:.1f} s, "
+          f"timeout {timeout:.0f} s", flush=True)
+
+    lines = {s: (REPO / s).read_text().splitlines() for s in sources}
+    db_path = run_dir / f"{name}.sqlite"
+    if not (resume and db_path.exists()):
+        db_path.unlink(missing_ok=True)
+        with use_db(str(db_path), WorkDB.Mode.create) as db:
+            cwd = os.getcwd()
+            os.chdir(REPO)
+            try:
+                init([Path(s) for s in sources], db, {})
+            finally:
+                os.chdir(cwd)
+            for item in list(db.pending_work_items):
+                reason = _skip_reason(item.mutations[0], group, lines)
+                if reason:
+                    db.set_result(item.job_id, WorkResult(output=reason, worker_outcome=WorkerOutcome.SKIPPED))
+    with use_db(str(db_path), WorkDB.Mode.open) as db:
+        pending = list(db.pending_work_items)
+        if rerun_survivors:
+            pending += [item for item, r in db.completed_work_items if r.test_outcome == TestOutcome.SURVIVED]
+        if sample is not None and sample < len(pending):
+            pending = random.Random(seed).sample(pending, sample)
+        if limit is not None:
+            pending = pending[:limit]
+        print(f"{name}: {len(pending)} mutants to run on {jobs} worker(s)", flush=True)
+        queue = multiprocessing.Manager().Queue()
+        for tree in trees:
+            queue.put(str(tree))
+        done, t_start = 0, time.monotonic()
+        with cf.ProcessPoolExecutor(jobs, initializer=_worker_init, initargs=(queue, str(cache))) as pool:
+            futures = [pool.submit(_work, it.job_id, it.mutations, command, timeout) for it in pending]
+            for fut in cf.as_completed(futures):
+                job_id, result, _dt = fut.result()
+                db.set_result(job_id, result)
+                done += 1
+                if done % 25 == 0 or done == len(pending):
+                    el = time.monotonic() - t_start
+                    print(f"  {done}/{len(pending)} in {el:.0f} s ({el / done:.1f} s a mutant)", flush=True)
+        return summarise(name, db, lines)
+
+
+def summarise(name: str, db, lines: dict[str, list[str]]) -> dict:
+    from cosmic_ray.work_item import TestOutcome, WorkerOutcome
+
+    equivalent = load_equivalent()
+    n = dict(mutants=0, killed=0, timeout=0, survived=0, equivalent=0, incompetent=0)
+    survivors = []
+    for item, result in db.completed_work_items:
+        if result.worker_outcome in (WorkerOutcome.SKIPPED, WorkerOutcome.NO_TEST):
+            continue
+        n["mutants"] += 1
+        if result.test_outcome == TestOutcome.INCOMPETENT or result.worker_outcome != WorkerOutcome.NORMAL:
+            n["incompetent"] += 1
+        elif result.test_outcome == TestOutcome.KILLED:
+            n["timeout" if result.output == "timeout" else "killed"] += 1
+        else:
+            m = item.mutations[0]
+            path, line = str(m.module_path), m.start_pos[0]
+            original = lines[path][line - 1].strip() if path in lines else ""
+            mutated = next((d[1:].strip() for d in (result.diff or "").splitlines()
+                            if d.startswith("+") and not d.startswith("+++")), "")
+            if (path, m.operator_name, original) in equivalent:
+                n["equivalent"] += 1
+            else:
+                n["survived"] += 1
+                survivors.append((path, line, m.operator_name, original, mutated))
+    counted = n["mutants"] - n["equivalent"] - n["incompetent"]
+    n["kill_rate"] = (n["killed"] + n["timeout"]) / counted if counted else float("nan")
+    print(f"\n{name}: mutants {n['mutants']}, killed {n['killed']}, timeout {n['timeout']}, "
+          f"survived {n['survived']} (+{n['equivalent']} judged equivalent), incompetent {n['incompetent']}; "
+          f"kill rate {n['kill_rate']:.3f} (target {TARGET:.2f})")
+    for path, line, op, original, mutated in sorted(survivors):
+        print(f"  {path}:{line}  {op.removeprefix('core/')}:  {original}  ->  {mutated}")
+    return n
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--group", action="append", choices=sorted(GROUPS), help="group(s) to run (default: all)")
+    ap.add_argument("--jobs", type=int, default=2, help="mutants run at once (a tree copy each)")
+    ap.add_argument("--limit", type=int, help="run only the first N pending mutants (a smoke test)")
+    ap.add_argument("--sample", type=int, help="run a random N of the pending mutants (an estimate)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--run-dir", type=Path, help="keep the trees and sessions here (default: a temporary one)")
+    ap.add_argument("--resume", action="store_true", help="continue the group's session in --run-dir")
+    ap.add_argument("--rerun-survivors", action="store_true",
+                    help="with --resume: run the survivors again (after the tests were strengthened)")
+    ap.add_argument("--report", action="store_true", help="only print the sessions in --run-dir")
+    a = ap.parse_args()
+    run_dir = a.run_dir or Path(tempfile.mkdtemp(prefix="kambara-mutation-"))
+    run_dir.mkdir(parents=True, exist_ok=True)
+    results = {}
+    for name in a.group or sorted(GROUPS):
+        if a.report:
+            from cosmic_ray.work_db import WorkDB, use_db
+            lines = {s: (REPO / s).read_text().splitlines() for s in group_sources(GROUPS[name])}
+            with use_db(str(run_dir / f"{name}.sqlite"), WorkDB.Mode.open) as db:
+                results[name] = summarise(name, db, lines)
+        else:
+            results[name] = run_group(name, GROUPS[name], run_dir, a.jobs, a.limit, a.sample, a.seed, a.resume,
+                                      a.rerun_survivors)
+    print(f"\n{'group':10s}{'mutants':>9s}{'killed':>8s}{'timeout':>9s}{'survived':>10s}{'equiv':>7s}"
+          f"{'kill rate':>11s}")
+    for name, n in results.items():
+        print(f"{name:10s}{n['mutants']:9d}{n['killed']:8d}{n['timeout']:9d}{n['survived']:10d}"
+              f"{n['equivalent']:7d}{n['kill_rate']:11.3f}")
+    print(f"(run directory: {run_dir})")
+    return 0 if all(n["kill_rate"] >= TARGET for n in results.values()) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
