@@ -1,6 +1,6 @@
 """Synthetic sensor streams with known values for the driver tests and bench (no simulator
-needed): conversions through H2's encoders (tools.emulators.frames) from exact SI values
-through the nominal ICD transfer, so a decoded value can be compared with what went in.
+needed): conversions through the emulators' encoders (tools.emulators.frames) from exact SI
+values through the nominal ICD transfer, so a decoded value can be compared with what went in.
 """
 from __future__ import annotations
 
@@ -48,7 +48,7 @@ def conversion_counts(cfg, t_rel: float, depth_m: float | None = None) -> np.nda
 
 def events(cfg, duration_s: float, t0: float = T0, thrust: bool = True, tcm2: bool = True,
            heartbeat: bool = True):
-    """Time-ordered ("can", t, msg) and ("tcm2", t_eol, reading, text) events, like H2's sim."""
+    """Time-ordered ("can", t, msg) and ("tcm2", t_eol, reading, text) events, as the simulator makes them."""
     lat = cfg.sensors.motionpak.latency_s
     ev = []
     n = int(round(duration_s * cfg.sensors.motionpak.rate_hz))

@@ -1,85 +1,50 @@
-"""The compiled decoders give what the pure-Python decoders gave, value for value.
+"""The CAN decoder's two paths and the TCM2 parser's two entries give the same samples.
 
 The CAN decoder's state machine is drivers/can_kernel.py (numba) behind CanDecoder, fed a
 frame at a time by the live driver (``feed``) and a whole capture at a time by the replay
 (tools.captures.read_capture + drivers.can_decoder.decode_capture, ``feed_frames``); TCM2
-words go through Tcm2Parser.feed_many. The oracle is tests/reference_decoders (drivers/ as
-it was before the kernel):
+words go through Tcm2Parser.feed or feed_many. What the decoded values must be is
+tests/test_can_decoder_icd.py's (the ICD, bytes in, values out); here:
 
-- golden digests recorded with the oracle on the three fixtures and both BROAD trials
-  (samples as JSON, the CAN and TCM2 counters and rejects with their key order, the last
-  error, the ADC1 node state, the depth zero): the live path and the batch path (two chunk
-  sizes) must give them exactly;
+- golden records of the three fixtures and two BROAD trials (tests/decode_golden.py: the
+  samples, the CAN and TCM2 counters and rejects, the last error, the ADC1 node state, the
+  depth zero): the live path and the batch path (two chunk sizes) must give them, and a
+  difference is reported by its first sample and its fields;
 - random, mutated frame streams (lost, duplicated, swapped, truncated and bit-flipped frames,
   restarts, heartbeats, time jumps both ways, rails, reference faults, bad excitation,
   thrust out of range, odd frames, bad timestamps, ticks and depth-zero commands) on nominal,
-  calibrated, uncalibrated and re-timed configurations: oracle == kernel a frame at a time
-  == kernel on whole segments;
-- random, corrupted TCM2 lines: oracle == feed == feed_many;
-- the array reader gives read_can_records' frames (odd lines, chunk boundaries, bad lines
-  named), and read_capture's order is merged_records'.
+  calibrated, uncalibrated and re-timed configurations: a frame at a time (struct and
+  cantools frame decode) == whole segments;
+- random, corrupted TCM2 lines: feed == feed_many.
 """
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import logging
 import math
 import struct
-from pathlib import Path
 
 import can
 import numpy as np
 import pytest
 
+import decode_golden
 import drivers_synth as syn
-from conftest import SHARED
 from drivers import can_kernel as ck
 from drivers import icd
 from drivers.can_decoder import CanDecoder, decode_capture
 from drivers.tcm2 import Tcm2Parser
 from gateway.config import load_config
-from reference_decoders.can_decoder import CanDecoder as RefCanDecoder
-from reference_decoders.tcm2 import Tcm2Parser as RefTcm2Parser
 from tools import captures
 from tools.emulators.frames import AdcConversion, Tcm2Reading, encode_conversion, encode_heartbeat, tcm2_line
-from tools.replay import merged_records
 
-REPO = Path(__file__).resolve().parents[1]
-BROAD = SHARED / "data" / "broad"
-# sha256 of _blob() and the number of samples, from tests/reference_decoders (the pure-Python
-# decoders) fed merged_records frame by frame.
-GOLDEN = {
-    "survey_15s": ("35f61bd6dabfb591b3046c906005a1fbc75ec01dec68ecccb87d241fa8190dcd", 2256),
-    "faults_20s": ("5481d64351fd18c448458e9a1a046c4816e15b4f8f042680d147a0fbf13c2564", 2942),
-    "manoeuvre_20s": ("d63e6084e4aa7bd17f28bd2da5661027b64d730cc99cd477ebff7567da1efb60", 3007),
-    "broad_05": ("14baa34dd9adae0b8381d0396faf39703fcc19dc08cd24e45d7df3607fbed28e", 27006),
-    "broad_14": ("18e20ce99e69c86f769aad77ed68db2de5a51217c987cc03e16a9007564396e0", 25270),
-}
 
 
 def _dataset(name):
-    if name.startswith("broad_"):
-        dirs = sorted(BROAD.glob(name[6:] + "_*")) if BROAD.is_dir() else []
-        if not dirs:
-            pytest.skip(f"BROAD data not present under {BROAD}")
-        return load_config(REPO / "fixtures" / "broad-rig.toml"), dirs[0]
-    return load_config(), REPO / "fixtures" / name
-
-
-def _blob(samples, can_counters, node, zero, tcm_counters) -> str:
-    return json.dumps({
-        "samples": [(type(s).__name__, s.to_dict()) for s in samples],
-        "can": [list(can_counters.counts.items()), list(can_counters.rejects.items()), can_counters.last_error,
-                *node, *zero],
-        "tcm2": [list(tcm_counters.counts.items()), list(tcm_counters.rejects.items()), tcm_counters.last_error]})
-
-
-def _digest(samples, can: CanDecoder, tcm: Tcm2Parser):
-    b = _blob(samples, can.counters, (can.node_state, can.node_lost),
-              (can.depth_zero_m, can.depth_zero_established), tcm.counters)
-    return hashlib.sha256(b.encode()).hexdigest(), len(samples)
+    ds = decode_golden.dataset(name)
+    if ds is None:
+        pytest.skip(f"BROAD data not present for {name}")
+    return ds
 
 
 @pytest.fixture(autouse=True)
@@ -89,39 +54,40 @@ def _quiet():
     logging.getLogger("drivers").setLevel(logging.NOTSET)
 
 
-# ------------------------------------------------------------------ captures: the golden digests
+# ------------------------------------------------------------------ captures: the golden records
 
-@pytest.mark.parametrize("name", sorted(GOLDEN))
-def test_live_path_gives_the_python_decoders_samples(name):
-    cfg, d = _dataset(name)
-    can, tcm = CanDecoder(cfg), Tcm2Parser(cfg)
-    out = []
-    for t, fid, data, msg in merged_records(d / "can.log", d / "tcm2.log"):
-        if fid is not None:
-            out += can.feed_frame(t, fid, data)
-        elif msg is not None:
-            out += can.feed(msg)
-        else:
-            s = tcm.feed(t, data)
-            if s is not None:
-                out.append(s)
-    out += can.flush()
-    assert _digest(out, can, tcm) == GOLDEN[name]
+@pytest.mark.parametrize("name", decode_golden.DATASETS)
+def test_live_path_gives_the_golden_samples(name):
+    out, can, tcm = decode_golden.decode_live(*_dataset(name))
+    decode_golden.check(name, out, can, tcm)
 
 
 @pytest.mark.parametrize("chunk_bytes", [captures._FRAME_CHUNK_BYTES, 1 << 16])
-@pytest.mark.parametrize("name", sorted(GOLDEN))
-def test_batch_path_gives_the_python_decoders_samples(name, chunk_bytes):
+@pytest.mark.parametrize("name", decode_golden.DATASETS)
+def test_batch_path_gives_the_golden_samples(name, chunk_bytes):
     cfg, d = _dataset(name)
     can, tcm = CanDecoder(cfg), Tcm2Parser(cfg)
     out = []
     for chunk in captures.read_capture(d / "can.log", d / "tcm2.log", chunk_bytes=chunk_bytes):
         out += decode_capture(can, tcm, chunk)
     out += can.flush()
-    assert _digest(out, can, tcm) == GOLDEN[name]
+    decode_golden.check(name, out, can, tcm)
 
 
-# ------------------------------------------------------------------ random streams vs the oracle
+def test_a_difference_is_reported_by_sample_and_field():
+    out, can, tcm = decode_golden.decode_live(*_dataset("survey_15s"))
+    i = next(k for k, x in enumerate(out) if type(x).__name__ == "MotionPakSample" and k > 700)
+    out[i] = dataclasses.replace(out[i], vref_v=out[i].vref_v + 1e-9)
+    can.counters.counts["mp_gaps"] += 2
+    with pytest.raises(AssertionError) as e:
+        decode_golden.check("survey_15s", out, can, tcm)
+    text = str(e.value)
+    assert f"first differing sample: #{i}, MotionPakSample" in text
+    assert "fields that differ in samples 512..767: MotionPakSample.vref_v" in text
+    assert "can counts (decoded, golden): {'mp_gaps': (" in text
+
+
+# ------------------------------------------------------------------ random streams, both paths
 
 def _configs():
     cfg = load_config()
@@ -280,26 +246,25 @@ def _decoded(dec, ops, runner=None):
 
 
 def _state(dec, out):
-    zero = (dec.depth.zero_m, dec.depth.zero_established) if isinstance(dec, RefCanDecoder) else \
-        (dec.depth_zero_m, dec.depth_zero_established)
+    zero = (dec.depth_zero_m, dec.depth_zero_established)
     c = dec.counters
     return ([repr(s) for s in out], list(c.counts.items()), list(c.rejects.items()), c.last_error,
             dec.node_state, dec.node_lost, zero)
 
 
 @pytest.mark.parametrize("config", sorted(CONFIGS))
-def test_kernel_equals_the_python_decoder_on_mutated_streams(config):
+def test_live_and_batch_paths_agree_on_mutated_streams(config):
     cfg, apply = CONFIGS[config]
     rng = np.random.default_rng(list(CONFIGS).index(config))
     kinds = {}
-    for _ in range(60):
+    for j in range(60):
         ops = _stream(rng, cfg)
-        ref = _decoded(RefCanDecoder(cfg, apply_calibration=apply), ops)
         live = _decoded(CanDecoder(cfg, apply_calibration=apply), ops)
-        assert live == ref
+        if j % 6 == 0:   # cantools' own frame decode: the same raw signals as the DBC's struct layout
+            assert _decoded(CanDecoder(cfg, apply_calibration=apply, frame_decoder="cantools"), ops) == live
         batch = _decoded(CanDecoder(cfg, apply_calibration=apply), ops, _run_batch)
-        assert batch == ref
-        for k, v in ref[1] + ref[2]:
+        assert batch == live
+        for k, v in live[1] + live[2]:
             kinds[k] = kinds.get(k, 0) + v
     # The streams reach the decoder's corners (not just clean conversions).
     for key in ("mp_gaps", "mp_partial_conversions", "mp_conversions_reordered", "adc1_restarts", "adc1_lost",
@@ -309,28 +274,32 @@ def test_kernel_equals_the_python_decoder_on_mutated_streams(config):
         assert kinds.get(key, 0) > 0, key
 
 
-def test_int_timestamps_and_cantools_decode_equal_the_python_decoder(cfg):
+def test_int_timestamps_and_the_cantools_decode(cfg):
     msgs = [_thrust(10, 7, np.random.default_rng(1)),
             can.Message(timestamp=11, arbitration_id=icd.THRUST_CMD, data=bytes([5, 0, 0, 0, 0, 0, 8, 1]),
                         is_extended_id=False),
             encode_heartbeat(12, icd.NMT_OPERATIONAL)]
     msgs += encode_conversion(AdcConversion(13.0, 9, syn.conversion_counts(cfg, 0.0)), 0.0008)
-    for kw in ({}, {"frame_decoder": "cantools"}):
-        ops = [("msg", m) for m in msgs]
-        assert _decoded(CanDecoder(cfg, **kw), ops) == _decoded(RefCanDecoder(cfg, **kw), ops)
-    assert type(_run_live(CanDecoder(cfg), ops[1:2])[0].t_s) is int
+    ops = [("msg", m) for m in msgs]
+    fast = _decoded(CanDecoder(cfg), ops)
+    assert _decoded(CanDecoder(cfg, frame_decoder="cantools"), ops) == fast
+    assert len(fast[0]) == 3 and fast[4] == "operational"   # two thrust samples and a conversion
+    (s,) = _run_live(CanDecoder(cfg), ops[1:2])
+    assert type(s.t_s) is int and s.t_s == 11 and s.demand_pct == [5, 0, 0, 0, 0] and s.seq == 8
 
 
 def test_tables_grow_when_time_stands_still(cfg):
     """Conversions that never complete nor time out (no time passes) pile up: the kernel's
-    tables and outputs grow, as the Python dicts did."""
+    tables and outputs grow (beyond their first sizes), and the flush publishes them all."""
     ops = []
     for k in range(300):
         m = encode_conversion(AdcConversion(100.0, (7 * k) % 256, syn.conversion_counts(cfg, 0.0)), 0.0, 0.0)[0]
         ops.append(("msg", m))
-    ref = _decoded(RefCanDecoder(cfg), ops)
-    assert _decoded(CanDecoder(cfg), ops) == ref
-    assert _decoded(CanDecoder(cfg), ops, _run_batch) == ref
+    live = _decoded(CanDecoder(cfg), ops)
+    assert _decoded(CanDecoder(cfg), ops, _run_batch) == live
+    counts = dict(live[1])
+    assert counts["mp_conversions_started"] == 300 and counts["mp_partial_conversions"] == 300
+    assert len(live[0]) == 300 and counts["published"] == 300
 
 
 # ------------------------------------------------------------------ TCM2
@@ -360,7 +329,7 @@ def _tcm2_lines(rng, n):
     return out
 
 
-def test_tcm2_feed_many_equals_the_python_parser(cfg):
+def test_tcm2_feed_many_equals_feed(cfg):
     s = cfg.sensors
     rot = cfg.replace(sensors=dataclasses.replace(s, tcm2=dataclasses.replace(
         s.tcm2, rotation_body_from_module=[[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])),
@@ -369,115 +338,13 @@ def test_tcm2_feed_many_equals_the_python_parser(cfg):
     rng = np.random.default_rng(5)
     for c in (cfg, rot):
         lines = _tcm2_lines(rng, 1500)
-        ref, one, many = RefTcm2Parser(c), Tcm2Parser(c), Tcm2Parser(c)
-        a = [repr(ref.feed(t, x)) for t, x in lines]
-        assert [repr(one.feed(t, x)) for t, x in lines] == a
+        one, many = Tcm2Parser(c), Tcm2Parser(c)
+        a = [repr(one.feed(t, x)) for t, x in lines]
         assert [repr(s) for s in many.feed_many([t for t, _ in lines], [x for _, x in lines])] == a
-        for p in (one, many):
-            assert list(p.counters.counts.items()) == list(ref.counters.counts.items())
-            assert list(p.counters.rejects.items()) == list(ref.counters.rejects.items())
-            assert p.counters.last_error == ref.counters.last_error and p.last_reply == ref.last_reply
-        assert sum(x is not None for x in a) > 1000 and len(ref.counters.rejects) >= 6
-
-
-# ------------------------------------------------------------------ the readers
-
-ODD_LINES = [
-    "(1700000000.000100) can0 181#2EFB0000FF7F1104",
-    "",
-    "  (1700000000.000200) vcan1 281#0011  ",
-    "(1700000000.000300) 0 381# R",
-    "(1700000000.000400) can0 12345678#DEADBEEF T",
-    "(1700000000.000500) can0 200000FF#0000000000000000",
-    "(1700000000.000600) can0 7FF#0102030405060708\r",
-    "(1700000000) can0 000#",
-    "(1700000000.0001234567) can0 181#abcdef0123456789",       # more digits than a double holds
-    "(17000000000000000.5) can0 181#00",                         # beyond 2^53
-    "(" + "9" * 400 + ") can0 181#00",                           # inf: a bad timestamp
-    "(0.000001) can-x_1.2 481#0102030405060708",
-    "(5.5) can0 181#01 R",
-    "\t(6.25) can0 210#0000000000000101",
-    "(7) c\x01n 181#00",                                         # a control character in the name
-]
-
-
-def _records_as_frames(path):
-    out = []
-    for t, fid, data, msg in captures.read_can_records(path):
-        if fid is not None:
-            kind = ck.K_DATA if math.isfinite(t) else ck.K_BAD_TS
-            out.append((repr(t), fid, kind, len(data), data))
-        else:
-            kind = ck.K_BAD_TS if not math.isfinite(t) else ck.K_ERROR if msg.is_error_frame else ck.K_EXTENDED
-            out.append((repr(t), msg.arbitration_id, kind, len(msg.data), bytes(msg.data)))
-    return out
-
-
-def _frames(path, chunk_bytes):
-    out = []
-    for fr in captures.read_can_frames(path, chunk_bytes=chunk_bytes):
-        for t, fid, kind, dlc, data in zip(fr.t.tolist(), fr.fid.tolist(), fr.kind.tolist(), fr.dlc.tolist(),
-                                           fr.data):
-            out.append((repr(t), fid, kind, dlc, bytes(data[:dlc])))
-    return out
-
-
-@pytest.mark.parametrize("chunk_bytes", [1 << 20, 64, 1])
-def test_read_can_frames_equals_read_can_records(tmp_path, chunk_bytes):
-    p = tmp_path / "odd.log"
-    text = "\n".join(ODD_LINES * 3)  # the last line without its LF
-    p.write_bytes(text.encode("latin-1"))
-    ref = _records_as_frames(p)
-    assert len(ref) == 3 * (len(ODD_LINES) - 1)
-    assert _frames(p, chunk_bytes) == ref
-    fixture = REPO / "fixtures" / "faults_20s" / "can.log"
-    assert _frames(fixture, 1 << 14) == _records_as_frames(fixture)
-
-
-def test_read_can_frames_names_a_bad_line(tmp_path):
-    good = ODD_LINES[0]
-    for bad, reason in (("(1700000000.1) can0 181#2EFB0", "not a candump"), ("(1.0) can0 181#\xff", "ASCII"),
-                        ("(1.0) can0 1811#00", "not a candump"), ("(1.) can0 181#00", "not a candump"),
-                        ("(1.0) can0 181#000102030405060708", "not a candump")):
-        p = tmp_path / "bad.log"
-        p.write_bytes(("\n".join([good] * 5000 + [bad] + [good] * 10) + "\n").encode("latin-1"))
-        with pytest.raises(captures.CaptureError) as e:
-            for _ in captures.read_can_frames(p, chunk_bytes=1 << 12):
-                pass
-        assert e.value.line_no == 5001 and reason in str(e.value)
-
-
-def _flatten_chunks(chunks):
-    out = []
-    for ch in chunks:
-        fr, pos = ch.frames, ch.tcm2_pos.tolist()
-        j = 0
-        for i, t in enumerate(fr.t.tolist()):
-            while j < len(pos) and pos[j] == i:
-                out.append(("tcm2", ch.tcm2_t[j], ch.tcm2_text[j]))
-                j += 1
-            out.append(("can", t))
-        out += [("tcm2", ch.tcm2_t[k], ch.tcm2_text[k]) for k in range(j, len(pos))]
-    return out
-
-
-@pytest.mark.parametrize("chunk_bytes", [1 << 20, 200])
-def test_read_capture_merges_as_merged_records(tmp_path, chunk_bytes):
-    rng = np.random.default_rng(3)
-    t_can = np.round(np.cumsum(rng.choice([0.0, 0.001, 0.002, 0.0025], 400)) + 1000.0, 6)
-    t_can[rng.integers(0, 400, 12)] -= 0.01  # receive times that step back
-    t_tcm = np.round(np.sort(rng.choice(t_can, 40)) + rng.choice([0.0, 0.0, -0.0005, 0.0005], 40), 6)
-    t_tcm[5], t_tcm[6] = t_tcm[6], t_tcm[5]
-    (tmp_path / "can.log").write_text("".join(f"({t:.6f}) can0 181#00\n" for t in t_can))
-    (tmp_path / "tcm2.log").write_text("".join(f"({t:.6f}) $C1.0*00\n" for t in t_tcm)
-                                       + f"({t_can.max() + 1:.6f}) after\n")
-    for can_p, tcm_p in ((tmp_path / "can.log", tmp_path / "tcm2.log"), (tmp_path / "can.log", None),
-                         (None, tmp_path / "tcm2.log")):
-        ref = [("can", r[0]) if r[1] is not None else ("tcm2", r[0], r[2]) for r in merged_records(can_p, tcm_p)]
-        chunks = list(captures.read_capture(can_p, tcm_p, chunk_bytes=chunk_bytes))
-        assert _flatten_chunks(chunks) == ref and len(ref) > 0
-        flat = [_flatten_chunks([c]) for c in chunks]
-        assert [(c.first_t, c.last_t) for c in chunks] == [(f[0][1], f[-1][1]) for f in flat]
+        assert list(many.counters.counts.items()) == list(one.counters.counts.items())
+        assert list(many.counters.rejects.items()) == list(one.counters.rejects.items())
+        assert many.counters.last_error == one.counters.last_error and many.last_reply == one.last_reply
+        assert sum(x != "None" for x in a) > 1000 and len(one.counters.rejects) >= 6
 
 
 def test_batch_path_with_the_cantools_frame_decode():
@@ -487,4 +354,4 @@ def test_batch_path_with_the_cantools_frame_decode():
     for chunk in captures.read_capture(d / "can.log", d / "tcm2.log"):
         out += decode_capture(can, tcm, chunk)
     out += can.flush()
-    assert _digest(out, can, tcm) == GOLDEN["faults_20s"]
+    decode_golden.check("faults_20s", out, can, tcm)

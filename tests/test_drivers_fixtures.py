@@ -6,7 +6,7 @@ also answers the driver's start-up sequence); samples collected from Zenoh.
   decoded values equal the truth to the ICD's resolution.
 - survey_faults (the default error model): every counter equals what the fault injector
   says reached the bus (faults.json "counts").
-- H2's fixtures/*/ (can.log, tcm2.log, faults.json) when present: the same counts.
+- the simulator's fixtures/*/ (can.log, tcm2.log, faults.json) when present: the same counts.
 - ../shared/data/broad: conversions, clipped conversions and tilt-out-of-range words equal
   meta.json (pure decoders: every frame of the two trials).
 """

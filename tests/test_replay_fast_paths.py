@@ -5,16 +5,14 @@
 - tools.captures.read_can_log makes python-can's CanutilsLogReader messages (odd lines too),
   read_can_records the same fields without can.Message;
 - CanDecoder with the struct decode equals CanDecoder(frame_decoder="cantools"), samples and
-  counters, and equals the samples the decoders gave before the fast paths (golden hashes,
-  recorded with the cantools/python-can decoders on the committed fixtures);
+  counters, fed python-can messages, and gives the golden records (tests/decode_golden.py;
+  a difference is reported by its first sample and its fields);
 - ``replay_files`` (records, feed_frame, hand merge) writes the CSV and summary the
   can.Message / heapq.merge / cantools path gives through the same estimator.
 """
 from __future__ import annotations
 
-import hashlib
 import heapq
-import json
 import logging
 from pathlib import Path
 
@@ -22,6 +20,7 @@ import numpy as np
 import pytest
 from can.io.canutils import CanutilsLogReader
 
+import decode_golden
 from drivers import icd
 from drivers.can_decoder import CanDecoder, struct_layout
 from drivers.tcm2 import Tcm2Parser
@@ -29,13 +28,6 @@ from gateway.config import load_config
 from tools import captures, replay
 
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
-# sha256 of json.dumps({"samples": [(kind, to_dict)], "counts": ..., "rejects": ...}, sort_keys=True)
-# from the decoders before the struct decode and the fast reader (python-can + cantools).
-GOLDEN = {
-    "survey_15s": ("108a62c00930c0c188fc2ada0218c4a353ef963b19408f34ea4668872ca87a90", 2256),
-    "faults_20s": ("b3c8ffaa04c6aa32823dc7e369ce738cc80300836aef9e880c6cfcace132d7dd", 2942),
-    "manoeuvre_20s": ("c075c97a6dcabd739308356310c4a6adb2b5f712cea3bf018e2bf21e73b3ec83", 3007),
-}
 
 
 def test_struct_layout_matches_cantools_on_random_frames():
@@ -112,24 +104,24 @@ def _decode(cfg, d: Path, **kw):
     samples = []
     for ev in replay.merged_captures(d / "can.log", d / "tcm2.log"):
         if ev[0] == "can":
-            samples += [(type(s).__name__, s.to_dict()) for s in can.feed(ev[2])]
+            samples += can.feed(ev[2])
         else:
             s = tcm.feed(ev[1], ev[3])
             if s is not None:
-                samples.append((type(s).__name__, s.to_dict()))
-    samples += [(type(s).__name__, s.to_dict()) for s in can.flush()]
-    return samples, dict(can.counters.counts), dict(can.counters.rejects)
+                samples.append(s)
+    samples += can.flush()
+    return samples, can, tcm
 
 
-@pytest.mark.parametrize("name", sorted(GOLDEN))
+@pytest.mark.parametrize("name", ["survey_15s", "faults_20s", "manoeuvre_20s"])
 def test_decoders_equal_cantools_and_the_golden(name):
     cfg = load_config()
     d = FIXTURES / name
-    fast = _decode(cfg, d)
-    assert fast == _decode(cfg, d, frame_decoder="cantools")
-    samples, counts, rejects = fast
-    blob = json.dumps({"samples": samples, "counts": counts, "rejects": rejects}, sort_keys=True)
-    assert (hashlib.sha256(blob.encode()).hexdigest(), len(samples)) == GOLDEN[name]
+    fast, can, tcm = _decode(cfg, d)
+    ref, can_ref, _ = _decode(cfg, d, frame_decoder="cantools")
+    assert fast == ref and can.counters.counts == can_ref.counters.counts
+    assert can.counters.rejects == can_ref.counters.rejects
+    decode_golden.check(name, fast, can, tcm)
 
 
 def test_replay_files_equals_the_reference_path(tmp_path):
