@@ -162,6 +162,10 @@ def _work(job_id: str, mutations, command: str, timeout: float):
     return job_id, mutate_and_test(mutations, command, timeout), time.monotonic() - t
 
 
+def _source_lines(tree: Path, sources: list[str]) -> dict[str, list[str]]:
+    return {s: (tree / s).read_text().splitlines() for s in sources}
+
+
 def _skip_reason(mutation, group: Group, lines: dict[str, list[str]]) -> str | None:
     if not kept_operator(mutation.operator_name):
         return "operator not in the bench's set"
@@ -204,13 +208,13 @@ def run_group(name: str, group: Group, run_dir: Path, jobs: int, limit: int | No
     print(f"{name}: {', '.join(sources)}; tests {' '.join(tests)}; clean run {clean_s:.1f} s, "
           f"timeout {timeout:.0f} s", flush=True)
 
-    lines = {s: (REPO / s).read_text().splitlines() for s in sources}
+    lines = _source_lines(trees[0], sources)   # the copy's (the tree may change meanwhile)
     db_path = run_dir / f"{name}.sqlite"
     if not (resume and db_path.exists()):
         db_path.unlink(missing_ok=True)
         with use_db(str(db_path), WorkDB.Mode.create) as db:
             cwd = os.getcwd()
-            os.chdir(REPO)
+            os.chdir(trees[0])
             try:
                 init([Path(s) for s in sources], db, {})
             finally:
@@ -298,7 +302,7 @@ def main() -> int:
     for name in a.group or sorted(GROUPS):
         if a.report:
             from cosmic_ray.work_db import WorkDB, use_db
-            lines = {s: (REPO / s).read_text().splitlines() for s in group_sources(GROUPS[name])}
+            lines = _source_lines(run_dir / "w0" / REPO.name, group_sources(GROUPS[name]))
             with use_db(str(run_dir / f"{name}.sqlite"), WorkDB.Mode.open) as db:
                 results[name] = summarise(name, db, lines)
         else:

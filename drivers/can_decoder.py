@@ -125,7 +125,8 @@ _SAMPLE = {ck.O_MP: motionpak.sample, ck.O_DEPTH: depth.sample, ck.O_THRUST: thr
 _ROWS_MAX = 16  # output rows up to this many are made samples a row at a time, more by columns
 _REASONS = {ck.RESTART_STATUS_BIT: "status bit2 (first conversion after node start)",
             ck.RESTART_BOOT_UP: "heartbeat boot-up"}
-_ODD_KIND = ((ck.K_ERROR, "is_error_frame"), (ck.K_REMOTE, "is_remote_frame"), (ck.K_EXTENDED, "is_extended_id"))
+_ODD_KIND = ((ck.KIND_ERROR, "is_error_frame"), (ck.KIND_REMOTE, "is_remote_frame"),
+             (ck.KIND_EXTENDED, "is_extended_id"))
 
 
 class CanDecoder:
@@ -153,30 +154,31 @@ class CanDecoder:
         self.hb_timeout_s = cfg.icd.heartbeat_timeout_s
         self.zero_max_m = cfg.sensors.depth.surface_zero_max_m
 
-        P, Q = np.zeros(ck.P_SIZE), np.zeros(ck.Q_SIZE, dtype=np.int64)
-        self._cal = motionpak.kernel_params(cfg, P, Q, apply_calibration)
-        self._calibrate = not (self._cal.gyro_identity and self._cal.accel_identity)
-        depth.kernel_params(cfg, P, Q, apply_calibration)
-        thrust.kernel_params(cfg, P, Q)
-        P[ck.P_HB_TIMEOUT] = self.hb_timeout_s
+        params, params_i = np.zeros(ck.PARAM_SIZE), np.zeros(ck.IPARAM_SIZE, dtype=np.int64)
+        motionpak.kernel_params(cfg, params, params_i, apply_calibration)
+        depth.kernel_params(cfg, params, params_i, apply_calibration)
+        thrust.kernel_params(cfg, params, params_i)
+        params[ck.PARAM_HB_TIMEOUT] = self.hb_timeout_s
         ids = (icd.MP_GYRO, icd.MP_ACCEL, icd.MP_AUX, icd.DEPTH, icd.THRUST_CMD, icd.ADC1_HEARTBEAT)
         for j, fid in enumerate(ids):
-            Q[ck.Q_ID_GYRO + j] = fid
-            Q[ck.Q_LEN_GYRO + j] = self._defs[fid].length
-        Q[ck.Q_ST_CLIPPED], Q[ck.Q_ST_REF_FAULT], Q[ck.Q_ST_FIRST] = (icd.STATUS_CLIPPED, icd.STATUS_REF_FAULT,
-                                                                       icd.STATUS_FIRST)
-        Q[ck.Q_COUNT_MAX] = icd.COUNT_MAX
-        Q[ck.Q_NMT_BOOT_UP], Q[ck.Q_NMT_OPERATIONAL], Q[ck.Q_NMT_PRE_OPERATIONAL] = (
-            icd.NMT_BOOT_UP, icd.NMT_OPERATIONAL, icd.NMT_PRE_OPERATIONAL)
+            params_i[ck.IPARAM_ID_GYRO + j] = fid
+            params_i[ck.IPARAM_LEN_GYRO + j] = self._defs[fid].length
+        params_i[ck.IPARAM_ST_CLIPPED] = icd.STATUS_CLIPPED
+        params_i[ck.IPARAM_ST_REF_FAULT] = icd.STATUS_REF_FAULT
+        params_i[ck.IPARAM_ST_FIRST] = icd.STATUS_FIRST
+        params_i[ck.IPARAM_COUNT_MAX] = icd.COUNT_MAX
+        params_i[ck.IPARAM_NMT_BOOT_UP] = icd.NMT_BOOT_UP
+        params_i[ck.IPARAM_NMT_OPERATIONAL] = icd.NMT_OPERATIONAL
+        params_i[ck.IPARAM_NMT_PRE_OPERATIONAL] = icd.NMT_PRE_OPERATIONAL
         assert icd.SEQ_MODULO == ck.SEQ_MODULO
-        S, F = np.zeros(ck.S_SIZE, dtype=np.int64), np.zeros(ck.F_SIZE)
-        F[ck.F_MP_NOW] = F[ck.F_NOW] = -math.inf
-        S[ck.S_NODE_STATE] = ck.N_UNKNOWN
-        # S, F, P, Q, T, TF, R, RF, O, OF, E, EF, C (drivers/can_kernel.py); the tables and
-        # outputs grow as needed.
-        self._B = [S, F, P, Q,
-                   np.zeros((8, ck.T_WIDTH), dtype=np.int64), np.zeros(8),
-                   np.zeros((ck.RECENT_KEEP, ck.R_WIDTH), dtype=np.int64), np.zeros(ck.RECENT_KEEP),
+        state, state_f = np.zeros(ck.S_SIZE, dtype=np.int64), np.zeros(ck.F_SIZE)
+        state_f[ck.F_MP_NOW] = state_f[ck.F_NOW] = -math.inf
+        state[ck.S_NODE_STATE] = ck.N_UNKNOWN
+        # state, state_f, params, params_i, conv, conv_t, recent, recent_t, out, out_f, events,
+        # events_f, counts (drivers/can_kernel.py); the tables and outputs grow as needed.
+        self._B = [state, state_f, params, params_i,
+                   np.zeros((8, ck.CONV_WIDTH), dtype=np.int64), np.zeros(8),
+                   np.zeros((ck.RECENT_KEEP, ck.RECENT_WIDTH), dtype=np.int64), np.zeros(ck.RECENT_KEEP),
                    np.zeros((16, ck.O_WIDTH), dtype=np.int64), np.zeros((16, ck.OF_WIDTH)),
                    np.zeros((32, ck.E_WIDTH), dtype=np.int64), np.zeros((32, ck.EF_WIDTH)),
                    np.zeros((ck.C_ROWS, len(ck.COUNTERS)), dtype=np.int64)]
@@ -196,7 +198,7 @@ class CanDecoder:
         if (msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id or getattr(msg, "is_fd", False)
                 or not isinstance(t, (int, float)) or not math.isfinite(t)):
             return self._odd(msg)
-        return self._one(t, msg.arbitration_id, ck.K_DATA, msg.data)
+        return self._one(t, msg.arbitration_id, ck.KIND_DATA, msg.data)
 
     def feed_frame(self, t: float, frame_id: int, data) -> list[Message]:
         """:meth:`feed` for a classic data frame with a standard id given as its fields."""
@@ -204,7 +206,7 @@ class CanDecoder:
             self.counters.inc("frames")
             self.counters.reject("bad_timestamp", repr(t))
             return []
-        return self._one(t, frame_id, ck.K_DATA, data)
+        return self._one(t, frame_id, ck.KIND_DATA, data)
 
     def feed_frames(self, t: np.ndarray, frame_id: np.ndarray, kind: np.ndarray, dlc: np.ndarray,
                     data: np.ndarray, arrays: bool = False) -> tuple[list[Message], np.ndarray]:
@@ -212,7 +214,7 @@ class CanDecoder:
         ids, kinds (drivers.can_kernel K_*: data, error, remote, extended, FD, bad timestamp),
         DLCs and the bytes (N x 8). Returns the samples, in the order :meth:`feed` one frame at
         a time would have given them, and for each the index of the frame that released it.
-        ``arrays``: the samples as the kernel's output rows instead, (O, OF) calibrated
+        ``arrays``: the samples as the kernel's output rows instead, (O, OF)
         (drivers/can_kernel.py O_*; what the sample objects are built from)."""
         n = len(t)
         FT = np.require(t, np.float64, "CW")
@@ -221,7 +223,7 @@ class CanDecoder:
         ck.unpack(FID, FK, FDLC, np.require(data, np.uint8, "CW"), self._lay_id, self._lay_len, self._lay, FV)
         for fid in self._not_plain:  # cantools, a frame at a time
             fr = self._frames[fid]
-            for i in np.flatnonzero((FID == fid) & (FK == ck.K_DATA) & (FDLC == fr.length)).tolist():
+            for i in np.flatnonzero((FID == fid) & (FK == ck.KIND_DATA) & (FDLC == fr.length)).tolist():
                 FV[i, :len(_WANT[fid])] = fr.values(bytes(data[i, :fr.length]))
         self._reserve(n)
         i = 0
@@ -247,10 +249,10 @@ class CanDecoder:
 
     def zero_depth(self) -> None:
         """Take the depth surface zero again (the ``cmd/depth/zero`` command)."""
-        S, F = self._B[0], self._B[1]
-        F[ck.F_D_ZERO_SUM] = 0.0
-        S[ck.S_D_ZERO_N] = 0
-        S[ck.S_D_ZERO_EST] = 0
+        state, state_f = self._B[0], self._B[1]
+        state_f[ck.F_D_ZERO_SUM] = 0.0
+        state[ck.S_D_ZERO_N] = 0
+        state[ck.S_D_ZERO_EST] = 0
         self.counters.inc("depth_zero_commands")
 
     @property
@@ -295,18 +297,18 @@ class CanDecoder:
             self.counters.inc("frames")
             self.counters.reject("bad_timestamp", repr(t))
             return []
-        kind = next((kd for kd, attr in _ODD_KIND if getattr(msg, attr)), ck.K_FD)
+        kind = next((kd for kd, attr in _ODD_KIND if getattr(msg, attr)), ck.KIND_FD)
         return self._one(t, msg.arbitration_id, kind, b"")
 
     def _one(self, t, fid: int, kind: int, data) -> list[Message]:
         """One frame through the kernel."""
-        fr = self._frames.get(fid) if kind == ck.K_DATA else None
+        fr = self._frames.get(fid) if kind == ck.KIND_DATA else None
         v = _NO_SIGNALS
         if fr is not None and len(data) == fr.length:
             try:
                 v = (fr.values(data) + _NO_SIGNALS)[:7]
             except (cantools.database.DecodeError, ValueError, KeyError, struct.error) as e:  # pragma: no cover
-                kind = ck.K_UNDECODABLE
+                kind = ck.KIND_UNDECODABLE
                 self._undecodable = f"0x{fid:03X}: {e}"
         self._one_t[0] = t
         # (the heartbeat's itemgetter gives its one signal twice: the kernel reads the first)
@@ -329,17 +331,17 @@ class CanDecoder:
 
     def _reserve(self, n_frames: int) -> None:
         """Output room for n frames (a sample each at most, plus what is pending)."""
-        B, S = self._B, self._B[0]
-        need = int((0 if S[ck.S_CLEAR] else S[ck.S_NOUT]) + n_frames + S[ck.S_NP] + 3)
+        B, state = self._B, self._B[0]
+        need = int((0 if state[ck.S_CLEAR] else state[ck.S_NOUT]) + n_frames + state[ck.S_NP] + 3)
         if B[8].shape[0] < need:
             B[8], B[9] = _grown(B[8], need), _grown(B[9], need)
 
     def _grow(self) -> None:
         """Double what the kernel found too small for its next step (ck._room)."""
-        B, S = self._B, self._B[0]
-        nt, window = int(S[ck.S_NT]), int(B[3][ck.Q_WINDOW])
-        for j, m in ((4, nt + window + 2), (8, S[ck.S_NOUT] + S[ck.S_NP] + 3),
-                     (10, S[ck.S_NEV] + nt + window + ck.EV_MARGIN)):
+        B, state = self._B, self._B[0]
+        nt, window = int(state[ck.S_NT]), int(B[3][ck.IPARAM_WINDOW])
+        for j, m in ((4, nt + window + 2), (8, state[ck.S_NOUT] + state[ck.S_NP] + 3),
+                     (10, state[ck.S_NEV] + nt + window + ck.EV_MARGIN)):
             if B[j].shape[0] < m:
                 rows = max(2 * B[j].shape[0], int(m))
                 B[j], B[j + 1] = _grown(B[j], rows), _grown(B[j + 1], rows)
@@ -348,9 +350,9 @@ class CanDecoder:
         """Counters, events and samples out of the kernel's arrays (which the next call empties).
         ``arrays``: the samples as output rows (O, OF), copies."""
         B = self._B
-        S = B[0]
-        n_touched, n, n_ev = S[ck.S_NORD:ck.S_NEV + 1].tolist()
-        S[ck.S_CLEAR] = 1
+        state = B[0]
+        n_touched, n, n_ev = state[ck.S_NORD:ck.S_NEV + 1].tolist()
+        state[ck.S_CLEAR] = 1
         if n_touched:  # the counters touched, in the order they were first touched (the Counter's key order)
             counts, names = self.counters.counts, ck.COUNTERS
             codes, incs = B[12][2:4, :n_touched].tolist()
@@ -363,8 +365,6 @@ class CanDecoder:
                 return (B[8][:0].copy(), B[9][:0].copy()), np.zeros(0, dtype=np.int64)
             return ([], np.zeros(0, dtype=np.int64)) if frames else []
         O, OF = B[8][:n], B[9][:n]
-        if self._calibrate:
-            motionpak.calibrate(O, OF, self._cal)
         if arrays:
             return (O.copy(), OF.copy()), O[:, ck.O_FRAME].copy()
         kinds = O[:, ck.O_KIND]

@@ -33,27 +33,27 @@ from gateway.config import Config
 from gateway.schema import DepthSample
 
 
-def kernel_params(cfg: Config, P: np.ndarray, Q: np.ndarray, apply_calibration: bool = True) -> None:
+def kernel_params(cfg: Config, params: np.ndarray, params_i: np.ndarray, apply_calibration: bool = True) -> None:
     d = cfg.sensors.depth
     period_s = 1.0 / cfg.sensors.motionpak.rate_hz  # seq counts conversions
-    P[k.P_D_LATENCY] = d.latency_s
-    P[k.P_ADC_FS_V] = cfg.icd.adc_full_scale_v        # V = counts * 5.0 / 32768
-    P[k.P_D_NOMINAL_EXC] = 2.0 * cfg.icd.vref_nominal_v  # the ICD's 5.0 V
-    P[k.P_D_DIVIDER] = cfg.icd.depth_excitation_divider
-    P[k.P_D_FS_PA] = cfg.icd.depth_full_scale_pa
+    params[k.PARAM_D_LATENCY] = d.latency_s
+    params[k.PARAM_ADC_FS_V] = cfg.icd.adc_full_scale_v        # V = counts * 5.0 / 32768
+    params[k.PARAM_D_NOMINAL_EXC] = 2.0 * cfg.icd.vref_nominal_v  # the ICD's 5.0 V
+    params[k.PARAM_D_DIVIDER] = cfg.icd.depth_excitation_divider
+    params[k.PARAM_D_FS_PA] = cfg.icd.depth_full_scale_pa
     # The output as a nominal 5 V excitation would give it must lie on the transducer's span.
-    P[k.P_D_MIN_V] = icd.DEPTH_OUTPUT_MIN_V
-    P[k.P_D_OUT_LO] = icd.DEPTH_OUTPUT_MIN_V - icd.DEPTH_OUTPUT_MARGIN_V
-    P[k.P_D_OUT_HI] = icd.DEPTH_OUTPUT_MAX_V + icd.DEPTH_OUTPUT_MARGIN_V
-    P[k.P_D_RHO_G] = cfg.vehicle.water_density_kg_m3 * icd.G   # depth = p / (rho g)
-    P[k.P_D_BIAS] = cfg.calibration.depth_bias_m if apply_calibration else 0.0
-    P[k.P_D_ZERO_MAX] = d.surface_zero_max_m
-    P[k.P_D_PERIOD] = period_s
-    P[k.P_D_DUP_S] = 0.5 * icd.SEQ_MODULO * period_s     # the same seq within half a wrap: a duplicate
-    P[k.P_D_LATE_S] = icd.SEQ_MODULO * period_s / 2      # a step back of <= 5 within it: late
-    Q[k.Q_N_ZERO] = d.surface_zero_samples
-    Q[k.Q_DEPTH_EVERY] = icd.DEPTH_EVERY_SEQ
-    Q[k.Q_DEPTH_SLOTS] = icd.DEPTH_SLOTS_PER_WRAP
+    params[k.PARAM_D_MIN_V] = icd.DEPTH_OUTPUT_MIN_V
+    params[k.PARAM_D_OUT_LO] = icd.DEPTH_OUTPUT_MIN_V - icd.DEPTH_OUTPUT_MARGIN_V
+    params[k.PARAM_D_OUT_HI] = icd.DEPTH_OUTPUT_MAX_V + icd.DEPTH_OUTPUT_MARGIN_V
+    params[k.PARAM_D_RHO_G] = cfg.vehicle.water_density_kg_m3 * icd.G   # depth = p / (rho g)
+    params[k.PARAM_D_BIAS] = cfg.calibration.depth_bias_m if apply_calibration else 0.0
+    params[k.PARAM_D_ZERO_MAX] = d.surface_zero_max_m
+    params[k.PARAM_D_PERIOD] = period_s
+    params[k.PARAM_D_DUP_S] = 0.5 * icd.SEQ_MODULO * period_s     # the same seq within half a wrap: a duplicate
+    params[k.PARAM_D_LATE_S] = icd.SEQ_MODULO * period_s / 2      # a step back of <= 5 within it: late
+    params_i[k.IPARAM_N_ZERO] = d.surface_zero_samples
+    params_i[k.IPARAM_DEPTH_EVERY] = icd.DEPTH_EVERY_SEQ
+    params_i[k.IPARAM_DEPTH_SLOTS] = icd.DEPTH_SLOTS_PER_WRAP
 
 
 def sample(o: list, f: list) -> DepthSample:

@@ -52,10 +52,8 @@ _CLIP_AXES = tuple(tuple(bool(bits >> i & 1) for i in range(3)) for bits in rang
 
 
 class ImuCalibration:
-    """true = S^-1 (reading - k T - b) per instrument (MODELS.md section 3).
-
-    The kernel forms reading - k T - b; S^-1 is applied here, with numpy's matmul over the
-    stacked rows (the same product, row for row, as ``S^-1 @ v`` one conversion at a time)."""
+    """true = S^-1 (reading - k T - b) per instrument (MODELS.md section 3), as the kernel's
+    parameters (drivers/can_kernel.py applies it)."""
 
     def __init__(self, cfg: Config, apply: bool = True):
         cal = cfg.calibration
@@ -79,44 +77,38 @@ class ImuCalibration:
         return bool((self.gyro_k if which == "gyro" else self.accel_k).any())
 
 
-def kernel_params(cfg: Config, P: np.ndarray, Q: np.ndarray, apply_calibration: bool = True) -> ImuCalibration:
-    """Fill the MotionPak part of the kernel's parameters; returns the calibration (for S^-1)."""
+def kernel_params(cfg: Config, params: np.ndarray, params_i: np.ndarray,
+                  apply_calibration: bool = True) -> ImuCalibration:
+    """Fill the MotionPak part of the kernel's parameters; returns the calibration."""
     mp = cfg.sensors.motionpak
     period_s = 1.0 / mp.rate_hz
-    P[k.P_PERIOD] = period_s
-    P[k.P_TIMEOUT] = mp.group_timeout_s
-    P[k.P_LATENCY] = mp.latency_s
-    P[k.P_SAME_CONV_S] = 0.5 * icd.SEQ_MODULO * period_s   # the same seq a wrap later is another conversion
+    params[k.PARAM_PERIOD] = period_s
+    params[k.PARAM_TIMEOUT] = mp.group_timeout_s
+    params[k.PARAM_LATENCY] = mp.latency_s
+    params[k.PARAM_SAME_CONV_S] = 0.5 * icd.SEQ_MODULO * period_s   # the same seq a wrap later is another conversion
     # The nominal transfers of drivers.icd are linear (affine for temperature): their slopes
     # once here, so a conversion costs a few multiplications.
-    P[k.P_K_GYRO] = float(icd.gyro_counts_to_rad_s(1, cfg.icd))
-    P[k.P_K_ACCEL] = float(icd.accel_counts_to_m_s2(1, cfg.icd))
-    P[k.P_K_VOLT] = float(icd.counts_to_volts(1, cfg.icd))
+    params[k.PARAM_K_GYRO] = float(icd.gyro_counts_to_rad_s(1, cfg.icd))
+    params[k.PARAM_K_ACCEL] = float(icd.accel_counts_to_m_s2(1, cfg.icd))
+    params[k.PARAM_K_VOLT] = float(icd.counts_to_volts(1, cfg.icd))
     t0_c = icd.temperature_counts_to_c(0, cfg.icd)
-    P[k.P_T0_C] = t0_c
-    P[k.P_K_TEMP] = icd.temperature_counts_to_c(1, cfg.icd) - t0_c
-    P[k.P_VREF_MIN] = cfg.icd.vref_min_v
-    P[k.P_VREF_MAX] = cfg.icd.vref_max_v
+    params[k.PARAM_T0_C] = t0_c
+    params[k.PARAM_K_TEMP] = icd.temperature_counts_to_c(1, cfg.icd) - t0_c
+    params[k.PARAM_VREF_MIN] = cfg.icd.vref_min_v
+    params[k.PARAM_VREF_MAX] = cfg.icd.vref_max_v
     # How many conversions back a frame may still belong to (reordering within the timeout).
-    Q[k.Q_WINDOW] = max(2, math.ceil(mp.group_timeout_s / period_s) + 1)
+    params_i[k.IPARAM_WINDOW] = max(2, math.ceil(mp.group_timeout_s / period_s) + 1)
     cal = ImuCalibration(cfg, apply_calibration)
-    P[k.P_GK:k.P_GK + 3], P[k.P_GB:k.P_GB + 3] = cal.gyro_k, cal.gyro_b
-    P[k.P_AK:k.P_AK + 3], P[k.P_AB:k.P_AB + 3] = cal.accel_k, cal.accel_b
-    Q[k.Q_G_IDENT], Q[k.Q_A_IDENT] = cal.gyro_identity, cal.accel_identity
-    Q[k.Q_G_NEEDS_T], Q[k.Q_A_NEEDS_T] = cal.needs_temperature("gyro"), cal.needs_temperature("accel")
-    Q[k.Q_GDEP:k.Q_GDEP + 9] = cal.gyro_dep.ravel()
-    Q[k.Q_ADEP:k.Q_ADEP + 9] = cal.accel_dep.ravel()
+    params[k.PARAM_GK:k.PARAM_GK + 3], params[k.PARAM_GB:k.PARAM_GB + 3] = cal.gyro_k, cal.gyro_b
+    params[k.PARAM_AK:k.PARAM_AK + 3], params[k.PARAM_AB:k.PARAM_AB + 3] = cal.accel_k, cal.accel_b
+    params_i[k.IPARAM_G_IDENT], params_i[k.IPARAM_A_IDENT] = cal.gyro_identity, cal.accel_identity
+    params_i[k.IPARAM_G_NEEDS_T] = cal.needs_temperature("gyro")
+    params_i[k.IPARAM_A_NEEDS_T] = cal.needs_temperature("accel")
+    params[k.PARAM_GSINV:k.PARAM_GSINV + 9] = cal.gyro_Sinv.ravel()
+    params[k.PARAM_ASINV:k.PARAM_ASINV + 9] = cal.accel_Sinv.ravel()
+    params_i[k.IPARAM_GDEP:k.IPARAM_GDEP + 9] = cal.gyro_dep.ravel()
+    params_i[k.IPARAM_ADEP:k.IPARAM_ADEP + 9] = cal.accel_dep.ravel()
     return cal
-
-
-def calibrate(O: np.ndarray, OF: np.ndarray, cal: ImuCalibration) -> None:
-    """S^-1 on the kernel's MotionPak output rows, in place (it left reading - k T - b there)."""
-    for bit, col, ident, Sinv in ((1, 1, cal.gyro_identity, cal.gyro_Sinv), (2, 4, cal.accel_identity, cal.accel_Sinv)):
-        if not ident:
-            rows = np.flatnonzero((O[:, k.O_KIND] == k.O_MP) & (O[:, k.O_MP_MASK] & bit != 0))
-            if rows.size:
-                v = np.ascontiguousarray(OF[rows, col:col + 3])
-                OF[rows, col:col + 3] = np.matmul(Sinv, v[:, :, None])[:, :, 0]
 
 
 def sample(o: list, f: list) -> MotionPakSample:
@@ -139,11 +131,11 @@ def samples(O: np.ndarray, OF: np.ndarray) -> list[MotionPakSample]:
     valid = (O[:, k.O_MP_VALID] != 0).tolist()
     partial = (O[:, k.O_MP_PARTIAL] != 0).tolist()
     restart = (O[:, k.O_MP_RESTART] != 0).tolist()
-    S = MotionPakSample
+    state = MotionPakSample
     if (mask == 7).all() and not gclip.any() and not aclip.any():  # the common case
-        return [S(a, b, c, d, e, g, [False, False, False], [False, False, False], h, p, r)
+        return [state(a, b, c, d, e, g, [False, False, False], [False, False, False], h, p, r)
                 for a, b, c, d, e, g, h, p, r in zip(t, seq, rate, force, temp, vref, valid, partial, restart)]
     ax = _CLIP_AXES
-    return [S(t[j], seq[j], rate[j] if m & 1 else None, force[j] if m & 2 else None, temp[j] if m & 4 else None,
+    return [state(t[j], seq[j], rate[j] if m & 1 else None, force[j] if m & 2 else None, temp[j] if m & 4 else None,
               vref[j] if m & 4 else None, list(ax[gc]), list(ax[ac]), valid[j], partial[j], restart[j])
             for j, (m, gc, ac) in enumerate(zip(mask.tolist(), gclip.tolist(), aclip.tolist()))]

@@ -20,12 +20,12 @@ from gateway.config import Config
 from gateway.schema import ThrustSample
 
 
-def kernel_params(cfg: Config, P: np.ndarray, Q: np.ndarray) -> None:
+def kernel_params(cfg: Config, params: np.ndarray, params_i: np.ndarray) -> None:
     # The static model of drivers.icd.thrust_from_demand: F = F_fwd c|c| (c >= 0), F_rev c|c|.
-    P[k.P_F_FWD] = cfg.thrusters.forward_thrust_n
-    P[k.P_F_REV] = cfg.thrusters.reverse_thrust_n
-    Q[k.Q_T_MIN], Q[k.Q_T_MAX] = icd.THRUST_PCT_MIN, icd.THRUST_PCT_MAX
-    Q[k.Q_FL_ENABLED], Q[k.Q_FL_ESTOP] = icd.FLAG_ENABLED, icd.FLAG_ESTOP
+    params[k.PARAM_F_FWD] = cfg.thrusters.forward_thrust_n
+    params[k.PARAM_F_REV] = cfg.thrusters.reverse_thrust_n
+    params_i[k.IPARAM_T_MIN], params_i[k.IPARAM_T_MAX] = icd.THRUST_PCT_MIN, icd.THRUST_PCT_MAX
+    params_i[k.IPARAM_FL_ENABLED], params_i[k.IPARAM_FL_ESTOP] = icd.FLAG_ENABLED, icd.FLAG_ESTOP
 
 
 def sample(o: list, f: list) -> ThrustSample:

@@ -483,3 +483,53 @@ def test_thrust_out_of_range_and_gaps(cfg):
         (x,) = dec.feed(thrust(T0 + 0.05 * i, s, (100, -100, 0, 1, -1), 1))
         assert x.seq == s
     assert counts(dec)["thrust_gaps"] == 1 + 126 + 7
+
+
+# ------------------------------------------------------------------ what a reject or a note says
+
+def test_rejects_name_the_frame(cfg):
+    dec = CanDecoder(_depth_cfg(cfg, n_zero=1))
+    said = []
+    for m in [msg(T0, 0x1A5, bytes(8)), msg(T0, 0x281, bytes(5)), heartbeat(T0, 0x42),
+              depth(T0, 35, 3300, -7), depth(T0 + 0.05, 40, 3300, 16384), depth(T0 + 0.05, 40, 3300, 16384),
+              depth(T0 + 0.06, 38 - 3, 3300, 16384), thrust(T0, 9, (3, -101, 7, 8, -9), 1),
+              can.Message(timestamp=T0, arbitration_id=0x12345, data=bytes(8), is_extended_id=True),
+              can.Message(timestamp=T0, arbitration_id=0x181, is_remote_frame=True, dlc=8, is_extended_id=False),
+              can.Message(timestamp=T0, arbitration_id=0x181, data=bytes(8), is_extended_id=False, is_fd=True),
+              can.Message(timestamp=-math.inf, arbitration_id=0x181, data=bytes(8), is_extended_id=False)]:
+        dec.feed(m)
+        said.append(dec.counters.last_error)
+    assert said == ["unknown_id: 0x1A5", "bad_dlc: 0x281 with 5 bytes (DBC: 8)", "heartbeat_bad_state: NMT state 0x42",
+                    "bad_excitation: DEPTH seq 35: excitation -0.0011 V", "bad_excitation: DEPTH seq 35: excitation "
+                    "-0.0011 V", "duplicate_frame: DEPTH seq 40 twice", "late_frame: DEPTH seq 35 after seq 40",
+                    "thrust_out_of_range: THRUST_CMD seq 9 demands [3, -101, 7, 8, -9]", "extended_id: 0x00012345",
+                    "remote_frame: 0x181", "fd_frame: 0x181", "bad_timestamp: -inf"]
+    dec = CanDecoder(cfg)
+    g = conversion(T0, 77)[0]
+    feed(dec, [g, g], flush=False)
+    assert dec.counters.last_error == "duplicate_frame: 0x181 seq 77 twice"
+    dec.tick(T0 + 0.02)
+    dec.feed(conversion(T0, 77)[1])
+    assert dec.counters.last_error == "late_frame: 0x281 seq 77 after its conversion was published"
+
+
+def test_notes_say_what_was_lost(cfg, caplog):
+    caplog.set_level("WARNING", logger="drivers")
+    # (a decoder's notes of one kind are rate-limited: one decoder a note)
+    feed(CanDecoder(cfg), conversion(T0, 10) + conversion(T0 + 0.03, 13))
+    assert "conversion 11 lost" in caplog.text                 # within the window: each one, by seq
+    caplog.clear()
+    feed(CanDecoder(cfg), conversion(T0, 10) + conversion(T0 + 0.13, 23))
+    assert "9+ conversions lost before seq 23" in caplog.text  # beyond it (3 conversions): the count
+    caplog.clear()
+    dec = CanDecoder(cfg)
+    feed(dec, [heartbeat(0.0, 0x05)], flush=False)
+    dec.tick(3.25)
+    assert "ADC1 lost: no heartbeat for 3.2 s" in caplog.text
+    dec.feed(heartbeat(4.0, 0x00))
+    assert "ADC1 restart (heartbeat boot-up): seq tracking resynchronised" in caplog.text
+    caplog.clear()
+    dec = CanDecoder(_depth_cfg(cfg, n_zero=1))
+    dec.feed(depth(T0, 0, 9830, 16384))
+    deep_m = gauge_pa(9830, 16384) / (997.0 * 9.80665)      # 12.784 m
+    assert f"surface zero refused: the reading is {deep_m:.3f} m deep (> 1.0 m); keeping zero 0.000 m" in caplog.text

@@ -105,10 +105,11 @@ def _records_as_frames(path):
     out = []
     for t, fid, data, msg in captures.read_can_records(path):
         if fid is not None:
-            kind = ck.K_DATA if math.isfinite(t) else ck.K_BAD_TS
+            kind = ck.KIND_DATA if math.isfinite(t) else ck.KIND_BAD_TS
             out.append((repr(t), fid, kind, len(data), data))
         else:
-            kind = ck.K_BAD_TS if not math.isfinite(t) else ck.K_ERROR if msg.is_error_frame else ck.K_EXTENDED
+            kind = (ck.KIND_BAD_TS if not math.isfinite(t) else ck.KIND_ERROR if msg.is_error_frame
+                    else ck.KIND_EXTENDED)
             out.append((repr(t), msg.arbitration_id, kind, len(msg.data), bytes(msg.data)))
     return out
 

@@ -195,12 +195,12 @@ def _stream(rng, cfg):
 
 def _kind(m) -> int:
     if not math.isfinite(m.timestamp):
-        return ck.K_BAD_TS
-    for kind, attr in ((ck.K_ERROR, "is_error_frame"), (ck.K_REMOTE, "is_remote_frame"),
-                       (ck.K_EXTENDED, "is_extended_id"), (ck.K_FD, "is_fd")):
+        return ck.KIND_BAD_TS
+    for kind, attr in ((ck.KIND_ERROR, "is_error_frame"), (ck.KIND_REMOTE, "is_remote_frame"),
+                       (ck.KIND_EXTENDED, "is_extended_id"), (ck.KIND_FD, "is_fd")):
         if getattr(m, attr):
             return kind
-    return ck.K_DATA
+    return ck.KIND_DATA
 
 
 def _run_batch(dec: CanDecoder, ops):
@@ -211,11 +211,11 @@ def _run_batch(dec: CanDecoder, ops):
         if run:
             data = np.zeros((len(run), 8), dtype=np.uint8)
             for i, m in enumerate(run):
-                b = bytes(m.data)[:8] if _kind(m) == ck.K_DATA else b""
+                b = bytes(m.data)[:8] if _kind(m) == ck.KIND_DATA else b""
                 data[i, :len(b)] = np.frombuffer(b, dtype=np.uint8)
             out.extend(dec.feed_frames(np.array([m.timestamp for m in run], dtype=float),
                                        np.array([m.arbitration_id for m in run]), np.array([_kind(m) for m in run]),
-                                       np.array([len(m.data) if _kind(m) == ck.K_DATA else 0 for m in run]),
+                                       np.array([len(m.data) if _kind(m) == ck.KIND_DATA else 0 for m in run]),
                                        data)[0])
             run.clear()
     for op in ops:

@@ -242,16 +242,16 @@ def read_can_frames(path, chunk_bytes: int = _FRAME_CHUNK_BYTES, skipped: Skippe
                 t = float(ts)
                 if len(ident) == 3:
                     raw_data = bytes.fromhex(data)
-                    FID[r], KIND[r] = int(ident, 16), ck.K_DATA
+                    FID[r], KIND[r] = int(ident, 16), ck.KIND_DATA
                 else:  # what read_can_log's can.Message says (an error frame has no id or data)
                     msg = _can_message(t, ch, ident, data, rt)
                     raw_data = bytes(msg.data)
-                    FID[r], KIND[r] = msg.arbitration_id, ck.K_ERROR if msg.is_error_frame else ck.K_EXTENDED
+                    FID[r], KIND[r] = msg.arbitration_id, ck.KIND_ERROR if msg.is_error_frame else ck.KIND_EXTENDED
                 FT[r], FDLC[r] = t, len(raw_data)
                 DATA[r, :] = 0
                 DATA[r, :len(raw_data)] = np.frombuffer(raw_data, dtype=np.uint8)
                 if not math.isfinite(t):
-                    KIND[r] = ck.K_BAD_TS
+                    KIND[r] = ck.KIND_BAD_TS
             KIND = KIND[:n]
             if keep is not None:
                 keep = keep[:n]
