@@ -1,4 +1,4 @@
-"""Real-data cross-validation of `kambara calibrate` (issue 7, item 5) and its run time.
+"""Real-data cross-validation of `kambara calibrate` and its run time.
 
 Two runs of a real MEMS IMU on an industrial robot (../shared/data/arm, see its README):
 fit on one run with `kambara calibrate`, apply the written calibration.toml to the other
@@ -22,7 +22,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from gateway.cli import main as kambara  # noqa: E402
-from gateway.config import load_config  # noqa: E402
+from gateway.contract.config import load_config  # noqa: E402
 from tools.calibration.pipeline import Options, calibrate  # noqa: E402
 from tools.calibration.transfer import transfer  # noqa: E402
 

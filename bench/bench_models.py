@@ -3,7 +3,7 @@
     .venv/bin/python bench/bench_models.py
 
 Prints microseconds per call, the ratio against a textbook numpy version of the same model
-(np.cross, quat_to_rot, MODELS.md term by term) and how a 100 Hz filter cycle compares with
+(np.cross, quat_to_rot, docs/models.md term by term) and how a 100 Hz filter cycle compares with
 the 500x replay budget (20 us per 10 ms sample). Figures vary with machine load.
 """
 from __future__ import annotations
@@ -12,12 +12,12 @@ import timeit
 
 import numpy as np
 
-from drivers.icd import G
+from gateway.contract.icd import G
 from ekf.dynamics import VehicleModel
 from ekf.quat import quat_mult, quat_to_rot
 from ekf.sensors import SensorModels
 from ekf.state import IQ, IV, IW, make_state
-from gateway.config import load_config
+from gateway.contract.config import load_config
 
 
 def textbook_nu_dot(vm, nu, q, u):

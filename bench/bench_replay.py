@@ -1,4 +1,4 @@
-"""Replay speed, stage by stage (issue 4, "speed": the full replay >= 500x real time on one
+"""Replay speed, stage by stage (target: the full replay >= 500x real time on one
 core, i.e. < 20 us per 100 Hz MotionPak conversion all-in).
 
 Stages, each in us per conversion (best of ``--repeat``):
@@ -52,7 +52,7 @@ from drivers.can_decoder import CanDecoder  # noqa: E402
 from drivers.tcm2 import Tcm2Parser  # noqa: E402
 from ekf import filter as ekf_filter  # noqa: E402
 from ekf.estimator import Estimator  # noqa: E402
-from gateway.config import load_config  # noqa: E402
+from gateway.contract.config import load_config  # noqa: E402
 from tools import replay as replay_mod  # noqa: E402
 from tools.replay import merged_captures, replay_files  # noqa: E402
 

@@ -7,7 +7,7 @@ duplicate frames, restarts, validity, clipping and calibration in drivers/motion
 the depth formula, surface zero and DEPTH gaps in drivers/depth.py; the thrust model in
 drivers/thrust.py; the heartbeat and the frame checks in drivers/can_decoder.py. Those
 modules turn the configuration into the parameter arrays here and the output rows into
-gateway.schema samples.
+gateway.contract.schema samples.
 
 Everything is in flat arrays (numba caches plain functions, not classes), passed as
 ``state, state_f, params, params_i, conv, conv_t, recent, recent_t, out, out_f, events,
@@ -15,7 +15,7 @@ events_f, counts`` (each function takes the ones it uses; ``_f`` / ``_t`` the fl
 companion of an int64 array):
 
 - ``params`` / ``params_i``: float / int parameters (PARAM_* / IPARAM_*), set from the
-  configuration and drivers.icd (ICD constants included, so that a cached compile never
+  configuration and gateway.contract.icd (ICD constants included, so that a cached compile never
   holds a stale one); ``state`` / ``state_f``: int / float scalar state (S_* / F_*);
 - ``conv``, ``conv_t``: the conversions still open (CONV_*), pending (frames in, not yet
   published) and missing (seq skipped, may still come reordered), one unsorted row each;
@@ -43,7 +43,7 @@ import numpy as np
 from numba import njit
 from numba import types as nt
 
-import gateway.kernel_cache  # noqa: F401  (before any kernel: numba's cache keyed by every kernel source)
+import gateway.contract.kernel_cache  # noqa: F401  (before any kernel: numba's cache keyed by every kernel source)
 
 # ---------------------------------------------------------------- codes shared with Python
 
@@ -220,7 +220,7 @@ def _out(state, out, kind, seq):
 
 @_jit(b1, i8, i8)
 def _rail(count, cmax):
-    """At full scale: +/-32767 or -32768 (drivers.icd.at_full_scale)."""
+    """At full scale: +/-32767 or -32768 (gateway.contract.icd.at_full_scale)."""
     return count >= cmax or count <= -cmax
 
 
@@ -636,7 +636,7 @@ def _depth_add(state, state_f, params, params_i, conv, conv_t, recent, recent_t,
         return
     cmax = params_i[IPARAM_COUNT_MAX]
     clipped = _rail(p_counts, cmax) or _rail(e_counts, cmax) or (status & params_i[IPARAM_ST_CLIPPED]) != 0
-    # p = 5 bar * (V_p * 5.0 / (2 * V_exc) - 0.5) / 4.0, ratiometric (drivers.icd)
+    # p = 5 bar * (V_p * 5.0 / (2 * V_exc) - 0.5) / 4.0, ratiometric (gateway.contract.icd)
     ratio = p_v * params[PARAM_D_NOMINAL_EXC] / (params[PARAM_D_DIVIDER] * exc_v)
     pressure_pa = params[PARAM_D_FS_PA] * (ratio - 0.5) / 4.0
     out_v = 4.0 * pressure_pa / params[PARAM_D_FS_PA] + params[PARAM_D_MIN_V]

@@ -98,7 +98,7 @@ DATASETS = ("survey_15s", "faults_20s", "manoeuvre_20s", "broad_05", "broad_14")
 
 def dataset(name: str):
     """(configuration, capture directory) of a dataset name; None when the BROAD data is absent."""
-    from gateway.config import load_config
+    from gateway.contract.config import load_config
     if name.startswith("broad_"):
         broad = REPO.parent / "shared" / "data" / "broad"
         dirs = sorted(broad.glob(name[6:] + "_*")) if broad.is_dir() else []

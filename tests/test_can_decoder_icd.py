@@ -3,7 +3,7 @@
 Every frame here is packed by hand from the ICD's table (little-endian int16 channels, seq in
 byte 6, status or flags in byte 7) and every expected value is computed here from the ICD's
 own numbers (5.0 V / 32768 a count, 25 mV per deg/s, 1.25 V per g, 0.5 V + 10 mV per deg C,
-the ratiometric depth formula, the static thrust model), not from drivers.icd. The counts are
+the ratiometric depth formula, the static thrust model), not from gateway.contract.icd. The counts are
 asymmetric and of both signs, so a wrong scale, sign, byte order or offset fails; the
 timings sit just either side of each limit (group timeout, heartbeat timeout, seq wraps).
 """
@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from drivers.can_decoder import CanDecoder
-from gateway.schema import DepthSample, MotionPakSample, ThrustSample
+from gateway.contract.schema import DepthSample, MotionPakSample, ThrustSample
 
 V = 5.0 / 32768                                  # volts a count
 RAD_S = V / 0.025 * math.pi / 180                # rad/s a count: 25 mV per deg/s
@@ -499,9 +499,10 @@ def test_rejects_name_the_frame(cfg):
               can.Message(timestamp=-math.inf, arbitration_id=0x181, data=bytes(8), is_extended_id=False)]:
         dec.feed(m)
         said.append(dec.counters.last_error)
-    assert said == ["unknown_id: 0x1A5", "bad_dlc: 0x281 with 5 bytes (DBC: 8)", "heartbeat_bad_state: NMT state 0x42",
-                    "bad_excitation: DEPTH seq 35: excitation -0.0011 V", "bad_excitation: DEPTH seq 35: excitation "
-                    "-0.0011 V", "duplicate_frame: DEPTH seq 40 twice", "late_frame: DEPTH seq 35 after seq 40",
+    assert said == ["unknown_id: 0x1A5", "bad_dlc: 0x281 with 5 bytes (DBC: 8)",
+                    "heartbeat_bad_state: NMT state 0x42", "bad_excitation: DEPTH seq 35: excitation -0.0011 V",
+                    "bad_excitation: DEPTH seq 35: excitation -0.0011 V",     # (the next one is fine)
+                    "duplicate_frame: DEPTH seq 40 twice", "late_frame: DEPTH seq 35 after seq 40",
                     "thrust_out_of_range: THRUST_CMD seq 9 demands [3, -101, 7, 8, -9]", "extended_id: 0x00012345",
                     "remote_frame: 0x181", "fd_frame: 0x181", "bad_timestamp: -inf"]
     dec = CanDecoder(cfg)

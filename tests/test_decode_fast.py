@@ -31,10 +31,10 @@ import pytest
 import decode_golden
 import drivers_synth as syn
 from drivers import can_kernel as ck
-from drivers import icd
+from gateway.contract import icd
 from drivers.can_decoder import CanDecoder, decode_capture
 from drivers.tcm2 import Tcm2Parser
-from gateway.config import load_config
+from gateway.contract.config import load_config
 from tools import captures
 from tools.emulators.frames import AdcConversion, Tcm2Reading, encode_conversion, encode_heartbeat, tcm2_line
 

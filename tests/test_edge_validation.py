@@ -11,10 +11,10 @@ import time
 import pytest
 import zenoh
 
-from gateway import estimator_service
-from gateway.schema import (DepthSample, EstimatorHealth, MotionPakSample, SchemaError, Tcm2Sample,
+from gateway.services import estimator_service
+from gateway.contract.schema import (DepthSample, EstimatorHealth, MotionPakSample, SchemaError, Tcm2Sample,
                             ThrustSample, VehicleState)
-from gateway.validation import Limits, implausible, stale_or_future
+from gateway.services.validation import Limits, implausible, stale_or_future
 from tools.replay import decode_events
 from tools.sim.run import simulate
 
@@ -75,7 +75,7 @@ def test_limits_follow_the_configuration(cfg):
 
 
 def test_hostile_samples_are_refused_and_the_state_keeps_flowing(cfg, zenoh_pair):
-    """The three ways in which a well-formed sample used to stop or poison the state: a null
+    """The three ways in which a well-formed sample could stop or poison the state: a null
     thrust and depth (NaN: 100 resets a second, for good), implausible thrust and depth
     (fused, published as valid), one MotionPak sample far in the future (every TCM2 word
     after it late)."""
@@ -156,7 +156,7 @@ def _service(cfg, duration_s=3.0):
 
 
 def test_an_implausible_state_is_published_invalid_and_the_filter_restarts(cfg):
-    from gateway.mavlink.world import World
+    from gateway.services.mavlink.world import World
     svc, samples, clock = _service(cfg)
     assert svc.published > 200 and svc.est.counts.resets == 0
     mp = [s for s in samples if isinstance(s, MotionPakSample)]

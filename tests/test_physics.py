@@ -1,4 +1,4 @@
-"""Physics of the process model (issue 2, 3): what the nominal Kambara does when simulated.
+"""Physics of the process model: what the nominal Kambara does when simulated.
 Expected values are derived in each test from the configuration, not typed in."""
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 
-from drivers.icd import G
+from gateway.contract.icd import G
 from ekf.dynamics import VehicleModel
 from ekf.quat import euler_from_quat, quat_from_euler
 from ekf.sensors import SensorModels

@@ -12,8 +12,8 @@ import sys
 import time
 from pathlib import Path
 
-from gateway.cli import finite_float
-from gateway.config import load_config
+from gateway.contract.config import finite_float
+from gateway.contract.config import load_config
 from tools.captures import can_log_line, serial_log_line, truth_row_text, TRUTH_COLUMNS
 from tools.faults import plan_from_json
 from tools.sim.run import T0_S, Simulation
@@ -60,7 +60,9 @@ def write_outputs(sim: Simulation, out: Path) -> dict:
 
 
 def run(args) -> int:
-    if args.scenario == "arm_rig": from tools.sim.arm_rig import run_cli; return run_cli(args)  # kinematic rig, poses.csv too
+    if args.scenario == "arm_rig":  # the kinematic rig writes poses.csv too
+        from tools.sim.arm_rig import run_cli
+        return run_cli(args)
     cfg = load_config(args.config)
     try:
         extra = plan_from_json(json.loads(args.faults.read_text())) if args.faults else None

@@ -7,13 +7,12 @@ SI values inside; ICD units (counts, volts, percent, degrees, uT) only at this b
 from __future__ import annotations
 
 import functools
-import math
 from pathlib import Path
 
 import cantools
 import numpy as np
 
-from gateway.config import Config, Icd, Thrusters
+from gateway.contract.config import Config, Icd, Thrusters
 
 G = 9.80665  # m/s^2, the ICD's g
 DBC_PATH = Path(__file__).with_name("kambara-can.dbc")
@@ -185,7 +184,7 @@ def wrap_heading_deg(h: float) -> float:
     return 0.0 if h >= 360.0 else h
 
 
-# ---------------------------------------------------------------- driver-side plausibility (H3)
+# ---------------------------------------------------------------- driver-side plausibility
 # The transducer's output span (ICD: "ratiometric 0.5-4.5 V"); a reading beyond it by more
 # than the margin (after the ratiometric rescale) is out of range, not a depth.
 DEPTH_OUTPUT_MIN_V, DEPTH_OUTPUT_MAX_V, DEPTH_OUTPUT_MARGIN_V = 0.5, 4.5, 0.1
