@@ -40,17 +40,22 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures as cf
+import contextlib
 import dataclasses
 import glob
+import hashlib
+import importlib
 import multiprocessing
 import os
 import random
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
 import time
+import traceback
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -150,16 +155,77 @@ def _test_env(tree: Path, cache: Path) -> dict:
     return env
 
 
+# Third-party modules a worker imports once; each mutant's test run is a fork of the worker,
+# which imports the project (mutated) afresh. No project module is imported before the fork.
+_PRELOAD = ("numpy", "scipy", "scipy.linalg", "numba", "can", "cantools", "serial", "pytest", "hypothesis",
+            "filterpy.kalman")
+
+
 def _worker_init(trees, cache: str) -> None:
     tree = Path(trees.get())
     os.chdir(tree)
-    os.environ.update(_test_env(tree, Path(cache)))
+    os.environ.update(_test_env(tree, Path(cache)))   # NUMBA_DISABLE_JIT before numba is imported
+    sys.path.insert(0, str(tree))
+    sys.dont_write_bytecode = True   # a mutant of the same size in the same second: no stale .pyc
+    for name in _PRELOAD:
+        try:
+            importlib.import_module(name)
+        except ImportError:
+            pass
 
 
-def _work(job_id: str, mutations, command: str, timeout: float):
-    from cosmic_ray.mutating import mutate_and_test
+def _pytest_forked(args: list[str], timeout: float) -> int | None:
+    """pytest.main(args) in a fork of this worker: its exit code, None on a timeout."""
+    pid = os.fork()
+    if pid == 0:  # the child: quiet, its own process group, then the tests
+        code = 3
+        try:
+            os.setpgid(0, 0)
+            null = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(null, 1)
+            os.dup2(null, 2)
+            import pytest
+            code = int(pytest.main(args))
+        finally:
+            os._exit(code)
+    deadline = time.monotonic() + timeout
+    while True:
+        done, status = os.waitpid(pid, os.WNOHANG)
+        if done:
+            return os.waitstatus_to_exitcode(status)
+        if time.monotonic() > deadline:
+            try:
+                os.killpg(pid, signal.SIGKILL)
+            except OSError:
+                os.kill(pid, signal.SIGKILL)
+            os.waitpid(pid, 0)
+            return None
+        time.sleep(0.02)
+
+
+def _work(job_id: str, mutations, args: list[str], timeout: float):
+    """Apply the mutation (cosmic-ray), run the tests, put the source back."""
+    from cosmic_ray.mutating import _make_diff, use_mutation
+    from cosmic_ray.plugins import get_operator
+    from cosmic_ray.work_item import TestOutcome, WorkerOutcome, WorkResult
     t = time.monotonic()
-    return job_id, mutate_and_test(mutations, command, timeout), time.monotonic() - t
+    try:
+        with contextlib.ExitStack() as stack:
+            diff = []
+            for m in mutations:
+                op = get_operator(m.operator_name)(**(m.operator_args or {}))
+                before, after = stack.enter_context(use_mutation(m.module_path, op, m.occurrence))
+                if after is None:
+                    return job_id, WorkResult(worker_outcome=WorkerOutcome.NO_TEST), time.monotonic() - t
+                diff += _make_diff(before, after, m.module_path)
+            code = _pytest_forked(args, timeout)
+        result = WorkResult(worker_outcome=WorkerOutcome.NORMAL, diff="\n".join(diff),
+                            test_outcome=TestOutcome.SURVIVED if code == 0 else TestOutcome.KILLED,
+                            output="timeout" if code is None else f"pytest exit {code}")
+    except Exception:
+        result = WorkResult(worker_outcome=WorkerOutcome.EXCEPTION, output=traceback.format_exc(),
+                            test_outcome=TestOutcome.INCOMPETENT)
+    return job_id, result, time.monotonic() - t
 
 
 def _source_lines(tree: Path, sources: list[str]) -> dict[str, list[str]]:
@@ -180,8 +246,8 @@ def _skip_reason(mutation, group: Group, lines: dict[str, list[str]]) -> str | N
     return None
 
 
-def run_group(name: str, group: Group, run_dir: Path, jobs: int, limit: int | None, sample: int | None,
-              seed: int, resume: bool, rerun_survivors: bool = False) -> dict:
+def run_group(name: str, group: Group, run_dir: Path, jobs: int, sample: int | None, seed: int, resume: bool,
+              rerun_survivors: bool = False, minutes: float | None = None) -> dict:
     from cosmic_ray.commands.init import init
     from cosmic_ray.work_db import WorkDB, use_db
     from cosmic_ray.work_item import TestOutcome, WorkerOutcome, WorkResult
@@ -190,17 +256,16 @@ def run_group(name: str, group: Group, run_dir: Path, jobs: int, limit: int | No
     if not sources:
         raise SystemExit(f"{name}: none of {group.sources} exists")
     trees = [run_dir / f"w{j}" / REPO.name for j in range(jobs)]
-    for tree in trees:
-        if not tree.exists():
-            _copy_tree(tree)
+    for tree in trees:   # fresh copies: a run stopped mid-mutant leaves its file mutated
+        shutil.rmtree(tree, ignore_errors=True)
+        _copy_tree(tree)
     cache = run_dir / "numba-cache"
     tests = [t for t in group.tests if (trees[0] / t.split("::")[0]).exists()]
-    command = (f"{sys.executable} -m pytest -x -q -p no:cacheprovider --timeout 600 "
-               + " ".join(tests))
+    args = ["-x", "-q", "-p", "no:cacheprovider", "--timeout", "600", *tests]
     # The clean run: the tests must pass on the unmutated tree, as Python.
     t0 = time.monotonic()
-    clean = subprocess.run(command.split(), cwd=trees[0], env=_test_env(trees[0], cache), capture_output=True,
-                           text=True)
+    clean = subprocess.run([sys.executable, "-m", "pytest", *args], cwd=trees[0], env=_test_env(trees[0], cache),
+                           capture_output=True, text=True)
     clean_s = time.monotonic() - t0
     if clean.returncode != 0:
         raise SystemExit(f"{name}: the tests fail on the unmutated tree:\n{clean.stdout[-4000:]}")
@@ -210,6 +275,11 @@ def run_group(name: str, group: Group, run_dir: Path, jobs: int, limit: int | No
 
     lines = _source_lines(trees[0], sources)   # the copy's (the tree may change meanwhile)
     db_path = run_dir / f"{name}.sqlite"
+    key_path = run_dir / f"{name}.sources"
+    key = hashlib.sha256("".join(map(str, lines.values())).encode()).hexdigest()
+    if resume and db_path.exists() and key_path.exists() and key_path.read_text() != key:
+        raise SystemExit(f"{name}: the sources changed since the session began: start a new one (no --resume)")
+    key_path.write_text(key)
     if not (resume and db_path.exists()):
         db_path.unlink(missing_ok=True)
         with use_db(str(db_path), WorkDB.Mode.create) as db:
@@ -227,24 +297,30 @@ def run_group(name: str, group: Group, run_dir: Path, jobs: int, limit: int | No
         pending = list(db.pending_work_items)
         if rerun_survivors:
             pending += [item for item, r in db.completed_work_items if r.test_outcome == TestOutcome.SURVIVED]
-        if sample is not None and sample < len(pending):
-            pending = random.Random(seed).sample(pending, sample)
-        if limit is not None:
-            pending = pending[:limit]
+        # In a random order: a run cut short (--sample, --minutes) is a random sample of the group.
+        pending.sort(key=lambda it: it.job_id)
+        random.Random(seed).shuffle(pending)
+        if sample is not None:
+            pending = pending[:sample]
         print(f"{name}: {len(pending)} mutants to run on {jobs} worker(s)", flush=True)
         queue = multiprocessing.Manager().Queue()
         for tree in trees:
             queue.put(str(tree))
         done, t_start = 0, time.monotonic()
         with cf.ProcessPoolExecutor(jobs, initializer=_worker_init, initargs=(queue, str(cache))) as pool:
-            futures = [pool.submit(_work, it.job_id, it.mutations, command, timeout) for it in pending]
+            futures = [pool.submit(_work, it.job_id, it.mutations, args, timeout) for it in pending]
             for fut in cf.as_completed(futures):
                 job_id, result, _dt = fut.result()
                 db.set_result(job_id, result)
                 done += 1
+                el = time.monotonic() - t_start
                 if done % 25 == 0 or done == len(pending):
-                    el = time.monotonic() - t_start
                     print(f"  {done}/{len(pending)} in {el:.0f} s ({el / done:.1f} s a mutant)", flush=True)
+                if minutes is not None and el > 60 * minutes:
+                    print(f"  stopped after {minutes:g} min: {done} of {len(pending)} run (a random sample)")
+                    for f in futures:
+                        f.cancel()
+                    break
         return summarise(name, db, lines)
 
 
@@ -273,11 +349,13 @@ def summarise(name: str, db, lines: dict[str, list[str]]) -> dict:
             else:
                 n["survived"] += 1
                 survivors.append((path, line, m.operator_name, original, mutated))
+    n["not_run"] = db.num_work_items - db.num_results
     counted = n["mutants"] - n["equivalent"] - n["incompetent"]
     n["kill_rate"] = (n["killed"] + n["timeout"]) / counted if counted else float("nan")
     print(f"\n{name}: mutants {n['mutants']}, killed {n['killed']}, timeout {n['timeout']}, "
           f"survived {n['survived']} (+{n['equivalent']} judged equivalent), incompetent {n['incompetent']}; "
-          f"kill rate {n['kill_rate']:.3f} (target {TARGET:.2f})")
+          f"kill rate {n['kill_rate']:.3f} (target {TARGET:.2f})"
+          + (f"; {n['not_run']} not run: the rate is a random sample's" if n["not_run"] else ""))
     for path, line, op, original, mutated in sorted(survivors):
         print(f"  {path}:{line}  {op.removeprefix('core/')}:  {original}  ->  {mutated}")
     return n
@@ -287,8 +365,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--group", action="append", choices=sorted(GROUPS), help="group(s) to run (default: all)")
     ap.add_argument("--jobs", type=int, default=2, help="mutants run at once (a tree copy each)")
-    ap.add_argument("--limit", type=int, help="run only the first N pending mutants (a smoke test)")
-    ap.add_argument("--sample", type=int, help="run a random N of the pending mutants (an estimate)")
+    ap.add_argument("--sample", "--limit", type=int, help="run a random N of the pending mutants (an estimate)")
+    ap.add_argument("--minutes", type=float, help="stop after this long (what ran is a random sample)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--run-dir", type=Path, help="keep the trees and sessions here (default: a temporary one)")
     ap.add_argument("--resume", action="store_true", help="continue the group's session in --run-dir")
@@ -306,8 +384,8 @@ def main() -> int:
             with use_db(str(run_dir / f"{name}.sqlite"), WorkDB.Mode.open) as db:
                 results[name] = summarise(name, db, lines)
         else:
-            results[name] = run_group(name, GROUPS[name], run_dir, a.jobs, a.limit, a.sample, a.seed, a.resume,
-                                      a.rerun_survivors)
+            results[name] = run_group(name, GROUPS[name], run_dir, a.jobs, a.sample, a.seed, a.resume,
+                                      a.rerun_survivors, a.minutes)
     print(f"\n{'group':10s}{'mutants':>9s}{'killed':>8s}{'timeout':>9s}{'survived':>10s}{'equiv':>7s}"
           f"{'kill rate':>11s}")
     for name, n in results.items():

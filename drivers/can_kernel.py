@@ -229,8 +229,8 @@ def _seq_advance(last_seq, last_t, seq, t, period_s):
     """Conversions from last_seq forward to seq (1 = the next one), 8-bit wrap resolved:
     (seq - last_seq) mod 256 plus as many whole wraps as the elapsed receive time says."""
     d = (seq - last_seq) & 255
-    dt = t - last_t
-    if period_s > 0 and np.isfinite(dt) and dt > 0:
+    dt = t - last_t     # (receive times are finite: a frame without one is rejected before)
+    if dt > 0:
         r = np.rint((dt / period_s - d) / SEQ_MODULO)  # the nearest whole number of wraps
         if r > 0:
             if r > 1e15:  # beyond any capture: keeps the int64 below defined
@@ -814,7 +814,6 @@ def run(op, now, start, frame_t, frame_id, frame_kind, frame_dlc, frame_signals,
     if op != OP_FRAMES:
         done = 0
         if _room(state, params_i, conv, out, events, state[S_NP]):
-            state[S_FRAME] = -1
             if op == OP_TICK:
                 _after(state, state_f, params, params_i, conv, conv_t, recent, recent_t, out, out_f, events,
                        events_f, counts, now, state[S_NOUT])

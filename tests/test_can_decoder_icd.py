@@ -534,3 +534,10 @@ def test_notes_say_what_was_lost(cfg, caplog):
     dec.feed(depth(T0, 0, 9830, 16384))
     deep_m = gauge_pa(9830, 16384) / (997.0 * 9.80665)      # 12.784 m
     assert f"surface zero refused: the reading is {deep_m:.3f} m deep (> 1.0 m); keeping zero 0.000 m" in caplog.text
+
+
+def test_an_absurd_time_jump_counts_a_bounded_number_of_gaps(cfg):
+    # 10^18 s later: the wraps are taken as 10^15 (beyond any capture), not an int64 overflow.
+    dec = CanDecoder(cfg)
+    mp(feed(dec, conversion(0.0, 10) + conversion(1e18, 12)))
+    assert counts(dec)["mp_gaps"] == 256 * 10 ** 15 + 2 - 1
