@@ -321,8 +321,11 @@ def test_heartbeat_states_and_loss(cfg):
     assert not dec.node_lost and dec.node_state == "pre_operational" and counts(dec)["adc1_recovered"] == 1
     dec.feed(heartbeat(9.6, 0x42))
     assert dec.counters.rejects["heartbeat_bad_state"] == 1 and counts(dec)["heartbeats"] == 3
-    # No heartbeat at all: lost 3 s after the first frame.
+    assert "published" not in counts(dec)              # nothing was
+    # No heartbeat at all: lost 3 s after the first frame; nothing received: not lost.
     dec = CanDecoder(cfg)
+    dec.tick(T0)
+    assert not dec.node_lost and dec.node_state == "unknown"
     feed(dec, conversion(T0, 1) + conversion(T0 + 2.99, 44), flush=False)
     assert not dec.node_lost
     dec.tick(T0 + 3.0005)
@@ -433,6 +436,11 @@ def test_depth_gaps_duplicates_and_late_frames(cfg):
     assert counts(dec)["depth_gaps"] == 4
     assert dec.counters.rejects["duplicate_frame"] == 1 and dec.counters.rejects["late_frame"] == 1
     assert counts(dec)["depth_off_cadence"] == 1
+    # Status bit2 (the node started again): DEPTH seq tracking starts afresh, no gap.
+    dec = CanDecoder(dcfg)
+    depths(feed(dec, [depth(T0, 100, 3300, 16384), depth(T0 + 0.3, 0, 3300, 16384, status=0x04),
+                      depth(T0 + 0.35, 5, 3300, 16384)]))
+    assert "depth_gaps" not in counts(dec)
 
 
 def test_depth_zero_refused_when_deep_and_taken_again_on_command(cfg):
@@ -524,8 +532,8 @@ def test_notes_say_what_was_lost(cfg, caplog):
     assert "9+ conversions lost before seq 23" in caplog.text  # beyond it (3 conversions): the count
     caplog.clear()
     dec = CanDecoder(cfg)
-    feed(dec, [heartbeat(0.0, 0x05)], flush=False)
-    dec.tick(3.25)
+    feed(dec, [heartbeat(10.0, 0x05)], flush=False)
+    dec.tick(13.25)
     assert "ADC1 lost: no heartbeat for 3.2 s" in caplog.text
     dec.feed(heartbeat(4.0, 0x00))
     assert "ADC1 restart (heartbeat boot-up): seq tracking resynchronised" in caplog.text
@@ -541,3 +549,61 @@ def test_an_absurd_time_jump_counts_a_bounded_number_of_gaps(cfg):
     dec = CanDecoder(cfg)
     mp(feed(dec, conversion(0.0, 10) + conversion(1e18, 12)))
     assert counts(dec)["mp_gaps"] == 256 * 10 ** 15 + 2 - 1
+
+
+def test_many_conversions_open_at_once(cfg):
+    # GYRO frames of 300 conversions, no time passing: none completes or times out, so they
+    # all stay open (the decoder's tables grow) until the flush publishes them, partial.
+    dec = CanDecoder(cfg)
+    out = mp(feed(dec, [gyro(100.0, (7 * k) % 256, k, -k, 3) for k in range(300)], flush=False))
+    assert out == [] and counts(dec)["mp_conversions_started"] == 300
+    out = mp(dec.flush())
+    assert len(out) == 300 and all(s.partial for s in out)
+    assert counts(dec)["mp_partial_conversions"] == 300 and counts(dec)["mp_frames_missing"] == 600
+    assert sorted(round(s.rate_body_rad_s[0] / RAD_S) for s in out) == list(range(300))
+
+
+def test_a_temperature_needed_by_the_accelerometer_alone(cfg):
+    S = np.diag([1.01, 0.99, 1.0])
+    cal = dataclasses.replace(cfg.calibration, gyro_sensitivity=S, accel_temp_coeff_m_s2_per_c=[0.0, 1e-3, 0.0])
+    dec = CanDecoder(cfg.replace(calibration=cal))
+    (s,) = mp(feed(dec, conversion(T0, 1)[:2]))       # no AUX frame: no temperature
+    assert not s.valid
+    (s,) = mp(feed(CanDecoder(cfg.replace(calibration=dataclasses.replace(cal, accel_temp_coeff_m_s2_per_c=[0.0] * 3))),
+                   conversion(T0, 1)[:2]))
+    assert s.valid                                    # nothing needs one
+
+
+def test_depth_frames_lost_over_more_than_a_wrap(cfg):
+    # DEPTH of seq 0, then of seq 5 one wrap later (261 conversions): the 52 DEPTH frames of
+    # a whole wrap were lost (seq 5, 10, ..., 255, 0), none of the 4 conversions after.
+    dec = CanDecoder(_depth_cfg(cfg, n_zero=1))
+    depths(feed(dec, [depth(T0, 0, 3300, 16384), depth(T0 + 2.61, 5, 3300, 16384)]))
+    assert counts(dec)["depth_gaps"] == 52
+
+
+def test_the_batch_path_unpacks_the_same_bytes(cfg):
+    # CanDecoder.feed_frames (the replay's: the DBC layout applied to a whole array of frames)
+    # on hand-packed frames, odd ones among them: the values the ICD gives, as feed gives them.
+    frames = conversion(T0, 42, g=(4660, -12345, 321), a=(-2049, 7777, -8192), temperature=7209, vref=16500)
+    frames += [msg(T0 + 0.001, 0x481, struct.pack("<hhhBB", -1234, 16180, -1, 42, 0)[:7]),   # DLC 7: bad
+               depth(T0 + 0.002, 40, 9830, 16180), thrust(T0 + 0.003, 3, (37, -64, 100, -100, 5), 1),
+               heartbeat(T0 + 0.004, 0x7F), msg(T0 + 0.005, 0x182, bytes(8)), msg(T0 + 0.006, 0x701, bytes(8))]
+    n = len(frames)
+    data = np.zeros((n, 8), np.uint8)
+    for i, m in enumerate(frames):
+        data[i, :len(m.data)] = np.frombuffer(bytes(m.data), np.uint8)
+    dec = CanDecoder(cfg)
+    out, at = dec.feed_frames(np.array([m.timestamp for m in frames]), np.array([m.arbitration_id for m in frames]),
+                              np.zeros(n, np.int64), np.array([len(m.data) for m in frames]), data)
+    live = CanDecoder(cfg)
+    assert [repr(s) for s in out] == [repr(s) for s in feed(live, frames, flush=False)]
+    s, d, th = out
+    assert s.rate_body_rad_s == pytest.approx([4660 * RAD_S, -12345 * RAD_S, 321 * RAD_S], rel=1e-12)
+    assert s.specific_force_body_m_s2 == pytest.approx([-2049 * M_S2, 7777 * M_S2, -8192 * M_S2], rel=1e-12)
+    assert s.temperature_c == pytest.approx(temp_c(7209), rel=1e-12) and s.vref_v == pytest.approx(16500 * V)
+    assert d.pressure_pa == pytest.approx(gauge_pa(9830, 16180), rel=1e-12) and d.seq == 40
+    assert th.demand_pct == [37, -64, 100, -100, 5] and th.seq == 3
+    assert at.tolist() == [2, 4, 5]                     # the frame that released each
+    assert dict(dec.counters.rejects) == {"bad_dlc": 2, "unknown_id": 1} == dict(live.counters.rejects)
+    assert dec.node_state == "pre_operational"
