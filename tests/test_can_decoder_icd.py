@@ -330,6 +330,10 @@ def test_heartbeat_states_and_loss(cfg):
     assert not dec.node_lost
     dec.tick(T0 + 3.0005)
     assert dec.node_lost
+    # MotionPak frames alone move the clock too.
+    dec = CanDecoder(cfg)
+    feed(dec, conversion(T0, 1) + conversion(T0 + 3.5, 95), flush=False)
+    assert dec.node_lost and counts(dec)["adc1_lost"] == 1
 
 
 def test_frames_the_icd_does_not_know_are_rejected_by_reason(cfg):
@@ -396,6 +400,9 @@ def test_depth_time_and_validity_from_the_same_conversion(cfg):
     assert out[1].t_s == pytest.approx(T0 + 0.05 - mp_lat, abs=1e-9)
     assert not out[1].valid                          # its conversion had a reference fault
     assert out[2].t_s == pytest.approx(T0 + 0.1007 - 0.002, abs=1e-9) and out[2].valid
+    # The first conversion (index 0) too.
+    (d,) = depths(feed(CanDecoder(dcfg), conversion(T0, 0) + [depth(T0 + 0.0007, 0, 3300, 16384)]))
+    assert d.t_s == pytest.approx(T0 - mp_lat, abs=1e-9)
     # A DEPTH frame before its conversion's MotionPak frames are complete: still that conversion's time.
     frames = [gyro(T0, 5, 1, 2, 3), depth(T0 + 0.0007, 5, 3300, 16384)]
     (d,) = depths(feed(CanDecoder(dcfg), frames))
@@ -607,3 +614,16 @@ def test_the_batch_path_unpacks_the_same_bytes(cfg):
     assert at.tolist() == [2, 4, 5]                     # the frame that released each
     assert dict(dec.counters.rejects) == {"bad_dlc": 2, "unknown_id": 1} == dict(live.counters.rejects)
     assert dec.node_state == "pre_operational"
+
+
+def test_a_complete_conversion_leaves_with_the_frame_that_completes_it(cfg):
+    dec = CanDecoder(cfg)
+    c = [conversion(T0 + 0.001 * k, k) for k in (1, 2, 3)]
+    for k in range(3):
+        assert dec.feed(c[k][0]) == []          # three conversions open (GYRO frames)
+    assert dec.feed(c[0][1]) == []
+    assert [s.seq for s in dec.feed(c[0][2])] == [1]
+    assert dec.feed(c[1][1]) == []
+    assert [s.seq for s in dec.feed(c[1][2])] == [2]   # the oldest open one, wherever it is kept
+    assert dec.feed(c[2][1]) == []
+    assert [s.seq for s in dec.feed(c[2][2])] == [3]

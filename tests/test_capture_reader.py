@@ -39,7 +39,8 @@ def test_candump_lines_parse_to_the_icd_fields():
              "(3.25) can0 181#0102 R",
              "(3.5) can0 181#0102 T",
              "(987654321.123456) a 000#AB",
-             "(2.5) !can~0 181#00", "(2.75) can0 1aF#e0", "(3) can0 Fa9#"]                               # an interface name: '!' to '~'
+             "(2.5) !can~0 181#00", "(2.75) can0 1aF#e0", "(3) can0 Fa9#",
+             "(00000000000000001.5) can0 181#00"]                 # 18 digits, the most it reads                               # an interface name: '!' to '~'
     out, LS, LE = _parse(lines)
     assert out == [(1700000000.123456, 0x181, 8, bytes.fromhex("2EFB0000FF7F1104"), 0),
                    (1700000000.000001, 0x481, 4, bytes([0x0A, 0xFF, 0x7F, 0x8A]), 0),
@@ -47,7 +48,8 @@ def test_candump_lines_parse_to_the_icd_fields():
                    (170000.9999999, 0x210, 8, bytes(range(1, 9)), 0),
                    (3.25, 0x181, 2, b"\x01\x02", 0), (3.5, 0x181, 2, b"\x01\x02", 0),
                    (987654321.123456, 0x000, 1, b"\xab", 0), (2.5, 0x181, 1, b"\x00", 0),
-                   (2.75, 0x1AF, 1, b"\xe0", 0), (3.0, 0xFA9, 0, b"", 0)]
+                   (2.75, 0x1AF, 1, b"\xe0", 0), (3.0, 0xFA9, 0, b"", 0),
+                   (1.5, 0x181, 1, b"\x00", 0)]
     ends = np.cumsum([len(ln) + 1 for ln in lines])
     assert LS.tolist() == [0] + ends[:-1].tolist() and LE.tolist() == (ends - 1).tolist()
 
@@ -58,14 +60,16 @@ def test_candump_lines_parse_to_the_icd_fields():
     "(1.0) can0 18#00", "(1.0) can0 1811#00", "(1.0) can0 18G#00", "(1.0) can0 181#0", "(1.0) can0 181#0G",
     "(1.0) can0 181#000102030405060708", "(1.0) can0 181#00 X", "(1.0) can0 181#00 RR", "(1.0) can0 181",
     "(1.0) can0 12345678#00", "(1234567890123456789) can0 181#00", "(9007199254740.993) can0 181#00",
-    "(1.0) can0 181#00\rx", "(1.0) c\x01n 181#00", "(1.0) c\x7fn 181#00", "(1.0)  181#00", "(1.0) ", "(1.0)"])
+    "(1.0) can0 181#00\rx", "(1.0) c\x01n 181#00", "(1.0) c\x7fn 181#00", "(1.0)  181#00", "(1:5) can0 181#00", "(1.5:) can0 181#00",
+    "(1.0) can0 181#0:", "(1.0) ", "(1.0)"])
 def test_lines_not_in_the_common_form_go_to_the_regex_reader(line):
     (rec,), _, _ = _parse([line])
     assert rec[4] == 1
 
 
 def test_a_last_line_without_its_end_is_read_to_its_end_only():
-    for last, slow in (("(1.0) can0 181#0", 1), ("(1.0) can0 181#", 0), ("(1.0) can0 181#00", 0)):
+    for last, slow in (("(1.0) can0 181#0", 1), ("(1.0) can0 181#", 0), ("(1.0) can0 181#00", 0),
+                       ("(1.0) can0", 1)):
         buf = np.frombuffer(("(0.5) can0 181#01\n" + last).encode(), dtype=np.uint8)
         FT, FID, FDLC = np.zeros(2), np.zeros(2, np.int64), np.zeros(2, np.int64)
         DATA = np.zeros((2, 8), np.uint8)
