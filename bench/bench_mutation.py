@@ -115,9 +115,9 @@ def group_sources(group: Group, root: Path = REPO) -> list[str]:
     return list(dict.fromkeys(out))
 
 
-def load_equivalent(path: Path = EQUIVALENT_FILE) -> dict[tuple[str, str, str], str]:
-    """(file, operator, original source line stripped) -> reason, from the equivalence list:
-    ``file | operator | source line | reason`` a line, # comments."""
+def load_equivalent(path: Path = EQUIVALENT_FILE) -> dict[tuple[str, str, str, str], str]:
+    """(file, operator, source line, mutated line) -> reason, from the equivalence list:
+    ``file | operator | source line | mutated line | reason`` a line (stripped), # comments."""
     out = {}
     if not path.exists():
         return out
@@ -125,9 +125,9 @@ def load_equivalent(path: Path = EQUIVALENT_FILE) -> dict[tuple[str, str, str], 
         if not ln.strip() or ln.lstrip().startswith("#"):
             continue
         parts = [p.strip() for p in ln.split(" | ")]
-        if len(parts) != 4:
-            raise ValueError(f"{path}: expected 'file | operator | source line | reason': {ln!r}")
-        out[tuple(parts[:3])] = parts[3]
+        if len(parts) != 5:
+            raise ValueError(f"{path}: expected 'file | operator | source line | mutated line | reason': {ln!r}")
+        out[tuple(parts[:4])] = parts[4]
     return out
 
 
@@ -295,8 +295,8 @@ def run_group(name: str, group: Group, run_dir: Path, jobs: int, sample: int | N
                     db.set_result(item.job_id, WorkResult(output=reason, worker_outcome=WorkerOutcome.SKIPPED))
     with use_db(str(db_path), WorkDB.Mode.open) as db:
         pending = list(db.pending_work_items)
-        if rerun_survivors:
-            pending += [item for item, r in db.completed_work_items if r.test_outcome == TestOutcome.SURVIVED]
+        if rerun_survivors:   # only those, again
+            pending = [item for item, r in db.completed_work_items if r.test_outcome == TestOutcome.SURVIVED]
         # In a random order: a run cut short (--sample, --minutes) is a random sample of the group.
         pending.sort(key=lambda it: it.job_id)
         random.Random(seed).shuffle(pending)
@@ -344,7 +344,7 @@ def summarise(name: str, db, lines: dict[str, list[str]]) -> dict:
             original = lines[path][line - 1].strip() if path in lines else ""
             mutated = next((d[1:].strip() for d in (result.diff or "").splitlines()
                             if d.startswith("+") and not d.startswith("+++")), "")
-            if (path, m.operator_name, original) in equivalent:
+            if (path, m.operator_name, original, mutated) in equivalent:
                 n["equivalent"] += 1
             else:
                 n["survived"] += 1
@@ -371,7 +371,7 @@ def main() -> int:
     ap.add_argument("--run-dir", type=Path, help="keep the trees and sessions here (default: a temporary one)")
     ap.add_argument("--resume", action="store_true", help="continue the group's session in --run-dir")
     ap.add_argument("--rerun-survivors", action="store_true",
-                    help="with --resume: run the survivors again (after the tests were strengthened)")
+                    help="with --resume: run only the survivors again (after the tests were strengthened)")
     ap.add_argument("--report", action="store_true", help="only print the sessions in --run-dir")
     a = ap.parse_args()
     run_dir = a.run_dir or Path(tempfile.mkdtemp(prefix="kambara-mutation-"))

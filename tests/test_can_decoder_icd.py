@@ -579,6 +579,10 @@ def test_a_temperature_needed_by_the_accelerometer_alone(cfg):
     (s,) = mp(feed(CanDecoder(cfg.replace(calibration=dataclasses.replace(cal, accel_temp_coeff_m_s2_per_c=[0.0] * 3))),
                    conversion(T0, 1)[:2]))
     assert s.valid                                    # nothing needs one
+    # The gyro needs one, its frame is lost: the accelerometer alone needs none.
+    gcal = dataclasses.replace(cfg.calibration, gyro_temp_coeff_rad_s_per_c=[0.0, 0.0, 2e-4])
+    (s,) = mp(feed(CanDecoder(cfg.replace(calibration=gcal)), conversion(T0, 1)[1:2]))
+    assert s.valid and s.rate_body_rad_s is None
 
 
 def test_depth_frames_lost_over_more_than_a_wrap(cfg):
@@ -627,3 +631,14 @@ def test_a_complete_conversion_leaves_with_the_frame_that_completes_it(cfg):
     assert [s.seq for s in dec.feed(c[1][2])] == [2]   # the oldest open one, wherever it is kept
     assert dec.feed(c[2][1]) == []
     assert [s.seq for s in dec.feed(c[2][2])] == [3]
+
+
+def test_a_missing_conversion_is_a_gap_only_past_the_timeout(cfg):
+    # group_timeout_s 0.25 and times that are exact in binary: the boundary itself is tested.
+    s = cfg.sensors
+    tcfg = cfg.replace(sensors=dataclasses.replace(s, motionpak=dataclasses.replace(s.motionpak, group_timeout_s=0.25)))
+    dec = CanDecoder(tcfg)
+    assert [x.seq for x in mp(feed(dec, conversion(0.0, 0), flush=False))] == [0]
+    assert mp(feed(dec, conversion(0.5, 2), flush=False)) == []     # waits behind the missing seq 1
+    assert dec.tick(0.75) == [] and "mp_gaps" not in counts(dec)    # found missing at 0.5: 0.25 ago
+    assert [x.seq for x in dec.tick(0.7500001)] == [2] and counts(dec)["mp_gaps"] == 1
