@@ -302,6 +302,15 @@ def test_restart_by_status_bit2_and_by_boot_up(cfg):
                   + conversion(T0 + 0.31, 8)))
     assert [(s.seq, s.restart) for s in out] == [(100, False), (7, True), (8, False)]
     assert counts(dec)["adc1_restarts"] == 1 and "mp_gaps" not in counts(dec) and dec.node_state == "boot_up"
+    # bit2 on a frame of an open conversion that did not start with it: the node started again
+    # in between; what was open is published, the frame starts the new conversion.
+    dec = CanDecoder(cfg)
+    out = mp(feed(dec, [gyro(T0, 0, 1, 2, 3), accel(T0 + 0.00025, 0, 4, 5, 6, status=0x04),
+                        aux(T0 + 0.0005, 0, 7000, status=0x04)]))
+    assert [(s.seq, s.partial, s.restart) for s in out] == [(0, True, False), (0, True, True)]
+    assert out[0].rate_body_rad_s is not None and out[0].specific_force_body_m_s2 is None
+    assert out[1].rate_body_rad_s is None and out[1].temperature_c is not None
+    assert counts(dec)["adc1_restarts"] == 1
 
 
 # ------------------------------------------------------------------ heartbeat and frame checks
@@ -450,6 +459,19 @@ def test_depth_gaps_duplicates_and_late_frames(cfg):
     assert "depth_gaps" not in counts(dec)
 
 
+def test_depth_zero_from_the_usable_readings_only(cfg):
+    dcfg = _depth_cfg(cfg, n_zero=2)
+    rho_g = 997.0 * 9.80665
+    dec = CanDecoder(dcfg)
+    out = depths(feed(dec, [depth(T0, 0, 3300, 16384, status=0x01), depth(T0 + 0.05, 5, 3320, 16384),
+                            depth(T0 + 0.1, 10, 3340, 16384)] +
+                      [depth(T0 + 0.15 + 0.05 * i, 15 + 5 * i, 3400 + 10 * i, 16384) for i in range(4)]))
+    zero = (gauge_pa(3320, 16384) + gauge_pa(3340, 16384)) / 2 / rho_g      # not the clipped one
+    assert dec.depth_zero_m == pytest.approx(zero, rel=1e-12)
+    assert [s.depth_m for s in out[3:]] == pytest.approx([gauge_pa(3400 + 10 * i, 16384) / rho_g - zero
+                                                          for i in range(4)], rel=1e-9)
+
+
 def test_depth_zero_refused_when_deep_and_taken_again_on_command(cfg):
     dcfg = _depth_cfg(cfg, n_zero=2)
     rho_g = 997.0 * 9.80665
@@ -559,11 +581,14 @@ def test_an_absurd_time_jump_counts_a_bounded_number_of_gaps(cfg):
 
 
 def test_many_conversions_open_at_once(cfg):
-    # GYRO frames of 300 conversions, no time passing: none completes or times out, so they
-    # all stay open (the decoder's tables grow) until the flush publishes them, partial.
+    # 100 complete conversions, then GYRO frames of 300 more, no time passing: none of these
+    # completes or times out, so they all stay open (the decoder's tables grow) until the
+    # flush publishes them, partial.
     dec = CanDecoder(cfg)
+    done = mp(feed(dec, [m for k in range(100) for m in conversion(99.0 + 0.01 * k, k)], flush=False))
+    assert len(done) == 100
     out = mp(feed(dec, [gyro(100.0, (7 * k) % 256, k, -k, 3) for k in range(300)], flush=False))
-    assert out == [] and counts(dec)["mp_conversions_started"] == 300
+    assert out == [] and counts(dec)["mp_conversions_started"] == 400
     out = mp(dec.flush())
     assert len(out) == 300 and all(s.partial for s in out)
     assert counts(dec)["mp_partial_conversions"] == 300 and counts(dec)["mp_frames_missing"] == 600

@@ -69,7 +69,7 @@ def test_lines_not_in_the_common_form_go_to_the_regex_reader(line):
 
 def test_a_last_line_without_its_end_is_read_to_its_end_only():
     for last, slow in (("(1.0) can0 181#0", 1), ("(1.0) can0 181#", 0), ("(1.0) can0 181#00", 0),
-                       ("(1.0) can0", 1)):
+                       ("(1.0) can0", 1), ("(123", 1), ("(1.25", 1)):
         buf = np.frombuffer(("(0.5) can0 181#01\n" + last).encode(), dtype=np.uint8)
         FT, FID, FDLC = np.zeros(2), np.zeros(2, np.int64), np.zeros(2, np.int64)
         DATA = np.zeros((2, 8), np.uint8)
