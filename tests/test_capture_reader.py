@@ -40,7 +40,8 @@ def test_candump_lines_parse_to_the_icd_fields():
              "(3.5) can0 181#0102 T",
              "(987654321.123456) a 000#AB",
              "(2.5) !can~0 181#00", "(2.75) can0 1aF#e0", "(3) can0 Fa9#",
-             "(00000000000000001.5) can0 181#00"]                 # 18 digits, the most it reads                               # an interface name: '!' to '~'
+             "(00000000000000001.5) can0 181#00",                 # 18 digits, the most it reads
+             "(000000000000000002) can0 181#00"]                               # an interface name: '!' to '~'
     out, LS, LE = _parse(lines)
     assert out == [(1700000000.123456, 0x181, 8, bytes.fromhex("2EFB0000FF7F1104"), 0),
                    (1700000000.000001, 0x481, 4, bytes([0x0A, 0xFF, 0x7F, 0x8A]), 0),
@@ -49,7 +50,7 @@ def test_candump_lines_parse_to_the_icd_fields():
                    (3.25, 0x181, 2, b"\x01\x02", 0), (3.5, 0x181, 2, b"\x01\x02", 0),
                    (987654321.123456, 0x000, 1, b"\xab", 0), (2.5, 0x181, 1, b"\x00", 0),
                    (2.75, 0x1AF, 1, b"\xe0", 0), (3.0, 0xFA9, 0, b"", 0),
-                   (1.5, 0x181, 1, b"\x00", 0)]
+                   (1.5, 0x181, 1, b"\x00", 0), (2.0, 0x181, 1, b"\x00", 0)]
     ends = np.cumsum([len(ln) + 1 for ln in lines])
     assert LS.tolist() == [0] + ends[:-1].tolist() and LE.tolist() == (ends - 1).tolist()
 
