@@ -2,11 +2,13 @@
 code changes (mutants) the selected tests notice.
 
     .venv/bin/pip install -e '.[mutation]'
-    .venv/bin/python bench/bench_mutation.py --group decoders [--jobs 2] [--limit N] [--sample N]
+    .venv/bin/python bench/bench_mutation.py --group decoders [--jobs 2] [--sample N] [--minutes M]
+    .venv/bin/python bench/bench_mutation.py --group decoders --run-dir D --resume --rerun-survivors
 
 Per group: its source files, and the test files that should kill its mutants (the ICD-derived
 decoder tests, the model tests, the kernel tests). Each mutant is one cosmic-ray mutation of
-one source file; the group's tests run on it (``pytest -x``, fail fast) and
+one source file; the group's tests run on it (``pytest -x``, fail fast, in a fork of a worker
+that has the third-party modules imported) and
 
 - killed: a test failed; timeout: the tests ran past the limit (4 x the clean run, at least
   60 s); both count as killed;
