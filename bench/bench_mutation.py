@@ -78,11 +78,19 @@ GROUPS = {
         tests=("tests/test_can_decoder_icd.py", "tests/test_capture_reader.py", "tests/test_drivers_can.py"),
         module_level=False),
     "models": Group(
-        sources=("ekf/sensors.py", "ekf/dynamics.py", "ekf/quat.py"),
-        tests=("tests/test_models_sensors.py", "tests/test_models_dynamics.py", "tests/test_frames.py")),
+        # the one implementation of the models (ekf/kernels/models.py, quaternion.py) and the
+        # Python API that packs their parameters and calls them
+        sources=("ekf/kernels/models.py", "ekf/kernels/quaternion.py", "ekf/sensors.py", "ekf/dynamics.py",
+                 "ekf/quat.py"),
+        tests=("tests/test_models_sensors.py", "tests/test_models_dynamics.py", "tests/test_models_quat.py",
+               "tests/test_ekf_kernels.py")),
     "kernels": Group(
-        sources=("ekf/kernels.py", "ekf/kernels/*.py"),
-        tests=("tests/test_ekf_kernels.py",),
+        sources=("ekf/kernels/propagation.py", "ekf/kernels/updates.py", "ekf/kernels/censored_depth.py",
+                 "ekf/kernels/outputs.py", "ekf/kernels/sparse.py"),
+        tests=("tests/test_ekf_kernels.py", "tests/test_ekf_kernel_rows.py",
+               "tests/test_models_sensors.py::test_gauge_posterior_is_the_censored_likelihood_times_the_prior",
+               "tests/test_models_sensors.py::test_gauge_posterior_far_below_is_the_ordinary_update",
+               "tests/test_models_sensors.py::test_log_ndtr_matches_scipy_into_the_far_tail", "tests/test_ekf_layout.py"),
         module_level=False),
 }
 
@@ -117,9 +125,10 @@ def group_sources(group: Group, root: Path = REPO) -> list[str]:
     return list(dict.fromkeys(out))
 
 
-def load_equivalent(path: Path = EQUIVALENT_FILE) -> dict[tuple[str, str, str, str], str]:
-    """(file, operator, source line, mutated line) -> reason, from the equivalence list:
-    ``file | operator | source line | mutated line | reason`` a line (stripped), # comments."""
+def load_equivalent(path: Path = EQUIVALENT_FILE) -> dict[tuple[str, ...], str]:
+    """(file, operator, source line[, mutated line]) -> reason, from the equivalence list:
+    ``file | operator | source line | [mutated line |] reason`` a line (stripped), # comments.
+    Without the mutated line an entry covers every mutant of that operator on that line."""
     out = {}
     if not path.exists():
         return out
@@ -127,9 +136,9 @@ def load_equivalent(path: Path = EQUIVALENT_FILE) -> dict[tuple[str, str, str, s
         if not ln.strip() or ln.lstrip().startswith("#"):
             continue
         parts = [p.strip() for p in ln.split(" | ")]
-        if len(parts) != 5:
-            raise ValueError(f"{path}: expected 'file | operator | source line | mutated line | reason': {ln!r}")
-        out[tuple(parts[:4])] = parts[4]
+        if len(parts) not in (4, 5):
+            raise ValueError(f"{path}: expected 'file | operator | source line | [mutated line |] reason': {ln!r}")
+        out[tuple(parts[:-1])] = parts[-1]
     return out
 
 
@@ -346,7 +355,8 @@ def summarise(name: str, db, lines: dict[str, list[str]]) -> dict:
             original = lines[path][line - 1].strip() if path in lines else ""
             mutated = next((d[1:].strip() for d in (result.diff or "").splitlines()
                             if d.startswith("+") and not d.startswith("+++")), "")
-            if (path, m.operator_name, original, mutated) in equivalent:
+            key = (path, m.operator_name, original)
+            if key + (mutated,) in equivalent or key in equivalent:
                 n["equivalent"] += 1
             else:
                 n["survived"] += 1

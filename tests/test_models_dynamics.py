@@ -1,4 +1,4 @@
-"""Process model (MODELS.md 2): the Coriolis form against MODELS.md's terms, every analytic
+"""Process model (docs/models.md 2): the Coriolis form against docs/models.md's terms, every analytic
 Jacobian against central finite differences at random states, the two discretisations."""
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ from gateway.contract.icd import G
 from ekf.dynamics import VehicleModel
 from ekf.quat import quat_exp, quat_mult
 from ekf.state import IQ, IR, IT, IV, IW, NX, make_state
+from geometry import random_geometry
 
 N_STATES = 60
 H_FD = 1e-6
@@ -19,7 +20,9 @@ RTOL = 1e-6   # |J - J_fd| <= RTOL * (1 + max|J|), elementwise max
 
 def rich_config(cfg, seed=7):
     """The nominal vehicle with full (non-diagonal) added mass and drag and an off-axis r_b,
-    so that every coupling term of the model is exercised."""
+    so that every coupling term of the model is exercised; every thruster's position and
+    direction at random (tests/geometry.py)."""
+    cfg = random_geometry(cfg, seed)
     rng = np.random.default_rng(seed)
     a = rng.normal(0, 8.0, (6, 6))
     ma = np.array(cfg.vehicle.added_mass) + (a + a.T) / 2 * 0.5
@@ -27,7 +30,6 @@ def rich_config(cfg, seed=7):
     d = rng.normal(0, 20.0, (6, 6))
     dq = np.array(cfg.vehicle.drag_quadratic) + (d + d.T) / 2 * 0.3
     veh = dataclasses.replace(cfg.vehicle, added_mass=ma, drag_quadratic=dq,
-                              centre_of_buoyancy_m=np.array([0.02, -0.01, -0.10]),
                               inertia_kg_m2=np.array([[14.0, 0.5, -0.3], [0.5, 12.0, 0.2], [-0.3, 0.2, 16.0]]))
     return cfg.replace(vehicle=veh)
 
@@ -64,7 +66,7 @@ def model(request, cfg):
 
 
 def test_coriolis_and_forces_match_models_md(model):
-    """M nu_dot equals MODELS.md's right-hand side written term by term."""
+    """M nu_dot equals docs/models.md's right-hand side written term by term."""
     m, ib, ma, r_b = model.mass_kg, model.inertia_kg_m2, model.added_mass, model.r_b
     for x, u in random_states(20, seed=3):
         v, w, q = x[IV], x[IW], x[IQ]
@@ -193,3 +195,12 @@ def test_f_layout(cfg):
     np.testing.assert_allclose(d[IR], [np.cos(0.6), np.sin(0.6), 0.0], atol=1e-12)
     np.testing.assert_allclose(d[IQ], 0.5 * quat_mult(q, np.array([0.0, 0.0, 0.0, 0.2])), atol=1e-15)
     assert d[IT] == 0.0
+
+
+def test_an_external_force_adds_m_inverse_tau(model):
+    """The simulator's tau_ext: M (nu_dot(tau) - nu_dot(0)) = tau."""
+    rng = np.random.default_rng(8)
+    for x, u in random_states(5, seed=9):
+        tau = rng.normal(0, 20.0, 6)
+        d = model.nu_dot(x[0:6], x[9:13], u, tau) - model.nu_dot(x[0:6], x[9:13], u)
+        assert np.allclose(model.M @ d, tau, rtol=1e-10, atol=1e-9)

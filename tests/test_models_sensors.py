@@ -1,4 +1,4 @@
-"""Sensor models (MODELS.md 3): analytic Jacobians against central finite differences at random
+"""Sensor models (docs/models.md 3): analytic Jacobians against central finite differences at random
 states, with a calibration that is far from nominal, and the models' meaning at known poses."""
 from __future__ import annotations
 
@@ -11,9 +11,10 @@ import pytest
 from gateway.contract.icd import G
 from ekf.dynamics import VehicleModel
 from ekf.quat import euler_from_quat, quat_from_euler, quat_mult, quat_to_rot, rot_to_quat
-from ekf.kernels import gauge_posterior, log_ndtr
+from ekf.kernels.censored_depth import gauge_posterior, log_ndtr
 from ekf.sensors import SensorModels, wrap_pi
 from ekf.state import IQ, IT, make_state, to_error_jacobians
+from geometry import random_geometry
 
 N_STATES = 60
 H_FD = 1e-6
@@ -21,7 +22,9 @@ RTOL = 1e-6   # max|H - H_fd| <= RTOL * (1 + max|H_fd|)
 
 
 def rich_config(cfg, seed=11):
-    """Every calibration term away from nominal, the TCM2 mounted rotated in the enclosure."""
+    """Every calibration term away from nominal, every lever arm and mounting at random
+    (tests/geometry.py: y included), the TCM2 mounted rotated in the enclosure."""
+    cfg = random_geometry(cfg, seed)
     rng = np.random.default_rng(seed)
     cal = dataclasses.replace(
         cfg.calibration,
@@ -35,9 +38,7 @@ def rich_config(cfg, seed=11):
         mag_hard_iron_ut=rng.normal(0, 5.0, 3),
         mag_soft_iron=np.eye(3) + rng.normal(0, 0.05, (3, 3)),
     )
-    r_bc = quat_to_rot(quat_from_euler(0.05, -0.08, math.pi / 2))   # module turned 90 deg in yaw
-    tcm2 = dataclasses.replace(cfg.sensors.tcm2, rotation_body_from_module=r_bc)
-    return cfg.replace(calibration=cal, sensors=dataclasses.replace(cfg.sensors, tcm2=tcm2))
+    return cfg.replace(calibration=cal)
 
 
 def random_states(n, seed=1, max_pitch_deg=75.0):
@@ -240,7 +241,7 @@ def test_q_bc_round_trip(cfg):
     (0.2, 0.2, 0.03),
 ])
 def test_gauge_posterior_is_the_censored_likelihood_times_the_prior(mu, sd, r):
-    """ekf/kernels.py gauge_posterior against the posterior integrated on a grid:
+    """ekf/kernels/censored_depth.py gauge_posterior against the posterior integrated on a grid:
     prior N(mu, sd^2) times p(r | h) = N(r; max(h, 0), R)."""
     R = 0.013 ** 2
     h = np.linspace(mu - 12 * sd, mu + 12 * sd, 400001)
@@ -265,3 +266,15 @@ def test_log_ndtr_matches_scipy_into_the_far_tail():
     from scipy.special import log_ndtr as ref
     for x in (-60.0, -38.0, -25.0, -20.5, -19.5, -8.0, -1.0, 0.0, 0.7, 5.0, 12.0):
         assert log_ndtr(x) == pytest.approx(float(ref(x)), rel=1e-9, abs=1e-15), x
+
+
+def test_specific_force_shapes_and_the_accelerometer_at_nominal_calibration(cfg):
+    """specific_force returns f (3), df/dx (3x14), df/dnu_dot (3x6); with a nominal calibration
+    the accelerometer reads f at r_a."""
+    from ekf.filter import nominal_calibration
+    sm = SensorModels(nominal_calibration(random_geometry(cfg, 4)))
+    for x, nd, _ in random_states(5, seed=6):
+        f, dfx, dfn = sm.specific_force(x, nd, sm.r_a)
+        assert f.shape == (3,) and dfx.shape == (3, 14) and dfn.shape == (3, 6)
+        h, Hx, Hn = sm.accelerometer(x, nd)
+        assert np.array_equal(h, f) and np.array_equal(Hn, dfn)

@@ -9,7 +9,8 @@ to the same decoders the live drivers use (drivers.can_decoder.CanDecoder,
 drivers.tcm2.Tcm2Parser; a chunk of the captures at a time) and the same estimator the
 service runs (ekf/estimator.py). One row per MotionPak conversion, header
 :data:`ekf.estimator.STATE_COLUMNS`, written in blocks by a compiled formatter that gives
-the bytes of ``ROW_FORMAT % row``.
+the bytes of ``ROW_FORMAT % row`` for the row in degrees (ekf/kernels/layout.py
+row_in_degrees: the rows are SI, the CSV is where the angles become degrees).
 
 Bad input: a missing file stops the replay. A line that is not in the capture format (cut,
 NaN, bad hex, not ASCII) or whose receive time jumps away from both its neighbours is counted
@@ -42,7 +43,11 @@ import numpy as np
 
 import gateway.contract.kernel_cache  # noqa: F401  (before any kernel: numba's cache keyed by every kernel source)
 from ekf.estimator import STATE_COLUMNS, Estimator, StateRows
-from ekf.sample_loop import K_DEPTH, K_IMU, K_THRUST, R_KIND, R_V, rows_from_decoder
+from ekf.kernels.layout import row_in_degrees
+from drivers import can_kernel as ck
+from ekf import conversion as cv
+from ekf.sample_loop import (DEPTH_CLIPPED, DEPTH_VALID, KIND_DEPTH, KIND_IMU, KIND_THRUST, SAMPLE_FLAGS, SAMPLE_KIND,
+                             SAMPLE_T, SAMPLE_VALUES, SAMPLE_WIDTH)
 from gateway.contract.config import Config, load_config
 from gateway.services.validation import Limits, implausible, stale_or_future
 
@@ -61,6 +66,37 @@ _CSV_BLOCK_ROWS = 2048
 _PUSH_BATCH = 256   # decoded samples the replay hands the estimator at a time
 _ROW_STRUCT = struct.Struct(f"={len(STATE_COLUMNS)}d")
 _MAX_CHARS = 28   # a value: sign, 16 integer digits (< 2**53), point, 8 decimals; its separator
+
+
+
+def rows_from_decoder(O: np.ndarray, OF: np.ndarray) -> np.ndarray:
+    """Sample rows (ekf/sample_loop.py SAMPLE_*) of the CAN decoder's output arrays (drivers/can_kernel.py O_*, OF;
+    calibrated), in their order: the values the drivers' sample objects would carry
+    (drivers/motionpak.py, depth.py, thrust.py samples)."""
+    n = len(O)
+    rows = np.zeros((n, SAMPLE_WIDTH))
+    kind = O[:, ck.O_KIND]
+    rows[:, SAMPLE_T] = OF[:, 0]
+    mp, dp, th = kind == ck.O_MP, kind == ck.O_DEPTH, kind == ck.O_THRUST
+    rows[mp, SAMPLE_KIND], rows[dp, SAMPLE_KIND], rows[th, SAMPLE_KIND] = KIND_IMU, KIND_DEPTH, KIND_THRUST
+    # conversion: frames present (mask bits gyro 1, accel 2, aux 4), validity, clipped axes
+    m = O[mp, ck.O_MP_MASK]
+    fl = np.where(O[mp, ck.O_MP_VALID] != 0, cv.CONV_VALID, 0)
+    fl |= np.where(m & 1, cv.CONV_GYRO | (O[mp, ck.O_MP_GCLIP] << cv.CONV_GYRO_CLIP_SHIFT), 0)
+    fl |= np.where(m & 2, cv.CONV_ACCEL | (O[mp, ck.O_MP_ACLIP] << cv.CONV_ACCEL_CLIP_SHIFT), 0)
+    fl |= np.where(m & 4, cv.CONV_TEMP, 0)
+    rows[mp, SAMPLE_FLAGS] = fl
+    v = OF[mp, 1:8].copy()
+    v[(m & 1) == 0, 0:3] = 0.0
+    v[(m & 2) == 0, 3:6] = 0.0
+    v[(m & 4) == 0, 6] = 0.0
+    rows[mp, SAMPLE_VALUES:SAMPLE_VALUES + 7] = v
+    rows[dp, SAMPLE_FLAGS] = np.where(O[dp, ck.O_D_VALID] != 0, DEPTH_VALID, 0) | np.where(O[dp, ck.O_D_CLIPPED] != 0,
+                                                                                 DEPTH_CLIPPED, 0)
+    rows[dp, SAMPLE_VALUES] = OF[dp, 1]
+    rows[th, SAMPLE_FLAGS] = (O[th, ck.O_T_ENABLED] != 0) & (O[th, ck.O_T_ESTOP] == 0)
+    rows[th, SAMPLE_VALUES:SAMPLE_VALUES + 5] = OF[th, 1:6]
+    return rows
 
 
 class Replay:
@@ -99,11 +135,11 @@ class Replay:
         """:meth:`plausible` of decoded rows (the CAN samples of a chunk), and the TCM2
         positions ``before`` moved to match the rows kept."""
         lim = self.limits
-        kind, v = rows[:, R_KIND], rows[:, R_V:R_V + 7]
-        th = (kind == K_THRUST) & ((v[:, :5] < lim.thrust_min_n) | (v[:, :5] > lim.thrust_max_n)).any(axis=1)
-        dp = (kind == K_DEPTH) & ~((v[:, 0] >= lim.depth_min_m) & (v[:, 0] <= lim.depth_max_m))
-        rate = (kind == K_IMU) & ~(np.abs(v[:, :3]) <= lim.rate_max_rad_s).all(axis=1)
-        sf = (kind == K_IMU) & ~rate & ~(np.abs(v[:, 3:6]) <= lim.specific_force_max_m_s2).all(axis=1)
+        kind, v = rows[:, SAMPLE_KIND], rows[:, SAMPLE_VALUES:SAMPLE_VALUES + 7]
+        th = (kind == KIND_THRUST) & ((v[:, :5] < lim.thrust_min_n) | (v[:, :5] > lim.thrust_max_n)).any(axis=1)
+        dp = (kind == KIND_DEPTH) & ~((v[:, 0] >= lim.depth_min_m) & (v[:, 0] <= lim.depth_max_m))
+        rate = (kind == KIND_IMU) & ~(np.abs(v[:, :3]) <= lim.rate_max_rad_s).all(axis=1)
+        sf = (kind == KIND_IMU) & ~rate & ~(np.abs(v[:, 3:6]) <= lim.specific_force_max_m_s2).all(axis=1)
         bad = th | dp | rate | sf
         if not bad.any():
             return rows, before
@@ -144,7 +180,7 @@ class Replay:
     def feed_chunk(self, chunk) -> None:
         """A tools.captures.read_capture chunk, through the compiled decoders, its samples
         pushed at once: the CAN ones as the decoder's rows, no sample objects
-        (drivers.can_decoder.decode_capture_arrays, ekf/sample_loop.py rows_from_decoder)."""
+        (drivers.can_decoder.decode_capture_arrays, rows_from_decoder)."""
         from drivers.can_decoder import decode_capture_arrays
         self.drain()
         (O, OF), tcm2, before = decode_capture_arrays(self.can, self.tcm2, chunk)
@@ -154,14 +190,14 @@ class Replay:
             if len(keep) < len(tcm2):
                 before = [b for s, b in zip(tcm2, before) if implausible(s, self.limits) is None]
                 tcm2 = keep
-        self._count_kinds(rows[:, R_KIND], tcm2, before)
+        self._count_kinds(rows[:, SAMPLE_KIND], tcm2, before)
         self.est.push_decoded(rows, tcm2, before)
 
     def _count_kinds(self, kinds: np.ndarray, tcm2: list, before: list) -> None:
         """:attr:`pushed` of a chunk of rows and TCM2 samples, kinds first seen first (as
         counting the objects in order would)."""
         pushed = self.pushed
-        names = {K_IMU: "MotionPakSample", K_DEPTH: "DepthSample", K_THRUST: "ThrustSample"}
+        names = {KIND_IMU: "MotionPakSample", KIND_DEPTH: "DepthSample", KIND_THRUST: "ThrustSample"}
         first = {}
         for kind in names:
             hit = np.flatnonzero(kinds == kind)
@@ -332,7 +368,7 @@ def _format_rows(block, decimals, out):
 
 
 class StateCsv:
-    """The state CSV (header :data:`STATE_COLUMNS`, rows ``ROW_FORMAT % row``) written in
+    """The state CSV (header :data:`STATE_COLUMNS`, rows ``ROW_FORMAT % row_in_degrees(row)``) written in
     blocks of rows by the compiled formatter (the same bytes as ``%``; ~5x cheaper); None:
     count only. The estimator writes into :attr:`sink` (``Estimator(rows=...)``): call
     :meth:`flush` now and then and :meth:`close` at the end."""
@@ -359,12 +395,13 @@ class StateCsv:
             self.write_values(values.reshape(len(part), len(STATE_COLUMNS)))
 
     def write_values(self, values: np.ndarray) -> None:
-        """Rows given as a float64 block."""
+        """Rows given as a float64 block (the estimator's: SI, ekf/kernels/layout.py ROW); the
+        CSV has the angles in degrees (row_in_degrees), the one edge that converts."""
         self.rows += len(values)
         if self._f is None:
             return
         for k in range(0, len(values), _CSV_BLOCK_ROWS):
-            self._write_block(values[k:k + _CSV_BLOCK_ROWS])
+            self._write_block(row_in_degrees(values[k:k + _CSV_BLOCK_ROWS]))
 
     def _write_block(self, block: np.ndarray) -> None:
         done = 0
@@ -529,6 +566,9 @@ def add_arguments(p) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--strict", action="store_true",
                    help="stop at the first bad capture line (default: count it, skip it, go on)")
+    p.add_argument("--predicted-out", default=None,
+                   help="also write the state the live service publishes (the fused state carried forward to "
+                        "every conversion by the output predictor, tools/predicted_replay.py), same columns")
     p.add_argument("--compass-out", default=None,
                    help="also write the compass calibration this dive learned, as a config overlay "
                         "for the next one (gateway/services/compass_keep.py)")
@@ -555,6 +595,10 @@ def run(args) -> int:
         print(f"kambara replay: bad capture: {e}{kept}", file=sys.stderr)
         return 1
     print(format_summary(s))
+    if args.predicted_out:
+        from tools.predicted_replay import write_predicted
+        n = write_predicted(cfg, args.predicted_out, can_path=args.can, tcm2_path=args.tcm2, mcap_path=args.mcap)
+        print(f"predicted state: {n} rows in {args.predicted_out}")
     if args.summary:
         Path(args.summary).write_text(json.dumps(s, indent=2, default=_plain) + "\n")
     if args.compass_out:
