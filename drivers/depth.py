@@ -4,7 +4,7 @@ Runs compiled in drivers/can_kernel.py (the depth section); this module sets its
 (:func:`kernel_params`) and turns its output rows into samples (:func:`samples`).
 
     p = 5 bar * (V_p * 5.0 / (2 * V_exc) - 0.5) / 4.0        (ICD section 1, gateway.contract.icd)
-    depth_m = p / (rho g) - zero - b_d                      (MODELS.md 3: depth after the surface zero)
+    depth_m = p / (rho g) - zero - b_d                      (docs/models.md section 3: depth after the surface zero)
 
 Decided here (the ICD says only "the surface reading captured at start"):
 - The surface zero is the mean of the first ``sensors.depth.surface_zero_samples`` usable

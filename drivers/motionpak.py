@@ -30,7 +30,7 @@ What the ICD leaves to the driver, decided here:
 - Clipping: an axis is clipped when its channel is at full scale (+/-32767, -32768); status
   bit0 without such a channel marks the whole frame clipped (counted as inconsistent). After
   calibration an output axis is clipped when it depends (through S^-1) on a clipped channel.
-- Calibration (MODELS.md section 3, reading = S true + k T + b): true = S^-1 (reading - k T - b),
+- Calibration (docs/models.md section 3, reading = S true + k T + b): true = S^-1 (reading - k T - b),
   T the MotionPak temperature of the same conversion (else the last one seen).
 - Sample time = earliest receive timestamp of the conversion's frames - ``latency_s``
   (GYRO is sent first, at sample time + latency).
@@ -52,7 +52,7 @@ _CLIP_AXES = tuple(tuple(bool(bits >> i & 1) for i in range(3)) for bits in rang
 
 
 class ImuCalibration:
-    """true = S^-1 (reading - k T - b) per instrument (MODELS.md section 3), as the kernel's
+    """true = S^-1 (reading - k T - b) per instrument (docs/models.md section 3), as the kernel's
     parameters (drivers/can_kernel.py applies it)."""
 
     def __init__(self, cfg: Config, apply: bool = True):

@@ -21,7 +21,7 @@ field is left out, the letters keep their order. Also accepted: the NMEA form of
 - A field left out is None and not valid. ``tilt_valid`` needs both pitch and roll (one of
   them alone is still published), the field needs all three axes.
 - Field to {B}: v_B = R_BC v_C (``rotation_body_from_module``), then the iron calibration
-  inverted (MODELS.md 3, B_m = soft B + hard, in {B}): B = soft^-1 (v_B - hard).
+  inverted (docs/models.md section 3, B_m = soft B + hard, in {B}): B = soft^-1 (v_B - hard).
 - Time: the module samples, then sends; the end-of-line time is the receive time of the
   last byte. ``t_s`` = end-of-line time - the word's own wire time ((len + 2) bytes of 10
   bits at ``sensors.tcm2.baudrate``) - ``sensors.tcm2.module_delay_s``. (A fixed
@@ -86,7 +86,7 @@ class Tcm2Parser:
         words = [self._word(t, x) for t, x in zip(times, texts)]
         raw = [w[2] for w in words if w is not None and w[2] is not None]
         if raw:
-            # Field to {B}: v_B = R_BC v_C, then B = soft^-1 (v_B - hard) (MODELS.md 3).
+            # Field to {B}: v_B = R_BC v_C, then B = soft^-1 (v_B - hard) (docs/models.md section 3).
             v_b = np.matmul(self.R_bc, np.array(raw, dtype=float)[:, :, None])[:, :, 0]
             fields = iter(np.matmul(self.soft_inv, (v_b - self.hard)[:, :, None])[:, :, 0].tolist())
         out = []

@@ -125,7 +125,7 @@ def test_motionpak_matches_truth_to_resolution(zero_error_run):
     lsb_gyro = 5.0 / 32768 / cfg.icd.gyro_v_per_rad_s
     err = np.abs(np.array([s.rate_body_rad_s for s in mp]) - tr[i, 11:14])
     assert err.max() <= 0.5 * lsb_gyro + 2e-6   # half an LSB (0.003 deg/s) + the truth file's rounding
-    # Specific force (MODELS.md 3) from the truth by central differences: limited by the
+    # Specific force (docs/models.md section 3) from the truth by central differences: limited by the
     # differentiation of 100 Hz truth, not by the driver (1 LSB = 1.2 mm/s^2).
     v, w = tr[:, 8:11], tr[:, 11:14]
     dv, dw = np.gradient(v, 0.01, axis=0), np.gradient(w, 0.01, axis=0)
@@ -244,7 +244,7 @@ def truth_calibrated(cfg, d):
 
 def check_residuals(cfg, d, got, lines):
     """With the unit's calibration inverted, what is left against the truth is the configured
-    sensor noise (MODELS.md 3 error model, the simulator's densities): zero mean, its size."""
+    sensor noise (docs/models.md section 3 error model, the simulator's densities): zero mean, its size."""
     truth = captures.read_truth(d / "truth.csv")
     tt = truth["t"]
     mp = [s for s in got[MotionPakSample] if s.valid and not s.partial and not any(s.gyro_clipped)]
@@ -256,7 +256,7 @@ def check_residuals(cfg, d, got, lines):
     # Bias left: the drift (instability 0.2 mrad/s); spread: the white noise.
     assert np.abs(err.mean(axis=0)).max() < 5 * cfg.sensors.motionpak.gyro_bias_instability_rad_s + 4 * sd / math.sqrt(len(err))
     assert 0.85 * sd < err.std(axis=0).min() and err.std(axis=0).max() < 1.2 * sd
-    # Depth: transducer depth (MODELS.md 3) from the interpolated truth; spikes excluded.
+    # Depth: transducer depth (docs/models.md section 3) from the interpolated truth; spikes excluded.
     faults = json.loads((d / "faults.json").read_text())["log"]
     spikes = {e["detail"]["seq"] for e in faults if e["kind"] == "depth_spike"}
     ds = [s for s in got[DepthSample] if s.valid and s.seq not in spikes]
