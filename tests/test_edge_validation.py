@@ -5,14 +5,14 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import threading
 import time
 
 import pytest
 import zenoh
 
 from gateway.services import estimator_service
-from gateway.contract.schema import (DelayedVehicleState, DepthSample, EstimatorHealth, MotionPakSample,
+from estimator_thread import on_service_clock, start_service
+from gateway.contract.schema import (DelayedVehicleState, DepthSample, MotionPakSample,
                                      SchemaError, Tcm2Sample, ThrustSample, VehicleState)
 from gateway.services.validation import Limits, implausible, stale_or_future
 from tools.replay import decode_events
@@ -81,16 +81,8 @@ def test_hostile_samples_are_refused_and_the_state_keeps_flowing(cfg, zenoh_pair
     after it late)."""
     svc_bus, drv_bus, _ = zenoh_pair
     samples = decode_events(cfg, simulate("survey", seed=8, duration_s=6.0).events)
-    # paced at 2x on the service's clock: start half the span in the past (see test_ekf_service)
-    shift = time.time() + 0.5 - samples[0].t_s - 0.5 * (samples[-1].t_s - samples[0].t_s)
-    samples = [dataclasses.replace(s, t_s=s.t_s + shift) for s in samples]
-    states, health = [], []
-    drv_bus.subscribe(VehicleState, states.append)
-    drv_bus.subscribe(EstimatorHealth, health.append)
-    stop = threading.Event()
-    th = threading.Thread(target=estimator_service.run, args=(cfg, svc_bus, stop), daemon=True)
-    th.start()
-    time.sleep(0.5)
+    states, health, stop, th = start_service(cfg, svc_bus, drv_bus)
+    samples = on_service_clock(samples)   # paced at 2x (see test_ekf_service)
     wall0, t0 = time.monotonic(), samples[0].t_s
     thrust = next(s for s in samples if isinstance(s, ThrustSample))
     depth = next(s for s in samples if isinstance(s, DepthSample))

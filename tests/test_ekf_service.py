@@ -3,17 +3,16 @@ in, VehicleState at the IMU rate and EstimatorHealth at 1 Hz out, and late drops
 where Zenoh delivered a sample later than the reorder window allows."""
 from __future__ import annotations
 
-import dataclasses
 import heapq
 import itertools
-import threading
 import time
 
 import numpy as np
 
 from gateway.services import estimator_service
+from estimator_thread import on_service_clock, start_service
 from ekf import sample_loop as sl
-from gateway.contract.schema import DepthSample, EstimatorHealth, MotionPakSample, Tcm2Sample, ThrustSample, VehicleState
+from gateway.contract.schema import DepthSample, MotionPakSample, Tcm2Sample, ThrustSample
 from tools.replay import decode_events
 from tools.sim.run import simulate
 
@@ -59,20 +58,11 @@ def test_service_publishes_state_and_health(cfg, zenoh_pair, monkeypatch):
         handle(self, sample)
     monkeypatch.setattr(estimator_service.EstimatorService, "handle", spy)
     samples = _samples(cfg, 6.0)
-    states, health = [], []
-    drv_bus.subscribe(VehicleState, states.append)
-    drv_bus.subscribe(EstimatorHealth, health.append)
-    stop = threading.Event()
-    th = threading.Thread(target=estimator_service.run, args=(cfg, svc_bus, stop), daemon=True)
-    th.start()
-    time.sleep(0.5)
+    states, health, stop, th = start_service(cfg, svc_bus, drv_bus)
     # Paced at 2x real time: Zenoh keeps order per key, not across keys, so a burst (or a
     # publisher falling behind on a loaded machine and catching up) would mix the sensors by
     # more than the reorder window (live data comes at 1x).
-    # On the service's clock (it refuses sensor times outside a window of it): paced at 2x,
-    # the samples start half their span in the past so that the last is not in the future.
-    shift = time.time() - samples[0].t_s - 0.5 * (samples[-1].t_s - samples[0].t_s)
-    samples = [dataclasses.replace(s, t_s=s.t_s + shift) for s in samples]
+    samples = on_service_clock(samples)
     wall0, t0 = time.monotonic(), samples[0].t_s
     # and one depth reading again 1 s after it was due: late by any reorder window
     stale = next(s for s in samples if isinstance(s, DepthSample) and s.t_s > t0 + 2.0)
