@@ -155,24 +155,24 @@ def test_a_stopped_component_is_caught_as_hung_and_restarted(cfg, hub):
     t = threading.Thread(target=sup.run, args=(stop,))
     t.start()
     stopped = []
-    try:
-        assert _wait(lambda: sum(m.driver == "slow" for _, m in col.health) >= 5, 20)   # 5 s at 1 Hz
-        assert not [e for e in sup.events if e.event == "hung"]
-        pid = sup.health().components["a"]["pid"]
+
+    def stop_and_catch(name: str) -> tuple[int, float, float]:
+        """SIGSTOP the component: (its pid, when it stopped, when the supervisor said hung)."""
+        pid = sup.health().components[name]["pid"]
         os.kill(pid, signal.SIGSTOP)
         stopped.append(pid)
         t_stop = time.monotonic()
-        assert _wait(lambda: any(e.event == "hung" and e.component == "a" for e in sup.events), 5)
-        t_hung = time.monotonic()
+        assert _wait(lambda: any(e.event == "hung" and e.component == name for e in sup.events), 5)
+        return pid, t_stop, time.monotonic()
+
+    try:
+        assert _wait(lambda: sum(m.driver == "slow" for _, m in col.health) >= 5, 20)   # 5 s at 1 Hz
+        assert not [e for e in sup.events if e.event == "hung"]
+        pid, t_stop, t_hung = stop_and_catch("a")
         assert _wait(lambda: any(m.driver == "a" and m.extra["pid"] != pid and t > t_stop
                                  for t, m in col.health), 5)
         t_back = min(t for t, m in col.health if m.driver == "a" and m.extra["pid"] != pid and t > t_stop)
-        slow_pid = sup.health().components["slow"]["pid"]
-        os.kill(slow_pid, signal.SIGSTOP)
-        stopped.append(slow_pid)
-        t_slow = time.monotonic()
-        assert _wait(lambda: any(e.event == "hung" and e.component == "slow" for e in sup.events), 5)
-        t_slow_hung = time.monotonic()
+        _, t_slow, t_slow_hung = stop_and_catch("slow")
     finally:
         stop.set()
         t.join(5)
