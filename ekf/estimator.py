@@ -39,8 +39,8 @@ from ekf.filter import (_DEPTH_ERR, _HEALTH, EW, NBA, NBG, NBM, Innovation, _mas
                         attitude_from_gravity_and_field,
                         tilt_compensated_heading)
 from gateway.contract.config import Config, ConfigError
-from gateway.contract.schema import (DepthSample, EstimatorHealth, MotionPakSample, Tcm2Sample, ThrustSample,
-                            VehicleState)
+from gateway.contract.schema import (DepthSample, EstimatorHealth, MotionPakSample, StateFields, Tcm2Sample,
+                            ThrustSample, VehicleState)
 
 log = logging.getLogger(__name__)
 _HORIZONTAL = slice(lay.NOM_POSITION, lay.NOM_POSITION + 2)   # x, y of r
@@ -104,12 +104,12 @@ class Counts:
 
 
 def state_message(row, sd_rate_body_rad_s: list, mode: str, gyro_bias_rad_s: list,
-                  accel_bias_m_s2: list) -> VehicleState:
-    """A state row (ekf/kernels/layout.py ROW, SI) as a VehicleState, in the message's units
-    (gateway/contract/schema.py: the angles in degrees)."""
+                  accel_bias_m_s2: list, kind: type[StateFields] = VehicleState) -> StateFields:
+    """A state row (ekf/kernels/layout.py ROW, SI) as a ``kind`` message (VehicleState, or
+    DelayedVehicleState), in the message's units (gateway/contract/schema.py: degrees)."""
     deg = lay.row_in_degrees(row)
     col = {f.name: deg[f.slice].tolist() for f in lay.ROW.fields.values()}
-    return VehicleState(
+    return kind(
         t_s=row[lay.ROW_T], position_ned_m=col["position"], quaternion_wxyz=col["quaternion"],
         euler_deg=col["euler"], velocity_body_m_s=col["velocity"], rate_body_rad_s=col["rate"],
         temperature_c=row[lay.ROW_TEMPERATURE], sd_position_m=col["sd_position"], sd_euler_deg=col["sd_euler"],
@@ -535,14 +535,14 @@ class Estimator:
         if self.on_state is not None:
             self.on_state(row)
 
-    def vehicle_state(self) -> VehicleState | None:
-        """The last emitted row as a VehicleState (None before the first)."""
+    def vehicle_state(self, kind: type[StateFields] = VehicleState) -> StateFields | None:
+        """The last emitted row as a ``kind`` message (None before the first)."""
         r = self.row
         if r is None:
             return None
         xn, d = self.ekf.xn, self.ekf.P.diagonal()
         return state_message(r, [math.sqrt(v) for v in d[EW].tolist()], self.mode,
-                             xn[NBG].tolist(), xn[NBA].tolist())
+                             xn[NBG].tolist(), xn[NBA].tolist(), kind)
 
     def sensors_ok(self, t: float) -> dict[str, bool]:
         lost = self.cfg.estimator.sensor_lost_s

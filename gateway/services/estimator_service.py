@@ -61,7 +61,8 @@ from ekf.output_predictor import PredictedStates
 from gateway.contract.config import Config
 from gateway.contract.service_kinds import ParamChange
 from gateway.services.mavlink.params import DEFS, apply_change
-from gateway.contract.schema import DelayedVehicleState, DepthSample, MotionPakSample, Tcm2Sample, ThrustSample
+from gateway.contract.schema import (DelayedVehicleState, DepthSample, MotionPakSample, Tcm2Sample, ThrustSample,
+                                     VehicleState)
 from gateway.services.validation import Limits, Rejections, implausible, stale_or_future
 
 log = logging.getLogger(__name__)
@@ -258,7 +259,9 @@ class EstimatorService:
     def _on_row(self, row) -> None:
         if self._resume_pending and self.est.initialised and self._start():
             return
-        msg = self.est.vehicle_state()
+        # With the predictor, the fused state goes out on its own key; built as that kind at
+        # once (one message a conversion, not a VehicleState and a copy of it).
+        msg = self.est.vehicle_state(DelayedVehicleState if self.predicted is not None else VehicleState)
         if msg is None:
             return
         if not all(math.isfinite(x) for x in row):
@@ -277,8 +280,7 @@ class EstimatorService:
                     self.predicted.fused()
                 else:   # the filter was reset, and the output with it: tell the state's readers
                     self.predicted.predictor.reset()
-                    self._publish(msg)
-            msg = DelayedVehicleState(**vars(msg))
+                    self._publish(VehicleState(**vars(msg)))
         self._publish(msg)
 
     def _predict(self, sample: MotionPakSample) -> None:
