@@ -46,7 +46,7 @@ from collections import deque
 import numpy as np
 
 from ekf.kernels import layout as lay
-from ekf.quat import euler_from_quat, quat_mult, quat_to_rot
+from ekf.quat import euler_from_quat, quat_exp, quat_mult, quat_normalize, quat_to_rot
 
 MAX_GAP_S = 0.1        # a longer gap between conversions: re-align rather than integrate across it
 STEP_RAD = math.radians(5.0)   # fused attitude this far from the output's: a step, taken at once
@@ -62,16 +62,8 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _exp_step(q: np.ndarray, w: np.ndarray, dt: float) -> np.ndarray:
-    """q (x) exp(w dt / 2) [3.2], renormalised."""
-    a = w * dt
-    n = math.sqrt(a @ a)
-    if n < 1e-12:
-        d = np.array([1.0, 0.5 * a[0], 0.5 * a[1], 0.5 * a[2]])
-    else:
-        s = math.sin(0.5 * n) / n
-        d = np.array([math.cos(0.5 * n), s * a[0], s * a[1], s * a[2]])
-    out = quat_mult(q, d)
-    return out / math.sqrt(out @ out)
+    """q (x) exp(w dt / 2) [3.2] (quat_exp takes the rotation vector w dt), renormalised."""
+    return quat_normalize(quat_mult(q, quat_exp(w * dt)))
 
 
 class OutputPredictor:
