@@ -27,6 +27,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.bench_estimator import CONVERGE_S, TARGETS, errors, match, rms  # noqa: E402
+from ekf.kernels.layout import row_from_degrees  # noqa: E402
 from gateway.contract.config import load_config  # noqa: E402
 
 AXES = ("roll", "pitch", "yaw", "x", "y", "z", "u", "v", "w")
@@ -52,7 +53,7 @@ def axis_errors(d: Path, cfg) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "state.csv"
         replay_files(cfg, d / "can.log", d / "tcm2.log", out, progress=False)
-        R = np.loadtxt(out, delimiter=",", skiprows=1)
+        R = row_from_degrees(np.loadtxt(out, delimiter=",", skiprows=1))
     T = np.loadtxt(d / "truth.csv", delimiter=",", skiprows=1)
     t0 = T[0, 0]
     Tm, Rm = match(R, T, t0)

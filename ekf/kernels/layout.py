@@ -286,3 +286,11 @@ def row_in_degrees(values) -> np.ndarray:
     with np.errstate(invalid="ignore"):   # a non-finite yaw stays NaN, as Python's % leaves it
         out[..., ROW_YAW] %= 360.0
     return out
+
+
+def row_from_degrees(values) -> np.ndarray:
+    """The inverse of row_in_degrees: rows read back from the replay's CSV, in SI (yaw stays
+    in 0..2 pi)."""
+    out = np.array(values, dtype=float)
+    out[..., ROW_ANGLE_COLUMNS] /= DEG_PER_RAD
+    return out
