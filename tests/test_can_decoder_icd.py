@@ -667,3 +667,60 @@ def test_a_missing_conversion_is_a_gap_only_past_the_timeout(cfg):
     assert mp(feed(dec, conversion(0.5, 2), flush=False)) == []     # waits behind the missing seq 1
     assert dec.tick(0.75) == [] and "mp_gaps" not in counts(dec)    # found missing at 0.5: 0.25 ago
     assert [x.seq for x in dec.tick(0.7500001)] == [2] and counts(dec)["mp_gaps"] == 1
+
+
+# ------------------------------------------------------------------ table and output room
+
+@pytest.mark.parametrize("op", ["flush", "tick"])
+def test_a_flush_or_tick_after_a_seq_jump_publishes_everything_open(cfg, op):
+    # GYRO frames of seq 0, 1, 2, then of seq 10 (no time passing): the jump opens seq 7..9
+    # as missing (the reorder window; 3..6 are gaps at once), so the flush or tick that
+    # follows finds more open than the decoder's fresh tables hold, and must make room
+    # before it publishes the four partial conversions and counts the seven gaps.
+    dec = CanDecoder(cfg)
+    assert feed(dec, [gyro(T0, s, 10 * s, -s, 3) for s in (0, 1, 2, 10)], flush=False) == []
+    assert counts(dec)["mp_gaps"] == 4
+    out = mp(dec.flush() if op == "flush" else dec.tick(T0 + 1.0))
+    assert [(s.seq, s.partial) for s in out] == [(0, True), (1, True), (2, True), (10, True)]
+    assert [round(s.rate_body_rad_s[0] / RAD_S) for s in out] == [0, 10, 20, 100]
+    assert counts(dec)["mp_gaps"] == 7 and counts(dec)["mp_partial_conversions"] == 4
+
+
+@pytest.mark.parametrize("trigger", ["frame", "tick"])
+def test_one_step_releases_more_conversions_than_the_output_table_holds(cfg, trigger):
+    # Conversion 0 lacks its ACCEL and AUX frames while n complete ones queue behind it; once
+    # its group timeout has passed, the next frame (or a tick) releases all n + 1 in order,
+    # whatever n is against the output table's size (16 rows fresh).
+    timeout = cfg.sensors.motionpak.group_timeout_s
+    for n in range(1, 40):
+        dec = CanDecoder(cfg)
+        queued = [m for k in range(1, n + 1) for m in conversion(T0 + 0.0001 * k, k, g=(k, 2 * k, -k))]
+        assert feed(dec, [gyro(T0, 0, 5, 6, 7)] + queued, flush=False) == []
+        later = T0 + timeout + 0.001
+        out = mp(dec.feed(gyro(later, n + 1, 1, 1, 1)) if trigger == "frame" else dec.tick(later))
+        assert [(s.seq, s.partial) for s in out] == [(0, True)] + [(k, False) for k in range(1, n + 1)], n
+        assert [round(s.rate_body_rad_s[1] / RAD_S) for s in out] == [6] + [2 * k for k in range(1, n + 1)]
+
+
+def test_the_tables_stay_their_size_over_a_long_steady_stream(cfg):
+    # 400 conversions one frame at a time, with a partial one, a reordered one and a lost one
+    # every 50: nothing is ever open for long, so the decoder's conversion table (8 rows), its
+    # output (16) and its event rows (32) never grow (no memory grows with the dive's length).
+    dec = CanDecoder(cfg)
+    msgs = []
+    for k in range(400):
+        c = conversion(T0 + 0.01 * k, k % 256)
+        if k % 50 == 10:
+            c = c[:2]                                            # AUX lost: partial
+        elif k % 50 == 20:
+            c = [msg(m.timestamp + 0.012, m.arbitration_id, bytes(m.data)) for m in c]   # late, within timeout
+        elif k % 50 == 30:
+            c = []                                               # lost: a gap
+        msgs += c
+    msgs.sort(key=lambda m: m.timestamp)
+    out = mp(feed(dec, msgs))
+    assert len(out) == 400 - 8 and [s.seq for s in out] == [k % 256 for k in range(400) if k % 50 != 30]
+    assert counts(dec)["mp_gaps"] == 8 and counts(dec)["mp_partial_conversions"] == 8
+    assert counts(dec)["mp_conversions_reordered"] == 8
+    conv, out_rows, events = dec._B[4], dec._B[8], dec._B[10]
+    assert (conv.shape[0], out_rows.shape[0], events.shape[0]) == (8, 16, 32)

@@ -16,6 +16,7 @@ from ekf.kernels import outputs
 from ekf.kernels import updates as upd
 from ekf.quat import euler_from_quat, quat_exp, quat_mult, quat_to_rot
 from gateway.contract.config import load_config
+from gateway.contract.icd import G
 from geometry import random_geometry
 
 H_FD = 1e-6
@@ -201,3 +202,138 @@ def test_the_yaw_in_degrees_is_the_true_heading_0_to_360(ekf, yaw_deg):
     xn = ekf.xn.copy()
     xn[lay.NOM_QUATERNION:lay.NOM_QUATERNION + 4] = quat_from_euler(0.1, -0.2, math.radians(yaw_deg))
     assert outputs.euler_deg(xn)[2] == pytest.approx(yaw_deg % 360.0, abs=1e-9)
+
+
+def _moving_model_filter(seed):
+    """A filter in model mode at a random moving state of a vehicle whose masses, drag and
+    lever arms are all drawn at random (no two mass-matrix diagonals alike), with random
+    lagged thrust, thrust gains and model errors; dnu/dt and the model Jacobian at it."""
+    from test_models_dynamics import rich_config
+    rng = np.random.default_rng(seed)
+    f = KambaraEKF(rich_config(load_config(), seed=seed))
+    q = rng.normal(size=4)
+    f.initialise(0.0, q / np.linalg.norm(q))
+    f.xn[0:6] = rng.choice([-1.0, 1.0], 6) * rng.uniform(0.1, 0.6, 6)
+    f.xn[lay.NOM_GYRO_BIAS:] = rng.normal(0, 0.02, lay.NOM_SIZE - lay.NOM_GYRO_BIAS)
+    f.force_n[:] = rng.uniform(-30, 40, 5)
+    f.enter_model_mode()
+    f.xn[lay.NOM_ACCEL_ERROR:lay.NOM_ACCEL_ERROR + 3] = rng.normal(0, 0.05, 3)
+    f.xn[lay.NOM_ANGULAR_ERROR:lay.NOM_ANGULAR_ERROR + 3] = rng.normal(0, 0.05, 3)
+    f.nu_dot[:] = _nu_dot_total(f, f.xn)
+    for i in range(5):
+        f._tg_rows[i] = f.model.nu_dot_input_jacobian[:, i] * f.force_n[i]
+    return f
+
+
+def _nu_dot_total(f, x):
+    """dnu/dt of the model mode: the model at thrust F (1 + g), plus [d; d_w]."""
+    g = x[lay.NOM_THRUST_GAIN:lay.NOM_THRUST_GAIN + 5]
+    return (f.model.nu_dot(x[0:6], x[lay.NOM_QUATERNION:lay.NOM_QUATERNION + 4], f.force_n * (1.0 + g))
+            + np.r_[x[lay.NOM_ACCEL_ERROR:lay.NOM_ACCEL_ERROR + 3], x[lay.NOM_ANGULAR_ERROR:lay.NOM_ANGULAR_ERROR + 3]])
+
+
+@pytest.mark.parametrize("seed", [41, 42])
+def test_the_model_error_spread_follows_the_forces_per_axis(seed):
+    """d's sd^2 = floor^2 + (rel |F_i| / M_ii)^2 per linear axis, with |F_i| the thrust, the
+    quadratic drag |u_i| |(D_q nu)_i| and the linear drag |D_lin,i u_i| in magnitude; d_w's
+    likewise from the moments, the buoyancy righting moment |(G_k k)_i| included."""
+    f = _moving_model_filter(seed)
+    m, est = f.model, f.cfg.estimator
+    nu = f.xn[0:6]
+    k = quat_to_rot(f.xn[lay.NOM_QUATERNION:lay.NOM_QUATERNION + 4])[2]     # R^T e_z
+    force = (np.abs(m.B_thr @ f.force_n) + np.abs(np.abs(nu) * (m.D_quad @ nu)) + np.abs(m.D_lin * nu))
+    force[3:] += np.abs(m.G_k[3:] @ k)
+    e = est.model_relative_error * force / np.diag(m.M)
+    assert len(set(np.diag(m.M).round(6))) == 6
+    assert np.allclose(f._sd_d2, est.model_accel_error_sd_m_s2 ** 2 + e[:3] ** 2, rtol=1e-12)
+    assert np.allclose(f._sd_dw2, est.model_angular_accel_error_sd_rad_s2 ** 2 + e[3:] ** 2, rtol=1e-12)
+    assert np.all(e > 0.0)
+
+
+@pytest.mark.parametrize("accel_clipped", [False, True])
+def test_one_kinematic_step_from_a_known_state_adds_q_dt(ekf, accel_clipped):
+    """From P = 0 one kinematic step's covariance is Q dt alone: the constant densities, the
+    gyro noise rotating v (q_gyro |v|^2), b_a's walk with the turn rate ((s_a g)^2 |w|^2),
+    the gyro scale error on theta (s_g^2 |w|^2), 3 q_accel on v when an accelerometer axis
+    clipped; the rate rows are -b_g's plus one sample's gyro noise."""
+    f = KambaraEKF(ekf.cfg)
+    f.initialise(0.0, ekf.xn[lay.NOM_QUATERNION:lay.NOM_QUATERNION + 4].copy())
+    f.xn[:] = ekf.xn
+    f.P = np.zeros((lay.ERR_SIZE, lay.ERR_SIZE))
+    gyro, sf, dt = np.array([0.7, -1.1, 0.4]), np.array([0.4, -0.3, -9.5]), 0.02
+    f.predict_kinematic(dt, gyro, sf, accel_clipped=accel_clipped)
+    w = gyro - ekf.xn[lay.NOM_GYRO_BIAS:lay.NOM_GYRO_BIAS + 3]
+    v = ekf.xn[0:3]
+    mp, est = ekf.cfg.sensors.motionpak, ekf.cfg.estimator
+    scale = est.process_noise_scale
+    q_gyro, q_accel = mp.gyro_noise_density_rad_s_sqrt_hz ** 2 * scale, mp.accel_noise_density_m_s2_sqrt_hz ** 2 * scale
+    q_bg = mp.gyro_bias_random_walk_rad_s2_sqrt_hz ** 2 * scale
+    Q = ekf.par[lay.PAR_NOISE_KINEMATIC_MODE:lay.PAR_NOISE_KINEMATIC_MODE + lay.ERR_SIZE] * dt
+    ev, eth = slice(lay.ERR_VELOCITY, lay.ERR_VELOCITY + 3), slice(lay.ERR_ATTITUDE, lay.ERR_ATTITUDE + 3)
+    eba = slice(lay.ERR_ACCEL_BIAS, lay.ERR_ACCEL_BIAS + 3)
+    assert np.allclose(Q[ev], q_accel * dt, rtol=1e-12) and np.allclose(Q[eth], q_gyro * dt, rtol=1e-12)
+    Q[ev] += q_gyro * (v @ v) * dt + (3.0 * q_accel * dt if accel_clipped else 0.0)
+    Q[eba] += (est.accel_scale_sd * G) ** 2 * (w @ w) * dt
+    Q[eth] += est.gyro_scale_sd ** 2 * (w @ w) * dt
+    P = np.diag(Q)
+    ew, ebg = slice(lay.ERR_RATE, lay.ERR_RATE + 3), slice(lay.ERR_GYRO_BIAS, lay.ERR_GYRO_BIAS + 3)
+    P[ew, ew] = np.eye(3) * (q_bg * dt + q_gyro * mp.rate_hz)
+    P[ew, ebg] = P[ebg, ew] = -np.eye(3) * q_bg * dt
+    assert np.allclose(f.P, P, rtol=1e-12, atol=0.0)
+
+
+@pytest.mark.parametrize("seed", [43, 44])
+def test_inclinometer_rows_are_the_compensated_model_and_its_jacobian(seed):
+    """The acceleration-compensated inclinometer (model mode) of a vehicle with the TCM2 at a
+    random position and mounting: y = z - h - z_tilt wrapped to [-pi, pi), R = tilt sd^2, and
+    H against finite differences of h(x) = [pitch, roll] of R_BC^T f(r_c) with dnu/dt from
+    the model at x (thrust F (1 + g) plus [d; d_w]), over the whole error state."""
+    f = _moving_model_filter(seed)
+    par, xn = f.par, f.xn
+    xn[lay.NOM_TILT_ZERO:lay.NOM_TILT_ZERO + 2] = [0.01, -0.02]
+    r_c, R_bc = f.sensors.r_c, f.sensors.R_BC
+    assert np.all(np.abs(r_c) >= 0.05) and not np.allclose(R_bc, np.eye(3))
+
+    def h(x):
+        q = x[lay.NOM_QUATERNION:lay.NOM_QUATERNION + 4]
+        nd = _nu_dot_total(f, x)
+        v, w = x[0:3], x[3:6]
+        fb = nd[:3] + np.cross(w, v) + np.cross(nd[3:], r_c) + np.cross(w, np.cross(w, r_c)) \
+            - par[lay.PAR_GRAVITY] * quat_to_rot(q)[2]
+        fx, fy, fz = R_bc.T @ fb
+        return np.array([math.atan2(fx, math.hypot(fy, fz)), math.atan2(-fy, -fz)]) \
+            + x[lay.NOM_TILT_ZERO:lay.NOM_TILT_ZERO + 2]
+
+    h0 = h(xn)
+    z = h0 + np.array([0.03, -0.05])
+    z[1] = (z[1] + 2.0 * math.pi) if z[1] < 0.0 else (z[1] - 2.0 * math.pi)   # a whole turn away
+    upd.inclinometer_rows(par, xn, f._carry, f._work, z[0], z[1])
+    H, y, R = _rows(f, 2)
+    assert np.allclose(y, [0.03, -0.05], atol=1e-9)
+    assert np.all(R == math.radians(f.cfg.sensors.tcm2.tilt_noise_deg) ** 2)
+    for k, col in _fd_rows(h, xn, range(lay.ERR_SIZE)).items():
+        assert np.allclose(H[:, k], col, atol=1e-6 * (1 + np.abs(col).max())), k
+    assert H[0, lay.ERR_TILT_ZERO] == H[1, lay.ERR_TILT_ZERO + 1] == 1.0
+
+
+def test_the_health_check_names_the_first_failure(ekf):
+    f = KambaraEKF(ekf.cfg)
+    f.initialise(0.0, ekf.xn[lay.NOM_QUATERNION:lay.NOM_QUATERNION + 4].copy())
+    f.xn[:] = ekf.xn
+    f.P = ekf.P
+    assert f.healthy() == ""
+    q = f.xn[lay.NOM_QUATERNION:lay.NOM_QUATERNION + 4]
+    codes = []
+    for scale in (1.0 + 4e-7, 1.0 - 4e-7, 1.0 + 6e-7, 1.0 - 6e-7):   # |q|^2 off by ~8e-7 and ~1.2e-6
+        xn = f.xn.copy()
+        xn[lay.NOM_QUATERNION:lay.NOM_QUATERNION + 4] = q * scale
+        codes.append(outputs.health(xn, f.P))
+    assert codes == [outputs.HEALTH_OK] * 2 + [outputs.HEALTH_QUATERNION] * 2
+    P = f.P.copy()
+    P[7, 7] = 0.0
+    assert outputs.health(f.xn, P) == outputs.HEALTH_NOT_PD
+    P[3, 30] = math.nan
+    assert outputs.health(f.xn, P) == outputs.HEALTH_COVARIANCE
+    xn = f.xn.copy()
+    xn[lay.NOM_SIZE - 1] = math.inf
+    assert outputs.health(xn, P) == outputs.HEALTH_STATE

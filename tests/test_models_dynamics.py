@@ -9,7 +9,7 @@ import pytest
 
 from gateway.contract.icd import G
 from ekf.dynamics import VehicleModel
-from ekf.quat import quat_exp, quat_mult
+from ekf.quat import quat_conj, quat_exp, quat_mult
 from ekf.state import IQ, IR, IT, IV, IW, NX, make_state
 from geometry import random_geometry
 
@@ -167,6 +167,49 @@ def test_rk4_constant_rate_is_the_quaternion_exponential(cfg):
         np.testing.assert_allclose(y[IW], w, atol=1e-12)
         np.testing.assert_allclose(y[IQ], quat_mult(x[IQ], quat_exp(w * dt)), atol=1e-14)
         x = y
+
+
+def test_rk4_attitude_is_fourth_order_while_the_rate_turns(cfg):
+    """One RK4 step against a tight reference integration of the continuous model (dq/dt =
+    1/2 q (x) [0, w], w from the model's dw/dt) at states whose rate turns within the step
+    (w x dw/dt != 0, no component of nu near zero, where drag's |nu| kinks): the attitude's
+    local error shrinks as dt^5 between 10 and 5 ms. Only the dexp^-1 series to its
+    1/12 theta x (theta x w) term gives that; a term less leaves an O(dt^4) local error."""
+    from scipy.integrate import solve_ivp
+    model = VehicleModel(rich_config(cfg))
+    rng = np.random.default_rng(12)
+    orders = []
+    for _ in range(10):
+        q = rng.normal(size=4)
+        x = make_state(rng.choice([-1, 1], 3) * rng.uniform(0.3, 1.0, 3), rng.choice([-1, 1], 3) * rng.uniform(1.0, 3.0, 3),
+                       rng.normal(0, 5, 3), q / np.linalg.norm(q), 20.0)
+        u = rng.uniform(-30, 40, 5)
+        err = []
+        for dt in (0.01, 0.005):
+            ref = solve_ivp(lambda t, y: model.f(y, u), (0.0, dt), x, method="DOP853", rtol=1e-13, atol=1e-15).y[:, -1]
+            d = quat_mult(quat_conj(ref[IQ] / np.linalg.norm(ref[IQ])), model.step(x, u, dt, "rk4")[IQ])
+            err.append(2.0 * np.linalg.norm(d[1:]))
+        orders.append(np.log2(err[0] / err[1]))
+    assert min(orders) > 4.85, orders
+
+
+def test_rk4_attitude_increment_rate_is_dexp_inverse(cfg):
+    """The RK4 stage's d(theta)/dt for q = q_k (x) exp(theta) is the one along which the
+    attitude turns at the body rate w: q_k exp(theta + e theta_dot) = q_k exp(theta) exp(e w)
+    to first order in e (central differences), up to the series' next term, |theta|^4 |w| / 720."""
+    model = VehicleModel(rich_config(cfg))
+    rng = np.random.default_rng(13)
+    for _ in range(20):
+        x, u = random_states(1, seed=int(rng.integers(1 << 30)))[0]
+        theta = rng.normal(size=3)
+        theta *= rng.uniform(0.05, 0.3) / np.linalg.norm(theta)
+        w = x[IW]
+        _, _, theta_dot = model._stage(x[:6].tolist(), x[IQ].tolist(), theta.tolist(), [0.0] * 6)
+        e = 1e-6
+        dq = quat_mult(quat_conj(quat_exp(theta - e * np.asarray(theta_dot))), quat_exp(theta + e * np.asarray(theta_dot)))
+        rate = 2.0 * dq[1:] / (2 * e)     # the body rate of exp(theta(t)) (the difference spans 2 e)
+        bound = np.linalg.norm(theta) ** 4 * np.linalg.norm(w) / 720 * 2 + 1e-8
+        assert np.linalg.norm(rate - w) < bound, (np.linalg.norm(rate - w), bound)
 
 
 def test_unknown_method_is_a_clear_error(cfg):
