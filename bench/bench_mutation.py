@@ -7,8 +7,8 @@ code changes (mutants) the selected tests notice.
 
 Per group: its source files, and the test files that should kill its mutants (the ICD-derived
 decoder tests, the model tests, the kernel tests). Each mutant is one cosmic-ray mutation of
-one source file; the group's tests run on it (``pytest -x``, fail fast, in a fork of a worker
-that has the third-party modules imported) and
+one source file; tests run on it (``pytest -x``, fail fast, in a fork of a worker that has
+the third-party modules imported) and
 
 - killed: a test failed; timeout: the tests ran past the limit (4 x the clean run, at least
   60 s); both count as killed;
@@ -17,6 +17,13 @@ that has the third-party modules imported) and
 - incompetent: the mutant could not be run (cosmic-ray's own error).
 
 kill rate = (killed + timeout) / (mutants - equivalent - incompetent); the target is 0.90.
+
+Which tests: the clean run is under coverage (bench/mutation_coverage.py), which records the
+tests that execute each statement. A mutant first runs only the tests that execute its
+statement, the files whose selected tests are quickest first; one that survives them runs
+the whole group's tests again, so that only the full set decides a survivor (a test can
+depend on a line another test's fixture ran). A statement executed at import, or by no
+test, runs the whole set at once.
 
 The numba kernels run as Python (NUMBA_DISABLE_JIT=1): a compile per mutant would take
 minutes, and numba's decorators are then the identity, so removing one is not a mutant.
@@ -41,12 +48,14 @@ Results stay in ``<run dir>/<group>.sqlite`` (a cosmic-ray session: ``cr-report`
 from __future__ import annotations
 
 import argparse
+import ast
 import concurrent.futures as cf
 import contextlib
 import dataclasses
 import glob
 import hashlib
 import importlib
+import json
 import multiprocessing
 import os
 import random
@@ -214,8 +223,9 @@ def _pytest_forked(args: list[str], timeout: float) -> int | None:
         time.sleep(0.02)
 
 
-def _work(job_id: str, mutations, args: list[str], timeout: float):
-    """Apply the mutation (cosmic-ray), run the tests, put the source back."""
+def _work(job_id: str, mutations, selected: list[str], args: list[str], timeout: float):
+    """Apply the mutation (cosmic-ray), run the selected tests, and the whole set if the mutant
+    survives those (or when none is selected); put the source back."""
     from cosmic_ray.mutating import _make_diff, use_mutation
     from cosmic_ray.plugins import get_operator
     from cosmic_ray.work_item import TestOutcome, WorkerOutcome, WorkResult
@@ -229,7 +239,9 @@ def _work(job_id: str, mutations, args: list[str], timeout: float):
                 if after is None:
                     return job_id, WorkResult(worker_outcome=WorkerOutcome.NO_TEST), time.monotonic() - t
                 diff += _make_diff(before, after, m.module_path)
-            code = _pytest_forked(args, timeout)
+            code = _pytest_forked(selected or args, timeout)
+            if selected and code in (0, 4, 5):   # survived the selection (or pytest found no such test)
+                code = _pytest_forked(args, timeout)
         result = WorkResult(worker_outcome=WorkerOutcome.NORMAL, diff="\n".join(diff),
                             test_outcome=TestOutcome.SURVIVED if code == 0 else TestOutcome.KILLED,
                             output="timeout" if code is None else f"pytest exit {code}")
@@ -257,6 +269,40 @@ def _skip_reason(mutation, group: Group, lines: dict[str, list[str]]) -> str | N
     return None
 
 
+class TestSelection:
+    """The tests that execute each statement of the sources, from the clean run's coverage
+    (bench/mutation_coverage.py), as pytest arguments for a mutant."""
+
+    def __init__(self, coverage_json: dict, tree: Path, sources: list[str]):
+        self.lines = coverage_json["lines"]
+        self.rank = {node: i for i, node in enumerate(coverage_json["order"])}
+        self.seconds = coverage_json["seconds"]
+        self.first_line = {s: _statement_first_lines((tree / s).read_text()) for s in sources}
+
+    def tests_for(self, path: str, line: int) -> list[str]:
+        """The node ids that run ``line``'s statement in ``path``, grouped by test file, the
+        quickest file first (each in its run order); [] for all (import time, or none)."""
+        contexts = self.lines.get(path, {}).get(str(self.first_line[path].get(line, line)), [])
+        if not contexts or "" in contexts:
+            return []
+        files: dict[str, list[str]] = {}
+        for node in sorted((c for c in contexts if c in self.rank), key=self.rank.get):
+            files.setdefault(node.split("::")[0], []).append(node)
+        ordered = sorted(files.values(), key=lambda nodes: sum(self.seconds[n] for n in nodes))
+        return [node for nodes in ordered for node in nodes]
+
+
+def _statement_first_lines(source: str) -> dict[int, int]:
+    """Each line of a statement -> the statement's first line (the one coverage records),
+    the innermost statement's for a line of a compound one."""
+    out = {}
+    for node in ast.walk(ast.parse(source)):   # breadth first: inner statements overwrite
+        if isinstance(node, ast.stmt):
+            for line in range(node.lineno, (node.end_lineno or node.lineno) + 1):
+                out[line] = node.lineno
+    return out
+
+
 def run_group(name: str, group: Group, run_dir: Path, jobs: int, sample: int | None, seed: int, resume: bool,
               rerun_survivors: bool = False, minutes: float | None = None) -> dict:
     from cosmic_ray.commands.init import init
@@ -272,15 +318,19 @@ def run_group(name: str, group: Group, run_dir: Path, jobs: int, sample: int | N
         _copy_tree(tree)
     cache = run_dir / "numba-cache"
     tests = [t for t in group.tests if (trees[0] / t.split("::")[0]).exists()]
-    args = ["-x", "-q", "-p", "no:cacheprovider", "--timeout", "600", *tests]
-    # The clean run: the tests must pass on the unmutated tree, as Python.
+    base = ["-x", "-q", "-p", "no:cacheprovider", "--timeout", "600"]
+    args = base + tests
+    # The clean run: the tests must pass on the unmutated tree, as Python (under coverage:
+    # the tests of each statement).
     t0 = time.monotonic()
-    clean = subprocess.run([sys.executable, "-m", "pytest", *args], cwd=trees[0], env=_test_env(trees[0], cache),
-                           capture_output=True, text=True)
+    cover = run_dir / f"{name}.coverage.json"
+    clean = subprocess.run([sys.executable, str(REPO / "bench" / "mutation_coverage.py"), str(cover), *sources, "--",
+                            *args], cwd=trees[0], env=_test_env(trees[0], cache), capture_output=True, text=True)
     clean_s = time.monotonic() - t0
     if clean.returncode != 0:
-        raise SystemExit(f"{name}: the tests fail on the unmutated tree:\n{clean.stdout[-4000:]}")
+        raise SystemExit(f"{name}: the tests fail on the unmutated tree:\n{clean.stdout[-4000:]}{clean.stderr[-2000:]}")
     timeout = max(60.0, 4.0 * clean_s)
+    selection = TestSelection(json.loads(cover.read_text()), trees[0], sources)
     print(f"{name}: {', '.join(sources)}; tests {' '.join(tests)}; clean run {clean_s:.1f} s, "
           f"timeout {timeout:.0f} s", flush=True)
 
@@ -319,7 +369,11 @@ def run_group(name: str, group: Group, run_dir: Path, jobs: int, sample: int | N
             queue.put(str(tree))
         done, t_start = 0, time.monotonic()
         with cf.ProcessPoolExecutor(jobs, initializer=_worker_init, initargs=(queue, str(cache))) as pool:
-            futures = [pool.submit(_work, it.job_id, it.mutations, args, timeout) for it in pending]
+            futures = []
+            for it in pending:
+                m = it.mutations[0]
+                picked = selection.tests_for(str(m.module_path), m.start_pos[0])
+                futures.append(pool.submit(_work, it.job_id, it.mutations, picked and base + picked, args, timeout))
             for fut in cf.as_completed(futures):
                 job_id, result, _dt = fut.result()
                 db.set_result(job_id, result)
@@ -336,40 +390,58 @@ def run_group(name: str, group: Group, run_dir: Path, jobs: int, sample: int | N
 
 
 def summarise(name: str, db, lines: dict[str, list[str]]) -> dict:
+    """The group's counts (and each source file's), its kill rate and its survivors, printed."""
     from cosmic_ray.work_item import TestOutcome, WorkerOutcome
 
     equivalent = load_equivalent()
-    n = dict(mutants=0, killed=0, timeout=0, survived=0, equivalent=0, incompetent=0)
+    keys = ("mutants", "killed", "timeout", "survived", "equivalent", "incompetent", "not_run")
+    n = dict.fromkeys(keys, 0)
+    per_file: dict[str, dict] = {}
     survivors = []
+
+    def count(path: str, outcome: str) -> None:
+        f = per_file.setdefault(path, dict.fromkeys(keys, 0))
+        for d in (n, f):
+            d[outcome] += 1
+            if outcome != "not_run":
+                d["mutants"] += 1
+
     for item, result in db.completed_work_items:
         if result.worker_outcome in (WorkerOutcome.SKIPPED, WorkerOutcome.NO_TEST):
             continue
-        n["mutants"] += 1
+        m = item.mutations[0]
+        path, line = str(m.module_path), m.start_pos[0]
         if result.test_outcome == TestOutcome.INCOMPETENT or result.worker_outcome != WorkerOutcome.NORMAL:
-            n["incompetent"] += 1
+            count(path, "incompetent")
         elif result.test_outcome == TestOutcome.KILLED:
-            n["timeout" if result.output == "timeout" else "killed"] += 1
+            count(path, "timeout" if result.output == "timeout" else "killed")
         else:
-            m = item.mutations[0]
-            path, line = str(m.module_path), m.start_pos[0]
             original = lines[path][line - 1].strip() if path in lines else ""
             mutated = next((d[1:].strip() for d in (result.diff or "").splitlines()
                             if d.startswith("+") and not d.startswith("+++")), "")
             key = (path, m.operator_name, original)
             if key + (mutated,) in equivalent or key in equivalent:
-                n["equivalent"] += 1
+                count(path, "equivalent")
             else:
-                n["survived"] += 1
+                count(path, "survived")
                 survivors.append((path, line, m.operator_name, original, mutated))
-    n["not_run"] = db.num_work_items - db.num_results
-    counted = n["mutants"] - n["equivalent"] - n["incompetent"]
-    n["kill_rate"] = (n["killed"] + n["timeout"]) / counted if counted else float("nan")
+    for item in db.pending_work_items:
+        count(str(item.mutations[0].module_path), "not_run")
+    for d in (n, *per_file.values()):
+        counted = d["mutants"] - d["equivalent"] - d["incompetent"]
+        d["kill_rate"] = (d["killed"] + d["timeout"]) / counted if counted else float("nan")
     print(f"\n{name}: mutants {n['mutants']}, killed {n['killed']}, timeout {n['timeout']}, "
           f"survived {n['survived']} (+{n['equivalent']} judged equivalent), incompetent {n['incompetent']}; "
           f"kill rate {n['kill_rate']:.3f} (target {TARGET:.2f})"
           + (f"; {n['not_run']} not run: the rate is a random sample's" if n["not_run"] else ""))
+    print(f"  {'file':34s}{'mutants':>8s}{'killed':>8s}{'timeout':>8s}{'survived':>9s}{'equiv':>6s}{'not run':>8s}"
+          f"{'kill rate':>10s}")
+    for path, f in sorted(per_file.items()):
+        print(f"  {path:34s}{f['mutants']:8d}{f['killed']:8d}{f['timeout']:8d}{f['survived']:9d}{f['equivalent']:6d}"
+              f"{f['not_run']:8d}{f['kill_rate']:10.3f}")
     for path, line, op, original, mutated in sorted(survivors):
         print(f"  {path}:{line}  {op.removeprefix('core/')}:  {original}  ->  {mutated}")
+    n["files"] = per_file
     return n
 
 
