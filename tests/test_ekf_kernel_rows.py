@@ -330,9 +330,9 @@ def test_the_health_check_names_the_first_failure(ekf):
         codes.append(outputs.health(xn, f.P))
     assert codes == [outputs.HEALTH_OK] * 2 + [outputs.HEALTH_QUATERNION] * 2
     P = f.P.copy()
-    P[7, 7] = 0.0
+    P[lay.ERR_POSITION + 1, lay.ERR_POSITION + 1] = 0.0
     assert outputs.health(f.xn, P) == outputs.HEALTH_NOT_PD
-    P[3, 30] = math.nan
+    P[lay.ERR_RATE, lay.ERR_THRUST_GAIN] = math.nan
     assert outputs.health(f.xn, P) == outputs.HEALTH_COVARIANCE
     xn = f.xn.copy()
     xn[lay.NOM_SIZE - 1] = math.inf
