@@ -11,10 +11,11 @@ import numpy as np
 import pytest
 
 from ekf.filter import KambaraEKF
+from ekf.kernels import censored_depth as depth_gauge
 from ekf.kernels import layout as lay
 from ekf.kernels import outputs
 from ekf.kernels import updates as upd
-from ekf.quat import euler_from_quat, quat_exp, quat_mult, quat_to_rot
+from ekf.quat import euler_from_quat, quat_exp, quat_mult, quat_to_rot, skew
 from gateway.contract.config import load_config
 from gateway.contract.icd import G
 from geometry import random_geometry
@@ -205,16 +206,20 @@ def test_the_yaw_in_degrees_is_the_true_heading_0_to_360(ekf, yaw_deg):
 
 
 def _moving_model_filter(seed):
-    """A filter in model mode at a random moving state of a vehicle whose masses, drag and
-    lever arms are all drawn at random (no two mass-matrix diagonals alike), with random
-    lagged thrust, thrust gains and model errors; dnu/dt and the model Jacobian at it."""
+    """A filter in model mode at a random moving state (position included) of a vehicle whose
+    masses, drag and lever arms are all drawn at random (no two mass-matrix diagonals alike),
+    with random lagged thrust, thrust gains and model errors and a random (SPD) covariance;
+    dnu/dt and the model Jacobian at it."""
     from test_models_dynamics import rich_config
     rng = np.random.default_rng(seed)
     f = KambaraEKF(rich_config(load_config(), seed=seed))
     q = rng.normal(size=4)
     f.initialise(0.0, q / np.linalg.norm(q))
     f.xn[0:6] = rng.choice([-1.0, 1.0], 6) * rng.uniform(0.1, 0.6, 6)
+    f.xn[lay.NOM_POSITION:lay.NOM_POSITION + 3] = rng.normal(0, 20.0, 3)
     f.xn[lay.NOM_GYRO_BIAS:] = rng.normal(0, 0.02, lay.NOM_SIZE - lay.NOM_GYRO_BIAS)
+    a = rng.normal(size=(lay.ERR_SIZE, lay.ERR_SIZE))
+    f.P = 0.5 * (a @ a.T + (a @ a.T).T) * 1e-3 + np.eye(lay.ERR_SIZE) * 1e-4
     f.force_n[:] = rng.uniform(-30, 40, 5)
     f.enter_model_mode()
     f.xn[lay.NOM_ACCEL_ERROR:lay.NOM_ACCEL_ERROR + 3] = rng.normal(0, 0.05, 3)
@@ -337,3 +342,175 @@ def test_the_health_check_names_the_first_failure(ekf):
     xn = f.xn.copy()
     xn[lay.NOM_SIZE - 1] = math.inf
     assert outputs.health(xn, P) == outputs.HEALTH_STATE
+
+
+def test_a_model_step_decays_d_and_d_w_and_keeps_the_rest():
+    """nu += dt dnu/dt (the model at the lagged thrust F (1 + g), plus [d; d_w]), r += dt R v,
+    q <- q (x) exp(w dt), d and d_w decay by exp(-dt / tau); every other state stays."""
+    f = _moving_model_filter(45)
+    x0, f0 = f.xn.copy(), f.force_n.copy()
+    cmd, dt = np.array([12.0, -8.0, 3.0, 5.0, -2.0]), 0.02
+    f.predict_model(dt, cmd)
+    f1 = f0 + (1.0 - math.exp(-dt / f.cfg.thrusters.time_constant_s)) * (cmd - f0)
+    assert np.allclose(f.force_n, f1, rtol=1e-12)
+    x = x0.copy()
+    f.force_n[:] = f1
+    x[0:6] += dt * _nu_dot_total(f, x0)
+    x[6:9] += dt * quat_to_rot(x0[9:13]) @ x0[0:3]
+    qn = quat_mult(x0[9:13], quat_exp(x0[3:6] * dt))
+    x[9:13] = qn if qn[0] >= 0 else -qn
+    est = f.cfg.estimator
+    x[lay.NOM_ACCEL_ERROR:lay.NOM_ACCEL_ERROR + 3] *= math.exp(-dt / est.model_accel_error_tau_s)
+    x[lay.NOM_ANGULAR_ERROR:lay.NOM_ANGULAR_ERROR + 3] *= math.exp(-dt / est.model_angular_accel_error_tau_s)
+    assert np.allclose(f.xn[:13], x[:13], rtol=1e-12, atol=1e-14)
+    assert np.array_equal(f.xn[13:lay.NOM_ACCEL_ERROR], x0[13:lay.NOM_ACCEL_ERROR])
+    assert np.allclose(f.xn[lay.NOM_ACCEL_ERROR:], x[lay.NOM_ACCEL_ERROR:], rtol=1e-15, atol=0.0)
+
+
+def test_the_kinematic_step_after_model_steps_is_its_error_dynamics():
+    """After a model-mode stint (whose F decays d and d_w), one kinematic step: F = I + A dt
+    in its rows of v, r and theta with
+
+        d(dv)/dt = -S(w) dv + g S(k) dth - S(v) db_g - db_a,
+        d(dr)/dt = R dv - R S(v) dth,   d(dth)/dt = -S(w) dth - db_g,
+
+    d and d_w held (F = 1), and P = F P0 F^T + Q dt with the rate rows then -b_g's plus one
+    sample's gyro noise."""
+    f = _moving_model_filter(46)
+    f.predict_model(0.01, [5.0, 5.0, 0.0, 0.0, 1.0])
+    f.enter_kinematic_mode()
+    x0, P0 = f.xn.copy(), f.P.copy()
+    gyro, sf, dt = np.array([0.6, -0.9, 0.5]), np.array([0.3, -0.4, -9.6]), 0.01
+    f.predict_kinematic(f.t + dt, gyro, sf)
+    w, v = gyro - x0[lay.NOM_GYRO_BIAS:lay.NOM_GYRO_BIAS + 3], x0[0:3]
+    R = quat_to_rot(x0[lay.NOM_QUATERNION:lay.NOM_QUATERNION + 4])
+    ev, ew, er, eth = (slice(o, o + 3) for o in (lay.ERR_VELOCITY, lay.ERR_RATE, lay.ERR_POSITION, lay.ERR_ATTITUDE))
+    ebg, eba = slice(lay.ERR_GYRO_BIAS, lay.ERR_GYRO_BIAS + 3), slice(lay.ERR_ACCEL_BIAS, lay.ERR_ACCEL_BIAS + 3)
+    A = np.zeros((lay.ERR_SIZE, lay.ERR_SIZE))
+    A[ev, ev], A[ev, eth], A[ev, ebg], A[ev, eba] = -skew(w), G * skew(R[2]), -skew(v), -np.eye(3)
+    A[er, ev], A[er, eth] = R, -R @ skew(v)
+    A[eth, eth], A[eth, ebg] = -skew(w), -np.eye(3)
+    F = np.eye(lay.ERR_SIZE) + A * dt
+    rows = [*range(0, 3), *range(6, 12)]
+    assert np.allclose(f.F[rows], F[rows], rtol=1e-12, atol=1e-15)
+    assert np.array_equal(np.diag(f.F)[lay.ERR_DYNAMIC:], np.ones(lay.ERR_SIZE - lay.ERR_DYNAMIC))
+    F[ew] = f.F[ew]                      # the rate rows: replaced below
+    est, mp = f.cfg.estimator, f.cfg.sensors.motionpak
+    Q = f.par[lay.PAR_NOISE_KINEMATIC_MODE:lay.PAR_NOISE_KINEMATIC_MODE + lay.ERR_SIZE] * dt
+    Q[ev] += f.q_gyro * (v @ v) * dt
+    Q[eba] += (est.accel_scale_sd * G) ** 2 * (w @ w) * dt
+    Q[eth] += est.gyro_scale_sd ** 2 * (w @ w) * dt
+    P = F @ P0 @ F.T + np.diag(Q)
+    P[ew, :], P[:, ew] = -P[ebg, :], -P[:, ebg]
+    P[ew, ew] = P[ebg, ebg] + np.eye(3) * f.q_gyro * mp.rate_hz
+    assert np.allclose(f.P, P, rtol=1e-11, atol=1e-15)
+
+
+@pytest.mark.parametrize("model_mode", [False, True])
+def test_zero_rate_rows_are_the_bias_and_in_model_mode_the_rate(ekf, model_mode):
+    """At rest w_m = b_g (kinematic mode) or w + b_g (model mode, w a state): H has a 1 at
+    each b_g (and w), y = m - h, R = sd^2."""
+    m, sd = np.array([0.011, -0.023, 0.007]), 0.004
+    w = ekf._work.copy()
+    upd.zero_rate_rows(ekf.xn, w, model_mode, *m, sd)
+    H = w[lay.WORK_H:lay.WORK_H + 3 * lay.ERR_SIZE].reshape(3, lay.ERR_SIZE)
+    expect = np.zeros((3, lay.ERR_SIZE))
+    expect[:, lay.ERR_GYRO_BIAS:lay.ERR_GYRO_BIAS + 3] = np.eye(3)
+    h = ekf.xn[lay.NOM_GYRO_BIAS:lay.NOM_GYRO_BIAS + 3].copy()
+    if model_mode:
+        expect[:, lay.ERR_RATE:lay.ERR_RATE + 3] = np.eye(3)
+        h += ekf.xn[lay.NOM_RATE:lay.NOM_RATE + 3]
+    assert np.array_equal(H, expect)
+    assert np.allclose(w[lay.WORK_Y:lay.WORK_Y + 3], m - h, rtol=1e-14, atol=0.0)
+    assert np.all(w[lay.WORK_R:lay.WORK_R + 3] == sd * sd)
+
+
+def test_the_temperature_update_is_the_scalar_kalman_update(ekf):
+    """H = e_T: k = p / (p + r), T += k (z - T), P's T row and column scaled by 1 - k, and
+    P_TT = p r / (p + r)."""
+    f = KambaraEKF(ekf.cfg)
+    f.initialise(0.0, ekf.xn[lay.NOM_QUATERNION:lay.NOM_QUATERNION + 4].copy())
+    f.xn[:], f.P = ekf.xn, ekf.P
+    x0, P0 = f.xn.copy(), f.P.copy()
+    z = x0[lay.NOM_TEMPERATURE] + 0.4
+    f.update_temperature(z)
+    H = np.zeros((1, lay.ERR_SIZE))
+    H[0, lay.ERR_TEMPERATURE] = 1.0
+    r = ekf.cfg.sensors.motionpak.temperature_noise_c ** 2
+    K = P0 @ H.T / (H @ P0 @ H.T + r)
+    assert f.xn[lay.NOM_TEMPERATURE] == pytest.approx(x0[lay.NOM_TEMPERATURE] + K[lay.ERR_TEMPERATURE, 0] * 0.4, rel=1e-14)
+    rest = [k for k in range(lay.NOM_SIZE) if k != lay.NOM_TEMPERATURE]
+    assert np.array_equal(f.xn[rest], x0[rest])
+    # the T row and column as the textbook's (I - K H) P, whose other entries the scalar form leaves
+    P = P0 - K @ H @ P0
+    T = lay.ERR_TEMPERATURE
+    assert np.allclose(f.P[T], P[T], rtol=1e-12, atol=1e-18) and np.allclose(f.P[:, T], P[T], rtol=1e-12, atol=1e-18)
+    others = [k for k in range(lay.ERR_SIZE) if k != T]
+    assert np.array_equal(f.P[np.ix_(others, others)], P0[np.ix_(others, others)])
+
+
+def _textbook(f, H, y, Rd):
+    """The dense Kalman update of f's state by rows H, y, R: (x, P, nis)."""
+    P0 = f.P
+    S = H @ P0 @ H.T + np.diag(Rd)
+    K = P0 @ H.T @ np.linalg.inv(S)
+    x = f.xn.copy()
+    upd.inject(x, K @ y)
+    return x, P0 - K @ S @ K.T, float(y @ np.linalg.solve(S, y))
+
+
+def test_each_update_entry_fuses_its_own_rows_one_after_another():
+    """Depth, magnetometer, inclinometer, zero-rate and velocity updates through the compiled
+    entry, one after another on one filter: each fuses exactly its model's rows (as the rows
+    functions give them) as the dense textbook update of the state it found."""
+    f = _moving_model_filter(47)
+    par = f.par
+
+    def rows_of(fill, m, offset):
+        w = f._work.copy()
+        fill(w, np.zeros(m))
+        z = -w[lay.WORK_Y:lay.WORK_Y + m] + offset      # a reading near the prediction
+        w = f._work.copy()
+        fill(w, z)
+        return z, (w[lay.WORK_H:lay.WORK_H + m * lay.ERR_SIZE].reshape(m, lay.ERR_SIZE).copy(),
+                   w[lay.WORK_Y:lay.WORK_Y + m].copy(), w[lay.WORK_R:lay.WORK_R + m].copy())
+
+    cases = [
+        (lambda w, z: upd.depth_rows(par, f.xn, w, z[0]), 1, [0.01], lambda z: f.update_depth(z[0])),
+        (lambda w, z: upd.magnetometer_rows(par, f.xn, w, *z), 3, [0.4, -0.3, 0.2],
+         lambda z: f.update_magnetometer(z)),
+        (lambda w, z: upd.inclinometer_rows(par, f.xn, f._carry, w, *z), 2, [0.003, -0.002],
+         lambda z: f.update_inclinometer(*z)),
+        (lambda w, z: upd.zero_rate_rows(f.xn, w, True, *z, 0.01), 3, [0.01, -0.005, 0.002],
+         lambda z: f.update_zero_rate(z, 0.01)),
+        (lambda w, z: upd.velocity_rows(f.xn, w, *z, 0.05), 3, [0.02, -0.01, 0.03],
+         lambda z: f.update_velocity("v", z, 0.05)),
+    ]
+    for fill, m, offset, update in cases:
+        z, (H, y, Rd) = rows_of(fill, m, np.array(offset))
+        x, P, nis = _textbook(f, H, y, Rd)
+        inn = update(z)
+        assert inn.accepted and f._carry[lay.CARRY_LAST_ROWS] == m
+        assert inn.nis == pytest.approx(nis, rel=1e-9)
+        assert np.allclose(f.P, P, rtol=1e-9, atol=1e-15)
+        assert np.allclose(f.xn, x, rtol=1e-9, atol=1e-13)
+
+
+def test_a_surface_reading_while_predicted_well_above_it_is_almost_no_update(ekf):
+    """The gauge reads 0 while the state puts it 6 sd above the surface: out of the water it
+    would read 0 however high, so the posterior is the prior cut at the surface, the prior to
+    s lambda(6) ~ 6e-9 s (gauge_posterior); the pseudo-measurement shrinks the depth's
+    variance by the 0.1 % floor only, and the state stays."""
+    f = KambaraEKF(ekf.cfg)
+    f.initialise(0.0, ekf.xn[lay.NOM_QUATERNION:lay.NOM_QUATERNION + 4].copy())
+    f.xn[:], f.P = ekf.xn, ekf.P
+    mu, s2, _ = depth_gauge.depth_prediction(f.par, f.xn, f.P, f._work.copy(), 0.0)
+    f.xn[lay.NOM_POSITION + 2] += -6.0 * math.sqrt(s2) - mu
+    x0 = f.xn.copy()
+    f.update_depth_at_surface(0.0)
+    H = f._work[lay.WORK_H:lay.WORK_H + lay.ERR_SIZE]
+    assert H @ f.P @ H == pytest.approx(0.999 * s2, rel=1e-9)
+    q0, q1 = x0[lay.NOM_QUATERNION:lay.NOM_QUATERNION + 4], f.xn[lay.NOM_QUATERNION:lay.NOM_QUATERNION + 4]
+    assert np.allclose(q1, q0 if q0[0] >= 0 else -q0, rtol=0.0, atol=1e-7)     # (q and -q: one attitude)
+    rest = [k for k in range(lay.NOM_SIZE) if not lay.NOM_QUATERNION <= k < lay.NOM_QUATERNION + 4]
+    assert np.allclose(f.xn[rest], x0[rest], rtol=0.0, atol=1e-7)
