@@ -137,7 +137,8 @@ def group_sources(group: Group, root: Path = REPO) -> list[str]:
 def load_equivalent(path: Path = EQUIVALENT_FILE) -> dict[tuple[str, ...], str]:
     """(file, operator, source line[, mutated line]) -> reason, from the equivalence list:
     ``file | operator | source line | [mutated line |] reason`` a line (stripped), # comments.
-    Without the mutated line an entry covers every mutant of that operator on that line."""
+    Without the mutated line an entry covers every mutant of that operator on that line; the
+    file as ``path:function`` covers that function's lines only (a line repeated elsewhere)."""
     out = {}
     if not path.exists():
         return out
@@ -419,8 +420,8 @@ def summarise(name: str, db, lines: dict[str, list[str]]) -> dict:
             original = lines[path][line - 1].strip() if path in lines else ""
             mutated = next((d[1:].strip() for d in (result.diff or "").splitlines()
                             if d.startswith("+") and not d.startswith("+++")), "")
-            key = (path, m.operator_name, original)
-            if key + (mutated,) in equivalent or key in equivalent:
+            keys = [(p, m.operator_name, original) for p in (path, f"{path}:{m.definition_name}")]
+            if any(k + (mutated,) in equivalent or k in equivalent for k in keys):
                 count(path, "equivalent")
             else:
                 count(path, "survived")

@@ -375,15 +375,18 @@ def test_the_kinematic_step_after_model_steps_is_its_error_dynamics():
         d(dr)/dt = R dv - R S(v) dth,   d(dth)/dt = -S(w) dth - db_g,
 
     d and d_w held (F = 1), and P = F P0 F^T + Q dt with the rate rows then -b_g's plus one
-    sample's gyro noise."""
+    sample's gyro noise; dv/dt kept as the carried dnu/dt, the lagged thrust untouched."""
     f = _moving_model_filter(46)
     f.predict_model(0.01, [5.0, 5.0, 0.0, 0.0, 1.0])
     f.enter_kinematic_mode()
-    x0, P0 = f.xn.copy(), f.P.copy()
+    x0, P0, force = f.xn.copy(), f.P.copy(), f.force_n.copy()
     gyro, sf, dt = np.array([0.6, -0.9, 0.5]), np.array([0.3, -0.4, -9.6]), 0.01
     f.predict_kinematic(f.t + dt, gyro, sf)
     w, v = gyro - x0[lay.NOM_GYRO_BIAS:lay.NOM_GYRO_BIAS + 3], x0[0:3]
     R = quat_to_rot(x0[lay.NOM_QUATERNION:lay.NOM_QUATERNION + 4])
+    ra = f.sensors.r_a
+    a = sf - x0[lay.NOM_ACCEL_BIAS:lay.NOM_ACCEL_BIAS + 3] - np.cross(w, np.cross(w, ra)) + G * R[2] - np.cross(w, v)
+    assert np.allclose(f.nu_dot[:3], a, rtol=1e-12) and np.array_equal(f.force_n, force)
     ev, ew, er, eth = (slice(o, o + 3) for o in (lay.ERR_VELOCITY, lay.ERR_RATE, lay.ERR_POSITION, lay.ERR_ATTITUDE))
     ebg, eba = slice(lay.ERR_GYRO_BIAS, lay.ERR_GYRO_BIAS + 3), slice(lay.ERR_ACCEL_BIAS, lay.ERR_ACCEL_BIAS + 3)
     A = np.zeros((lay.ERR_SIZE, lay.ERR_SIZE))
@@ -514,3 +517,29 @@ def test_a_surface_reading_while_predicted_well_above_it_is_almost_no_update(ekf
     assert np.allclose(q1, q0 if q0[0] >= 0 else -q0, rtol=0.0, atol=1e-7)     # (q and -q: one attitude)
     rest = [k for k in range(lay.NOM_SIZE) if not lay.NOM_QUATERNION <= k < lay.NOM_QUATERNION + 4]
     assert np.allclose(f.xn[rest], x0[rest], rtol=0.0, atol=1e-7)
+
+
+def test_a_reading_just_past_its_gate_is_refused():
+    """A depth reading whose NIS is 2 % over the chi-square gate (1 dof, the configured
+    probability) is refused and changes nothing; 2 % under, it is fused."""
+    f = _moving_model_filter(48)
+    w = f._work.copy()
+    upd.depth_rows(f.par, f.xn, w, 0.0)
+    h = -w[lay.WORK_Y]
+    H = w[lay.WORK_H:lay.WORK_H + lay.ERR_SIZE]
+    S = H @ f.P @ H + w[lay.WORK_R]
+    from scipy.stats import chi2
+    gate = chi2.ppf(f.cfg.estimator.gate_probability, 1)
+    x0, P0 = f.xn.copy(), f.P.copy()
+    inn = f.update_depth(h + math.sqrt(1.02 * gate * S))
+    assert not inn.accepted and inn.nis == pytest.approx(1.02 * gate, rel=1e-9)
+    assert np.array_equal(f.xn, x0) and np.array_equal(f.P, P0)
+    inn = f.update_depth(h - math.sqrt(0.98 * gate * S))
+    assert inn.accepted and inn.nis == pytest.approx(0.98 * gate, rel=1e-9)
+
+
+def test_an_imu_update_without_rows_fuses_nothing():
+    f = _moving_model_filter(49)
+    x0, P0 = f.xn.copy(), f.P.copy()
+    assert upd.update(upd.UPDATE_IMU, f.par, f._mem, 0.1, 0.2, 0.3, 0.0, 0.0, -9.8, 20.0, 0, False) == (0, 0.0, 0.0, True)
+    assert np.array_equal(f.xn, x0) and np.array_equal(f.P, P0)
