@@ -543,3 +543,27 @@ def test_an_imu_update_without_rows_fuses_nothing():
     x0, P0 = f.xn.copy(), f.P.copy()
     assert upd.update(upd.UPDATE_IMU, f.par, f._mem, 0.1, 0.2, 0.3, 0.0, 0.0, -9.8, 20.0, 0, False) == (0, 0.0, 0.0, True)
     assert np.array_equal(f.xn, x0) and np.array_equal(f.P, P0)
+
+
+def test_an_imu_update_of_the_temperature_alone_fuses_that_row():
+    f = _moving_model_filter(50)
+    H = np.zeros((1, lay.ERR_SIZE))
+    H[0, lay.ERR_TEMPERATURE] = 1.0
+    y = np.array([0.3])
+    x, P, nis = _textbook(f, H, y, f.par[lay.PAR_IMU_VAR + 6:lay.PAR_IMU_VAR + 7])
+    inn = f.update_imu(None, None, f.xn[lay.NOM_TEMPERATURE] + 0.3)
+    assert inn.accepted and f._carry[lay.CARRY_LAST_ROWS] == 1 and inn.nis == pytest.approx(nis, rel=1e-9)
+    assert np.allclose(f.P, P, rtol=1e-9, atol=1e-15) and np.allclose(f.xn, x, rtol=1e-9, atol=1e-13)
+
+
+def test_without_a_thruster_lag_the_force_is_the_command():
+    """time_constant_s = 0: F = F_cmd at once; otherwise F moves 1 - exp(-dt / tau) of the way."""
+    import dataclasses
+    cfg = load_config()
+    for tau in (0.0, 0.2):
+        f = KambaraEKF(cfg.replace(thrusters=dataclasses.replace(cfg.thrusters, time_constant_s=tau)))
+        f.force_n[:] = [1.0, -2.0, 3.0, 0.5, 0.0]
+        f.set_thrust([10.0, 20.0, -5.0, 0.0, 7.0], 0.05)
+        a = 1.0 if tau == 0.0 else 1.0 - math.exp(-0.05 / tau)
+        expect = np.array([1.0, -2.0, 3.0, 0.5, 0.0]) + a * (np.array([10.0, 20.0, -5.0, 0.0, 7.0]) - [1.0, -2.0, 3.0, 0.5, 0.0])
+        assert np.allclose(f.force_n, expect, rtol=1e-14), tau
