@@ -243,6 +243,7 @@ def test_the_model_error_spread_follows_the_forces_per_axis(seed):
     quadratic drag |u_i| |(D_q nu)_i| and the linear drag |D_lin,i u_i| in magnitude; d_w's
     likewise from the moments, the buoyancy righting moment |(G_k k)_i| included."""
     f = _moving_model_filter(seed)
+    f._relinearise()                    # at the state's dnu/dt too (the carry holds it beside the forces)
     m, est = f.model, f.cfg.estimator
     nu = f.xn[0:6]
     k = quat_to_rot(f.xn[lay.NOM_QUATERNION:lay.NOM_QUATERNION + 4])[2]     # R^T e_z
@@ -567,3 +568,52 @@ def test_without_a_thruster_lag_the_force_is_the_command():
         a = 1.0 if tau == 0.0 else 1.0 - math.exp(-0.05 / tau)
         expect = np.array([1.0, -2.0, 3.0, 0.5, 0.0]) + a * (np.array([10.0, 20.0, -5.0, 0.0, 7.0]) - [1.0, -2.0, 3.0, 0.5, 0.0])
         assert np.allclose(f.force_n, expect, rtol=1e-14), tau
+
+
+def test_velocity_rows_are_the_body_velocity():
+    rng = np.random.default_rng(51)
+    xn = np.zeros(lay.NOM_SIZE)
+    xn[0:3] = rng.normal(0, 0.5, 3)
+    z, sd = rng.normal(0, 0.5, 3), 0.07
+    w = np.zeros(lay.WORK_SIZE)
+    w[lay.WORK_H:lay.WORK_H + 3 * lay.ERR_SIZE] = 5.0          # stale rows: cleared
+    upd.velocity_rows(xn, w, *z, sd)
+    expect = np.zeros((3, lay.ERR_SIZE))
+    expect[:, lay.ERR_VELOCITY:lay.ERR_VELOCITY + 3] = np.eye(3)
+    assert np.array_equal(w[lay.WORK_H:lay.WORK_H + 3 * lay.ERR_SIZE].reshape(3, lay.ERR_SIZE), expect)
+    assert np.allclose(w[lay.WORK_Y:lay.WORK_Y + 3], z - xn[0:3], rtol=1e-15, atol=0.0)
+    assert np.all(w[lay.WORK_R:lay.WORK_R + 3] == sd * sd)
+
+
+def test_the_gate_scales_with_its_factor():
+    """fuse's threshold is the m-row gate times the scale (the IMU's imu_gate_scale)."""
+    par = np.zeros(lay.PAR_SIZE)
+    par[lay.PAR_GATE + 1] = 6.0
+    work = np.zeros(lay.WORK_SIZE)
+    work[lay.WORK_H + lay.ERR_VELOCITY] = work[lay.WORK_H + lay.ERR_SIZE + lay.ERR_RATE] = 1.0
+    work[lay.WORK_Y:lay.WORK_Y + 2] = [3.0, 1.0]
+    work[lay.WORK_R:lay.WORK_R + 2] = 1.0
+    for scale, fused in ((2.5, True), (0.4, False)):
+        xn = np.zeros(lay.NOM_SIZE)
+        xn[lay.NOM_QUATERNION] = 1.0
+        nis, thr, ok = upd.fuse(par, xn, np.eye(lay.ERR_SIZE), work.copy(), 2, True, scale)
+        assert thr == pytest.approx(6.0 * scale, rel=1e-15) and nis == pytest.approx(5.0, rel=1e-12)
+        assert ok is fused
+
+
+def test_sparse_rows_times_p_is_the_dense_product_an_empty_row_included():
+    from ekf.kernels.sparse import sparse_times
+    rng = np.random.default_rng(52)
+    M = np.where(rng.random((5, 9)) < 0.4, rng.normal(size=(5, 9)), 0.0)
+    M[2] = 0.0
+    M[4, :] = 0.0
+    M[4, 7] = 1.5                       # one non-zero: the odd tail only
+    nz = np.zeros((5, 9), np.int64)
+    nnz = np.zeros(5, np.int64)
+    for r in range(5):
+        k = np.flatnonzero(M[r])
+        nz[r, :k.size], nnz[r] = k, k.size
+    P = rng.normal(size=(9, 9))
+    out = np.full((5, 9), 7.0)          # stale values: every row written afresh
+    sparse_times(M, nz, nnz, P, out)
+    assert np.allclose(out, M @ P, rtol=1e-13, atol=1e-15)
