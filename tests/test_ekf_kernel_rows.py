@@ -415,7 +415,7 @@ def test_zero_rate_rows_are_the_bias_and_in_model_mode_the_rate(ekf, model_mode)
     """At rest w_m = b_g (kinematic mode) or w + b_g (model mode, w a state): H has a 1 at
     each b_g (and w), y = m - h, R = sd^2."""
     m, sd = np.array([0.011, -0.023, 0.007]), 0.004
-    w = ekf._work.copy()
+    w = np.full(lay.WORK_SIZE, 5.0)                     # stale rows: cleared, or written
     upd.zero_rate_rows(ekf.xn, w, model_mode, *m, sd)
     H = w[lay.WORK_H:lay.WORK_H + 3 * lay.ERR_SIZE].reshape(3, lay.ERR_SIZE)
     expect = np.zeros((3, lay.ERR_SIZE))
@@ -617,3 +617,15 @@ def test_sparse_rows_times_p_is_the_dense_product_an_empty_row_included():
     out = np.full((5, 9), 7.0)          # stale values: every row written afresh
     sparse_times(M, nz, nnz, P, out)
     assert np.allclose(out, M @ P, rtol=1e-13, atol=1e-15)
+
+
+@pytest.mark.parametrize("kind", [upd.UPDATE_IMU, upd.UPDATE_INCLINOMETER])
+def test_updates_chained_through_the_model_wait_for_its_jacobian(kind):
+    """Just initialised (no model Jacobian yet), the IMU and inclinometer updates do nothing
+    and answer rows -1 (KambaraEKF then re-linearises); the others need none."""
+    f = KambaraEKF(load_config())
+    f.initialise(0.0, np.array([1.0, 0.0, 0.0, 0.0]))
+    x0, P0 = f.xn.copy(), f.P.copy()
+    r = upd.update(kind, f.par, f._mem, 0.01, 0.02, 0.0, 0.1, 0.0, -9.8, 20.0, 127, False)
+    assert r[0] == -1 and not r[3] and np.array_equal(f.xn, x0) and np.array_equal(f.P, P0)
+    assert upd.update(upd.UPDATE_DEPTH, f.par, f._mem, 0.01, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0, False)[0] == 1
