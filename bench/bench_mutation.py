@@ -357,8 +357,10 @@ def run_group(name: str, group: Group, run_dir: Path, jobs: int, sample: int | N
                     db.set_result(item.job_id, WorkResult(output=reason, worker_outcome=WorkerOutcome.SKIPPED))
     with use_db(str(db_path), WorkDB.Mode.open) as db:
         pending = list(db.pending_work_items)
-        if rerun_survivors:   # only those, again
-            pending = [item for item, r in db.completed_work_items if r.test_outcome == TestOutcome.SURVIVED]
+        if rerun_survivors:   # only those not judged equivalent, again
+            equivalent = load_equivalent()
+            pending = [item for item, r in db.completed_work_items if r.test_outcome == TestOutcome.SURVIVED
+                       and not _judged_equivalent(item.mutations[0], *_lines_of(item.mutations[0], r, lines), equivalent)]
         # In a random order: a run cut short (--sample, --minutes) is a random sample of the group.
         pending.sort(key=lambda it: it.job_id)
         random.Random(seed).shuffle(pending)
@@ -390,6 +392,21 @@ def run_group(name: str, group: Group, run_dir: Path, jobs: int, sample: int | N
         return summarise(name, db, lines)
 
 
+def _lines_of(mutation, result, lines: dict[str, list[str]]) -> tuple[str, str]:
+    """The mutated source line, before and after (stripped)."""
+    path = str(mutation.module_path)
+    original = lines[path][mutation.start_pos[0] - 1].strip() if path in lines else ""
+    mutated = next((d[1:].strip() for d in (result.diff or "").splitlines()
+                    if d.startswith("+") and not d.startswith("+++")), "")
+    return original, mutated
+
+
+def _judged_equivalent(mutation, original: str, mutated: str, equivalent: dict) -> bool:
+    path = str(mutation.module_path)
+    keys = [(p, mutation.operator_name, original) for p in (path, f"{path}:{mutation.definition_name}")]
+    return any(k + (mutated,) in equivalent or k in equivalent for k in keys)
+
+
 def summarise(name: str, db, lines: dict[str, list[str]]) -> dict:
     """The group's counts (and each source file's), its kill rate and its survivors, printed."""
     from cosmic_ray.work_item import TestOutcome, WorkerOutcome
@@ -417,11 +434,8 @@ def summarise(name: str, db, lines: dict[str, list[str]]) -> dict:
         elif result.test_outcome == TestOutcome.KILLED:
             count(path, "timeout" if result.output == "timeout" else "killed")
         else:
-            original = lines[path][line - 1].strip() if path in lines else ""
-            mutated = next((d[1:].strip() for d in (result.diff or "").splitlines()
-                            if d.startswith("+") and not d.startswith("+++")), "")
-            keys = [(p, m.operator_name, original) for p in (path, f"{path}:{m.definition_name}")]
-            if any(k + (mutated,) in equivalent or k in equivalent for k in keys):
+            original, mutated = _lines_of(m, result, lines)
+            if _judged_equivalent(m, original, mutated, equivalent):
                 count(path, "equivalent")
             else:
                 count(path, "survived")
@@ -456,7 +470,7 @@ def main() -> int:
     ap.add_argument("--run-dir", type=Path, help="keep the trees and sessions here (default: a temporary one)")
     ap.add_argument("--resume", action="store_true", help="continue the group's session in --run-dir")
     ap.add_argument("--rerun-survivors", action="store_true",
-                    help="with --resume: run only the survivors again (after the tests were strengthened)")
+                    help="with --resume: run again only the survivors not judged equivalent (after the tests grew)")
     ap.add_argument("--report", action="store_true", help="only print the sessions in --run-dir")
     a = ap.parse_args()
     run_dir = a.run_dir or Path(tempfile.mkdtemp(prefix="kambara-mutation-"))
