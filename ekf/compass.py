@@ -14,9 +14,16 @@ its sd growing as the gyro's errors integrate. When the disturbance lasts
 (``mag_relearn_after_s`` with at least three readings in four failing), the field is taken as
 a new hard iron fixed to the vehicle: b_m's covariance is re-opened to
 ``mag_relearn_sd_ut`` (cross terms cleared, the estimate kept) and every reading is fused
-again, the gate still on. b_m enters the model linearly, so the wide prior is safe: while the
-heading is well known the innovation goes into b_m, and each turn separates the two. Once
-b_m's largest sd is under ``mag_relearned_sd_ut`` the checks resume. A field fixed to the
+again, the gate still on. A disturbance met mid-dive (``hold_heading``) is learned against the
+gyro's heading: the readings correct b_m alone (a Schmidt update: the attitude keeps its
+estimate and its growing sd, and b_m's covariance carries the heading's uncertainty), so a
+field that is not a hard iron cannot turn the heading while it is being learned. A start
+beside a magnet has no heading to hold: b_m and the heading are learned together, which b_m's
+linear form makes safe, each turn separating the two. Once b_m's largest sd is under
+``mag_relearned_sd_ut`` the checks resume and the field is fused whole; against a held heading
+the vehicle must also have turned by ``mag_relearn_turn_deg`` first, since before a turn a
+field fixed to the earth fits a hard iron as well, and a reading the gate refuses meanwhile
+starts the learning again from the wide prior. A field fixed to the
 earth instead (a steel hull alongside) fits the same hard-iron form as long as the vehicle
 holds its heading, and fails the gate when it turns.
 
@@ -46,10 +53,14 @@ class CompassGuard:
         self.relearn_after_s = est.mag_relearn_after_s
         self.relearn_sd_ut = est.mag_relearn_sd_ut
         self.relearned_sd_ut = est.mag_relearned_sd_ut
+        self.relearn_turn_rad = math.radians(est.mag_relearn_turn_deg)
         self.start_s = est.site_field_from_start_s
         self.start_tol = est.site_field_start_tolerance
         self.set_field(np.asarray(field_ned_ut, dtype=float))
         self.state = OK
+        self.hold_heading = False            # re-learning against the gyro's heading (mid-dive)
+        self._yaw0: float | None = None      # ... the heading it started at
+        self._turned_rad = 0.0               # ... and the largest turn from it since
         self.counts: Counter = Counter()     # disturbed_<reason>, relearns, site_field_learned
         self._recent: deque = deque()        # (t, failed) over the last relearn_after_s
         self._start: list = []               # (norm, dip) of the first readings
@@ -109,6 +120,8 @@ class CompassGuard:
         if failed and span >= 0.9 * self.relearn_after_s and bad >= 0.75 * len(rec):
             rec.clear()
             self.state = RELEARNING
+            self.hold_heading = True
+            self.restart_relearning()
             self.counts["relearns"] += 1
             return True
         return False
@@ -119,9 +132,22 @@ class CompassGuard:
         self.counts["relearns"] += 1
         self._recent.clear()
         self.state = RELEARNING
+        self.hold_heading = False
 
-    def relearned(self, hard_iron_sd_ut: float) -> bool:
-        """While re-learning: True (and back to OK) once b_m's largest sd is small enough."""
+    def restart_relearning(self) -> None:
+        """Learning b_m from its wide prior again (the caller re-opens it): the turn counts
+        from here."""
+        self._yaw0, self._turned_rad = None, 0.0
+
+    def relearned(self, hard_iron_sd_ut: float, yaw_rad: float = 0.0) -> bool:
+        """While re-learning: True (and back to OK) once b_m's largest sd is small enough and,
+        against a held heading, the vehicle has turned by ``mag_relearn_turn_deg``."""
+        if self.hold_heading:
+            self._yaw0 = yaw_rad if self._yaw0 is None else self._yaw0
+            turn = abs((yaw_rad - self._yaw0 + math.pi) % (2.0 * math.pi) - math.pi)
+            self._turned_rad = max(self._turned_rad, turn)
+            if self._turned_rad < self.relearn_turn_rad:
+                return False
         if hard_iron_sd_ut < self.relearned_sd_ut:
             self.state = OK
             return True

@@ -351,8 +351,13 @@ class Estimator:
             log.info("site field from the first readings: %.2f uT, dip %.2f deg", guard.norm_ut,
                      math.degrees(guard.dip_rad))
         if guard.state == RELEARNING:
-            self._count(ekf.update_magnetometer(field))
-            if guard.relearned(ekf.hard_iron_sd_ut()):
+            inn = ekf.update_magnetometer(field, hard_iron_only=guard.hold_heading)
+            self._count(inn)
+            if guard.hold_heading and not inn.accepted:   # not the hard iron learned so far
+                guard.counts["relearn_restarts"] += 1
+                guard.restart_relearning()
+                ekf.reopen_hard_iron(guard.relearn_sd_ut)
+            elif guard.relearned(ekf.hard_iron_sd_ut(), ekf.euler_rad()[2] if guard.hold_heading else 0.0):
                 log.info("compass: hard iron re-learned, b_m = %s uT", np.round(b_m, 2).tolist())
             return
         failed = guard.check(field, b_m, down)

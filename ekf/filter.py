@@ -556,14 +556,16 @@ class KambaraEKF:
         inn = self.last_innovation["depth"] = Innovation("depth", nis, nis / self.gate(1), True)
         return inn
 
-    def update_magnetometer(self, field_body_ut) -> Innovation:
+    def update_magnetometer(self, field_body_ut, *, hard_iron_only: bool = False) -> Innovation:
         """B_m = (I + E) R(q)^T B_I + b_m (site field, declination included), uT: the vector
         form, with the residual soft iron E and hard iron b_m states, R = r_mag per axis
-        (ekf/kernels/updates.py magnetometer_rows)."""
+        (ekf/kernels/updates.py magnetometer_rows). ``hard_iron_only``: the reading corrects
+        b_m alone, the attitude and the rest held as they are with their uncertainty
+        (a Schmidt update, ekf/kernels/updates.py fuse)."""
         b0, b1, b2 = _floats(field_body_ut)
         return _record(self, "magnetometer", *upd.update(
             upd.UPDATE_MAGNETOMETER, self.par, self._mem,
-            float(b0), float(b1), float(b2), 0.0, 0.0, 0.0, 0.0, 0, False))
+            float(b0), float(b1), float(b2), 0.0, 0.0, 0.0, 0.0, 0, bool(hard_iron_only)))
 
     def update_inclinometer(self, pitch_rad: float, roll_rad: float) -> Innovation:
         """Acceleration-compensated inclinometer (model mode): roll and pitch as the direction

@@ -71,8 +71,16 @@ def test_a_lasting_disturbance_becomes_a_relearn_and_a_passing_one_does_not():
         t += 0.1
     assert g.state == RELEARNING and g.counts["relearns"] == 1
     assert 15 <= k <= 30                    # within 3 s of failing words (3 in 4 of the window)
-    assert not g.relearned(2.0) and g.state == RELEARNING
-    assert g.relearned(0.5) and g.state == OK
+    # mid-dive: learned against the held heading, so a small sd is not enough before a turn
+    assert g.hold_heading
+    yaw0 = math.radians(170.0)
+    assert not g.relearned(0.5, yaw0) and not g.relearned(0.5, yaw0 + math.radians(25.0))
+    g.restart_relearning()                  # a refused reading: the turn counts again
+    assert not g.relearned(0.5, -yaw0) and not g.relearned(0.5, -yaw0 - math.radians(25.0))
+    assert not g.relearned(2.0, -yaw0 - math.radians(35.0)) and g.state == RELEARNING
+    assert g.relearned(0.5, -yaw0 + math.radians(10.0)) and g.state == OK   # turned 35 deg (across +/-180)
+    g.start_relearning("norm")              # a start beside a magnet: no heading to hold
+    assert not g.hold_heading and g.relearned(0.5) and g.state == OK
 
 
 def test_the_site_field_from_the_first_readings():
@@ -169,3 +177,27 @@ def test_a_start_beside_a_magnet_learns_it_as_hard_iron():
     assert guard["relearns"] == 1 and guard["state"] == OK, guard
     err, _ = _yaw_errors(out, rows, 60.0)
     assert float(np.sqrt(np.mean(err ** 2))) < 1.5
+
+
+def test_an_earth_fixed_disturbance_mid_dive_cannot_turn_the_heading():
+    """A field fixed to the earth (a hull alongside: 15 uT east for 60 s) fits a hard iron
+    until the vehicle turns: learned against the gyro's held heading, every turn refuses it
+    again, so the heading runs on the gyro through it (the manoeuvre's turns put the gyro's
+    scale error into it: up to 12 deg, against an sd growing to 6), and the published sd
+    covers the error through it and after; learned jointly, the heading was turned with an
+    sd of tenths of a degree."""
+    from tools.faults import Fault
+    from tools.sim.run import simulate
+    logging.disable(logging.WARNING)
+    try:
+        out = simulate("manoeuvre", seed=5, duration_s=150.0,
+                       extra_faults=[Fault("mag_disturbance", 50.0, 60.0, {"field_ned_ut": [0.0, 15.0, 0.0]})])
+    finally:
+        logging.disable(logging.NOTSET)
+    rows, summary = _replay_heading(load_config(), out.events)
+    guard = summary["estimator"]["compass"]
+    assert guard["relearns"] >= 1 and guard.get("relearn_restarts", 0) >= 1, guard
+    err, sd = _yaw_errors(out, rows, 50.0)
+    assert np.mean(np.abs(err) <= 2.0 * sd) >= 0.85, np.mean(np.abs(err) <= 2.0 * sd)
+    late = err[-3000:]                      # the last 30 s: the field back, the heading found again
+    assert float(np.max(np.abs(late))) < 2.0 and np.mean(np.abs(late) <= 2.0 * sd[-3000:]) >= 0.95

@@ -167,7 +167,7 @@ def test_fuse_is_the_textbook_update(m):
     work[lay.WORK_Y:lay.WORK_Y + m] = y
     work[lay.WORK_R:lay.WORK_R + m] = Rd
     P = P0.copy()
-    nis, thr, ok = upd.fuse(par, xn, P, work, m, True, 1.0)
+    nis, thr, ok = upd.fuse(par, xn, P, work, m, True, 1.0, 0, lay.ERR_SIZE)
     S = H @ P0 @ H.T + np.diag(Rd)
     SI = dgesv(S, np.eye(m))[2]
     K = P0 @ H.T @ SI
@@ -184,12 +184,49 @@ def test_fuse_is_the_textbook_update(m):
     P = P0.copy()
     x2 = np.zeros(lay.NOM_SIZE)
     x2[9] = 1.0
-    assert upd.fuse(par, x2, P, work, m, True, 1.0)[2] is False
+    assert upd.fuse(par, x2, P, work, m, True, 1.0, 0, lay.ERR_SIZE)[2] is False
     assert np.array_equal(P, P0) and x2[0] == 0.0
     # an S that is not positive definite (a broken P) is not fused, gate or no gate
     P = -P0
-    nis, _, ok = upd.fuse(par, x2, P, work, m, False, 1.0)
+    nis, _, ok = upd.fuse(par, x2, P, work, m, False, 1.0, 0, lay.ERR_SIZE)
     assert not ok and math.isnan(nis) and np.array_equal(P, -P0)
+
+
+@pytest.mark.parametrize("lo, hi", [(lay.ERR_MAG_BIAS, lay.ERR_MAG_BIAS + 3), (0, 5), (lay.ERR_SIZE - 4, lay.ERR_SIZE)])
+def test_fuse_of_some_states_is_the_schmidt_update(lo, hi):
+    """Correcting only the error states lo..hi-1: the general update with K's other rows zero,
+    P - K H P - P H^T K^T + K S K^T, the others' estimate and covariance left."""
+    rng = np.random.default_rng(lo + 7 * hi)
+    n, m = lay.ERR_SIZE, 3
+    a = rng.normal(size=(n, n))
+    P0 = a @ a.T / n + np.eye(n)
+    H = np.where(rng.random((m, n)) < 0.4, rng.normal(size=(m, n)), 0.0)
+    y, Rd = rng.normal(size=m), rng.uniform(0.5, 2.0, m)
+    xn = np.zeros(lay.NOM_SIZE)
+    xn[lay.NOM_QUATERNION] = 1.0
+    par = np.zeros(lay.PAR_SIZE)
+    par[lay.PAR_GATE + m - 1] = 1e9
+    work = np.zeros(lay.WORK_SIZE)
+    work[lay.WORK_H:lay.WORK_H + m * n] = H.ravel()
+    work[lay.WORK_Y:lay.WORK_Y + m] = y
+    work[lay.WORK_R:lay.WORK_R + m] = Rd
+    P = P0.copy()
+    assert upd.fuse(par, xn, P, work, m, True, 1.0, lo, hi)[2]
+    S = H @ P0 @ H.T + np.diag(Rd)
+    K = P0 @ H.T @ np.linalg.inv(S)
+    K[:lo] = 0.0
+    K[hi:] = 0.0
+    KHP = K @ H @ P0
+    close(P, P0 - KHP - KHP.T + K @ S @ K.T, 1e-12)
+    assert np.array_equal(P, P.T)
+    keep = np.r_[0:lo, hi:n]
+    assert np.array_equal(P[np.ix_(keep, keep)], P0[np.ix_(keep, keep)])
+    e = np.zeros(n)
+    e[lo:hi] = (K @ y)[lo:hi]
+    x_expected = np.zeros(lay.NOM_SIZE)
+    x_expected[lay.NOM_QUATERNION] = 1.0
+    upd.inject(x_expected, e)
+    close(xn, x_expected, 1e-13)
 
 
 def test_last_update_attributes(cfg):

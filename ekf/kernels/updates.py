@@ -122,12 +122,17 @@ def inject(xn, dx):
 
 
 @jit
-def fuse(par, xn, P, work, m, gate, gate_scale):
+def fuse(par, xn, P, work, m, gate, gate_scale, lo, hi):
     """Kalman update with the m rows of H, y = z - h(x) and diagonal R in ``work`` (WORK_H, WORK_Y,
     WORK_R), through the Cholesky factor of the innovation covariance:
 
         S = H P H^T + R = L L^T,   W = L^-1 H P,   z = L^-1 y,   NIS = y^T S^-1 y = |z|^2,
         K = P H^T S^-1 = W^T L^-1,   dx = K y = W^T z,   P <- P - K S K^T = P - W^T W.
+
+    Only the error states lo..hi-1 (a) are corrected; the rest (c) are consider states (the
+    Schmidt-Kalman update, K_c = 0): their estimate and P_cc stay, P_aa -= (W^T W)_aa and the
+    cross terms P_ac -= (W^T W)_ac, which is P - K H P - P H^T K^T + K S K^T with K_c = 0.
+    (0, n): the ordinary update.
 
     Chi-square gate: NIS against par's chi2.ppf(gate_probability, m) times ``gate_scale``; a
     rejected measurement, or an S that is not positive definite (a broken P: NIS NaN), leaves
@@ -197,15 +202,16 @@ def fuse(par, xn, P, work, m, gate, gate_scale):
     for r in range(m):
         zr = z[r]
         wr = W[r]
-        for j in range(n):
+        for j in range(lo, hi):
             dx[j] += wr[j] * zr
-    for i in range(n):
+    for i in range(hi):
         Pi = P[i]
+        j0, j1 = (i, n) if i >= lo else (lo, hi)   # the upper triangle's entries with i or j in a
         for r in range(m):
             e = W[r, i]
             wr = W[r]
-            for t in range(n - i):   # j = i + t: a loop from 0 vectorises, range(i, n) does not
-                Pi[i + t] -= e * wr[i + t]
+            for t in range(j1 - j0):   # j = j0 + t: a loop from 0 vectorises, range(j0, j1) does not
+                Pi[j0 + t] -= e * wr[j0 + t]
     mirror_upper(P)
     inject(xn, dx)
     return nis, thr, True
@@ -427,7 +433,8 @@ def update(kind, par, mem, z0, z1, z2, z3, z4, z5, z6, mask, flag):
 
     - UPDATE_IMU: gyro z0..z2, accelerometer z3..z5, temperature z6, row ``mask`` (imu_rows),
       gated at PAR_IMU_GATE_SCALE times the chi-square gate;
-    - UPDATE_DEPTH: depth z0; UPDATE_MAGNETOMETER: field z0..z2; UPDATE_INCLINOMETER: pitch z0, roll z1;
+    - UPDATE_DEPTH: depth z0; UPDATE_INCLINOMETER: pitch z0, roll z1;
+    - UPDATE_MAGNETOMETER: field z0..z2; ``flag``: correct the hard iron b_m only (fuse's lo, hi);
     - UPDATE_VELOCITY: velocity z0..z2, sd z3, gated if ``flag``;
     - UPDATE_ZERO_RATE: gyro z0..z2, sd z3, ``flag``: model mode;
     - UPDATE_FUSE: the ``mask`` rows of H, y, R already in work, gated if ``flag``, gate scale z0;
@@ -443,6 +450,7 @@ def update(kind, par, mem, z0, z1, z2, z3, z4, z5, z6, mask, flag):
     if (kind == UPDATE_IMU or kind == UPDATE_INCLINOMETER) and carry[CARRY_JAC_AGE] == math.inf:
         return -1, 0.0, 0.0, False
     gate, scale = True, 1.0
+    lo, hi = 0, P.shape[0]
     if kind == UPDATE_IMU:
         m = imu_rows(par, xn, carry, work, z0, z1, z2, z3, z4, z5, z6, mask)
         scale = par[PAR_IMU_GATE_SCALE]
@@ -454,6 +462,8 @@ def update(kind, par, mem, z0, z1, z2, z3, z4, z5, z6, mask, flag):
     elif kind == UPDATE_MAGNETOMETER:
         magnetometer_rows(par, xn, work, z0, z1, z2)
         m = 3
+        if flag:   # the hard iron alone, against the attitude as it is (Schmidt)
+            lo, hi = ERR_MAG_BIAS, ERR_MAG_BIAS + 3
     elif kind == UPDATE_INCLINOMETER:
         inclinometer_rows(par, xn, carry, work, z0, z1)
         m = 2
@@ -468,7 +478,7 @@ def update(kind, par, mem, z0, z1, z2, z3, z4, z5, z6, mask, flag):
         m, gate = 3, False
     else:
         m, gate, scale = mask, flag, z0
-    nis, thr, ok = fuse(par, xn, P, work, m, gate, scale)
+    nis, thr, ok = fuse(par, xn, P, work, m, gate, scale, lo, hi)
     carry[CARRY_LAST_ROWS] = m
     carry[CARRY_LAST_FUSED] = 1.0 if ok else 0.0
     return m, nis, thr, ok

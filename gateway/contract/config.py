@@ -239,6 +239,7 @@ class Estimator:
     mag_relearn_after_s: float = param(0.1, 1e5)
     mag_relearn_sd_ut: float = param(0.01, 1000.0)
     mag_relearned_sd_ut: float = param(0.001, 1000.0)
+    mag_relearn_turn_deg: float = param(0.0, 360.0)
     site_field_from_start_s: float = param(0.0, 1e5)
     site_field_start_tolerance: float = param(0.0, 1.0)
     gravity_reference_dynamic_gain: float = param(0.0, 100.0)
