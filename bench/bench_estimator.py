@@ -57,6 +57,9 @@ def wrap180(a):
     return (np.asarray(a) + 180.0) % 360.0 - 180.0
 
 
+WET_SETTLE_ROWS = 10
+
+
 def errors(T, R, t0, r_d, after_s=CONVERGE_S):
     m = (T[:, 0] - t0) >= after_s
     T, R = T[m], R[m]
@@ -64,8 +67,11 @@ def errors(T, R, t0, r_d, after_s=CONVERGE_S):
     e = {n: (wrap180(eul[:, j] - R[:, ROW_EULER + j]), R[:, ROW_SD_EULER + j])
          for j, n in enumerate(("roll", "pitch", "yaw"))}
     # Depth only while the transducer is under water: the simulated vehicle can rise above
-    # the surface (the process model has no free surface), where a gauge reads zero.
+    # the surface (the process model has no free surface), where a gauge reads zero; and
+    # from a depth sample after it is back in (the rows are 100 Hz, the gauge 20 Hz: 0.1 s),
+    # since until then nothing has told the filter where it came back.
     wet = transducer_depth_m(T, r_d) > 0.02
+    wet &= np.convolve(~wet, np.ones(WET_SETTLE_ROWS), mode="full")[:len(wet)] == 0
     e["depth"] = (T[wet, 3] - R[wet, ROW_POSITION + 2], R[wet, ROW_SD_POSITION + 2])
     for j, n in enumerate("uvw"):
         e[n] = (T[:, 8 + j] - R[:, ROW_VELOCITY + j], R[:, ROW_SD_VELOCITY + j])

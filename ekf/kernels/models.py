@@ -44,7 +44,7 @@ _DEPTH = NOM_POSITION + 2   # r_z, NED down
 
 
 @jit
-def _momentum_and_drag(par, nu, p, d):
+def momentum_and_drag(par, nu, p, d):
     """p = M nu (the Kirchhoff momenta) and d = D nu (the quadratic drag's row sums before
     Diag(|nu|)): what nu_dot and its Jacobian both start from."""
     for i in range(6):
@@ -58,6 +58,15 @@ def _momentum_and_drag(par, nu, p, d):
 
 
 @jit
+def coriolis_terms(nu, p):
+    """C(nu) nu = [w x p1 ; w x p2 + v x p1] from the momenta p = M nu (Kirchhoff form) [3.3]."""
+    v0, v1, v2, w0, w1, w2 = nu[0], nu[1], nu[2], nu[3], nu[4], nu[5]
+    return (w1 * p[2] - w2 * p[1], w2 * p[0] - w0 * p[2], w0 * p[1] - w1 * p[0],
+            w1 * p[5] - w2 * p[4] + v1 * p[2] - v2 * p[1], w2 * p[3] - w0 * p[5] + v2 * p[0] - v0 * p[2],
+            w0 * p[4] - w1 * p[3] + v0 * p[1] - v1 * p[0])
+
+
+@jit
 def nu_dot(par, nu, q, force_n, out):
     """out = dnu/dt = M^-1 (tau_thr(u) - C nu - D nu - D_lin nu + g(q))  [3.3, 3.4]
     (VehicleModel.nu_dot). C nu = [w x p1 ; w x p2 + v x p1] with p = M nu (Kirchhoff form),
@@ -65,21 +74,19 @@ def nu_dot(par, nu, q, force_n, out):
     v0, v1, v2, w0, w1, w2 = nu[0], nu[1], nu[2], nu[3], nu[4], nu[5]
     p = np.empty(6)
     d = np.empty(6)
-    _momentum_and_drag(par, nu, p, d)
+    momentum_and_drag(par, nu, p, d)
     k0, k1, k2 = down_axis(q)
     wb, bb = par[PAR_NET_WEIGHT], par[PAR_BUOYANCY]
     rb0, rb1, rb2 = par[PAR_BUOYANCY_CENTRE], par[PAR_BUOYANCY_CENTRE + 1], par[PAR_BUOYANCY_CENTRE + 2]
     dl = PAR_DRAG_LINEAR
+    c = coriolis_terms(nu, p)
     rf = np.empty(6)
-    rf[0] = wb * k0 - (w1 * p[2] - w2 * p[1]) - abs(v0) * d[0] - par[dl] * v0
-    rf[1] = wb * k1 - (w2 * p[0] - w0 * p[2]) - abs(v1) * d[1] - par[dl + 1] * v1
-    rf[2] = wb * k2 - (w0 * p[1] - w1 * p[0]) - abs(v2) * d[2] - par[dl + 2] * v2
-    rf[3] = (-bb * (rb1 * k2 - rb2 * k1) - (w1 * p[5] - w2 * p[4] + v1 * p[2] - v2 * p[1])
-             - abs(w0) * d[3] - par[dl + 3] * w0)
-    rf[4] = (-bb * (rb2 * k0 - rb0 * k2) - (w2 * p[3] - w0 * p[5] + v2 * p[0] - v0 * p[2])
-             - abs(w1) * d[4] - par[dl + 4] * w1)
-    rf[5] = (-bb * (rb0 * k1 - rb1 * k0) - (w0 * p[4] - w1 * p[3] + v0 * p[1] - v1 * p[0])
-             - abs(w2) * d[5] - par[dl + 5] * w2)
+    rf[0] = wb * k0 - c[0] - abs(v0) * d[0] - par[dl] * v0
+    rf[1] = wb * k1 - c[1] - abs(v1) * d[1] - par[dl + 1] * v1
+    rf[2] = wb * k2 - c[2] - abs(v2) * d[2] - par[dl + 2] * v2
+    rf[3] = -bb * (rb1 * k2 - rb2 * k1) - c[3] - abs(w0) * d[3] - par[dl + 3] * w0
+    rf[4] = -bb * (rb2 * k0 - rb0 * k2) - c[4] - abs(w1) * d[4] - par[dl + 4] * w1
+    rf[5] = -bb * (rb0 * k1 - rb1 * k0) - c[5] - abs(w2) * d[5] - par[dl + 5] * w2
     for i in range(6):
         s = 0.0
         for j in range(6):
@@ -99,7 +106,7 @@ def nu_dot_jacobian(par, nu, q, j_nu, j_q):
     v0, v1, v2, w0, w1, w2 = nu[0], nu[1], nu[2], nu[3], nu[4], nu[5]
     p = np.empty(6)
     g = np.empty(6)
-    _momentum_and_drag(par, nu, p, g)
+    momentum_and_drag(par, nu, p, g)
     for i in range(6):
         g[i] = np.sign(nu[i]) * g[i] + par[PAR_DRAG_LINEAR + i]
     K = np.zeros((6, 6))

@@ -41,7 +41,6 @@ from ekf.kernels.layout import (
     PAR_ANGULAR_ERROR_TAU,
     PAR_CLIPPED_RATE_VAR,
     PAR_DRAG_LINEAR,
-    PAR_DRAG_QUADRATIC,
     PAR_GRAVITY,
     PAR_GYRO_NOISE,
     PAR_GYRO_SAMPLE_VAR,
@@ -59,7 +58,7 @@ from ekf.kernels.layout import (
     jit,
     unpack,
 )
-from ekf.kernels.models import nu_dot, nu_dot_jacobian
+from ekf.kernels.models import momentum_and_drag, coriolis_terms, nu_dot, nu_dot_jacobian
 from ekf.kernels.quaternion import rotation_matrix, skew_into, tangent_row, times_exp_normalised
 from ekf.kernels.sparse import sparse_times
 
@@ -88,19 +87,22 @@ def relinearise(par, xn, A, carry):
         A[i, ERR_ATTITUDE], A[i, ERR_ATTITUDE + 1], A[i, ERR_ATTITUDE + 2] = tangent_row(j_q[i, 0], j_q[i, 1], j_q[i, 2], j_q[i, 3], q)
     carry[CARRY_JAC_AGE] = 0.0
     # The model-error state's spread follows the forces the uncertain parameters scale
-    # (thrust, drag): sd^2 = floor^2 + (rel |F| / m)^2 per linear axis; d_w likewise from the
-    # moments: thrust, drag and the buoyancy righting moment G_k k.
+    # (thrust, drag, and the masses and added masses in the Coriolis and centripetal terms
+    # C(nu) nu, which hold a turn's sway and Munk moment): sd^2 = floor^2 + (rel |F| / m)^2
+    # per linear axis; d_w likewise from the moments, with the buoyancy righting moment G_k k.
     R = rotation_matrix(q)
     rel = par[PAR_MODEL_RELATIVE_ERROR]
+    nu = xn[0:6]
+    mom = np.empty(6)
+    drag = np.empty(6)
+    momentum_and_drag(par, nu, mom, drag)
+    coriolis = coriolis_terms(nu, mom)
     for i in range(6):
         tau = 0.0
         for j in range(5):
             tau += par[PAR_THRUST_MAP + 5 * i + j] * carry[CARRY_FORCE + j]
-        dn = 0.0
-        for j in range(6):
-            dn += par[PAR_DRAG_QUADRATIC + 6 * i + j] * xn[j]
         u = xn[i]
-        a = abs(tau) + abs(abs(u) * dn) + abs(par[PAR_DRAG_LINEAR + i] * u)
+        a = abs(tau) + abs(abs(u) * drag[i]) + abs(par[PAR_DRAG_LINEAR + i] * u) + abs(coriolis[i])
         if i < 3:
             e = rel * a / par[PAR_MASS + 7 * i]
             carry[CARRY_ACCEL_ERROR_VAR + i] = par[PAR_ACCEL_ERROR_FLOOR_VAR] + e * e
