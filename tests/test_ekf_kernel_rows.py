@@ -240,14 +240,19 @@ def _nu_dot_total(f, x):
 @pytest.mark.parametrize("seed", [41, 42])
 def test_the_model_error_spread_follows_the_forces_per_axis(seed):
     """d's sd^2 = floor^2 + (rel |F_i| / M_ii)^2 per linear axis, with |F_i| the thrust, the
-    quadratic drag |u_i| |(D_q nu)_i| and the linear drag |D_lin,i u_i| in magnitude; d_w's
-    likewise from the moments, the buoyancy righting moment |(G_k k)_i| included."""
+    quadratic drag |u_i| |(D_q nu)_i|, the linear drag |D_lin,i u_i| and the Coriolis and
+    centripetal terms |(C_RB(nu) nu + C_A(nu) nu)_i| in magnitude; d_w's likewise from the
+    moments, the buoyancy righting moment |(G_k k)_i| included."""
     f = _moving_model_filter(seed)
     f._relinearise()                    # at the state's dnu/dt too (the carry holds it beside the forces)
     m, est = f.model, f.cfg.estimator
-    nu = f.xn[0:6]
+    nu, v, w = f.xn[0:6], f.xn[0:3], f.xn[3:6]
     k = quat_to_rot(f.xn[lay.NOM_QUATERNION:lay.NOM_QUATERNION + 4])[2]     # R^T e_z
-    force = (np.abs(m.B_thr @ f.force_n) + np.abs(np.abs(nu) * (m.D_quad @ nu)) + np.abs(m.D_lin * nu))
+    a1, a2 = m.added_mass[:3] @ nu, m.added_mass[3:] @ nu          # docs/models.md's terms, one by one
+    c_rb = np.r_[m.mass_kg * np.cross(w, v), np.cross(w, m.inertia_kg_m2 @ w)]
+    c_a = np.r_[np.cross(w, a1), np.cross(v, a1) + np.cross(w, a2)]
+    force = (np.abs(m.B_thr @ f.force_n) + np.abs(np.abs(nu) * (m.D_quad @ nu)) + np.abs(m.D_lin * nu)
+             + np.abs(c_rb + c_a))
     force[3:] += np.abs(m.G_k[3:] @ k)
     e = est.model_relative_error * force / np.diag(m.M)
     assert len(set(np.diag(m.M).round(6))) == 6
@@ -596,7 +601,7 @@ def test_the_gate_scales_with_its_factor():
     for scale, fused in ((2.5, True), (0.4, False)):
         xn = np.zeros(lay.NOM_SIZE)
         xn[lay.NOM_QUATERNION] = 1.0
-        nis, thr, ok = upd.fuse(par, xn, np.eye(lay.ERR_SIZE), work.copy(), 2, True, scale)
+        nis, thr, ok = upd.fuse(par, xn, np.eye(lay.ERR_SIZE), work.copy(), 2, True, scale, 0, lay.ERR_SIZE)
         assert thr == pytest.approx(6.0 * scale, rel=1e-15) and nis == pytest.approx(5.0, rel=1e-12)
         assert ok is fused
 
