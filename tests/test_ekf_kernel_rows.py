@@ -540,6 +540,7 @@ def test_a_reading_just_past_its_gate_is_refused():
     inn = f.update_depth(h + math.sqrt(1.02 * gate * S))
     assert not inn.accepted and inn.nis == pytest.approx(1.02 * gate, rel=1e-9)
     assert np.array_equal(f.xn, x0) and np.array_equal(f.P, P0)
+    assert np.allclose(f.K[:, 0], P0 @ H / S, rtol=1e-9, atol=1e-15)     # filterpy's K, of the refused update
     inn = f.update_depth(h - math.sqrt(0.98 * gate * S))
     assert inn.accepted and inn.nis == pytest.approx(0.98 * gate, rel=1e-9)
 
@@ -569,7 +570,8 @@ def test_without_a_thruster_lag_the_force_is_the_command():
     for tau in (0.0, 0.2):
         f = KambaraEKF(cfg.replace(thrusters=dataclasses.replace(cfg.thrusters, time_constant_s=tau)))
         f.force_n[:] = [1.0, -2.0, 3.0, 0.5, 0.0]
-        f.set_thrust([10.0, 20.0, -5.0, 0.0, 7.0], 0.05)
+        with np.errstate(divide="raise", invalid="raise"):      # no dt / 0 on the way
+            f.set_thrust([10.0, 20.0, -5.0, 0.0, 7.0], 0.05)
         a = 1.0 if tau == 0.0 else 1.0 - math.exp(-0.05 / tau)
         expect = np.array([1.0, -2.0, 3.0, 0.5, 0.0]) + a * (np.array([10.0, 20.0, -5.0, 0.0, 7.0]) - [1.0, -2.0, 3.0, 0.5, 0.0])
         assert np.allclose(f.force_n, expect, rtol=1e-14), tau
@@ -632,5 +634,32 @@ def test_updates_chained_through_the_model_wait_for_its_jacobian(kind):
     f.initialise(0.0, np.array([1.0, 0.0, 0.0, 0.0]))
     x0, P0 = f.xn.copy(), f.P.copy()
     r = upd.update(kind, f.par, f._mem, 0.01, 0.02, 0.0, 0.1, 0.0, -9.8, 20.0, 127, False)
-    assert r[0] == -1 and not r[3] and np.array_equal(f.xn, x0) and np.array_equal(f.P, P0)
+    assert r == (-1, 0.0, 0.0, False) and np.array_equal(f.xn, x0) and np.array_equal(f.P, P0)
     assert upd.update(upd.UPDATE_DEPTH, f.par, f._mem, 0.01, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0, False)[0] == 1
+
+
+def test_a_singular_innovation_covariance_is_not_fused():
+    """S exactly 0 (no prior spread along H, no reading noise): not positive definite, so not
+    fused, gate or no gate, and nothing changes."""
+    work = np.zeros(lay.WORK_SIZE)
+    work[lay.WORK_H + lay.ERR_DEPTH_ZERO] = 1.0
+    work[lay.WORK_Y] = 0.2
+    for gate in (False, True):
+        xn, P = np.zeros(lay.NOM_SIZE), np.zeros((lay.ERR_SIZE, lay.ERR_SIZE))
+        xn[lay.NOM_QUATERNION] = 1.0
+        par = np.zeros(lay.PAR_SIZE)
+        par[lay.PAR_GATE] = 10.0
+        nis, _, ok = upd.fuse(par, xn, P, work.copy(), 1, gate, 1.0, 0, lay.ERR_SIZE)
+        assert not ok and math.isnan(nis) and not P.any() and xn[lay.NOM_DEPTH_ZERO] == 0.0
+
+
+def test_the_gravity_reference_is_never_gated():
+    """With a small dynamic gain the gravity rows' NIS can pass any gate: still fused (the
+    AHRS-style reference weighs a bad reading down through R, not out)."""
+    import dataclasses
+    cfg = load_config()
+    cfg = cfg.replace(estimator=dataclasses.replace(cfg.estimator, gravity_reference_dynamic_gain=1e-3))
+    f = KambaraEKF(cfg)
+    f.initialise(0.0, np.array([1.0, 0.0, 0.0, 0.0]))
+    m, nis, thr, ok = upd.update(upd.UPDATE_GRAVITY, f.par, f._mem, 3.0, -2.0, -6.0, 0.0, 0.0, 0.0, 0.0, 0, False)
+    assert (m, ok) == (3, True) and nis > 5.0 * f.gate(3)
