@@ -483,7 +483,7 @@ def decode_capture(can_dec: CanDecoder, tcm2, chunk) -> list[Message]:
 def decode_capture_arrays(can_dec: CanDecoder, tcm2, chunk) -> tuple[tuple[np.ndarray, np.ndarray], list, list]:
     """:func:`decode_capture` with the CAN samples left as the kernel's output rows: ((O, OF),
     the TCM2 samples, and for each the CAN row it goes before). For a consumer of columns
-    (ekf/sample_loop.py rows_from_decoder): no sample object per CAN sample."""
+    (tools/replay.py rows_from_decoder): no sample object per CAN sample."""
     with gc_paused():
         return _decode(can_dec, tcm2, chunk, arrays=True)
 

@@ -85,7 +85,7 @@ HELD_LAST_DEPTH = HELD.add("last_depth", 1, doc="and its value, m")
 HELD_DEPTH_REJECTS = HELD.add("depth_rejects", 1, doc="depth readings gated in a row")
 HELD_DEPTH_ANCHORED = HELD.add("depth_anchored", 1, doc="a depth reading was fused since the start (0/1)")
 HELD_OUT_STATUS = HELD.add("out_status", 1, doc="a stop's details for Python: the row's guard status,")
-HELD_OUT = HELD.add("out", 11, doc="the sample row (ekf/sample_loop.py SAMPLE_*)")
+HELD_OUT = HELD.add("out", lay.SAMPLE_WIDTH, doc="the sample row (ekf/kernels/layout.py SAMPLE)")
 # Counters the kernel adds to; the estimator folds them into Counts and zeroes them.
 COUNT_CONVERSIONS = HELD.add("conversions", 1)
 COUNT_SKIPPED_IMU = HELD.add("skipped_imu", 1)

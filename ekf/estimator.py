@@ -50,7 +50,7 @@ _HORIZONTAL = slice(lay.NOM_POSITION, lay.NOM_POSITION + 2)   # x, y of r
 STATE_COLUMNS = lay.row_columns_in_degrees()
 SENSORS = ("imu", "depth", "magnetometer", "inclinometer", "euler", "zero_velocity", "zero_rate",
            "velocity_prior", "gravity")
-_NO_ROWS = np.zeros((0, sl.SAMPLE_WIDTH))
+_NO_ROWS = np.zeros((0, lay.SAMPLE_WIDTH))
 
 
 def _not_finite_or_pd(xn: np.ndarray, dP: np.ndarray) -> bool:
@@ -133,10 +133,10 @@ class Estimator:
         # The compiled sample loop's configuration and state (ekf/conversion.py CONF_* and HELD_*:
         # the reorder buffer's clocks, the last reading and THRUST_CMD, the rest and prior
         # bookkeeping, the row guard's ages, the state kept for a reset, counters to fold into
-        # _counts) and its reorder buffer: rows of ekf/sample_loop.py SAMPLE_*, in release order.
+        # _counts) and its reorder buffer: rows of ekf/kernels/layout.py SAMPLE, in release order.
         self._conf = cv.config_vector(cfg, self.ekf.rate_hz)
         self._held = cv.state_vector()
-        self._rb = np.zeros((256, sl.SAMPLE_WIDTH))
+        self._rb = np.zeros((256, lay.SAMPLE_WIDTH))
         self._objects: dict[int, Tcm2Sample] = {}   # the TCM2 samples buffered, by their rows' SAMPLE_REF
         self._next_ref = 0
         self.initialised = False
@@ -180,35 +180,35 @@ class Estimator:
         self._run(_NO_ROWS, flush=True)
 
     def _row_of(self, s) -> np.ndarray:
-        """A sample as a row of ekf/sample_loop.py SAMPLE_* (a TCM2 sample is kept aside, by SAMPLE_REF)."""
+        """A sample as a row of ekf/kernels/layout.py SAMPLE (a TCM2 sample is kept aside, by SAMPLE_REF)."""
         kind = type(s)
-        row = np.zeros(sl.SAMPLE_WIDTH)
-        row[sl.SAMPLE_T] = s.t_s
+        row = np.zeros(lay.SAMPLE_WIDTH)
+        row[lay.SAMPLE_T] = s.t_s
         if kind is MotionPakSample:
             flags = cv.CONV_VALID if s.valid else 0
             g, a, temp = s.rate_body_rad_s, s.specific_force_body_m_s2, s.temperature_c
             if g is not None:
                 flags |= cv.CONV_GYRO | _mask3(s.gyro_clipped) << cv.CONV_GYRO_CLIP_SHIFT
-                row[sl.SAMPLE_VALUES:sl.SAMPLE_VALUES + 3] = g
+                row[lay.IMU_SAMPLE.slice("gyro")] = g
             if a is not None:
                 flags |= cv.CONV_ACCEL | _mask3(s.accel_clipped) << cv.CONV_ACCEL_CLIP_SHIFT
-                row[sl.SAMPLE_VALUES + 3:sl.SAMPLE_VALUES + 6] = a
+                row[lay.IMU_SAMPLE.slice("specific_force")] = a
             if temp is not None:
                 flags |= cv.CONV_TEMP
-                row[sl.SAMPLE_VALUES + 6] = temp
-            row[sl.SAMPLE_KIND], row[sl.SAMPLE_FLAGS] = sl.KIND_IMU, flags
+                row[lay.SAMPLE_TEMPERATURE] = temp
+            row[lay.SAMPLE_KIND], row[lay.SAMPLE_FLAGS] = lay.KIND_IMU, flags
         elif kind is DepthSample:
-            row[sl.SAMPLE_KIND] = sl.KIND_DEPTH
-            row[sl.SAMPLE_FLAGS] = (sl.DEPTH_VALID if s.valid else 0) | (sl.DEPTH_CLIPPED if s.clipped else 0)
-            row[sl.SAMPLE_VALUES] = s.depth_m
+            row[lay.SAMPLE_KIND] = lay.KIND_DEPTH
+            row[lay.SAMPLE_FLAGS] = (lay.DEPTH_VALID if s.valid else 0) | (lay.DEPTH_CLIPPED if s.clipped else 0)
+            row[lay.SAMPLE_DEPTH] = s.depth_m
         elif kind is ThrustSample:
-            row[sl.SAMPLE_KIND] = sl.KIND_THRUST
-            row[sl.SAMPLE_FLAGS] = 1 if s.enabled and not s.emergency_stop else 0
-            row[sl.SAMPLE_VALUES:sl.SAMPLE_VALUES + 5] = s.force_n
+            row[lay.SAMPLE_KIND] = lay.KIND_THRUST
+            row[lay.SAMPLE_FLAGS] = lay.THRUST_ON if s.enabled and not s.emergency_stop else 0
+            row[lay.THRUST_SAMPLE.slice("force")] = s.force_n
         elif kind is Tcm2Sample:
-            row[sl.SAMPLE_KIND] = sl.KIND_TCM2
+            row[lay.SAMPLE_KIND] = lay.KIND_TCM2
             if math.isfinite(s.t_s):   # else the loop drops the row (counted): nothing to keep
-                row[sl.SAMPLE_REF] = ref = self._next_ref
+                row[lay.SAMPLE_REF] = ref = self._next_ref
                 self._next_ref += 1
                 self._objects[ref] = s
         else:
@@ -242,14 +242,14 @@ class Estimator:
     def _stop(self, code: int, block: np.ndarray, n: int) -> None:
         """What the compiled loop left to Python (ekf/sample_loop.py STOP_*)."""
         held = self._held
-        out = held[cv.HELD_OUT:cv.HELD_OUT + sl.SAMPLE_WIDTH]
-        t = float(out[sl.SAMPLE_T])
+        out = held[cv.HELD_OUT:cv.HELD_OUT + lay.SAMPLE_WIDTH]
+        t = float(out[lay.SAMPLE_T])
         if code == sl.STOP_ROW:
             self._emitted(cv.EMIT_OK, t, block, 0)
         elif code == sl.STOP_STATUS:
             self._emitted(int(held[cv.HELD_OUT_STATUS]), t, block, n)
         elif code == sl.STOP_TCM2:
-            s = self._objects.pop(int(out[sl.SAMPLE_REF]))
+            s = self._objects.pop(int(out[lay.SAMPLE_REF]))
             if self.initialised:
                 self._tcm2(s)
             elif s.field_valid and s.field_body_ut is not None:
@@ -257,11 +257,11 @@ class Estimator:
         elif code == sl.STOP_MODE:
             self._update_mode(t)
         elif code == sl.STOP_IMU:
-            self._imu_start(t, int(out[sl.SAMPLE_FLAGS]), out[sl.SAMPLE_VALUES:sl.SAMPLE_VALUES + 7].tolist())
+            self._imu_start(t, out)
         elif code == sl.STOP_DEPTH_RECOVER:
-            self._depth_recover(float(out[sl.SAMPLE_VALUES]))
+            self._depth_recover(float(out[lay.SAMPLE_DEPTH]))
         elif code == sl.STOP_TCM2_LATE:
-            del self._objects[int(out[sl.SAMPLE_REF])]
+            del self._objects[int(out[lay.SAMPLE_REF])]
         elif code == sl.STOP_FULL:
             self._rb = np.concatenate([self._rb, np.zeros_like(self._rb)])
         else:
@@ -274,14 +274,18 @@ class Estimator:
 
     # ------------------------------------------------------------------ MotionPak
 
-    def _imu_start(self, t: float, flags: int, values: list) -> None:
-        """A conversion while not initialised: the start from it when it is complete."""
+    def _imu_start(self, t: float, row: np.ndarray) -> None:
+        """A conversion (its sample row) while not initialised: the start from it when it is
+        complete."""
         self._held[cv.HELD_SEEN_IMU] = t
         self._counts.conversions += 1
+        flags = int(row[lay.SAMPLE_FLAGS])
         if not flags & cv.CONV_VALID:
             self._counts.skipped["imu"] += 1
         elif flags & cv.CONV_GYRO and flags & cv.CONV_ACCEL:
-            self._initialise(t, values[0:3], values[3:6], values[6] if flags & cv.CONV_TEMP else None)
+            imu = lay.IMU_SAMPLE
+            self._initialise(t, row[imu.slice("gyro")].tolist(), row[imu.slice("specific_force")].tolist(),
+                             float(row[lay.SAMPLE_TEMPERATURE]) if flags & cv.CONV_TEMP else None)
 
     def _update_mode(self, t: float) -> None:
         want = "model" if cv.thrust_fresh(self._conf, self._held, t) else "kinematic"

@@ -1,12 +1,13 @@
 """The estimator's sample loop, compiled: the reorder buffer and the samples it releases, so
 that a chunk of a replay (or one live sample) is one call and no Python runs per sample.
 
-Samples enter as rows of floats (SAMPLE_*; tools/replay.py rows_from_decoder builds them from the CAN
-decoder's output arrays, ekf/estimator.py from sample objects). The loop (:func:`run`):
+Samples enter as rows of floats (ekf/kernels/layout.py SAMPLE; tools/replay.py rows_from_decoder
+builds them from the CAN decoder's output arrays, ekf/estimator.py from sample objects). The loop
+(:func:`run`):
 
 - pushes each row into the buffer (one with a non-finite sensor time is counted and dropped:
   it would hold up the buffer for good), ordered on (sensor time, priority, arrival): thrust first
-  (it is an input), then the conversion, the depth, the TCM2 (the KIND_* kinds below);
+  (it is an input), then the conversion, the depth, the TCM2 (layout.py KIND_*);
 - releases the rows the newest sensor time has left ``reorder_window_s`` behind, and on each:
   a row older than the filter time is counted late and dropped; a MotionPak conversion is
   ekf/conversion.py's step; a THRUST_CMD is the model's input from now on; a depth reading is
@@ -29,17 +30,11 @@ from ekf import conversion as cv
 from ekf.kernels import censored_depth as depth_gauge
 from ekf.kernels import layout as lay
 from ekf.kernels import updates as upd
+from ekf.kernels.layout import (DEPTH_CLIPPED, DEPTH_VALID, KIND_DEPTH, KIND_IMU, KIND_TCM2, KIND_THRUST, SAMPLE_DEPTH,
+                                SAMPLE_FLAGS, SAMPLE_FORCE, SAMPLE_GYRO, SAMPLE_KIND, SAMPLE_SPECIFIC_FORCE, SAMPLE_T,
+                                SAMPLE_TEMPERATURE, SAMPLE_WIDTH, THRUST_ON)
 
 jit = numba.njit(cache=True)
-
-# ---------------------------------------------------------------- a sample as a row
-SAMPLE_T, SAMPLE_KIND, SAMPLE_FLAGS, SAMPLE_REF = 0, 1, 2, 3
-SAMPLE_VALUES = 4                   # the values: conversion gyro 3, specific force 3, temperature;
-SAMPLE_WIDTH = 11                   # depth: depth_m; thrust: the five commanded forces, N
-# Kinds are the release priorities of simultaneous samples.
-KIND_THRUST, KIND_IMU, KIND_DEPTH, KIND_TCM2 = 0, 1, 2, 3
-# Depth row flags; a thrust row's flag 1: enabled and not emergency-stopped.
-DEPTH_VALID, DEPTH_CLIPPED = 1, 2
 
 # ---------------------------------------------------------------- run's flags and stops
 RUN_INITIALISED, RUN_MODEL, RUN_LIVE, RUN_FLUSH = 1, 2, 4, 8
@@ -201,10 +196,10 @@ def run(par, mem, conf, held, rb, rows, j, block, n, tf, flags):
                     return STOP_MODE, j, n, tf
                 pop(held, rb, out)
                 held[cv.HELD_SEEN_IMU] = t
-                v = SAMPLE_VALUES
+                g, f = SAMPLE_GYRO, SAMPLE_SPECIFIC_FORCE
                 status, tf = cv.conversion(par, mem, conf, held, block, n, t, tf, int(out[SAMPLE_FLAGS]) | mflag,
-                                           out[v], out[v + 1], out[v + 2], out[v + 3], out[v + 4], out[v + 5],
-                                           out[v + 6])
+                                           out[g], out[g + 1], out[g + 2], out[f], out[f + 1], out[f + 2],
+                                           out[SAMPLE_TEMPERATURE])
                 if status != cv.EMIT_OK:
                     held[cv.HELD_OUT_STATUS] = status
                     return STOP_STATUS, j, n, tf
@@ -213,16 +208,16 @@ def run(par, mem, conf, held, rb, rows, j, block, n, tf, flags):
                     return STOP_ROW, j, n, tf
             elif kind == KIND_THRUST:
                 pop(held, rb, out)
-                on = (int(out[SAMPLE_FLAGS]) & 1) != 0
+                on = (int(out[SAMPLE_FLAGS]) & THRUST_ON) != 0
                 held[cv.HELD_HAVE_THRUST] = 1.0
                 held[cv.HELD_THRUST_T] = t
                 held[cv.HELD_THRUST_ON] = 1.0 if on else 0.0
                 for k in range(5):
-                    held[cv.HELD_FORCE_CMD + k] = out[SAMPLE_VALUES + k] if on else 0.0
+                    held[cv.HELD_FORCE_CMD + k] = out[SAMPLE_FORCE + k] if on else 0.0
             elif kind == KIND_DEPTH:
                 pop(held, rb, out)
                 if initialised:
-                    code, tf = release_depth(par, mem, conf, held, t, int(out[SAMPLE_FLAGS]), out[SAMPLE_VALUES], tf, model)
+                    code, tf = release_depth(par, mem, conf, held, t, int(out[SAMPLE_FLAGS]), out[SAMPLE_DEPTH], tf, model)
                     if code != DONE:
                         return code, j, n, tf
             else:

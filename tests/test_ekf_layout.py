@@ -7,10 +7,12 @@ from pathlib import Path
 
 import numpy as np
 
+from ekf import conversion as cv
 from ekf.estimator import STATE_COLUMNS, Estimator
 from ekf.kernels import layout as lay
 from gateway.contract import kernel_cache as kc
 from gateway.contract.config import load_config
+from gateway.contract.schema import DepthSample, MotionPakSample, ThrustSample
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -80,3 +82,43 @@ def test_rows_are_si_and_the_edge_converts_the_angles_only():
     others = [k for k in range(lay.ROW_SIZE) if k not in angles]
     assert np.array_equal(deg[others], row[others]) and row[lay.ROW_YAW] == -math.pi / 2   # a copy
     assert np.array_equal(lay.row_in_degrees(np.stack([row, row])), np.stack([deg, deg]))
+
+
+def test_sample_row_header_then_each_kinds_values():
+    assert [(f.name, f.offset) for f in lay.SAMPLE.fields.values()] == \
+        [("t", 0), ("kind", 1), ("flags", 2), ("ref", 3), ("values", lay.SAMPLE_VALUES)]
+    kinds = (lay.IMU_SAMPLE, lay.DEPTH_SAMPLE, lay.THRUST_SAMPLE)
+    for k in kinds:   # each kind's values overlay the row's tail, contiguous from SAMPLE_VALUES
+        at = lay.SAMPLE_VALUES
+        for f in k.fields.values():
+            assert f.offset == at, (k.title, f.name)
+            at += f.size
+        assert k.start == lay.SAMPLE_VALUES and at == k.size <= lay.SAMPLE_WIDTH
+    assert max(k.size for k in kinds) == lay.SAMPLE_WIDTH == lay.SAMPLE.size
+    assert lay.IMU_SAMPLE.units() == ["rad/s"] * 3 + ["m/s^2"] * 3 + ["degC"]
+    assert cv.HELD["out"].size == lay.SAMPLE_WIDTH   # the loop's stop hands Python a whole row
+
+
+def test_sample_objects_land_where_their_kinds_layout_says():
+    est = Estimator(load_config(), on_state=lambda row: None)
+    mp = MotionPakSample(t_s=1.25, seq=3, rate_body_rad_s=[0.1, -0.2, 0.3], specific_force_body_m_s2=[1.5, -2.5, -9.7],
+                         temperature_c=21.5, vref_v=2.5, gyro_clipped=[False, True, False],
+                         accel_clipped=[False] * 3, valid=True, partial=False)
+    row = est._row_of(mp)
+    assert (row[lay.SAMPLE_T], row[lay.SAMPLE_KIND]) == (1.25, lay.KIND_IMU)
+    assert row[lay.IMU_SAMPLE.slice("gyro")].tolist() == [0.1, -0.2, 0.3]
+    assert row[lay.IMU_SAMPLE.slice("specific_force")].tolist() == [1.5, -2.5, -9.7]
+    assert row[lay.SAMPLE_TEMPERATURE] == 21.5
+    flags = int(row[lay.SAMPLE_FLAGS])
+    assert flags & cv.CONV_TEMP and flags >> cv.CONV_GYRO_CLIP_SHIFT & 7 == 0b010
+    depth = est._row_of(DepthSample(t_s=2.0, seq=1, depth_m=3.75, pressure_pa=0.0, excitation_v=10.0, valid=True,
+                                    clipped=True))
+    assert depth[lay.SAMPLE_DEPTH] == 3.75 and depth[lay.SAMPLE_FLAGS] == lay.DEPTH_VALID | lay.DEPTH_CLIPPED
+    assert not depth[lay.SAMPLE_DEPTH + 1:].any()
+    thrust = est._row_of(ThrustSample(t_s=3.0, seq=2, demand_pct=[10, -20, 30, 0, 5],
+                                      force_n=[4.0, -8.0, 12.0, 0.0, 2.0], enabled=True, emergency_stop=False))
+    assert thrust[lay.THRUST_SAMPLE.slice("force")].tolist() == [4.0, -8.0, 12.0, 0.0, 2.0]
+    assert thrust[lay.SAMPLE_FLAGS] == lay.THRUST_ON and thrust[lay.SAMPLE_KIND] == lay.KIND_THRUST
+    stopped = est._row_of(ThrustSample(t_s=3.0, seq=2, demand_pct=[0] * 5, force_n=[1.0] * 5, enabled=True,
+                                       emergency_stop=True))
+    assert stopped[lay.SAMPLE_FLAGS] == 0

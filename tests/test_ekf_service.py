@@ -11,7 +11,7 @@ import numpy as np
 
 from gateway.services import estimator_service
 from estimator_thread import on_service_clock, start_service
-from ekf import sample_loop as sl
+from ekf.kernels import layout as lay
 from gateway.contract.schema import DepthSample, MotionPakSample, Tcm2Sample, ThrustSample
 from tools.replay import decode_events
 from tools.sim.run import simulate
@@ -21,7 +21,7 @@ def _samples(cfg, duration_s):
     return decode_events(cfg, simulate("survey", seed=8, duration_s=duration_s).events)
 
 
-_KIND = {ThrustSample: sl.KIND_THRUST, MotionPakSample: sl.KIND_IMU, DepthSample: sl.KIND_DEPTH, Tcm2Sample: sl.KIND_TCM2}
+_KIND = {ThrustSample: lay.KIND_THRUST, MotionPakSample: lay.KIND_IMU, DepthSample: lay.KIND_DEPTH, Tcm2Sample: lay.KIND_TCM2}
 
 
 def _late(arrivals, window_s):
@@ -38,7 +38,7 @@ def _late(arrivals, window_s):
             late += 1
             return
         last = max(last, t) if started else t
-        started = started or kind == sl.KIND_IMU
+        started = started or kind == lay.KIND_IMU
     for kind, t in arrivals:
         heapq.heappush(heap, (t, _KIND[kind], next(tick)))
         newest = max(newest, t)

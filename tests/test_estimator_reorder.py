@@ -13,9 +13,10 @@ import numpy as np
 
 from ekf import conversion as cv
 from ekf import sample_loop as sl
+from ekf.kernels import layout as lay
 from gateway.contract.config import load_config
 
-KINDS = (sl.KIND_THRUST, sl.KIND_IMU, sl.KIND_DEPTH, sl.KIND_TCM2)
+KINDS = (lay.KIND_THRUST, lay.KIND_IMU, lay.KIND_DEPTH, lay.KIND_TCM2)
 
 
 def _heap_order(samples, window_s):
@@ -32,22 +33,22 @@ def _heap_order(samples, window_s):
 
 
 def _buffer_order(samples, ec, capacity):
-    es, rb, out = cv.state_vector(), np.zeros((capacity, sl.SAMPLE_WIDTH)), np.zeros(sl.SAMPLE_WIDTH)
+    es, rb, out = cv.state_vector(), np.zeros((capacity, lay.SAMPLE_WIDTH)), np.zeros(lay.SAMPLE_WIDTH)
     released, counts, full = [], [], 0
     for i, (kind, t) in enumerate(samples):
-        row = np.zeros(sl.SAMPLE_WIDTH)
-        row[sl.SAMPLE_T], row[sl.SAMPLE_KIND], row[sl.SAMPLE_REF] = t, kind, i
+        row = np.zeros(lay.SAMPLE_WIDTH)
+        row[lay.SAMPLE_T], row[lay.SAMPLE_KIND], row[lay.SAMPLE_REF] = t, kind, i
         while not sl.push(es, rb, row):      # as the estimator does on STOP_FULL
             rb = np.concatenate([rb, np.zeros_like(rb)])
             full += 1
         while sl.releasable(ec, es, rb, False):
             sl.pop(es, rb, out)
-            released.append(int(out[sl.SAMPLE_REF]))
+            released.append(int(out[lay.SAMPLE_REF]))
         counts.append(len(released))
     rest = []
     while sl.releasable(ec, es, rb, True):
         sl.pop(es, rb, out)
-        rest.append(int(out[sl.SAMPLE_REF]))
+        rest.append(int(out[lay.SAMPLE_REF]))
     return released, counts, rest, full
 
 

@@ -17,7 +17,7 @@ import pytest
 from conftest import FIXTURES
 from drivers.can_decoder import CanDecoder, decode_capture, decode_capture_arrays
 from drivers.tcm2 import Tcm2Parser
-from ekf import sample_loop as sl
+from ekf.kernels import layout as lay
 from ekf.estimator import Estimator, StateRows
 from tools.replay import rows_from_decoder
 from gateway.contract.config import load_config
@@ -46,17 +46,17 @@ def test_decoder_rows_are_the_sample_objects_rows(name):
     for ch in chunks:
         (O, OF), words, before = decode_capture_arrays(can, tcm2, ch)
         rows = rows_from_decoder(O, OF)
-        tcm2_rows = np.array([est._row_of(s) for s in words]).reshape(-1, sl.SAMPLE_WIDTH)
+        tcm2_rows = np.array([est._row_of(s) for s in words]).reshape(-1, lay.SAMPLE_WIDTH)
         from_arrays.append(np.insert(rows, np.asarray(before, dtype=np.int64), tcm2_rows, axis=0))
     got = np.concatenate(from_arrays)
     ref = Estimator(cfg)
     want = np.array([ref._row_of(s) for s in objects])
-    kinds = want[:, sl.SAMPLE_KIND]
+    kinds = want[:, lay.SAMPLE_KIND]
     assert len(got) == len(want) > 2000
-    assert {sl.KIND_IMU, sl.KIND_DEPTH, sl.KIND_THRUST, sl.KIND_TCM2} <= set(kinds.tolist())
+    assert {lay.KIND_IMU, lay.KIND_DEPTH, lay.KIND_THRUST, lay.KIND_TCM2} <= set(kinds.tolist())
     np.testing.assert_array_equal(got, want)            # TCM2 refs count up the same way in both
     if name == "faults_20s":                            # the fixture has lost frames and faults
-        flags = want[kinds == sl.KIND_IMU, sl.SAMPLE_FLAGS].astype(int)
+        flags = want[kinds == lay.KIND_IMU, lay.SAMPLE_FLAGS].astype(int)
         assert (flags & 1 == 0).sum() > 5 and (flags & 2 == 0).sum() > 0
 
 

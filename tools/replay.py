@@ -43,11 +43,11 @@ import numpy as np
 
 import gateway.contract.kernel_cache  # noqa: F401  (before any kernel: numba's cache keyed by every kernel source)
 from ekf.estimator import STATE_COLUMNS, Estimator, StateRows
-from ekf.kernels.layout import row_in_degrees
+from ekf.kernels.layout import (DEPTH_CLIPPED, DEPTH_SAMPLE, DEPTH_VALID, IMU_SAMPLE, KIND_DEPTH, KIND_IMU, KIND_THRUST,
+                                SAMPLE_FLAGS, SAMPLE_KIND, SAMPLE_T, SAMPLE_WIDTH, THRUST_ON, THRUST_SAMPLE,
+                                row_in_degrees)
 from drivers import can_kernel as ck
 from ekf import conversion as cv
-from ekf.sample_loop import (DEPTH_CLIPPED, DEPTH_VALID, KIND_DEPTH, KIND_IMU, KIND_THRUST, SAMPLE_FLAGS, SAMPLE_KIND,
-                             SAMPLE_T, SAMPLE_VALUES, SAMPLE_WIDTH)
 from gateway.contract.config import Config, load_config
 from gateway.services.validation import Limits, implausible, stale_or_future
 
@@ -70,8 +70,8 @@ _MAX_CHARS = 28   # a value: sign, 16 integer digits (< 2**53), point, 8 decimal
 
 
 def rows_from_decoder(O: np.ndarray, OF: np.ndarray) -> np.ndarray:
-    """Sample rows (ekf/sample_loop.py SAMPLE_*) of the CAN decoder's output arrays (drivers/can_kernel.py O_*, OF;
-    calibrated), in their order: the values the drivers' sample objects would carry
+    """Sample rows (ekf/kernels/layout.py SAMPLE) of the CAN decoder's output arrays (drivers/can_kernel.py O_*,
+    OF; calibrated), in their order: the values the drivers' sample objects would carry
     (drivers/motionpak.py, depth.py, thrust.py samples)."""
     n = len(O)
     rows = np.zeros((n, SAMPLE_WIDTH))
@@ -86,16 +86,14 @@ def rows_from_decoder(O: np.ndarray, OF: np.ndarray) -> np.ndarray:
     fl |= np.where(m & 2, cv.CONV_ACCEL | (O[mp, ck.O_MP_ACLIP] << cv.CONV_ACCEL_CLIP_SHIFT), 0)
     fl |= np.where(m & 4, cv.CONV_TEMP, 0)
     rows[mp, SAMPLE_FLAGS] = fl
-    v = OF[mp, 1:8].copy()
-    v[(m & 1) == 0, 0:3] = 0.0
-    v[(m & 2) == 0, 3:6] = 0.0
-    v[(m & 4) == 0, 6] = 0.0
-    rows[mp, SAMPLE_VALUES:SAMPLE_VALUES + 7] = v
+    rows[mp, IMU_SAMPLE.slice("gyro")] = np.where((m & 1)[:, None] != 0, OF[mp, 1:4], 0.0)
+    rows[mp, IMU_SAMPLE.slice("specific_force")] = np.where((m & 2)[:, None] != 0, OF[mp, 4:7], 0.0)
+    rows[mp, IMU_SAMPLE.slice("temperature")] = np.where((m & 4)[:, None] != 0, OF[mp, 7:8], 0.0)
     rows[dp, SAMPLE_FLAGS] = np.where(O[dp, ck.O_D_VALID] != 0, DEPTH_VALID, 0) | np.where(O[dp, ck.O_D_CLIPPED] != 0,
                                                                                  DEPTH_CLIPPED, 0)
-    rows[dp, SAMPLE_VALUES] = OF[dp, 1]
-    rows[th, SAMPLE_FLAGS] = (O[th, ck.O_T_ENABLED] != 0) & (O[th, ck.O_T_ESTOP] == 0)
-    rows[th, SAMPLE_VALUES:SAMPLE_VALUES + 5] = OF[th, 1:6]
+    rows[dp, DEPTH_SAMPLE.slice("depth")] = OF[dp, 1:2]
+    rows[th, SAMPLE_FLAGS] = np.where((O[th, ck.O_T_ENABLED] != 0) & (O[th, ck.O_T_ESTOP] == 0), THRUST_ON, 0)
+    rows[th, THRUST_SAMPLE.slice("force")] = OF[th, 1:6]
     return rows
 
 
@@ -135,11 +133,13 @@ class Replay:
         """:meth:`plausible` of decoded rows (the CAN samples of a chunk), and the TCM2
         positions ``before`` moved to match the rows kept."""
         lim = self.limits
-        kind, v = rows[:, SAMPLE_KIND], rows[:, SAMPLE_VALUES:SAMPLE_VALUES + 7]
-        th = (kind == KIND_THRUST) & ((v[:, :5] < lim.thrust_min_n) | (v[:, :5] > lim.thrust_max_n)).any(axis=1)
-        dp = (kind == KIND_DEPTH) & ~((v[:, 0] >= lim.depth_min_m) & (v[:, 0] <= lim.depth_max_m))
-        rate = (kind == KIND_IMU) & ~(np.abs(v[:, :3]) <= lim.rate_max_rad_s).all(axis=1)
-        sf = (kind == KIND_IMU) & ~rate & ~(np.abs(v[:, 3:6]) <= lim.specific_force_max_m_s2).all(axis=1)
+        kind = rows[:, SAMPLE_KIND]
+        force, depth = rows[:, THRUST_SAMPLE.slice("force")], rows[:, DEPTH_SAMPLE.slice("depth")]
+        gyro, accel = rows[:, IMU_SAMPLE.slice("gyro")], rows[:, IMU_SAMPLE.slice("specific_force")]
+        th = (kind == KIND_THRUST) & ((force < lim.thrust_min_n) | (force > lim.thrust_max_n)).any(axis=1)
+        dp = (kind == KIND_DEPTH) & ~((depth >= lim.depth_min_m) & (depth <= lim.depth_max_m)).all(axis=1)
+        rate = (kind == KIND_IMU) & ~(np.abs(gyro) <= lim.rate_max_rad_s).all(axis=1)
+        sf = (kind == KIND_IMU) & ~rate & ~(np.abs(accel) <= lim.specific_force_max_m_s2).all(axis=1)
         bad = th | dp | rate | sf
         if not bad.any():
             return rows, before

@@ -6,8 +6,8 @@ kernels use (numba compiles module-level ints in as constants) are what the decl
 returns, and the Python side (ekf/filter.py, ekf/estimator.py, tools/replay.py) reads names,
 slices and columns from the same :class:`Layout` objects.
 
-Units are SI with angles in radians throughout; only an edge that must speak degrees (the
-replay's CSV, the VehicleState message) converts, using the row layout's ``unit``.
+Units are SI with angles in radians throughout, the Zenoh messages included; only an edge that
+must speak degrees (the replay's CSV) converts, using the row layout's ``unit``.
 """
 from __future__ import annotations
 
@@ -45,11 +45,13 @@ class Field:
 
 class Layout:
     """Consecutive named fields in a flat float64 vector. ``add`` declares a field and returns
-    its offset (the module constant the kernels use)."""
+    its offset (the module constant the kernels use). ``start`` places the first field past
+    the start of the vector, for a layout that overlays another's tail (the sample row's values,
+    which each kind of sample reads its own way); ``size`` is the offset past the last field."""
 
-    def __init__(self, title: str):
+    def __init__(self, title: str, start: int = 0):
         self.title = title
-        self.size = 0
+        self.start = self.size = start
         self.fields: dict[str, Field] = {}
 
     def add(self, name: str, size: int = 1, unit: str = "", doc: str = "", columns: tuple[str, ...] = ()) -> int:
@@ -67,6 +69,11 @@ class Layout:
 
     def slice(self, name: str) -> slice:
         return self.fields[name].slice
+
+    @property
+    def extent(self) -> slice:
+        """The elements the fields cover."""
+        return slice(self.start, self.size)
 
     def columns(self) -> list[str]:
         """One name per element, in order."""
@@ -251,9 +258,36 @@ def unpack(mem):
             mem[MEM_CARRY:MEM_CARRY + CARRY_SIZE], mem[MEM_WORK:MEM_WORK + WORK_SIZE])
 
 
+# ---------------------------------------------------------------- a sample as a row
+# The sample loop's input (ekf/sample_loop.py): one row per driver sample, built by
+# tools/replay.py rows_from_decoder from the CAN decoder's arrays and by ekf/estimator.py from
+# sample objects. The values start at SAMPLE_VALUES; each kind's layout names its own.
+SAMPLE = Layout("sample row")
+SAMPLE_T = SAMPLE.add("t", 1, "s", "sensor time")
+SAMPLE_KIND = SAMPLE.add("kind", 1, "", "KIND_* below: the release order of simultaneous samples")
+SAMPLE_FLAGS = SAMPLE.add("flags", 1, "", "bits: a conversion's ekf/conversion.py CONV_*, a depth reading's "
+                          "DEPTH_*, a thrust command's THRUST_ON")
+SAMPLE_REF = SAMPLE.add("ref", 1, "", "TCM2: the key of the sample object Python keeps aside")
+IMU_SAMPLE = Layout("a MotionPak conversion's values", start=SAMPLE.size)
+SAMPLE_GYRO = IMU_SAMPLE.add("gyro", 3, "rad/s", "angular rate, {B}")
+SAMPLE_SPECIFIC_FORCE = IMU_SAMPLE.add("specific_force", 3, "m/s^2", "specific force, {B}")
+SAMPLE_TEMPERATURE = IMU_SAMPLE.add("temperature", 1, "degC", "sensor package temperature")
+DEPTH_SAMPLE = Layout("a depth reading's values", start=SAMPLE.size)
+SAMPLE_DEPTH = DEPTH_SAMPLE.add("depth", 1, "m", "transducer depth below the surface zero, bias removed")
+THRUST_SAMPLE = Layout("a THRUST_CMD's values", start=SAMPLE.size)
+SAMPLE_FORCE = THRUST_SAMPLE.add("force", 5, "N", "static thrust per thruster (0: disabled or stopped)")
+SAMPLE_VALUES = SAMPLE.add("values", max(k.size for k in (IMU_SAMPLE, DEPTH_SAMPLE, THRUST_SAMPLE)) - SAMPLE.size,
+                           "", "the kind's values, as its layout above says")
+SAMPLE_WIDTH = SAMPLE.size
+# The kinds, in release order of simultaneous samples: thrust first (it is an input), then
+# the conversion, the depth, the TCM2 (whose row carries only SAMPLE_REF).
+KIND_THRUST, KIND_IMU, KIND_DEPTH, KIND_TCM2 = range(4)
+DEPTH_VALID, DEPTH_CLIPPED = 1, 2   # a depth reading's flags
+THRUST_ON = 1                       # a thrust command's flag: enabled and not emergency-stopped
+
 # ---------------------------------------------------------------- the estimator's output row
-# One row per MotionPak conversion (ekf/conversion.py row_values), SI: the replay's CSV and
-# the VehicleState message convert the "rad" fields to degrees at their edge.
+# One row per MotionPak conversion (ekf/conversion.py row_values), SI, as the VehicleState
+# message carries it: the replay's CSV converts the "rad" fields to degrees at its edge.
 ROW = Layout("state row")
 ROW_T = ROW.add("t", 1, "s", "sensor time", ("t",))
 ROW_POSITION = ROW.add("position", 3, "m", "r, NED", ("x", "y", "z"))
@@ -279,8 +313,7 @@ def row_columns_in_degrees() -> list[str]:
 
 def row_in_degrees(values) -> np.ndarray:
     """A copy of one row or a block of rows (ROW, SI) with the angles ("rad" fields) in
-    degrees and yaw in 0..360: the units of the replay's CSV and of the VehicleState message,
-    the edges that speak degrees."""
+    degrees and yaw in 0..360: the units of the replay's CSV, the edge that speaks degrees."""
     out = np.array(values, dtype=float)
     out[..., ROW_ANGLE_COLUMNS] *= DEG_PER_RAD
     with np.errstate(invalid="ignore"):   # a non-finite yaw stays NaN, as Python's % leaves it

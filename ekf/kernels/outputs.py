@@ -18,7 +18,7 @@ def euler_rad(xn):
 
 @jit
 def euler_deg(xn):
-    """euler_rad in degrees, yaw 0..360 (the VehicleState's and the CSV's units)."""
+    """euler_rad in degrees, yaw 0..360 (the replay CSV's units)."""
     roll, pitch, yaw = euler_rad(xn)
     return roll * DEG_PER_RAD, pitch * DEG_PER_RAD, (yaw * DEG_PER_RAD) % 360.0
 
