@@ -69,16 +69,19 @@ def _zenoh_echo_proc(zenoh_ep: str, udp_port: int, stop, ready) -> None:
     cfg = load_config()
     bus = Bus.open(cfg.zenoh, listen=[zenoh_ep])
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    bus.subscribe(VehicleState, lambda st: s.sendto(repr(st.euler_deg[0]).encode(), ("127.0.0.1", udp_port)))
+    bus.subscribe(VehicleState, lambda st: s.sendto(repr(st.euler_rad[0]).encode(), ("127.0.0.1", udp_port)))
     ready.set()
     stop.wait()
     bus.close()
 
 
-def _state(k: int, roll_deg: float):
+ROLL_TAG_RAD = 1e-4   # 10 000 states in one radian, each well apart in float32
+
+
+def _state(k: int, roll_rad: float):
     from gateway.contract.schema import VehicleState
-    return VehicleState(time.time(), [1.0, 2.0, 3.0], [1.0, 0.0, 0.0, 0.0], [roll_deg, 0.0, 90.0],
-                        [0.5, 0.0, 0.0], [0.0, 0.0, 0.01], 20.0, [0.1] * 3, [0.1] * 3, [0.01] * 3, [0.001] * 3)
+    return VehicleState(time.time(), [1.0, 2.0, 3.0], [1.0, 0.0, 0.0, 0.0], [roll_rad, 0.0, math.pi / 2],
+                        [0.5, 0.0, 0.0], [0.0, 0.0, 0.01], 20.0, [0.1] * 3, [0.002] * 3, [0.01] * 3, [0.001] * 3)
 
 
 class Receiver(threading.Thread):
@@ -145,7 +148,7 @@ def percentiles(lat_s: list[float]) -> tuple[float, float]:
 
 
 def _publish_paced(bus, n: int, rate_hz: float = 100.0) -> dict[int, float]:
-    """Publish n states at rate_hz, roll i * 1 mrad tagging state i; returns i -> send time."""
+    """Publish n states at rate_hz, roll i * ROLL_TAG_RAD tagging state i; returns i -> send time."""
     sent: dict[int, float] = {}
     start = time.monotonic()
     for i in range(n):
@@ -153,7 +156,7 @@ def _publish_paced(bus, n: int, rate_hz: float = 100.0) -> dict[int, float]:
         while time.monotonic() < due:
             time.sleep(max(0.0, due - time.monotonic()) / 2)
         sent[i] = time.monotonic()
-        bus.publish(_state(i, i * 0.001))
+        bus.publish(_state(i, i * ROLL_TAG_RAD))
     return sent
 
 
@@ -221,7 +224,7 @@ def main(argv=None) -> int:
     rx.keep = False
     lat = []
     for t, roll in rx.arrivals:
-        i = int(round(math.degrees(roll) / 0.001))
+        i = int(round(roll / ROLL_TAG_RAD))
         if i in sent:
             lat.append(t - sent.pop(i))
     p50, p99 = percentiles(lat)
@@ -246,7 +249,7 @@ def main(argv=None) -> int:
     time.sleep(0.5)
     blat = []
     for t, data in erx.arrivals:
-        i = int(round(float(data) / 0.001))
+        i = int(round(float(data) / ROLL_TAG_RAD))
         if i in sent:
             blat.append(t - sent.pop(i))
     b50, b99 = percentiles(blat)

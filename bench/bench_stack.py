@@ -211,7 +211,7 @@ def _measure(args, cfg, stack, zep, gcs: Gcs, label: str) -> dict:
 
     def on_state(s: VehicleState) -> None:
         now = time.time()
-        key = _key(math.radians(s.euler_deg[0]), math.radians(s.euler_deg[1]), *s.rate_body_rad_s)
+        key = _key(s.euler_rad[0], s.euler_rad[1], *s.rate_body_rad_s)
         with lock:
             states[key] = (s.t_s, now)
         if measuring.is_set():

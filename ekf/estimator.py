@@ -106,13 +106,13 @@ class Counts:
 def state_message(row, sd_rate_body_rad_s: list, mode: str, gyro_bias_rad_s: list,
                   accel_bias_m_s2: list, kind: type[StateFields] = VehicleState) -> StateFields:
     """A state row (ekf/kernels/layout.py ROW, SI) as a ``kind`` message (VehicleState, or
-    DelayedVehicleState), in the message's units (gateway/contract/schema.py: degrees)."""
-    deg = lay.row_in_degrees(row)
-    col = {f.name: deg[f.slice].tolist() for f in lay.ROW.fields.values()}
+    DelayedVehicleState), whose units are the row's."""
+    si = np.asarray(row, dtype=float)
+    col = {f.name: si[f.slice].tolist() for f in lay.ROW.fields.values()}
     return kind(
-        t_s=row[lay.ROW_T], position_ned_m=col["position"], quaternion_wxyz=col["quaternion"],
-        euler_deg=col["euler"], velocity_body_m_s=col["velocity"], rate_body_rad_s=col["rate"],
-        temperature_c=row[lay.ROW_TEMPERATURE], sd_position_m=col["sd_position"], sd_euler_deg=col["sd_euler"],
+        t_s=col["t"][0], position_ned_m=col["position"], quaternion_wxyz=col["quaternion"],
+        euler_rad=col["euler"], velocity_body_m_s=col["velocity"], rate_body_rad_s=col["rate"],
+        temperature_c=col["temperature"][0], sd_position_m=col["sd_position"], sd_euler_rad=col["sd_euler"],
         sd_velocity_body_m_s=col["sd_velocity"], sd_rate_body_rad_s=sd_rate_body_rad_s, mode=mode,
         gyro_bias_rad_s=gyro_bias_rad_s, accel_bias_m_s2=accel_bias_m_s2)
 

@@ -46,6 +46,42 @@ def test_schema_checks_types_shapes_and_finite_numbers():
     assert e.value.reason == "json"
 
 
+def test_a_peer_of_another_release_is_refused_by_version_not_misread(zenoh_pair):
+    """A VehicleState of version 2 (angles in degrees) from an older peer: refused with the
+    reason ``version`` and both versions named; nothing reaches the callback, whose fields would
+    otherwise read 10 (degrees) as 10 rad."""
+    import math
+    import threading
+
+    from gateway.services.surface import StatusModel
+    sub_bus, pub_bus, _ = zenoh_pair
+    old = {"t_s": 1.0, "position_ned_m": [0.0, 0.0, 1.0], "quaternion_wxyz": [1.0, 0.0, 0.0, 0.0],
+           "euler_deg": [10.0, -20.0, 250.0], "velocity_body_m_s": [0.0] * 3, "rate_body_rad_s": [0.0] * 3,
+           "temperature_c": 20.0, "sd_position_m": [0.1] * 3, "sd_euler_deg": [0.5] * 3,
+           "sd_velocity_body_m_s": [0.01] * 3, "sd_rate_body_rad_s": [0.001] * 3}
+    got, errors, done = [], [], threading.Event()
+    sub_bus.subscribe(VehicleState, got.append, on_error=lambda key, e: (errors.append(e), done.set()))
+    status = StatusModel(sub_bus.prefix)
+    sub_bus.subscribe_any("state", status.on_sample)
+    time.sleep(0.3)
+    for _ in range(3):
+        pub_bus.session.put(f"{pub_bus.prefix}/state", json.dumps(old).encode(),
+                            encoding=zenoh.Encoding("application/json;kambara.VehicleState/2"))
+    assert done.wait(5.0)
+    time.sleep(0.3)
+    assert got == [] and len(errors) == 3
+    assert {e.reason for e in errors} == {"version"}
+    assert "VehicleState version 2 received, this build reads version 3" in str(errors[0])
+    assert "state: 3 x kambara.VehicleState/2 (this build reads kambara.VehicleState/3)" in status.render()
+    # the same payload recorded is another matter: read in this version's units (radians)
+    st = VehicleState.from_recorded(json.dumps(old).encode(), 2)
+    assert st.euler_rad == pytest.approx([math.radians(10.0), math.radians(-20.0), math.radians(-110.0)])
+    assert st.sd_euler_rad == pytest.approx([math.radians(0.5)] * 3)
+    with pytest.raises(SchemaError, match="version 1 recorded, this build reads version 3 and 2") as e:
+        VehicleState.from_recorded(json.dumps(old).encode(), 1)
+    assert e.value.reason == "version"
+
+
 def test_limits_follow_the_configuration(cfg):
     lim = Limits.from_config(cfg)
     # thrusters: 40 N forward, 30 N reverse; transducer 5 bar in fresh water (51 m);

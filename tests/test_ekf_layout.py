@@ -42,12 +42,11 @@ def test_vehicle_state_maps_every_row_field():
     est.row = tuple(float(k) + 0.5 for k in range(lay.ROW_SIZE))
     est.ekf.P[np.diag_indices(lay.ERR_SIZE)] = np.arange(1.0, lay.ERR_SIZE + 1)
     st = est.vehicle_state()
-    r = lay.row_in_degrees(est.row)   # the message's angles are degrees, yaw 0..360
-    assert r[lay.ROW_YAW] < 360.0 and r[lay.ROW_EULER] == est.row[lay.ROW_EULER] * lay.DEG_PER_RAD
+    r = np.array(est.row)   # the message's units are the row's: SI, angles in radians
     assert st.t_s == r[lay.ROW_T] and st.temperature_c == r[lay.ROW_TEMPERATURE]
-    for name, field in (("position_ned_m", "position"), ("quaternion_wxyz", "quaternion"), ("euler_deg", "euler"),
+    for name, field in (("position_ned_m", "position"), ("quaternion_wxyz", "quaternion"), ("euler_rad", "euler"),
                         ("velocity_body_m_s", "velocity"), ("rate_body_rad_s", "rate"),
-                        ("sd_position_m", "sd_position"), ("sd_euler_deg", "sd_euler"),
+                        ("sd_position_m", "sd_position"), ("sd_euler_rad", "sd_euler"),
                         ("sd_velocity_body_m_s", "sd_velocity")):
         assert list(getattr(st, name)) == r[lay.ROW[field].slice].tolist(), name
     assert st.sd_rate_body_rad_s == [math.sqrt(lay.ERR_RATE + 1.0 + k) for k in range(3)]

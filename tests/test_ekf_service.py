@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import heapq
 import itertools
+import math
 import time
 
 import numpy as np
@@ -86,8 +87,8 @@ def test_service_publishes_state_and_health(cfg, zenoh_pair, monkeypatch):
     last = states[-1]
     assert last.mode in ("model", "kinematic")
     assert np.isfinite(last.quaternion_wxyz).all() and abs(np.linalg.norm(last.quaternion_wxyz) - 1) < 1e-9
-    assert all(sd > 0 for sd in last.sd_euler_deg)
-    assert abs(last.euler_deg[0]) < 5 and abs(last.euler_deg[1]) < 5
+    assert all(sd > 0 for sd in last.sd_euler_rad)
+    assert abs(last.euler_rad[0]) < math.radians(5) and abs(last.euler_rad[1]) < math.radians(5)
     ts = [s.t_s for s in states]
     assert ts == sorted(ts)
     h = health[-1]

@@ -59,8 +59,8 @@ def test_a_restart_resumes_from_the_checkpoint(cfg, tmp_path):
     assert moved > 0.3                                           # it did move in the gap
     assert math.dist(st.position_ned_m[:2], truth.position_ned_m[:2]) < 0.3 + 0.6 * moved
     assert st.sd_position_m[0] > last.sd_position_m[0] + 0.5     # grown by ~ (speed + 0.5 m/s) * 1 s
-    yaw_err = (st.euler_deg[2] - truth.euler_deg[2] + 180.0) % 360.0 - 180.0
-    assert abs(yaw_err) < 3.0 and st.sd_euler_deg[2] < 10.0       # not 0 +/- 180 deg
+    yaw_err = math.remainder(st.euler_rad[2] - truth.euler_rad[2], 2 * math.pi)
+    assert abs(yaw_err) < math.radians(3) and st.sd_euler_rad[2] < math.radians(10)   # not 0 +/- 180 deg
     assert np.allclose(st.gyro_bias_rad_s, last.gyro_bias_rad_s, atol=1e-4)
     # and it keeps going: still with the reference a few seconds on
     end = resumed[-1]

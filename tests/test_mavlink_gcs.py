@@ -313,12 +313,11 @@ def test_attitude_matches_the_state_on_zenoh(h, gcs):
     sub.undeclare()
     assert len(got) >= 8
     for _, a in got:
-        best = min(states, key=lambda s: abs(math.radians(s.euler_deg[0]) - a.roll)
-                   + abs(math.radians(s.euler_deg[1]) - a.pitch)
-                   + abs(math.remainder(math.radians(s.euler_deg[2]) - a.yaw, 2 * math.pi)))
-        assert math.radians(best.euler_deg[0]) == pytest.approx(a.roll, abs=1e-6)
-        assert math.radians(best.euler_deg[1]) == pytest.approx(a.pitch, abs=1e-6)
-        assert math.remainder(math.radians(best.euler_deg[2]) - a.yaw, 2 * math.pi) == pytest.approx(0, abs=1e-6)
+        best = min(states, key=lambda s: abs(s.euler_rad[0] - a.roll) + abs(s.euler_rad[1] - a.pitch)
+                   + abs(math.remainder(s.euler_rad[2] - a.yaw, 2 * math.pi)))
+        assert best.euler_rad[0] == pytest.approx(a.roll, abs=1e-6)
+        assert best.euler_rad[1] == pytest.approx(a.pitch, abs=1e-6)
+        assert math.remainder(best.euler_rad[2] - a.yaw, 2 * math.pi) == pytest.approx(0, abs=1e-6)
 
 
 # ----------------------------------------------------------------------------- own harnesses

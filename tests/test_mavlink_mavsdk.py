@@ -91,8 +91,9 @@ def test_mavsdk_detects_downloads_sets_and_sees_attitude(tmp_path):
                 samples = [a for a in att if a.timestamp_us or not math.isnan(a.roll_deg)][5:]
             assert len(samples) >= 10
             for a in samples:
-                err = min(max(abs(s.euler_deg[0] - a.roll_deg), abs(s.euler_deg[1] - a.pitch_deg),
-                              abs(math.remainder(s.euler_deg[2] - a.yaw_deg, 360.0))) for s in states)
+                err = min(max(abs(math.degrees(s.euler_rad[0]) - a.roll_deg),
+                              abs(math.degrees(s.euler_rad[1]) - a.pitch_deg),
+                              abs(math.remainder(math.degrees(s.euler_rad[2]) - a.yaw_deg, 360.0))) for s in states)
                 assert err < 1e-3        # degrees: the very state published on Zenoh
         finally:
             m.destroy()

@@ -56,8 +56,8 @@ def test_telemetry_is_the_state(tmp_path):
     assert tel.attitude(1.0) is None            # nothing before a state
     w.on_state(st, now=1.0)
     a = tel.attitude(1.0)
-    assert [a.roll, a.pitch] == pytest.approx([math.radians(st.euler_deg[0]), math.radians(st.euler_deg[1])])
-    assert math.degrees(a.yaw) % 360 == pytest.approx(st.euler_deg[2], abs=1e-9)
+    assert [a.roll, a.pitch] == pytest.approx(st.euler_rad[:2])
+    assert math.remainder(a.yaw - st.euler_rad[2], 2 * math.pi) == pytest.approx(0.0, abs=1e-7)
     assert [a.rollspeed, a.pitchspeed, a.yawspeed] == pytest.approx(st.rate_body_rad_s)
     q = tel.attitude_quaternion(1.0)
     assert [q.q1, q.q2, q.q3, q.q4] == pytest.approx(st.quaternion_wxyz)
@@ -73,14 +73,62 @@ def test_telemetry_is_the_state(tmp_path):
     assert [lp.vx, lp.vy, lp.vz] == pytest.approx(k["v_ned"].tolist(), abs=1e-9)
     hud = tel.vfr_hud(1.0)
     assert hud.climb == pytest.approx(-k["v_ned"][2])
-    assert hud.heading == round(st.euler_deg[2]) % 360
+    assert hud.heading == round(math.degrees(st.euler_rad[2]) % 360) % 360
     od = tel.odometry(1.0)
     assert od.pose_covariance[0] == pytest.approx(st.sd_position_m[0] ** 2)
-    assert od.pose_covariance[20] == pytest.approx(math.radians(st.sd_euler_deg[2]) ** 2)
+    assert od.pose_covariance[20] == pytest.approx(st.sd_euler_rad[2] ** 2)
     assert od.velocity_covariance[6] == pytest.approx(st.sd_velocity_body_m_s[1] ** 2)
     assert od.frame_id == mav.MAV_FRAME_LOCAL_NED and od.child_frame_id == mav.MAV_FRAME_BODY_FRD
     # stale state: not forwarded
     assert tel.attitude(1.0 + cfg.mavlink.state_timeout_s + 0.01) is None
+
+
+def _on_the_wire(msg):
+    """A message as a ground station reads it: packed (float32 fields) and decoded."""
+    msg.pack(mav.MAVLink(None, 1, 1))
+    return mav.MAVLink(None).decode(bytearray(msg.get_msgbuf()))
+
+
+def test_angles_on_the_wire_pinned_to_a_state_in_si(tmp_path):
+    """The estimator's row (SI) through the VehicleState message on the bus to MAVLink, against
+    numbers worked by hand: roll 10 deg, pitch -20 deg, true heading 250 deg (yaw -110 deg),
+    their sds 0.5, 0.25, 2 deg. A degree/radian slip anywhere on the way is off by 57x."""
+    from ekf.estimator import state_message
+    from ekf.kernels import layout as lay
+    from ekf.quat import quat_from_euler
+    from gateway.contract.schema import VehicleState
+    cfg = _cfg(tmp_path)
+    w = World(cfg)
+    tel = Telemetry(cfg, w, boot_s=0.0)
+    roll, pitch, yaw = math.radians(10.0), math.radians(-20.0), math.radians(-110.0)
+    row = np.zeros(lay.ROW_SIZE)
+    row[lay.ROW_T] = 1234.5
+    row[lay.ROW["position"].slice] = [3.0, -4.0, 12.5]
+    row[lay.ROW["quaternion"].slice] = quat_from_euler(roll, pitch, yaw)
+    row[lay.ROW["euler"].slice] = [roll, pitch, yaw]
+    row[lay.ROW["velocity"].slice] = [0.6, 0.1, -0.05]
+    row[lay.ROW["rate"].slice] = [0.05, -0.02, 0.1]
+    row[lay.ROW_TEMPERATURE] = 18.0
+    row[lay.ROW["sd_position"].slice] = [0.3, 0.4, 0.02]
+    row[lay.ROW["sd_euler"].slice] = [math.radians(0.5), math.radians(0.25), math.radians(2.0)]
+    row[lay.ROW["sd_velocity"].slice] = [0.05, 0.06, 0.01]
+    sent = state_message(row, [0.001, 0.002, 0.003], "model", [0.0] * 3, [0.0] * 3)
+    st = VehicleState.from_bytes(sent.to_bytes(), VehicleState.encoding())   # as the bus carries it
+    assert st.euler_rad == pytest.approx([0.17453292520, -0.34906585040, -1.91986217719], abs=1e-10)
+    w.wall_clock = lambda: st.t_s
+    w.on_state(st, now=1.0)
+    a = _on_the_wire(tel.attitude(1.0))
+    assert (a.roll, a.pitch, a.yaw) == pytest.approx((0.17453292, -0.34906585, -1.91986218), abs=1e-7)
+    assert (a.rollspeed, a.pitchspeed, a.yawspeed) == pytest.approx((0.05, -0.02, 0.1), abs=1e-7)
+    od = _on_the_wire(tel.odometry(1.0))
+    # pose covariance: the upper triangle of 6x6 row by row, the diagonal at 0, 6, 11, 15, 18, 20
+    assert [od.pose_covariance[k] for k in (0, 6, 11)] == pytest.approx([0.09, 0.16, 0.0004], rel=1e-6)
+    assert [od.pose_covariance[k] for k in (15, 18, 20)] == \
+        pytest.approx([7.615435e-05, 1.903859e-05, 1.218470e-03], rel=1e-6)   # (0.5 deg)^2, (0.25 deg)^2, (2 deg)^2
+    assert [od.q[0], od.q[1], od.q[2], od.q[3]] == pytest.approx(quat_from_euler(roll, pitch, yaw), abs=1e-7)
+    assert [od.rollspeed, od.pitchspeed, od.yawspeed] == pytest.approx([0.05, -0.02, 0.1], abs=1e-7)
+    assert _on_the_wire(tel.global_position_int(1.0)).hdg == 25000   # centidegrees 0..35999
+    assert _on_the_wire(tel.vfr_hud(1.0)).heading == 250             # degrees 0..359
 
 
 def test_time_fields_are_the_state_sensor_time_not_the_sending_time(tmp_path):
@@ -307,7 +355,7 @@ def test_a_non_finite_number_on_the_bus_is_refused_at_decode():
     from gateway.contract.schema import SchemaError, VehicleState
     st = StateSource(load_config(), bus=None, trajectory=Trajectory()).state(1.0)
     good = st.to_bytes()
-    assert VehicleState.from_bytes(good).euler_deg == pytest.approx(st.euler_deg)
+    assert VehicleState.from_bytes(good).euler_rad == pytest.approx(st.euler_rad)
     for bad in (b"NaN", b"Infinity", b"-Infinity"):
         payload = good.replace(b'"temperature_c":', b'"temperature_c":' + bad + b',"x":', 1)
         with pytest.raises(SchemaError, match="non-finite"):
@@ -315,7 +363,7 @@ def test_a_non_finite_number_on_the_bus_is_refused_at_decode():
 
 
 def test_a_malformed_state_is_counted_and_the_bridge_keeps_serving(tmp_path):
-    # The schema refuses a 2-element euler_deg on the bus; one made in-process (a bug
+    # The schema refuses a 2-element euler_rad on the bus; one made in-process (a bug
     # upstream) must still not raise out of the bridge's loop (a crash per state).
     import json
 
@@ -323,8 +371,8 @@ def test_a_malformed_state_is_counted_and_the_bridge_keeps_serving(tmp_path):
     from gateway.contract.schema import SchemaError, VehicleState
     cfg = _cfg(tmp_path, endpoints=(), tlog_file="")
     d = StateSource(cfg, bus=None, trajectory=Trajectory()).state(1.0).to_dict()
-    d["euler_deg"] = [0.0, 0.0]
-    with pytest.raises(SchemaError, match="euler_deg"):
+    d["euler_rad"] = [0.0, 0.0]
+    with pytest.raises(SchemaError, match="euler_rad"):
         VehicleState.from_bytes(json.dumps(d).encode())
     bad = VehicleState(**d)
     b = Bridge(cfg)

@@ -29,8 +29,8 @@ def _mp(i: int) -> MotionPakSample:
 def _state(i: int) -> VehicleState:
     z3 = [0.0, 0.0, 0.0]
     return VehicleState(t_s=1000.0 + i * 0.01, position_ned_m=[i * 0.1, 0.0, 2.0], quaternion_wxyz=[1, 0, 0, 0],
-                        euler_deg=[0.0, 0.0, 10.0 + i], velocity_body_m_s=[0.5, 0, 0], rate_body_rad_s=z3,
-                        temperature_c=20.0, sd_position_m=[0.1] * 3, sd_euler_deg=[0.2] * 3,
+                        euler_rad=[0.0, 0.0, 0.17 + 0.01 * i], velocity_body_m_s=[0.5, 0, 0], rate_body_rad_s=z3,
+                        temperature_c=20.0, sd_position_m=[0.1] * 3, sd_euler_rad=[0.0035] * 3,
                         sd_velocity_body_m_s=[0.01] * 3, sd_rate_body_rad_s=[0.001] * 3)
 
 
@@ -72,8 +72,8 @@ def test_records_every_message_with_schemas_and_reads_back(cfg, zenoh_pair, tmp_
         summary = make_reader(f).get_summary()
     assert summary.statistics.message_count == len(sent) + 1
     schemas = {s.name: s for s in summary.schemas.values()}
-    assert set(schemas) == {"kambara.MotionPakSample/1", "kambara.VehicleState/2", "kambara.DriverHealth/1"}
-    sch = schemas["kambara.VehicleState/2"]
+    assert set(schemas) == {"kambara.MotionPakSample/1", "kambara.VehicleState/3", "kambara.DriverHealth/1"}
+    sch = schemas["kambara.VehicleState/3"]
     assert sch.encoding == "jsonschema" and json.loads(sch.data) == json_schema(VehicleState)
     enc = {c.topic: c.message_encoding for c in summary.channels.values()}
     assert enc.pop(f"{pub.prefix}/misc/note") == "zenoh/bytes"     # kept as it came
@@ -185,3 +185,38 @@ class _Sample:
         @staticmethod
         def to_bytes():
             return b"{}"
+
+
+def test_a_recording_of_an_older_state_version_reads_in_radians(tmp_path, caplog):
+    """A file recorded before the state carried radians (kambara.VehicleState/2, degrees, yaw
+    0..360) reads back as this version's VehicleState; a version with no converter is kept
+    undecoded (msg None, its bytes) with one warning, not silently dropped or misread."""
+    import math
+
+    import pytest
+    from mcap.writer import Writer
+    old = {"t_s": 5.0, "position_ned_m": [1.0, 2.0, 3.0], "quaternion_wxyz": [1.0, 0.0, 0.0, 0.0],
+           "euler_deg": [10.0, -20.0, 250.0], "velocity_body_m_s": [0.5, 0.0, 0.0], "rate_body_rad_s": [0.0] * 3,
+           "temperature_c": 20.0, "sd_position_m": [0.1] * 3, "sd_euler_deg": [0.5, 0.25, 2.0],
+           "sd_velocity_body_m_s": [0.01] * 3, "sd_rate_body_rad_s": [0.001] * 3, "mode": "model"}
+    path = tmp_path / "old.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        for version in (2, 1):
+            sid = w.register_schema(name=f"kambara.VehicleState/{version}", encoding="jsonschema", data=b"{}")
+            ch = w.register_channel(topic=f"kambara/kambara/state/v{version}", message_encoding="json",
+                                    schema_id=sid)
+            for k in range(2):
+                w.add_message(ch, log_time=k, publish_time=k, data=json.dumps(old | {"t_s": 5.0 + k}).encode())
+        w.finish()
+    recs = list(read_mcap(path))
+    v2 = [r.msg for r in recs if r.key.endswith("v2")]
+    assert [m.t_s for m in v2] == [5.0, 6.0] and all(isinstance(m, VehicleState) for m in v2)
+    assert v2[0].euler_rad == pytest.approx([math.radians(10.0), math.radians(-20.0), math.radians(-110.0)])
+    assert v2[0].sd_euler_rad == pytest.approx([math.radians(a) for a in (0.5, 0.25, 2.0)])
+    v1 = [r for r in recs if r.key.endswith("v1")]
+    assert len(v1) == 2 and all(r.msg is None and json.loads(r.data)["euler_deg"] for r in v1)
+    warnings = [r.getMessage() for r in caplog.records if "kambara.VehicleState/1" in r.getMessage()]
+    assert len(warnings) == 1 and "this build reads version 3 and 2" in warnings[0]
+    assert [r.msg.t_s for r in read_mcap(path, kinds=(VehicleState,)) if r.msg] == [5.0, 6.0]

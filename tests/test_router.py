@@ -4,6 +4,7 @@ router; without them it gets no session, or a session with nothing in it."""
 from __future__ import annotations
 
 import json
+import math
 import shutil
 import subprocess
 import sys
@@ -25,8 +26,8 @@ REPO = Path(__file__).resolve().parents[1]
 def _state(i: int) -> VehicleState:
     z = [0.0, 0.0, 0.0]
     return VehicleState(t_s=float(i), position_ned_m=[0.0, 0.0, 1.0], quaternion_wxyz=[1, 0, 0, 0],
-                        euler_deg=[0.0, 0.0, float(i % 360)], velocity_body_m_s=z, rate_body_rad_s=z,
-                        temperature_c=20.0, sd_position_m=z, sd_euler_deg=z, sd_velocity_body_m_s=z,
+                        euler_rad=[0.0, 0.0, math.remainder(i * 0.01, 2 * math.pi)], velocity_body_m_s=z,
+                        rate_body_rad_s=z, temperature_c=20.0, sd_position_m=z, sd_euler_rad=z, sd_velocity_body_m_s=z,
                         sd_rate_body_rad_s=z)
 
 

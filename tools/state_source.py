@@ -98,9 +98,10 @@ class StateSource(BackgroundThread):
         sd_h = 0.1 + 0.001 * t       # dead reckoning: horizontal uncertainty grows
         return VehicleState(
             t_s=self.t0 + t, position_ned_m=k["pos"].tolist(), quaternion_wxyz=k["q"].tolist(),
-            euler_deg=[math.degrees(phi), math.degrees(theta), math.degrees(psi) % 360.0],
+            euler_rad=[phi, theta, math.remainder(psi, 2.0 * math.pi)],
             velocity_body_m_s=k["v_body"].tolist(), rate_body_rad_s=k["rates"].tolist(),
-            temperature_c=20.0 + 0.01 * t, sd_position_m=[sd_h, sd_h, 0.01], sd_euler_deg=[0.1, 0.1, 0.5],
+            temperature_c=20.0 + 0.01 * t, sd_position_m=[sd_h, sd_h, 0.01],
+            sd_euler_rad=[math.radians(0.1), math.radians(0.1), math.radians(0.5)],
             sd_velocity_body_m_s=[0.02, 0.02, 0.02], sd_rate_body_rad_s=[0.001, 0.001, 0.001], mode=self.mode)
 
     def publish_at(self, t: float) -> VehicleState:
@@ -123,8 +124,9 @@ class StateSource(BackgroundThread):
                                              depth * self.cfg.vehicle.water_density_kg_m3 * G0, EXCITATION_V, True))
             if n % max(1, per_s // 10) == 0 and "tcm2" not in self.silent:
                 field = (k["R"].T @ self.cfg.site.field_ned_ut).tolist()
-                self.bus.publish(Tcm2Sample(self.t0 + t, (st.euler_deg[2] - self.cfg.site.declination_deg) % 360.0,
-                                            st.euler_deg[1], st.euler_deg[0], field, st.temperature_c))
+                roll, pitch, yaw = (math.degrees(a) for a in st.euler_rad)
+                self.bus.publish(Tcm2Sample(self.t0 + t, (yaw - self.cfg.site.declination_deg) % 360.0,
+                                            pitch, roll, field, st.temperature_c))
             if n % max(1, per_s // 20) == 0:
                 self.bus.publish(ThrustSample(self.t0 + t, n % 256, [20, 20, 0, 0, 0], [8.0, 8.0, 0, 0, 0],
                                               self.thrusters_enabled, False))

@@ -55,8 +55,8 @@ def _type(s: dict) -> str:
 
 
 # Units from the SI naming convention of the schema (longest suffix first).
-_UNITS = [("_rad_s2", "rad/s^2"), ("_rad_s", "rad/s"), ("_m_s2", "m/s^2"), ("_m_s", "m/s"), ("_kg_m3", "kg/m^3"),
-          ("_deg", "deg"), ("_ut", "uT"), ("_pct", "%"), ("_pa", "Pa"), ("_c", "degC"), ("_v", "V"),
+_UNITS = [("_rad_s2", "rad/s^2"), ("_rad_s", "rad/s"), ("_rad", "rad"), ("_m_s2", "m/s^2"), ("_m_s", "m/s"),
+          ("_kg_m3", "kg/m^3"), ("_deg", "deg"), ("_ut", "uT"), ("_pct", "%"), ("_pa", "Pa"), ("_c", "degC"), ("_v", "V"),
           ("_n", "N"), ("_m", "m"), ("_s", "s"), ("_hz", "Hz")]
 
 

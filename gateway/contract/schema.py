@@ -6,7 +6,10 @@ JSON Schema of each kind (generated from the dataclass, see :func:`json_schema`)
 MCAP recordings and docs/zenoh.md carry. SI units, named in the fields; times are sensor
 times in seconds on the capture/receive clock (``t_s``).
 
-Changing a kind's fields means bumping its ``VERSION``; decoders refuse other versions.
+Changing a kind's fields or units means bumping its ``VERSION``; decoders refuse other
+versions (reason ``version``: a peer of another release is refused, never misread). A kind may
+keep converters from its older versions (``OLDER``) for what was recorded: :func:`from_recorded`
+reads an old recording in this version's fields and units, the bus never does.
 """
 from __future__ import annotations
 
@@ -16,14 +19,14 @@ import math
 import types
 import typing
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import Any, Callable, ClassVar
 
 Vec3 = list[float]
 
 
 class SchemaError(ValueError):
     """A payload does not decode as the kind and version it claims. ``reason`` is a short
-    name for counting (encoding, json, missing, type, shape, non_finite)."""
+    name for counting (encoding, version, json, missing, type, shape, non_finite)."""
 
     def __init__(self, text: str, reason: str = "type"):
         super().__init__(text)
@@ -36,7 +39,8 @@ class Message:
     VERSION: ClassVar[int] = 1
     KEY: ClassVar[str] = ""  # key suffix under the configured prefix; may hold {name}
     SHAPES: ClassVar[dict[str, int]] = {}  # list fields of a fixed length
-
+    # Older versions a recording may hold: version -> its fields (a dict) in this version's.
+    OLDER: ClassVar[dict[int, Callable[[dict[str, Any]], dict[str, Any]]]] = {}
 
     @classmethod
     def schema_name(cls) -> str:
@@ -74,7 +78,26 @@ class Message:
     @classmethod
     def from_bytes(cls, payload: bytes, encoding: str | None = None):
         if encoding is not None and encoding != cls.encoding():
+            version = _version_in(cls, encoding)
+            if version is not None:
+                raise SchemaError(f"{cls.__name__} version {version} received, this build reads version "
+                                  f"{cls.VERSION} only: a peer of another release?", "version")
             raise SchemaError(f"expected encoding {cls.encoding()}, got {encoding}", "encoding")
+        return cls.from_dict(cls._json(payload))
+
+    @classmethod
+    def from_recorded(cls, payload: bytes, version: int):
+        """A message recorded as ``version`` of this kind, in this version's fields and units
+        (``OLDER`` converts an older one)."""
+        if version == cls.VERSION:
+            return cls.from_bytes(payload)
+        if version not in cls.OLDER:
+            raise SchemaError(f"{cls.__name__} version {version} recorded, this build reads version {cls.VERSION}"
+                              f"{' and ' + ', '.join(map(str, sorted(cls.OLDER))) if cls.OLDER else ''}", "version")
+        return cls.from_dict(cls.OLDER[version](cls._json(payload)))
+
+    @classmethod
+    def _json(cls, payload: bytes) -> dict[str, Any]:
         try:
             # parse_constant: Python's json reads NaN/Infinity by default; a foreign or buggy
             # publisher's NaN must be refused here, as to_bytes refuses to write one.
@@ -83,7 +106,22 @@ class Message:
             raise SchemaError(f"{cls.schema_name()}: {e}", "json") from None
         if not isinstance(d, dict):
             raise SchemaError(f"{cls.schema_name()}: expected a JSON object, got {type(d).__name__}", "json")
-        return cls.from_dict(d)
+        return d
+
+
+def _version_in(cls: type[Message], encoding: str) -> int | None:
+    """The version in ``encoding`` when it names another version of ``cls``, else None."""
+    prefix = f"application/json;kambara.{cls.__name__}/"
+    tail = encoding[len(prefix):] if encoding.startswith(prefix) else ""
+    return int(tail) if tail.isdigit() and int(tail) != cls.VERSION else None
+
+
+def parse_schema_name(name: str) -> tuple[str, int] | None:
+    """(class name, version) of a schema name ``kambara.<Kind>/<version>``, else None."""
+    head, _, version = name.partition("/")
+    if not head.startswith("kambara.") or not version.isdigit():
+        return None
+    return head[len("kambara."):], int(version)
 
 
 def _non_finite(name: str):
@@ -296,19 +334,20 @@ class DriverHealth(Message):
 @dataclass
 class StateFields(Message):
     """The fields of a vehicle state: :class:`VehicleState`, :class:`DelayedVehicleState`."""
+    VERSION: ClassVar[int] = 3
     SHAPES: ClassVar[dict[str, int]] = {
-        "position_ned_m": 3, "quaternion_wxyz": 4, "euler_deg": 3, "velocity_body_m_s": 3, "rate_body_rad_s": 3,
-        "sd_position_m": 3, "sd_euler_deg": 3, "sd_velocity_body_m_s": 3, "sd_rate_body_rad_s": 3,
+        "position_ned_m": 3, "quaternion_wxyz": 4, "euler_rad": 3, "velocity_body_m_s": 3, "rate_body_rad_s": 3,
+        "sd_position_m": 3, "sd_euler_rad": 3, "sd_velocity_body_m_s": 3, "sd_rate_body_rad_s": 3,
         "gyro_bias_rad_s": 3, "accel_bias_m_s2": 3}
     t_s: float                          # sensor time of the MotionPak conversion the state is at
     position_ned_m: Vec3                # centre of mass; x,y from the start, z depth
     quaternion_wxyz: list[float]        # {B} to NED, scalar first
-    euler_deg: Vec3                     # roll, pitch, yaw (true heading, 0..360)
+    euler_rad: Vec3                     # Z-Y-X roll, pitch, yaw; yaw the true heading in -pi..pi
     velocity_body_m_s: Vec3             # u, v, w
     rate_body_rad_s: Vec3               # p, q, r
     temperature_c: float
     sd_position_m: Vec3                 # one standard deviation of the same quantities
-    sd_euler_deg: Vec3
+    sd_euler_rad: Vec3
     sd_velocity_body_m_s: Vec3
     sd_rate_body_rad_s: Vec3
     mode: str = "model"                 # model | kinematic (no thrust) | ...
@@ -318,6 +357,21 @@ class StateFields(Message):
     invalid_reason: str = ""            # why not valid (speed, range, depth)
 
 
+def _state_from_version_2(d: dict[str, Any]) -> dict[str, Any]:
+    """Version 2 carried the Euler angles and their sds in degrees (yaw 0..360)."""
+    d = dict(d)
+    euler, sd = d.pop("euler_deg", None), d.pop("sd_euler_deg", None)
+    if isinstance(euler, list) and all(map(_is_num, euler)):
+        d["euler_rad"] = [math.radians(a) for a in euler]
+        if len(euler) == 3:
+            d["euler_rad"][2] = math.remainder(d["euler_rad"][2], 2.0 * math.pi)
+    if isinstance(sd, list) and all(map(_is_num, sd)):
+        d["sd_euler_rad"] = [math.radians(a) for a in sd]
+    return d
+
+
+StateFields.OLDER = {2: _state_from_version_2}
+
 
 @dataclass
 class VehicleState(StateFields):
@@ -325,7 +379,6 @@ class VehicleState(StateFields):
     are implausible (``invalid_reason`` says which); shown, never to be navigated on."""
     KIND: ClassVar[str] = "state"
     KEY: ClassVar[str] = "state"
-    VERSION: ClassVar[int] = 2
 
 
 @dataclass
@@ -335,7 +388,7 @@ class DelayedVehicleState(StateFields):
     carried forward to the newest conversion (ekf/output_predictor.py); same fields."""
     KIND: ClassVar[str] = "state_delayed"
     KEY: ClassVar[str] = "state/delayed"
-    VERSION: ClassVar[int] = 2
+
 
 @dataclass
 class EstimatorHealth(Message):

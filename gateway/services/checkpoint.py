@@ -54,7 +54,7 @@ def encode(est) -> bytes | None:
     ekf = est.ekf
     if not est.initialised or not est.heading_known or ekf.t is None:
         return None
-    meta = {"t_s": float(ekf.t), "yaw_rad": math.radians(float(ekf.euler_deg()[2])),
+    meta = {"t_s": float(ekf.t), "yaw_rad": float(ekf.euler_rad()[2]),
             "yaw_sd_rad": ekf.heading_sd_rad(), "resets": est._counts.resets}
     buf = io.BytesIO()
     np.savez(buf, xn=ekf.xn, P=ekf.P, meta=np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8))

@@ -44,7 +44,7 @@ from typing import Iterable, Iterator, NamedTuple
 
 from gateway.contract import service_kinds  # noqa: F401  (registers the services' kinds)
 from gateway.contract.config import finite_float
-from gateway.contract.schema import KINDS, Message, SchemaError, json_schema
+from gateway.contract.schema import KINDS, Message, SchemaError, json_schema, parse_schema_name
 
 log = logging.getLogger(__name__)
 
@@ -302,27 +302,33 @@ def read_mcap(path: str | Path, kinds: Iterable[type[Message]] | None = None) ->
     """Messages of a recording (a file, or a directory of rotated files) in recorded order.
 
     Reads sequentially, so a file cut short by a crash yields everything up to its last
-    complete chunk (a warning is logged). ``kinds``: only these message classes.
+    complete chunk (a warning is logged). ``kinds``: only these message classes. A message of
+    an older version of its kind comes in this version's fields and units when the kind keeps
+    a converter (gateway/contract/schema.py ``OLDER``), else with ``msg`` None and a warning.
     """
     from mcap.exceptions import McapError
     from mcap.reader import NonSeekingReader
-    wanted = None if kinds is None else {k.schema_name() for k in kinds}
-    by_schema = {k.schema_name(): k for k in KINDS.values()}
+    by_name = {k.__name__: k for k in KINDS.values()}
+    wanted = None if kinds is None else {k.__name__ for k in kinds}
+    warned: set[str] = set()
     for f in _mcap_files(path):
         with open(f, "rb") as stream:
             reader = NonSeekingReader(stream)
             try:
                 for schema, channel, message in reader.iter_messages(log_time_order=False):
                     name = schema.name if schema is not None else ""
-                    if wanted is not None and name not in wanted:
+                    kind_version = parse_schema_name(name)
+                    kind = by_name.get(kind_version[0]) if kind_version else None
+                    if wanted is not None and (kind is None or kind.__name__ not in wanted):
                         continue
-                    kind = by_schema.get(name)
                     msg = None
                     if kind is not None:
                         try:
-                            msg = kind.from_bytes(message.data)
+                            msg = kind.from_recorded(message.data, kind_version[1])
                         except SchemaError as e:
-                            log.warning("%s: undecodable %s message: %s", f, name, e)
+                            if e.reason != "version" or name not in warned:
+                                log.warning("%s: undecodable %s message: %s", f, name, e)
+                            warned.add(name)
                     yield Recorded(channel.topic, message.log_time * 1e-9, message.publish_time * 1e-9,
                                    msg, message.data)
             except (McapError, EOFError, ValueError, OSError) as e:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import collections
 import json
 import logging
+import math
 import signal
 import sys
 import threading
@@ -21,7 +22,7 @@ from typing import Any
 
 from gateway.contract import service_kinds  # noqa: F401  (registers the services' kinds)
 from gateway.contract.config import finite_float
-from gateway.contract.schema import DriverHealth, EstimatorHealth, Message, VehicleState
+from gateway.contract.schema import KINDS, DriverHealth, EstimatorHealth, Message, VehicleState, parse_schema_name
 
 log = logging.getLogger(__name__)
 
@@ -125,6 +126,7 @@ class StatusModel:
         self.events: collections.deque = collections.deque(maxlen=6)
         self.links: dict[str, tuple[float, Message]] = {}
         self.other: dict[str, tuple[float, Any]] = {}
+        self.undecodable: dict[str, tuple[int, str]] = {}   # key -> (count, the schema it claimed)
         self.alive: set[str] = set()
         self.lock = threading.Lock()
 
@@ -155,6 +157,9 @@ class StatusModel:
                 self.links[f"{msg.endpoint} {msg.peer} sys {msg.system_id}"] = (now, msg)
             elif msg is not None and not rel.startswith("sensors/"):
                 self.other[rel] = (now, msg)
+            elif msg is None and sample is not None and str(sample.encoding).startswith(_OURS):
+                n, _ = self.undecodable.get(rel, (0, ""))
+                self.undecodable[rel] = (n + 1, str(sample.encoding).split(";", 1)[1])
 
     def on_alive(self, key: str, present: bool) -> None:
         name = key.rsplit("/", 1)[-1]
@@ -223,7 +228,8 @@ class StatusModel:
                 w("  (no estimator/health)")
             if self.state:
                 t, s = self.state
-                r, p, y = s.euler_deg
+                r, p, y = (math.degrees(a) for a in s.euler_rad)   # a person reads degrees, heading 0..360
+                y %= 360.0
                 age = self.wall_clock() - s.t_s
                 verdict = (f"INVALID ({s.invalid_reason})" if not s.valid else
                            "STALE" if not -1.0 <= age <= self.max_state_age_s else "current")
@@ -247,11 +253,20 @@ class StatusModel:
             for k, (t, m) in sorted(self.other.items()):
                 if k not in ("state", "estimator/health"):
                     w(f"  {k}: {_compact(m.to_dict())}")
+            if self.undecodable:
+                w("\nrefused (another version of a kind, or a malformed message)")
+            for k, (n, schema) in sorted(self.undecodable.items()):
+                ours = parse_schema_name(schema)
+                kind = next((c for c in KINDS.values() if ours and c.__name__ == ours[0]), None)
+                w(f"  {k}: {n} x {schema}" + (f" (this build reads {kind.schema_name()})" if kind else ""))
             if self.events:
                 w("\nevents")
                 for ev in self.events:
                     w(f"  {time.strftime('%H:%M:%S', time.localtime(ev.t_s))} [{ev.severity}] {ev.text}")
         return "\n".join(out)
+
+
+_OURS = "application/json;kambara."   # the encodings of this project's kinds
 
 
 def _sensor_word(name: str, ok: bool) -> str:

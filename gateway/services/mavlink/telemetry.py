@@ -104,6 +104,12 @@ def wrap_pi(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
+def _heading_deg(st) -> float:
+    """A state's true heading in degrees, 0..360: the unit of GLOBAL_POSITION_INT's hdg and
+    VFR_HUD's heading."""
+    return math.degrees(st.euler_rad[2]) % 360.0
+
+
 class Telemetry:
     """Message builders. Each returns a pymavlink message, or None when there is nothing
     honest to send (no state yet, a partial sample)."""
@@ -239,7 +245,7 @@ class Telemetry:
         st = self._state(now)
         if st is None:
             return None
-        r, p, y = (math.radians(a) for a in st.euler_deg)
+        r, p, y = st.euler_rad
         return mav.MAVLink_attitude_message(self.sensor_boot_ms(st.t_s), r, p, wrap_pi(y), *st.rate_body_rad_s)
 
     def attitude_quaternion(self, now: float):
@@ -270,7 +276,7 @@ class Telemetry:
         n, e, depth = st.position_ned_m
         lat, lon = ned_to_lat_lon(s.latitude_deg, s.longitude_deg, n, e)
         v = self._velocity_ned(st)
-        hdg = int(round(st.euler_deg[2] * 100.0)) % 36000
+        hdg = int(round(_heading_deg(st) * 100.0)) % 36000
         return mav.MAVLink_global_position_int_message(
             self.sensor_boot_ms(st.t_s), int(round(lat * 1e7)), int(round(lon * 1e7)),
             int(round((s.altitude_m - depth) * 1000.0)), int(round(-depth * 1000.0)),
@@ -280,7 +286,7 @@ class Telemetry:
         st = self._state(now)
         if st is None:
             return None
-        pose = _diag_cov([*st.sd_position_m, *(math.radians(a) for a in st.sd_euler_deg)])
+        pose = _diag_cov([*st.sd_position_m, *st.sd_euler_rad])
         vel = _diag_cov([*st.sd_velocity_body_m_s, *st.sd_rate_body_rad_s])
         e = self.world.estimator
         resets = (e.resets if e is not None else 0) & 0xFF
@@ -303,7 +309,7 @@ class Telemetry:
         # horizontal part over the ground, climb = -down velocity, alt = MSL of the centre of mass.
         return mav.MAVLink_vfr_hud_message(
             float(np.linalg.norm(st.velocity_body_m_s)), float(math.hypot(v[0], v[1])),
-            int(round(st.euler_deg[2])) % 360, throttle,
+            int(round(_heading_deg(st))) % 360, throttle,
             self.cfg.site.altitude_m - st.position_ned_m[2], float(-v[2]))
 
     # ---------------------------------------------------------------- samples
