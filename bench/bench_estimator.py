@@ -109,10 +109,10 @@ def tcm2_own(samples, T, t0, decl_deg, after_s=CONVERGE_S):
             continue
         i = min(max(np.searchsorted(tt, s.t_s), 0), len(tt) - 1)
         if s.tilt_valid:
-            out["roll"].append(eul[i, 0] - s.roll_deg)
-            out["pitch"].append(eul[i, 1] - s.pitch_deg)
+            out["roll"].append(eul[i, 0] - math.degrees(s.roll_rad))
+            out["pitch"].append(eul[i, 1] - math.degrees(s.pitch_rad))
         if s.heading_valid:
-            out["yaw"].append(wrap180(eul[i, 2] - (s.heading_mag_deg + decl_deg)))
+            out["yaw"].append(wrap180(eul[i, 2] - (math.degrees(s.heading_mag_rad) + decl_deg)))
     return {k: (rms(v), float(np.max(np.abs(v)))) for k, v in out.items() if v}
 
 
@@ -382,7 +382,7 @@ class TextbookEKF:
             nd = self.nu_dot(x, q, self.force)
             return sm.tcm2_inclinometer(np.r_[x[0:9], q, x[13]], nd)[0]
         sd = math.radians(f.cfg.sensors.tcm2.tilt_noise_deg)
-        self._update([math.radians(s.pitch_deg), math.radians(s.roll_deg)], h, np.eye(2) * sd * sd)
+        self._update([s.pitch_rad, s.roll_rad], h, np.eye(2) * sd * sd)
 
     def euler_deg(self):
         x = self.kf.x.ravel()

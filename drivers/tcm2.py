@@ -18,6 +18,8 @@ field is left out, the letters keep their order. Also accepted: the NMEA form of
     invalid_command/parameter -> nothing (about a command, not the measurement).
   Pitch or roll beyond ``sensors.tcm2.tilt_range_deg`` without the E bit also marks tilt
   (and heading) invalid: the module's inclinometer does not measure there.
+- Angles: the word's degrees published in radians (``heading_mag_rad`` magnetic, 0..2 pi;
+  ``pitch_rad``, ``roll_rad``); the range checks above are on the word's own degrees.
 - A field left out is None and not valid. ``tilt_valid`` needs both pitch and roll (one of
   them alone is still published), the field needs all three axes.
 - Field to {B}: v_B = R_BC v_C (``rotation_body_from_module``), then the iron calibration
@@ -52,6 +54,12 @@ _NMEA = re.compile(rf"{icd.NMEA_HEADING_TALKER},(?P<C>{_NUM}),M")
 _FRAME = re.compile(r"\$(?P<body>[^$*]*)\*(?P<cs>[0-9A-F]{2})")
 
 _KNOWN_ERROR_BITS = sum(icd.TCM2_ERROR_BITS)
+
+
+def _radians(deg: float | None) -> float | None:
+    return None if deg is None else math.radians(deg)
+
+
 _xor_bytes = functools.partial(functools.reduce, operator.xor)
 
 # What each E flag invalidates: (heading, tilt, field).
@@ -162,8 +170,9 @@ class Tcm2Parser:
         c.inc("words")
         if not (heading_ok and tilt_ok and xyz is not None):
             c.inc("words_with_invalid_fields")
-        return ({"heading_mag_deg": heading if heading_ok else None,
-                 "pitch_deg": None if bad_t else pitch, "roll_deg": None if bad_t else roll,
+        # The word's degrees become the bus's radians here, at the edge.
+        return ({"heading_mag_rad": _radians(heading) if heading_ok else None,
+                 "pitch_rad": None if bad_t else _radians(pitch), "roll_rad": None if bad_t else _radians(roll),
                  "temperature_c": num.get("T"), "error_code": code, "flags": flags,
                  "heading_valid": heading_ok, "tilt_valid": tilt_ok, "field_valid": xyz is not None},
                 t_s - (len(text) + 2) * self.byte_s - self.module_delay_s, xyz)

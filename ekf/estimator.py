@@ -323,13 +323,12 @@ class Estimator:
             self._seed_heading(s, field_ok)
             return
         if self.fusion == "euler":
-            h = math.radians(s.heading_mag_deg) if s.heading_valid and s.heading_mag_deg is not None else None
-            tilt = s.tilt_valid and s.pitch_deg is not None and s.roll_deg is not None
+            h = s.heading_mag_rad if s.heading_valid else None
+            tilt = s.tilt_valid and s.pitch_rad is not None and s.roll_rad is not None
             if h is None and not tilt:
                 self._counts.skipped["euler"] += 1
                 return
-            self._count(ekf.update_euler(h, math.radians(s.pitch_deg) if tilt else None,
-                                         math.radians(s.roll_deg) if tilt else None))
+            self._count(ekf.update_euler(h, s.pitch_rad if tilt else None, s.roll_rad if tilt else None))
             return
         if field_ok:
             self._magnetometer(s.t_s, self._field)
@@ -338,8 +337,8 @@ class Estimator:
         if self.mode == "model":
             # In kinematic mode the "modelled" specific force is the accelerometer's own, so
             # the compensated inclinometer would say nothing about attitude: skipped there.
-            if s.tilt_valid and s.pitch_deg is not None and s.roll_deg is not None:
-                self._count(ekf.update_inclinometer(math.radians(s.pitch_deg), math.radians(s.roll_deg)))
+            if s.tilt_valid and s.pitch_rad is not None and s.roll_rad is not None:
+                self._count(ekf.update_inclinometer(s.pitch_rad, s.roll_rad))
             else:
                 self._counts.skipped["inclinometer"] += 1
 
@@ -392,8 +391,8 @@ class Estimator:
                 ekf.reopen_hard_iron(self.compass.relearn_sd_ut)
                 log.warning("compass: the first field is not the site's (%s): heading seeded +/-%.0f deg, "
                             "learning the hard iron", failed, math.degrees(sd))
-        elif s.heading_valid and s.heading_mag_deg is not None:
-            yaw = math.radians(s.heading_mag_deg) + self.decl
+        elif s.heading_valid and s.heading_mag_rad is not None:
+            yaw = s.heading_mag_rad + self.decl
         else:
             return
         ekf.set_heading(yaw, sd)
@@ -426,7 +425,7 @@ class Estimator:
         self.ekf.enter_kinematic_mode()
         self._update_mode(t)
         if self._field is not None:
-            self._seed_heading(Tcm2Sample(t_s=t, heading_mag_deg=None, pitch_deg=None, roll_deg=None,
+            self._seed_heading(Tcm2Sample(t_s=t, heading_mag_rad=None, pitch_rad=None, roll_rad=None,
                                           field_body_ut=list(self._field), temperature_c=None), True)
         if not held[cv.HELD_HAVE_DEPTH]:
             self.ekf.P[_DEPTH_ERR, _DEPTH_ERR] = est.initial_depth_sd_m ** 2
@@ -596,7 +595,7 @@ def warm_up(cfg: Config) -> None:
             samples.append(DepthSample(t_s=t + 0.0005, seq=k, depth_m=1.0 if k < 100 else 0.0,   # then the surface's
                                        pressure_pa=1e4, excitation_v=5.0, valid=True))
         if k % 10 == 5:
-            samples.append(Tcm2Sample(t_s=t - 0.055, heading_mag_deg=0.0, pitch_deg=0.0, roll_deg=0.0,
+            samples.append(Tcm2Sample(t_s=t - 0.055, heading_mag_rad=0.0, pitch_rad=0.0, roll_rad=0.0,
                                       field_body_ut=[20.0, 0.0, 40.0], temperature_c=20.0))
         if k % 50 == 49:
             samples.append(ThrustSample(t_s=t, seq=k, demand_pct=[10, 0, 0, 0, 0], force_n=[5.0, 0.0, 0.0, 0.0, 0.0],

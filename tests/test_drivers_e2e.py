@@ -102,7 +102,7 @@ def test_emulators_drivers_zenoh_subscriber_in_another_process(cfg):
     # TCM2: from the first word after the driver's start-up, every word, values as sent.
     g, r = got(Tcm2Sample), ref[Tcm2Sample]
     assert len(g) >= len(r) - 3
-    first = next(i for i, s in enumerate(r) if s.heading_mag_deg == g[0].heading_mag_deg
+    first = next(i for i, s in enumerate(r) if s.heading_mag_rad == g[0].heading_mag_rad
                  and s.field_body_ut == g[0].field_body_ut)
     strip = lambda s: {k: v for k, v in s.to_dict().items() if k != "t_s"}  # noqa: E731
     assert [strip(s) for s in g] == [strip(s) for s in r[first:first + len(g)]]

@@ -161,17 +161,19 @@ def test_tcm2_matches_readings_and_truth(zero_error_run):
     B_I = cfg.site.field_ned_ut
     for s, e, k in zip(words, events, i):
         r = e[2]
-        assert s.heading_mag_deg == pytest.approx(icd.wrap_heading_deg(r.heading_deg), abs=1e-9)
-        assert (s.pitch_deg, s.roll_deg) == (pytest.approx(r.pitch_deg, abs=0.05), pytest.approx(r.roll_deg, abs=0.05))
+        assert math.degrees(s.heading_mag_rad) == pytest.approx(icd.wrap_heading_deg(r.heading_deg), abs=1e-9)
+        assert (math.degrees(s.pitch_rad), math.degrees(s.roll_rad)) == \
+            (pytest.approx(r.pitch_deg, abs=0.05), pytest.approx(r.roll_deg, abs=0.05))
         # The field in {B} is the earth's field rotated into the body: to 0.01 uT resolution.
         assert np.abs(np.array(s.field_body_ut) - quat_to_rot(tr[k, 4:8]).T @ B_I).max() <= 0.0051
     # At rest (the first two seconds at the surface, level) the angles are the truth's.
     for s, e, k in zip(words, events, i):
         if e[2].t_s - out.t0_s < 1.9:
-            roll, pitch, yaw = np.degrees(euler_from_quat(tr[k, 4:8]))
-            assert s.pitch_deg == pytest.approx(pitch, abs=0.06) and s.roll_deg == pytest.approx(roll, abs=0.06)
-            h = (s.heading_mag_deg + cfg.site.declination_deg - yaw + 180) % 360 - 180
-            assert abs(h) < 0.06
+            roll, pitch, yaw = euler_from_quat(tr[k, 4:8])
+            tol = math.radians(0.06)
+            assert s.pitch_rad == pytest.approx(pitch, abs=tol) and s.roll_rad == pytest.approx(roll, abs=tol)
+            h = math.remainder(s.heading_mag_rad + math.radians(cfg.site.declination_deg) - yaw, 2 * math.pi)
+            assert abs(h) < tol
     assert health["tcm2"].extra["startups_ok"] == 1 and not health["tcm2"].rejects
 
 

@@ -49,10 +49,10 @@ def _check_sample(s, line):
     assert icd.tcm2_checksum(body) == cs
     v = _word_values(line)
     if s.heading_valid:
-        assert s.heading_mag_deg == v["C"] and not (v.get("E", 0) & 0xC07)
+        assert s.heading_mag_rad == math.radians(v["C"]) and not (v.get("E", 0) & 0xC07)
     if s.tilt_valid:
-        assert (s.pitch_deg, s.roll_deg) == (v["P"], v["R"]) and not (v.get("E", 0) & 0xC02)
-        assert abs(s.pitch_deg) <= CFG.sensors.tcm2.tilt_range_deg
+        assert (s.pitch_rad, s.roll_rad) == (math.radians(v["P"]), math.radians(v["R"])) and not (v.get("E", 0) & 0xC02)
+        assert abs(s.pitch_rad) <= math.radians(CFG.sensors.tcm2.tilt_range_deg)
     if s.field_valid:
         assert s.field_body_ut == [v["X"], v["Y"], v["Z"]] and not (v.get("E", 0) & 0xC04)
 

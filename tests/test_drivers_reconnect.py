@@ -133,7 +133,7 @@ def test_emulator_command_set(cfg, tcm2_events):
         assert s is not None and s.heading_valid and s.tilt_valid
         assert ask("ec=d") == ":" and ask("ez=d") == ":"
         s = parser.feed(0.0, ask("s?"))
-        assert s.heading_mag_deg is None and s.field_body_ut is None and s.pitch_deg is not None
+        assert s.heading_mag_rad is None and s.field_body_ut is None and s.pitch_rad is not None
         assert ask("sdo=n") == ":"
         assert ask("s?").startswith("$HCHDM,")
         assert ask("sdo=t") == ":" and ask("ec=e") == ":" and ask("ez=e") == ":"

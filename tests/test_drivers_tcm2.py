@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -19,8 +20,9 @@ def test_icd_example_word(cfg):
     assert s is not None
     # E001: magnetic distortion alarm -> heading not valid; tilt and field stand.
     assert s.flags == ["magnetic_distortion"] and s.error_code == 1
-    assert s.heading_mag_deg is None and not s.heading_valid
-    assert (s.pitch_deg, s.roll_deg) == (28.4, -12.4) and s.tilt_valid
+    assert s.heading_mag_rad is None and not s.heading_valid
+    # the word's degrees on the bus in radians: 28.4 deg, -12.4 deg
+    assert (s.pitch_rad, s.roll_rad) == pytest.approx((0.495673508, -0.216420827), abs=1e-9) and s.tilt_valid
     assert s.field_body_ut == pytest.approx([55.11, 12.33, -18.43]) and s.field_valid
     assert s.temperature_c == 22.3
     # Stamped at end of line - its own wire time at 9600 baud ((len + 2) * 10 / 9600 s).
@@ -44,9 +46,9 @@ def test_fields_left_out(cfg, fields):
     line = tcm2_line(r, fields=fields)
     s = Tcm2Parser(cfg).feed(1.0, line)
     assert s is not None
-    assert s.heading_mag_deg == (123.4 if "C" in fields else None)
-    assert s.pitch_deg == (-5.6 if "P" in fields else None)
-    assert s.roll_deg == (7.8 if "R" in fields else None)
+    assert s.heading_mag_rad == (math.radians(123.4) if "C" in fields else None)
+    assert s.pitch_rad == (math.radians(-5.6) if "P" in fields else None)
+    assert s.roll_rad == (math.radians(7.8) if "R" in fields else None)
     assert s.tilt_valid == ("P" in fields and "R" in fields)
     assert s.field_valid == all(k in fields for k in "XYZ")
     assert (s.field_body_ut is not None) == s.field_valid
@@ -76,7 +78,7 @@ def test_error_flags(cfg, code, heading, tilt, field):
     s = Tcm2Parser(cfg).feed(1.0, tcm2_line(r))
     assert s.error_code == code and s.flags == icd.tcm2_error_flags(code)
     assert (s.heading_valid, s.tilt_valid, s.field_valid) == (heading, tilt, field)
-    assert (s.heading_mag_deg is not None, s.pitch_deg is not None, s.field_body_ut is not None) == (heading, tilt, field)
+    assert (s.heading_mag_rad is not None, s.pitch_rad is not None, s.field_body_ut is not None) == (heading, tilt, field)
 
 
 def test_tilt_beyond_range_without_e_bit(cfg):
@@ -91,8 +93,8 @@ def test_tilt_beyond_range_without_e_bit(cfg):
 def test_nmea_word(cfg):
     line = icd.tcm2_format_nmea(271.25)
     s = Tcm2Parser(cfg).feed(5.0, line)
-    assert s.heading_mag_deg == pytest.approx(271.2, abs=0.051) and s.heading_valid
-    assert s.pitch_deg is None and not s.tilt_valid and not s.field_valid
+    assert math.degrees(s.heading_mag_rad) == pytest.approx(271.2, abs=0.051) and s.heading_valid
+    assert s.pitch_rad is None and not s.tilt_valid and not s.field_valid
 
 
 def test_replies_are_not_words(cfg):

@@ -105,6 +105,12 @@ def test_limits_follow_the_configuration(cfg):
     assert implausible(mp, lim) is None
     assert implausible(dataclasses.replace(mp, rate_body_rad_s=[0, 50.0, 0]), lim) == "rate_range"
     assert implausible(dataclasses.replace(mp, specific_force_body_m_s2=[0, 0, -1e3]), lim) == "specific_force_range"
+    tcm2 = Tcm2Sample(t_s=0.0, heading_mag_rad=6.2, pitch_rad=-0.8, roll_rad=0.8, field_body_ut=[20.0, 0.0, 40.0],
+                      temperature_c=20.0)
+    assert implausible(tcm2, lim) is None
+    assert implausible(dataclasses.replace(tcm2, heading_mag_rad=359.0), lim) == "heading_range"   # degrees
+    assert implausible(dataclasses.replace(tcm2, pitch_rad=45.0), lim) == "tilt_range"
+    assert implausible(dataclasses.replace(tcm2, roll_rad=-3.2), lim) == "tilt_range"
     assert stale_or_future(100.0, 100.0, lim) is None
     assert stale_or_future(100.0 + 1e6, 100.0, lim) == "time_future"
     assert stale_or_future(100.0 - 1e6, 100.0, lim) == "time_past"

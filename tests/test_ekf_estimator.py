@@ -163,7 +163,7 @@ def _imu(t, seq, rate=(0.0, 0.0, 0.0), f=(0.0, 0.0, -G)):
 
 def _tcm2(t, cfg):
     b = cfg.site.field_ned_ut   # level, heading north: the body reads the NED field
-    return Tcm2Sample(t_s=t, heading_mag_deg=0.0, pitch_deg=0.0, roll_deg=0.0, field_body_ut=list(b),
+    return Tcm2Sample(t_s=t, heading_mag_rad=0.0, pitch_rad=0.0, roll_rad=0.0, field_body_ut=list(b),
                       temperature_c=20.0)
 
 

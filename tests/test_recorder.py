@@ -15,7 +15,7 @@ from pathlib import Path
 from mcap.reader import make_reader
 
 from gateway.services.recorder import McapRecorder, read_mcap
-from gateway.contract.schema import DriverHealth, MotionPakSample, VehicleState, json_schema
+from gateway.contract.schema import DriverHealth, MotionPakSample, Tcm2Sample, VehicleState, json_schema
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -187,9 +187,10 @@ class _Sample:
             return b"{}"
 
 
-def test_a_recording_of_an_older_state_version_reads_in_radians(tmp_path, caplog):
-    """A file recorded before the state carried radians (kambara.VehicleState/2, degrees, yaw
-    0..360) reads back as this version's VehicleState; a version with no converter is kept
+def test_a_recording_of_older_versions_reads_in_radians(tmp_path, caplog):
+    """A file recorded before the state and the TCM2 sample carried radians
+    (kambara.VehicleState/2, degrees, yaw 0..360; kambara.Tcm2Sample/1) reads back in this
+    version's fields, as the replay of a recording needs; a version with no converter is kept
     undecoded (msg None, its bytes) with one warning, not silently dropped or misread."""
     import math
 
@@ -209,6 +210,11 @@ def test_a_recording_of_an_older_state_version_reads_in_radians(tmp_path, caplog
                                     schema_id=sid)
             for k in range(2):
                 w.add_message(ch, log_time=k, publish_time=k, data=json.dumps(old | {"t_s": 5.0 + k}).encode())
+        sid = w.register_schema(name="kambara.Tcm2Sample/1", encoding="jsonschema", data=b"{}")
+        ch = w.register_channel(topic="kambara/kambara/sensors/tcm2", message_encoding="json", schema_id=sid)
+        w.add_message(ch, log_time=9, publish_time=9, data=json.dumps(
+            {"t_s": 7.0, "heading_mag_deg": 300.0, "pitch_deg": 5.0, "roll_deg": -3.0,
+             "field_body_ut": [20.0, 1.0, 40.0], "temperature_c": 21.0}).encode())
         w.finish()
     recs = list(read_mcap(path))
     v2 = [r.msg for r in recs if r.key.endswith("v2")]
@@ -220,3 +226,6 @@ def test_a_recording_of_an_older_state_version_reads_in_radians(tmp_path, caplog
     warnings = [r.getMessage() for r in caplog.records if "kambara.VehicleState/1" in r.getMessage()]
     assert len(warnings) == 1 and "this build reads version 3 and 2" in warnings[0]
     assert [r.msg.t_s for r in read_mcap(path, kinds=(VehicleState,)) if r.msg] == [5.0, 6.0]
+    (tcm2,) = [r.msg for r in read_mcap(path, kinds=(Tcm2Sample,))]
+    assert (tcm2.heading_mag_rad, tcm2.pitch_rad, tcm2.roll_rad) == \
+        pytest.approx((5.235987756, 0.087266463, -0.052359878), abs=1e-9)

@@ -73,7 +73,7 @@ def test_non_finite_sample_time_is_counted_and_dropped():
         return sink.values().copy(), est
 
     clean, _ = rows_of(samples)
-    bad = [Tcm2Sample(t_s=x, heading_mag_deg=0.0, pitch_deg=0.0, roll_deg=0.0, field_body_ut=[20.0, 0.0, 40.0],
+    bad = [Tcm2Sample(t_s=x, heading_mag_rad=0.0, pitch_rad=0.0, roll_rad=0.0, field_body_ut=[20.0, 0.0, 40.0],
                       temperature_c=20.0) for x in (math.nan, math.inf, samples[0].t_s)]
     dirty = samples[:500] + bad[:1] + samples[500:900] + bad[1:] + samples[900:]   # the last 5 s late
     got, est = rows_of(dirty)

@@ -124,9 +124,9 @@ class StateSource(BackgroundThread):
                                              depth * self.cfg.vehicle.water_density_kg_m3 * G0, EXCITATION_V, True))
             if n % max(1, per_s // 10) == 0 and "tcm2" not in self.silent:
                 field = (k["R"].T @ self.cfg.site.field_ned_ut).tolist()
-                roll, pitch, yaw = (math.degrees(a) for a in st.euler_rad)
-                self.bus.publish(Tcm2Sample(self.t0 + t, (yaw - self.cfg.site.declination_deg) % 360.0,
-                                            pitch, roll, field, st.temperature_c))
+                roll, pitch, yaw = st.euler_rad
+                heading = (yaw - math.radians(self.cfg.site.declination_deg)) % (2.0 * math.pi)
+                self.bus.publish(Tcm2Sample(self.t0 + t, heading, pitch, roll, field, st.temperature_c))
             if n % max(1, per_s // 20) == 0:
                 self.bus.publish(ThrustSample(self.t0 + t, n % 256, [20, 20, 0, 0, 0], [8.0, 8.0, 0, 0, 0],
                                               self.thrusters_enabled, False))

@@ -282,14 +282,15 @@ class DepthSample(Message):
 
 @dataclass
 class Tcm2Sample(Message):
-    """One TCM2 output word (10 Hz). Angles in degrees as the module gives them, magnetic."""
+    """One TCM2 output word (10 Hz). The module's angles (degrees on its wire) in radians."""
     KIND: ClassVar[str] = "tcm2"
     KEY: ClassVar[str] = "sensors/tcm2"
+    VERSION: ClassVar[int] = 2
     SHAPES: ClassVar[dict[str, int]] = {"field_body_ut": 3}
     t_s: float
-    heading_mag_deg: float | None   # None when the field is disabled or the word says invalid
-    pitch_deg: float | None         # positive bow up
-    roll_deg: float | None          # positive starboard down
+    heading_mag_rad: float | None   # magnetic, 0..2 pi; None when the field is disabled or the word says invalid
+    pitch_rad: float | None         # positive bow up
+    roll_rad: float | None          # positive starboard down
     field_body_ut: Vec3 | None      # magnetometer in {B} (module rotation and iron applied)
     temperature_c: float | None
     error_code: int = 0             # the E field, 0 when absent
@@ -297,6 +298,19 @@ class Tcm2Sample(Message):
     heading_valid: bool = True
     tilt_valid: bool = True
     field_valid: bool = True
+
+
+def _tcm2_from_version_1(d: dict[str, Any]) -> dict[str, Any]:
+    """Version 1 carried the module's angles in degrees."""
+    d = dict(d)
+    for old, new in (("heading_mag_deg", "heading_mag_rad"), ("pitch_deg", "pitch_rad"), ("roll_deg", "roll_rad")):
+        if old in d:
+            v = d.pop(old)
+            d[new] = math.radians(v) if _is_num(v) else v
+    return d
+
+
+Tcm2Sample.OLDER = {1: _tcm2_from_version_1}
 
 
 @dataclass

@@ -94,9 +94,9 @@ def implausible(s, lim: Limits) -> str | None:
         if not lim.depth_min_m <= s.depth_m <= lim.depth_max_m:
             return "depth_range"
     elif kind is Tcm2Sample:
-        if s.heading_mag_deg is not None and not -360.0 <= s.heading_mag_deg <= 360.0:
+        if s.heading_mag_rad is not None and not -2.0 * math.pi <= s.heading_mag_rad <= 2.0 * math.pi:
             return "heading_range"
-        if any(a is not None and abs(a) > 180.0 for a in (s.pitch_deg, s.roll_deg)):
+        if any(a is not None and abs(a) > math.pi for a in (s.pitch_rad, s.roll_rad)):
             return "tilt_range"
         if _beyond(s.field_body_ut, FIELD_MAX_UT):
             return "field_range"

@@ -249,4 +249,4 @@ def _sample_valid(name: str, msg) -> bool:
         return msg.valid and msg.rate_body_rad_s is not None and msg.specific_force_body_m_s2 is not None
     if name == "depth":
         return msg.valid and not msg.clipped
-    return msg.heading_valid and msg.heading_mag_deg is not None
+    return msg.heading_valid and msg.heading_mag_rad is not None
