@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import re
 import subprocess
 import sys
@@ -196,8 +197,10 @@ def test_status_judges_the_state_by_its_sensor_time():
     m = StatusModel(P, max_state_age_s=1.0, wall_clock=lambda: wall[0])
     st = StateSource(load_config(), bus=None).state(0.0)
     wall[0] = st.t_s + 0.1
+    st.euler_rad = [math.radians(10.0), math.radians(-20.0), math.radians(-110.0)]
     m.on_sample(f"{P}/state", st, now=20.0)
     assert re.search(r"age 0.10 s current", m.render(now=20.0))
+    assert "rpy   10.00  -20.00  250.00 deg" in m.render(now=20.0)   # a person reads degrees, heading 0..360
     wall[0] = st.t_s + 10.0
     m.on_sample(f"{P}/state", st, now=20.0)
     assert re.search(r"age 10.00 s STALE", m.render(now=20.0))
