@@ -175,7 +175,8 @@ def tcm2_comparison(motion: PlateMotion, tcm2, rotation_body_from_module: np.nda
     f_c = f_b @ R_bc  # R_BC^T f_B, row-wise
     roll_inc = np.degrees(np.arctan2(-f_c[:, 1], -f_c[:, 2]))
     pitch_inc = np.degrees(np.arctan2(f_c[:, 0], np.hypot(f_c[:, 1], f_c[:, 2])))
-    roll, pitch, head = tcm2.roll_deg[m], tcm2.pitch_deg[m], tcm2.heading_mag_deg[m]
+    # the report speaks degrees, as the arm's poses do
+    roll, pitch, head = (np.degrees(a[m]) for a in (tcm2.roll_rad, tcm2.pitch_rad, tcm2.heading_mag_rad))
     e_head = _wrap180(head - heading_mag)
     mean_off = float(np.nanmean(e_head)) if np.any(np.isfinite(e_head)) else float("nan")
     out = {

@@ -192,9 +192,9 @@ def read_motionpak(path, cfg: Config, *, apply_config_calibration: bool = False,
 @dataclass
 class Tcm2Stream:
     t_s: np.ndarray
-    heading_mag_deg: np.ndarray     # NaN where invalid
-    pitch_deg: np.ndarray
-    roll_deg: np.ndarray
+    heading_mag_rad: np.ndarray     # NaN where invalid
+    pitch_rad: np.ndarray
+    roll_rad: np.ndarray
     words: int
     rejected: int
     path: str = ""
@@ -221,14 +221,14 @@ def read_tcm2(path, cfg: Config) -> Tcm2Stream:
                 rejected += 1
                 continue
             nan = float("nan")
-            h = s.heading_mag_deg if (s.heading_mag_deg is not None and s.heading_valid) else nan
-            p = s.pitch_deg if (s.pitch_deg is not None and s.tilt_valid) else nan
-            r = s.roll_deg if (s.roll_deg is not None and s.tilt_valid) else nan
+            h = s.heading_mag_rad if (s.heading_mag_rad is not None and s.heading_valid) else nan
+            p = s.pitch_rad if (s.pitch_rad is not None and s.tilt_valid) else nan
+            r = s.roll_rad if (s.roll_rad is not None and s.tilt_valid) else nan
             rows.append((s.t_s, h, p, r))
     except CaptureError as e:
         raise InputError(str(e)) from None
     if not rows:
         raise InputError(f"{path}: no TCM2 output word in the capture ({rejected} lines rejected)")
     a = np.array(rows, float)
-    return Tcm2Stream(t_s=a[:, 0], heading_mag_deg=a[:, 1], pitch_deg=a[:, 2], roll_deg=a[:, 3],
+    return Tcm2Stream(t_s=a[:, 0], heading_mag_rad=a[:, 1], pitch_rad=a[:, 2], roll_rad=a[:, 3],
                       words=len(rows), rejected=rejected, path=str(path))
