@@ -70,11 +70,6 @@ class Layout:
     def slice(self, name: str) -> slice:
         return self.fields[name].slice
 
-    @property
-    def extent(self) -> slice:
-        """The elements the fields cover."""
-        return slice(self.start, self.size)
-
     def columns(self) -> list[str]:
         """One name per element, in order."""
         out = []
