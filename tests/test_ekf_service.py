@@ -5,13 +5,14 @@ from __future__ import annotations
 
 import heapq
 import itertools
+import math
 import time
 
 import numpy as np
 
 from gateway.services import estimator_service
 from estimator_thread import on_service_clock, start_service
-from ekf import sample_loop as sl
+from ekf.kernels import layout as lay
 from gateway.contract.schema import DepthSample, MotionPakSample, Tcm2Sample, ThrustSample
 from tools.replay import decode_events
 from tools.sim.run import simulate
@@ -21,7 +22,7 @@ def _samples(cfg, duration_s):
     return decode_events(cfg, simulate("survey", seed=8, duration_s=duration_s).events)
 
 
-_KIND = {ThrustSample: sl.KIND_THRUST, MotionPakSample: sl.KIND_IMU, DepthSample: sl.KIND_DEPTH, Tcm2Sample: sl.KIND_TCM2}
+_KIND = {ThrustSample: lay.KIND_THRUST, MotionPakSample: lay.KIND_IMU, DepthSample: lay.KIND_DEPTH, Tcm2Sample: lay.KIND_TCM2}
 
 
 def _late(arrivals, window_s):
@@ -38,7 +39,7 @@ def _late(arrivals, window_s):
             late += 1
             return
         last = max(last, t) if started else t
-        started = started or kind == sl.KIND_IMU
+        started = started or kind == lay.KIND_IMU
     for kind, t in arrivals:
         heapq.heappush(heap, (t, _KIND[kind], next(tick)))
         newest = max(newest, t)
@@ -86,8 +87,8 @@ def test_service_publishes_state_and_health(cfg, zenoh_pair, monkeypatch):
     last = states[-1]
     assert last.mode in ("model", "kinematic")
     assert np.isfinite(last.quaternion_wxyz).all() and abs(np.linalg.norm(last.quaternion_wxyz) - 1) < 1e-9
-    assert all(sd > 0 for sd in last.sd_euler_deg)
-    assert abs(last.euler_deg[0]) < 5 and abs(last.euler_deg[1]) < 5
+    assert all(sd > 0 for sd in last.sd_euler_rad)
+    assert abs(last.euler_rad[0]) < math.radians(5) and abs(last.euler_rad[1]) < math.radians(5)
     ts = [s.t_s for s in states]
     assert ts == sorted(ts)
     h = health[-1]
