@@ -123,6 +123,17 @@ def test_euler_step_jacobian_is_exact(model):
     assert worst < RTOL, worst
 
 
+def test_step_jacobians_of_a_quaternion_off_unit_length(model):
+    """The steps normalise q first: their Jacobians at |q| = 2 (exactly) and 1.3 carry the
+    1/|q| of that normalisation (Euler: exact against finite differences)."""
+    for x, u in random_states(4, seed=14):
+        for q in (np.array([1.0, 1.0, 1.0, 1.0]), 1.3 * x[IQ]):
+            xq = x.copy()
+            xq[IQ] = q
+            F = model.step_jacobian(xq, u, 0.01, "euler")
+            assert rel_err(F, fd_jacobian(lambda xx: model.step(xx, u, 0.01, "euler"), xq)) < RTOL
+
+
 def test_rk4_step_jacobian_taylor_accuracy(model):
     """F = I + A dt + (A dt)^2/2 + (A dt)^3/6 vs FD of the actual RK4 step: max|F - F_fd| over
     max|F_fd - I|. Measured at 10 ms: 4.4e-3 (nominal), 5.7e-3 (rich; up to 1.5e-2 with other

@@ -3,13 +3,14 @@ against their definitions (the Hamilton product, R(q) v = q (x) [0, v] (x) q*), 
 branch of the conversions."""
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
 import pytest
 
-from ekf.quat import (quat_conj, quat_exp, quat_left, quat_log, quat_mult, quat_right, quat_to_rot, rot_to_quat,
-                      skew)
+from ekf.quat import (quat_conj, quat_exp, quat_exp_jacobian, quat_left, quat_log, quat_mult, quat_right, quat_to_rot,
+                      rot_to_quat, skew)
 
 rng = np.random.default_rng(17)
 
@@ -42,6 +43,34 @@ def test_rot_to_quat_inverts_quat_to_rot_on_every_branch(axis, angle_deg):
     got = rot_to_quat(quat_to_rot(q))
     assert _same_rotation(got, q), (got, q)
     assert got[0] >= 0.0 and np.allclose(quat_to_rot(got), quat_to_rot(q), atol=1e-12)
+
+
+@pytest.mark.parametrize("order", [(0, 1, 2), (1, 0, 2), (2, 1, 0), (0, 2, 1), (1, 2, 0), (2, 0, 1)])
+def test_rot_to_quat_keeps_its_precision_at_180_deg_about_a_nearly_principal_axis(order):
+    """Half turns about an axis with two tiny components (1e-6, 3e-7), or with one tiny and
+    two nearly equal (either sign, every order): the branch of the largest diagonal entry
+    keeps all the digits, where a tiny component's pivot 4 q_i^2 would be ~1e-12."""
+    for signs, comps in itertools.product(((1, 1, 1), (1, -1, 1), (-1, 1, -1)),
+                                          ([1.0, 1e-6, 3e-7], [1.0, 1e-6, 1.0 - 1e-7], [1.0, 1e-6, 1.0 + 1e-7])):
+        axis = np.empty(3)
+        axis[list(order)] = np.array(comps) * signs
+        q = np.r_[0.0, _unit(axis)]
+        got = rot_to_quat(quat_to_rot(q))
+        assert _same_rotation(got, q) and np.allclose(got, q if q @ got >= 0 else -q, rtol=0.0, atol=1e-13), (got, q)
+
+
+def test_quat_exp_jacobian_is_the_derivative_and_smooth_through_its_series():
+    """d quat_exp(phi)/d phi against central differences at random angles, and the small-angle
+    series (|phi| < 1e-4) meeting the closed form at the switch (J continuous to 1e-13)."""
+    h = 1e-6
+    for phi in [rng.normal(0, 1.0, 3) for _ in range(10)]:
+        J = quat_exp_jacobian(phi)
+        fd = np.stack([(quat_exp(phi + h * e) - quat_exp(phi - h * e)) / (2 * h) for e in np.eye(3)], axis=1)
+        assert np.allclose(J, fd, rtol=0.0, atol=1e-9)
+    u = _unit([0.3, -0.8, 0.5])
+    below, above = quat_exp_jacobian(u * 1e-4 * (1 - 1e-9)), quat_exp_jacobian(u * 1e-4 * (1 + 1e-9))
+    assert np.allclose(below, above, rtol=0.0, atol=1e-13)
+    assert np.allclose(quat_exp_jacobian(np.zeros(3)), np.r_[np.zeros((1, 3)), 0.5 * np.eye(3)], rtol=0.0, atol=0.0)
 
 
 def test_rot_to_quat_of_the_identity():
