@@ -400,7 +400,7 @@ def test_the_kinematic_step_after_model_steps_is_its_error_dynamics():
     A[er, ev], A[er, eth] = R, -R @ skew(v)
     A[eth, eth], A[eth, ebg] = -skew(w), -np.eye(3)
     F = np.eye(lay.ERR_SIZE) + A * dt
-    rows = [*range(0, 3), *range(6, 12)]
+    rows = [*range(lay.ERR_VELOCITY, lay.ERR_VELOCITY + 3), *range(lay.ERR_POSITION, lay.ERR_ATTITUDE + 3)]
     assert np.allclose(f.F[rows], F[rows], rtol=1e-12, atol=1e-15)
     assert np.array_equal(np.diag(f.F)[lay.ERR_DYNAMIC:], np.ones(lay.ERR_SIZE - lay.ERR_DYNAMIC))
     F[ew] = f.F[ew]                      # the rate rows: replaced below
