@@ -233,7 +233,8 @@ def test_unknown_method_is_a_clear_error(cfg):
 
 def test_degenerate_quaternion_is_a_clear_error(cfg):
     vm = VehicleModel(cfg)
-    for q in ([0.0, 0.0, 0.0, 0.0], [np.nan, 0.0, 0.0, 1.0]):
+    # (1e-6 and 1e6 are the bounds of a norm taken as an attitude, themselves outside)
+    for q in ([0.0, 0.0, 0.0, 0.0], [np.nan, 0.0, 0.0, 1.0], [1e-6, 0.0, 0.0, 0.0], [1e6, 0.0, 0.0, 0.0]):
         with pytest.raises(ValueError, match="not an attitude"):
             vm.step(make_state(q=q), np.zeros(5), 0.01)
         with pytest.raises(ValueError, match="not an attitude"):
