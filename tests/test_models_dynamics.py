@@ -19,9 +19,9 @@ RTOL = 1e-6   # |J - J_fd| <= RTOL * (1 + max|J|), elementwise max
 
 
 def rich_config(cfg, seed=7):
-    """The nominal vehicle with full (non-diagonal) added mass and drag and an off-axis r_b,
-    so that every coupling term of the model is exercised; every thruster's position and
-    direction at random (tests/geometry.py)."""
+    """The nominal vehicle with full (non-diagonal) added mass and drag, no two linear drags
+    alike and an off-axis r_b, so that every coupling term of the model is exercised; every
+    thruster's position and direction at random (tests/geometry.py)."""
     cfg = random_geometry(cfg, seed)
     rng = np.random.default_rng(seed)
     a = rng.normal(0, 8.0, (6, 6))
@@ -29,7 +29,8 @@ def rich_config(cfg, seed=7):
     ma = ma + np.eye(6) * max(0.0, 1.0 - np.linalg.eigvalsh(ma).min())
     d = rng.normal(0, 20.0, (6, 6))
     dq = np.array(cfg.vehicle.drag_quadratic) + (d + d.T) / 2 * 0.3
-    veh = dataclasses.replace(cfg.vehicle, added_mass=ma, drag_quadratic=dq,
+    dl = np.array(cfg.vehicle.drag_linear) * rng.uniform(0.5, 1.5, 6) + rng.uniform(0.5, 2.0, 6)
+    veh = dataclasses.replace(cfg.vehicle, added_mass=ma, drag_quadratic=dq, drag_linear=dl,
                               inertia_kg_m2=np.array([[14.0, 0.5, -0.3], [0.5, 12.0, 0.2], [-0.3, 0.2, 16.0]]))
     return cfg.replace(vehicle=veh)
 
@@ -149,6 +150,20 @@ def test_rk4_step_jacobian_taylor_accuracy(model):
         errs[dt] = worst
     assert errs[0.01] < 1e-2, errs
     assert errs[0.002] < 5e-4, errs
+
+
+def test_rk4_step_jacobian_is_the_third_order_series_of_exp_a_dt(model):
+    """The documented RK4 Jacobian: F = I + A dt + (A dt)^2/2 + (A dt)^3/6 with A the continuous
+    Jacobian at x_k, then the two normalisations of q (input at q_k, output at q_k exp(w dt))."""
+    for x, u in random_states(5, seed=15):
+        dt = 0.05
+        Ah = model.jacobian(x, u) * dt
+        F = np.eye(NX) + Ah + Ah @ Ah / 2 + Ah @ Ah @ Ah / 6
+        q0 = x[IQ]
+        F[:, IQ] = F[:, IQ] @ (np.eye(4) - np.outer(q0, q0))
+        n = quat_mult(q0, quat_exp(x[IW] * dt))
+        F[IQ, :] = (np.eye(4) - np.outer(n, n)) @ F[IQ, :] / np.linalg.norm(n)
+        np.testing.assert_allclose(model.step_jacobian(x, u, dt, "rk4"), F, rtol=1e-11, atol=1e-13)
 
 
 @pytest.mark.parametrize("method", ["rk4", "euler"])

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from ekf.quat import (quat_conj, quat_exp, quat_exp_jacobian, quat_left, quat_log, quat_mult, quat_right, quat_to_rot,
-                      rot_to_quat, skew)
+                      rot_to_quat, rotate_inverse_jacobian, rotate_jacobian, skew)
 
 rng = np.random.default_rng(17)
 
@@ -71,6 +71,17 @@ def test_quat_exp_jacobian_is_the_derivative_and_smooth_through_its_series():
     below, above = quat_exp_jacobian(u * 1e-4 * (1 - 1e-9)), quat_exp_jacobian(u * 1e-4 * (1 + 1e-9))
     assert np.allclose(below, above, rtol=0.0, atol=1e-13)
     assert np.allclose(quat_exp_jacobian(np.zeros(3)), np.r_[np.zeros((1, 3)), 0.5 * np.eye(3)], rtol=0.0, atol=0.0)
+
+
+def test_rotation_jacobians_are_the_derivatives_in_q():
+    """d(R(q) v)/dq and d(R(q)^T v)/dq (R's formula in q's four components, not only unit q)
+    against central differences."""
+    h = 1e-6
+    for _ in range(10):
+        q, v = rng.normal(size=4), rng.normal(size=3)
+        for jac, f in ((rotate_jacobian, lambda p: quat_to_rot(p) @ v), (rotate_inverse_jacobian, lambda p: quat_to_rot(p).T @ v)):
+            fd = np.stack([(f(q + h * e) - f(q - h * e)) / (2 * h) for e in np.eye(4)], axis=1)
+            assert np.allclose(jac(q, v), fd, rtol=0.0, atol=1e-8)
 
 
 def test_rot_to_quat_of_the_identity():
