@@ -124,7 +124,9 @@ def test_hostile_samples_are_refused_and_the_state_keeps_flowing(cfg, zenoh_pair
     svc_bus, drv_bus, _ = zenoh_pair
     samples = decode_events(cfg, simulate("survey", seed=8, duration_s=6.0).events)
     states, health, stop, th = start_service(cfg, svc_bus, drv_bus)
-    samples = on_service_clock(samples)   # paced at 2x (see test_ekf_service)
+    # paced at real time, not test_ekf_service's 2x: the reorder window's 0.1 s is then 0.1 s of
+    # wall clock too, so a stall of the loaded test machine does not make the TCM2 words late
+    samples = on_service_clock(samples, speedup=1.0)
     wall0, t0 = time.monotonic(), samples[0].t_s
     thrust = next(s for s in samples if isinstance(s, ThrustSample))
     depth = next(s for s in samples if isinstance(s, DepthSample))
@@ -132,7 +134,7 @@ def test_hostile_samples_are_refused_and_the_state_keeps_flowing(cfg, zenoh_pair
     injected = False
     t_future = None
     for s in samples:
-        lag = (s.t_s - t0) / 2.0 - (time.monotonic() - wall0)
+        lag = (s.t_s - t0) - (time.monotonic() - wall0)
         if lag > 0:
             time.sleep(lag)
         drv_bus.publish(s)
