@@ -221,11 +221,9 @@ def test_fuse_of_some_states_is_the_schmidt_update(lo, hi):
     assert np.array_equal(P, P.T)
     keep = np.r_[0:lo, hi:n]
     assert np.array_equal(P[np.ix_(keep, keep)], P0[np.ix_(keep, keep)])
-    e = np.zeros(n)
-    e[lo:hi] = (K @ y)[lo:hi]
     x_expected = np.zeros(lay.NOM_SIZE)
     x_expected[lay.NOM_QUATERNION] = 1.0
-    upd.inject(x_expected, e)
+    upd.inject(x_expected, K @ y)             # K's rows outside lo..hi are zero
     close(xn, x_expected, 1e-13)
 
 
