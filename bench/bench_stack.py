@@ -19,10 +19,17 @@ stand-in) is shown apart and left out of the stack's total.
 Ages. A state's ``t_s`` is the sensor time of its MotionPak conversion: the receive time of
 the conversion's first CAN frame less ``motionpak.latency_s`` (the emulator sends a
 conversion's three frames in one burst, so first and last frame are within microseconds).
-age = arrival (this process, wall clock) - (t_s + latency_s). ATTITUDE carries the state's
-body rates unchanged (float32), so each is matched to its VehicleState (this bench subscribes
-to the state too); ODOMETRY carries the state's t_s as time_usec. The rate is asked for with
-MAV_CMD_SET_MESSAGE_INTERVAL, as a ground station does.
+age = arrival (wall clock) - (t_s + latency_s). A MAVLink datagram's arrival is the kernel's
+receive time of the bench's socket (SO_TIMESTAMPNS), what a ground station's network card sees:
+this process's own wake-up and GIL waits (tens of ms at the tail on a loaded machine) are not
+the bridge's. A Zenoh sample's arrival is when this process's callback runs. ATTITUDE carries
+the state's body rates unchanged (float32), so each is matched to its VehicleState (this bench
+subscribes to the state too); ODOMETRY carries the state's t_s as time_usec. The rate is asked
+for with MAV_CMD_SET_MESSAGE_INTERVAL, as a ground station does.
+
+Hops. Zenoh stamps each sample with its publisher's clock at the put (HLC, this machine's wall
+clock), so the age splits into: CAN frame -> MotionPakSample put (the CAN driver), -> state put
+(the hub's hop and the estimator), -> arrival (the hub's hop and the receiving process).
 
 Memory over the run: the summed RSS and PSS at the end of each minute; growth from the second
 minute to the last (``--only new --seconds 3600`` is the one-hour soak's figure, without
@@ -39,6 +46,7 @@ import math
 import os
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import tempfile
@@ -62,6 +70,7 @@ TARGET_CPU_PCT = 10.0
 TARGET_MEM_MB = 250.0
 RATES_HZ = (50.0, 25.0, 10.0)
 CLK_TCK = os.sysconf("SC_CLK_TCK")
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)   # Linux's; Python does not export it
 BASELINE_OVERLAY = 'extends = "kambara"\n\n[estimator]\noutput_predictor = false\n\n[service]\nfork_server = false\n'
 
 
@@ -118,6 +127,8 @@ def descendants(root: int) -> list[int]:
 
 
 def pct(a, q) -> float:
+    a = np.asarray(a, dtype=float)
+    a = a[np.isfinite(a)]
     return float(np.percentile(a, q)) if len(a) else float("nan")
 
 
@@ -130,6 +141,7 @@ class Gcs:
         self.mav = mav
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
+        self.sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
         self.port = self.sock.getsockname()[1]
         self.parser = mav.MAVLink(None)
         self.parser.robust_parsing = True
@@ -137,12 +149,18 @@ class Gcs:
         self.peer = None
 
     def recv(self, timeout: float):
+        """(the datagram's kernel receive time, its messages)."""
         self.sock.settimeout(timeout)
         try:
-            data, self.peer = self.sock.recvfrom(65536)
+            data, anc, _, self.peer = self.sock.recvmsg(65536, socket.CMSG_SPACE(16))
         except socket.timeout:
             return time.time(), []
-        return time.time(), self.parser.parse_buffer(data) or []
+        t = time.time()
+        for level, kind, raw in anc:
+            if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(raw) >= 16:
+                sec, ns = struct.unpack("qq", raw[:16])
+                t = sec + ns * 1e-9
+        return t, self.parser.parse_buffer(data) or []
 
     def drain(self) -> None:
         self.sock.setblocking(False)
@@ -206,23 +224,34 @@ def _measure(args, cfg, stack, zep, gcs: Gcs, label: str) -> dict:
     lock = threading.Lock()
     lat_sample: list[float] = []
     lat_state: list[float] = []
+    put_sample: list[float] = []   # CAN frame -> the put of its MotionPakSample (Zenoh's stamp)
+    put_state: list[float] = []
     measuring = threading.Event()
     lag = cfg.sensors.motionpak.latency_s
 
-    def on_state(s: VehicleState) -> None:
+    def put_s(sample) -> float:
+        ts = sample.timestamp
+        return ts.get_time().timestamp() if ts is not None else math.nan
+
+    def on_state(_key_expr: str, s: VehicleState | None, sample) -> None:
         now = time.time()
+        if not isinstance(s, VehicleState):
+            return
         key = _key(s.euler_rad[0], s.euler_rad[1], *s.rate_body_rad_s)
         with lock:
             states[key] = (s.t_s, now)
         if measuring.is_set():
             lat_state.append(now - (s.t_s + lag))
+            put_state.append(put_s(sample) - (s.t_s + lag))
 
-    def on_sample(m: MotionPakSample) -> None:
-        if measuring.is_set():
-            lat_sample.append(time.time() - (m.t_s + lag))
+    def on_sample(_key_expr: str, m: MotionPakSample | None, sample) -> None:
+        now = time.time()
+        if measuring.is_set() and isinstance(m, MotionPakSample):
+            lat_sample.append(now - (m.t_s + lag))
+            put_sample.append(put_s(sample) - (m.t_s + lag))
 
-    bus.subscribe(VehicleState, on_state)
-    bus.subscribe(MotionPakSample, on_sample)
+    bus.subscribe_any(VehicleState.KEY, on_state)
+    bus.subscribe_any(MotionPakSample.KEY, on_sample)
     up_s = wait_running(health, 5 - len(args.without), label)
     time.sleep(5.0)   # imports done, filters converged
     pids = {name: c["pid"] for name, c in health[-1].components.items()}
@@ -303,6 +332,7 @@ def _measure(args, cfg, stack, zep, gcs: Gcs, label: str) -> dict:
     return {"procs": procs, "peak_mb": {k: [v / 1024 for v in peak[k]] for k in peak},
             "per_minute_mb": {m: [v / 1024 for v in t] for m, t in sorted(per_minute.items())},
             "state_ms": np.array(lat_state) * 1e3, "sample_ms": np.array(lat_sample) * 1e3,
+            "state_put_ms": np.array(put_state) * 1e3, "sample_put_ms": np.array(put_sample) * 1e3,
             "att_ms": {hz: np.array(v) * 1e3 for hz, v in att.items()},
             "odo_ms": {hz: np.array(v) * 1e3 for hz, v in odo.items()},
             "unmatched": unmatched, "restarts": restarts}
@@ -352,7 +382,9 @@ def report(results: dict[str, dict]) -> None:
             line += f"   {labels[-1]} p99 vs {target:g} ms: {pct(a, 99) / target:.2f}"
         print(line)
 
+    row("CAN frame -> MotionPakSample put", lambda r: r.get("sample_put_ms", []))
     row("CAN frame -> MotionPakSample", lambda r: r["sample_ms"])
+    row("CAN frame -> state put", lambda r: r.get("state_put_ms", []))
     row("CAN frame -> state on Zenoh", lambda r: r["state_ms"], TARGET_STATE_P99_MS)
     for hz in RATES_HZ:
         row(f"CAN frame -> ATTITUDE at {hz:.0f} Hz", lambda r, hz=hz: r["att_ms"][hz], TARGET_MAVLINK_P99_MS)
