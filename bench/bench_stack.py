@@ -7,8 +7,9 @@ MAVLink ATTITUDE and ODOMETRY at 50, 25 and 10 Hz requested.
     .venv/bin/python bench/bench_stack.py [--seconds 90] [--baseline-tree DIR] [--record]
 
 Baseline: by default this tree with ``estimator.output_predictor = false`` (the fused state
-on the reorder window's horizon as ``<prefix>/state``) and ``service.fork_server = false``
-(every component a fresh interpreter); ``--baseline-tree DIR`` runs another checkout's
+on the reorder window's horizon as ``<prefix>/state``), ``service.fork_server = false``
+(every component a fresh interpreter) and ``service.realtime_priority = 0`` (every process at
+normal scheduling); ``--baseline-tree DIR`` runs another checkout's
 ``kambara run`` instead (e.g. a ``git worktree`` of the commit before a change).
 
 CPU and memory come from /proc (utime+stime, VmRSS, Pss of smaps_rollup) of the supervisor
@@ -71,7 +72,8 @@ TARGET_MEM_MB = 250.0
 RATES_HZ = (50.0, 25.0, 10.0)
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)   # Linux's; Python does not export it
-BASELINE_OVERLAY = 'extends = "kambara"\n\n[estimator]\noutput_predictor = false\n\n[service]\nfork_server = false\n'
+BASELINE_OVERLAY = ('extends = "kambara"\n\n[estimator]\noutput_predictor = false\n\n[service]\nfork_server = false\n'
+                    'realtime_priority = 0\n')
 
 
 def free_port(kind=socket.SOCK_STREAM) -> int:

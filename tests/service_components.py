@@ -30,3 +30,19 @@ def stubborn(cfg, bus, stop) -> None:
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     while True:
         time.sleep(0.05)
+
+
+def scheduling(cfg, bus, stop, name: str = "sched") -> None:
+    """Publish, until stop, how this component is scheduled: its main thread's policy and
+    priority, and those of a thread it starts (threads inherit the policy)."""
+    import threading
+    seen = {}
+    t = threading.Thread(target=lambda: seen.update(policy=os.sched_getscheduler(0),
+                                                    priority=os.sched_getparam(0).sched_priority))
+    t.start()
+    t.join()
+    extra = {"policy": os.sched_getscheduler(0), "priority": os.sched_getparam(0).sched_priority,
+             "thread_policy": seen["policy"], "thread_priority": seen["priority"]}
+    while not stop.wait(0.05):
+        bus.publish(DriverHealth(t_s=time.time(), driver=name, connected=True, frames_seen=0,
+                                 published=0, gaps=0, rejects={}, extra=extra), name=name)

@@ -282,6 +282,7 @@ class Service:
     hang_s: float = param(1.1, 600.0)        # no output at all (not even 1 Hz health) this long: hung
     checkpoint_max_age_s: float = param(0.0, 86400.0)  # an older estimator checkpoint is not resumed from
     fork_server: bool                        # components forked from a process that imported them
+    realtime_priority: int = param(0, 99)    # SCHED_FIFO of the hub and the data path; 0: normal scheduling
 
 
 @dataclass(frozen=True)

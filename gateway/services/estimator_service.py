@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import queue
 import sys
 import threading
@@ -347,11 +348,23 @@ class EstimatorService:
             self._error(f"health publish failed: {e}")
 
 
+def _fusion_behind_the_path() -> None:
+    """Under SCHED_FIFO (service.realtime_priority) this thread, the fusion worker, goes one
+    priority below the Zenoh threads that run the output predictor and publish the state:
+    a conversion's state does not wait for a fusion step on the same core."""
+    if not hasattr(os, "SCHED_FIFO") or os.sched_getscheduler(0) & 0xFF != os.SCHED_FIFO:
+        return
+    priority = os.sched_getparam(0).sched_priority
+    if priority > 1:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority - 1))
+
+
 def run(cfg: Config, bus, stop: threading.Event, checkpoint: str = "") -> None:
     """Run the estimator service on ``bus`` until ``stop`` is set (``checkpoint``: the file
     to keep its state in and resume from, gateway/services/checkpoint.py)."""
     warm_up(cfg)   # the kernels loaded before the first sample, not while samples queue
     sys.setswitchinterval(0.0005)
+    _fusion_behind_the_path()
     svc = EstimatorService(cfg, bus, checkpoint_file=checkpoint)
     token = None
     try:

@@ -41,12 +41,15 @@ from pathlib import Path
 
 from gateway.contract.config import finite_float
 from gateway.contract.config import ConfigError, from_dict, load_raw, _merge, _resolve, NOMINAL
-from gateway.services.supervisor import Component, Supervisor, configure_logging
+from gateway.services.supervisor import Component, Supervisor, configure_logging, set_realtime
 
 log = logging.getLogger(__name__)
 
 EXIT_OK, EXIT_FAILURE, EXIT_CONFIG, EXIT_KILLED = 0, 1, 2, 3
 COMPONENTS = ("can", "tcm2", "estimator", "bridge")
+# SCHED_FIFO below service.realtime_priority (gateway/services/supervisor.py "Scheduling"): 0 on the
+# state's path from the CAN frame to the MAVLink message; 1 the simulated hardware, behind it.
+REALTIME = {**dict.fromkeys(COMPONENTS, 0), "world": 1}
 
 
 def add_arguments(p) -> None:
@@ -175,6 +178,8 @@ def components(args, rundir: Path) -> list[Component]:
             comps.append(Component("can", "drivers.runner:run_can", progress_keys=keys["can"]))
         if "tcm2" not in args.without:
             comps.append(Component("tcm2", "drivers.runner:run_tcm2", progress_keys=keys["tcm2"]))
+    for c in comps:
+        c.realtime = REALTIME.get(c.name)
     return comps
 
 
@@ -259,6 +264,8 @@ def _run(args, cfg, tables, source, rundir: Path, stop: threading.Event) -> int:
     comps = components(args, rundir)
     hub_extra["access_control"] = bus_authority(cfg.zenoh.prefix, comps)
     hub_ep = f"unixsock-stream/{rundir / 'hub.sock'}"
+    # The hub routes every hop between the components: its threads at their priority.
+    set_realtime(cfg.service.realtime_priority, reset_on_fork=True)
     try:
         hub = Bus.open(cfg.zenoh, listen=[*cfg.zenoh.listen, hub_ep], extra=hub_extra)
     except Exception as e:  # zenoh.ZError: endpoint in use, unreadable certificate ...

@@ -44,6 +44,17 @@ whose output was flowing (5 Hz or more) and stops for ``service.hang_fast_s``, o
 silent for ``service.hang_s`` (longer than a 1 Hz health report ever takes), is hung: it is
 killed (SIGKILL: a stopped process cannot take SIGTERM), reported as a ServiceEvent (the
 bridge forwards it as a STATUSTEXT) and started again at once.
+
+Scheduling. The components on the state's path (:attr:`Component.realtime` 0: the drivers,
+the estimator, the bridge) and the hub run under SCHED_FIFO at ``service.realtime_priority``
+(:func:`set_realtime`), so that on a busy computer a conversion's hops are not queued behind
+other processes' time slices: bench/bench_stack.py shows the state's and the MAVLink
+messages' p99 age with and without it. Work that must keep up but is not on the path (the
+estimator's fusion worker, the simulated world standing in for hardware that does not wait
+for the computer) runs one priority below, so the path preempts it. The hub's own setting is
+reset in every process it starts (SCHED_RESET_ON_FORK); the recorder and the fork server run
+at normal scheduling. Where the priority is not allowed (no root, no RLIMIT_RTPRIO) it is
+logged once and the process runs on at normal scheduling.
 """
 from __future__ import annotations
 
@@ -76,6 +87,27 @@ EXIT_STOPPED, EXIT_RAISED, EXIT_BAD_SPEC, EXIT_RETURNED = 0, 1, 2, 3
 EXIT_SPAWN_FAILED = 127   # (the supervisor's own record: the process never started)
 # Output "flowing": FAST_COUNT messages within FAST_COUNT / FAST_HZ seconds.
 FAST_COUNT, FAST_HZ = 10, 5.0
+
+
+def realtime_priority(priority: int, below: int | None) -> int:
+    """The SCHED_FIFO priority ``below`` the configured ``priority`` (at least 1); 0 (normal
+    scheduling) when either says so."""
+    return 0 if below is None or priority <= 0 else max(1, priority - below)
+
+
+def set_realtime(priority: int, reset_on_fork: bool = False) -> str:
+    """SCHED_FIFO at ``priority`` for the calling thread and the threads it starts from now on
+    (0: leave the scheduling alone). "" when set, else why not (logged)."""
+    if priority <= 0:
+        return ""
+    policy = os.SCHED_FIFO | (os.SCHED_RESET_ON_FORK if reset_on_fork else 0)
+    try:
+        os.sched_setscheduler(0, policy, os.sched_param(priority))
+    except (OSError, AttributeError) as e:   # EPERM without root or RLIMIT_RTPRIO; not Linux
+        why = f"SCHED_FIFO {priority} not allowed ({e}): normal scheduling"
+        log.warning("%s", why)
+        return why
+    return ""
 
 
 # ----------------------------------------------------------------------------- logging
@@ -120,6 +152,9 @@ class Component:
     stop_last: bool = False             # SIGTERM in the second wave (see Supervisor.shutdown)
     progress_keys: tuple[str, ...] = ()   # keys (under the prefix) of its output: its heartbeat
     zenoh_extra: dict[str, Any] = field(default_factory=dict)   # its own session settings (its Zenoh id)
+    # SCHED_FIFO at service.realtime_priority less this (0: the state's path; 1: behind it, ahead
+    # of everything else); None: normal scheduling
+    realtime: int | None = None
 
 
 @dataclass
@@ -195,7 +230,8 @@ class Supervisor:
         spec = {"name": child.spec.name, "target": child.spec.target, "kwargs": child.spec.kwargs,
                 "config": self._tables, "source": self._source, "hub": self._hub,
                 "zenoh_extra": {**self._child_extra, **child.spec.zenoh_extra}, "log_format": self._log_format,
-                "log_level": logging.getLogger().getEffectiveLevel(), "parent": os.getpid()}
+                "log_level": logging.getLogger().getEffectiveLevel(), "parent": os.getpid(),
+                "realtime_priority": realtime_priority(self._svc.realtime_priority, child.spec.realtime)}
         proc = None
         if self._fork is not None and self._fork.ready():
             try:
@@ -403,6 +439,7 @@ def run_spec(spec: dict) -> int:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the supervisor decides; it sends SIGTERM
     _die_with_parent(spec["parent"])
     configure_logging(spec["log_format"], name, spec.get("log_level", logging.INFO))
+    set_realtime(spec.get("realtime_priority", 0))   # before Bus.open: Zenoh's threads inherit it
     from gateway.contract.bus import Bus
     from gateway.contract.config import from_dict
     cfg = from_dict(spec["config"], spec["source"])
