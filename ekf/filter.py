@@ -93,6 +93,7 @@ ET = lay.ERR_TEMPERATURE
 EBG, EBA, ED, EBM, EDW = (_err(n) for n in ("gyro_bias", "accel_bias", "model_accel_error", "mag_bias",
                                            "model_angular_error"))
 ETG, EZ0, ESI, ETZ = _err("thrust_gain"), lay.ERR_DEPTH_ZERO, _err("soft_iron"), _err("tilt_zero")
+EKU = lay.ERR_SURGE_INERTIA
 NE = lay.ERR_SIZE
 NQ, NBG, NBA, ND, NBM, NDW = (_nom(n) for n in ("quaternion", "gyro_bias", "accel_bias", "model_accel_error",
                                                "mag_bias", "model_angular_error"))
@@ -315,7 +316,7 @@ class KambaraEKF:
                  tilt=math.radians(est.initial_tilt_sd_deg), yaw=math.pi,
                  T=1.0, bg=est.gyro_bias_sd_rad_s, ba=est.accel_bias_sd_m_s2, d=self.sd_d,
                  bm=est.mag_bias_sd_ut, dw=self.sd_dw, tg=self.sd_tg, si=self.sd_si,
-                 tz=math.radians(est.tcm2_tilt_zero_sd_deg))
+                 tz=math.radians(est.tcm2_tilt_zero_sd_deg), ku=est.surge_inertia_sd)
         s.update(sd or {})
         P = np.zeros((NE, NE))
         d = np.diagonal(P).copy()
@@ -327,6 +328,7 @@ class KambaraEKF:
         d[EZ0] = self._depth_zero_var
         d[ESI] = s["si"] ** 2
         d[ETZ] = s["tz"] ** 2
+        d[EKU] = s["ku"] ** 2
         P[np.diag_indices(NE)] = d
         # Attitude: tilt and heading sds given in NED axes, mapped into the {B} rotation vector.
         R = quat_to_rot(self.xn[NQ])

@@ -15,6 +15,7 @@ from ekf.kernels import censored_depth as depth_gauge
 from ekf.kernels import layout as lay
 from ekf.kernels import outputs
 from ekf.kernels import updates as upd
+from ekf.kernels.models import surge_inertia_column
 from ekf.quat import euler_from_quat, quat_exp, quat_mult, quat_to_rot, skew
 from gateway.contract.config import load_config
 from gateway.contract.icd import G
@@ -218,6 +219,7 @@ def _moving_model_filter(seed):
     f.xn[0:6] = rng.choice([-1.0, 1.0], 6) * rng.uniform(0.1, 0.6, 6)
     f.xn[lay.NOM_POSITION:lay.NOM_POSITION + 3] = rng.normal(0, 20.0, 3)
     f.xn[lay.NOM_GYRO_BIAS:] = rng.normal(0, 0.02, lay.NOM_SIZE - lay.NOM_GYRO_BIAS)
+    f.xn[lay.NOM_SURGE_INERTIA] = 0.15 - 0.1 * (seed % 3)    # its terms in the Jacobians show
     a = rng.normal(size=(lay.ERR_SIZE, lay.ERR_SIZE))
     f.P = 0.5 * (a @ a.T + (a @ a.T).T) * 1e-3 + np.eye(lay.ERR_SIZE) * 1e-4
     f.force_n[:] = rng.uniform(-30, 40, 5)
@@ -225,16 +227,29 @@ def _moving_model_filter(seed):
     f.xn[lay.NOM_ACCEL_ERROR:lay.NOM_ACCEL_ERROR + 3] = rng.normal(0, 0.05, 3)
     f.xn[lay.NOM_ANGULAR_ERROR:lay.NOM_ANGULAR_ERROR + 3] = rng.normal(0, 0.05, 3)
     f.nu_dot[:] = _nu_dot_total(f, f.xn)
+    f._carry[lay.CARRY_SURGE_INERTIA_COLUMN:lay.CARRY_SURGE_INERTIA_COLUMN + 6] = _surge_inertia_column(f, f.xn)
+    minv_e1 = f.model.M[0, 0] * f.model.M_inv[:, 0]
     for i in range(5):
         f._tg_rows[i] = f.model.nu_dot_input_jacobian[:, i] * f.force_n[i]
+        f._tg_rows[i] -= f.xn[lay.NOM_SURGE_INERTIA] * minv_e1 * f._tg_rows[i, 0]
     return f
 
 
-def _nu_dot_total(f, x):
-    """dnu/dt of the model mode: the model at thrust F (1 + g), plus [d; d_w]."""
+def _model_accel(f, x):
+    """The model at thrust F (1 + g) and the nominal inertia."""
     g = x[lay.NOM_THRUST_GAIN:lay.NOM_THRUST_GAIN + 5]
-    return (f.model.nu_dot(x[0:6], x[lay.NOM_QUATERNION:lay.NOM_QUATERNION + 4], f.force_n * (1.0 + g))
-            + np.r_[x[lay.NOM_ACCEL_ERROR:lay.NOM_ACCEL_ERROR + 3], x[lay.NOM_ANGULAR_ERROR:lay.NOM_ANGULAR_ERROR + 3]])
+    return f.model.nu_dot(x[0:6], x[lay.NOM_QUATERNION:lay.NOM_QUATERNION + 4], f.force_n * (1.0 + g))
+
+
+def _surge_inertia_column(f, x):
+    c = np.empty(6)
+    surge_inertia_column(f.par, x[0:6], _model_accel(f, x)[0], c)
+    return c
+
+
+def _nu_dot_total(f, x):
+    """dnu/dt of the model mode: the model, the surge inertia's k_u c, plus [d; d_w]."""
+    return _model_accel(f, x) + x[lay.NOM_SURGE_INERTIA] * _surge_inertia_column(f, x) + np.r_[x[lay.NOM_ACCEL_ERROR:lay.NOM_ACCEL_ERROR + 3], x[lay.NOM_ANGULAR_ERROR:lay.NOM_ANGULAR_ERROR + 3]]
 
 
 @pytest.mark.parametrize("seed", [41, 42])

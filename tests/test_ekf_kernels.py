@@ -252,12 +252,27 @@ def _moving_filter(cfg, seed=3):
     x = ekf.xn
     x[0:6] = rng.normal(0, 0.3, 6)
     x[lay.NOM_GYRO_BIAS:lay.NOM_SIZE] = rng.normal(0, 0.01, lay.NOM_SIZE - lay.NOM_GYRO_BIAS)
+    x[lay.NOM_SURGE_INERTIA] = rng.uniform(-0.15, 0.15)   # far enough from 0 that (1 - k_u) shows
     a = rng.normal(size=(lay.ERR_SIZE, lay.ERR_SIZE))
     ekf.P = a @ a.T * 1e-3 + np.eye(lay.ERR_SIZE) * 1e-4
     ekf.P = 0.5 * (ekf.P + ekf.P.T)
     ekf.force_n[:] = rng.uniform(-20, 30, 5)
     ekf.enter_model_mode()
     return ekf
+
+
+def surge_inertia_terms(m, x, a_model):
+    """k_u, c = d nu_dot/d k_u = -M_11 M^-1 (u_dot e_1 + u s), s = (0, r, -q, 0, w, -v), the
+    u s part's d/d nu, and M_11 M^-1 e_1 (the chain of u_dot's own derivatives), in numpy."""
+    u, v, w, q, r = x[0], x[1], x[2], x[4], x[5]
+    m11, minv = m.M[0, 0], m.M_inv
+    E = np.zeros((6, 6))                          # d(u s)/d nu
+    E[1, 0], E[1, 5] = r, u
+    E[2, 0], E[2, 4] = -q, -u
+    E[4, 0], E[4, 2] = w, u
+    E[5, 0], E[5, 1] = -v, -u
+    c = -m11 * minv @ (a_model[0] * np.eye(6)[0] + u * np.array([0.0, r, -q, 0.0, w, -v]))
+    return x[lay.NOM_SURGE_INERTIA], c, -m11 * minv @ E, m11 * minv[:, 0]
 
 
 def test_predict_model_is_the_python_models_step(cfg):
@@ -272,7 +287,9 @@ def test_predict_model_is_the_python_models_step(cfg):
     close(ekf.force_n, f)
     q0 = x0[9:13]
     g = x0[lay.NOM_THRUST_GAIN:lay.NOM_THRUST_GAIN + 5]
-    nd = m.nu_dot(x0[0:6], q0, f * (1.0 + g)) + np.r_[x0[lay.NOM_ACCEL_ERROR:lay.NOM_ACCEL_ERROR + 3], x0[lay.NOM_ANGULAR_ERROR:lay.NOM_ANGULAR_ERROR + 3]]
+    a_model = m.nu_dot(x0[0:6], q0, f * (1.0 + g))
+    ku, c_ku, dc_dnu, minv_e1 = surge_inertia_terms(m, x0, a_model)
+    nd = a_model + ku * c_ku + np.r_[x0[lay.NOM_ACCEL_ERROR:lay.NOM_ACCEL_ERROR + 3], x0[lay.NOM_ANGULAR_ERROR:lay.NOM_ANGULAR_ERROR + 3]]
     close(ekf.nu_dot, nd)
     close(ekf.xn[0:6], x0[0:6] + dt * nd)
     from ekf.quat import quat_exp, quat_mult, quat_to_rot
@@ -285,11 +302,13 @@ def test_predict_model_is_the_python_models_step(cfg):
     close(ekf.xn[lay.NOM_ANGULAR_ERROR:lay.NOM_ANGULAR_ERROR + 3], x0[lay.NOM_ANGULAR_ERROR:lay.NOM_ANGULAR_ERROR + 3] * phw)
     # F = I + A dt: the model's Jacobian blocks at the state before the step
     j_nu, j_q = m.nu_dot_jacobian(x0[0:6], q0, f)
+    tg = m.nu_dot_input_jacobian * f
     A = np.zeros((lay.ERR_SIZE, lay.ERR_SIZE))
-    A[0:6, 0:6] = j_nu
-    A[0:6, 9:12] = j_q @ quat_tangent(q0)
+    A[0:6, 0:6] = j_nu - ku * minv_e1[:, None] * j_nu[0] + ku * dc_dnu
+    A[0:6, 9:12] = (j_q - ku * minv_e1[:, None] * j_q[0]) @ quat_tangent(q0)
+    A[0:6, 28:33] = tg - ku * minv_e1[:, None] * tg[0]
+    A[0:6, lay.ERR_SURGE_INERTIA] = c_ku
     A[0:3, 19:22] = A[3:6, 25:28] = np.eye(3)
-    A[0:6, 28:33] = m.nu_dot_input_jacobian * f
     A[6:9, 0:3] = R
     from ekf.quat import skew
     A[6:9, 9:12] = -R @ skew(x0[0:3])
@@ -312,9 +331,14 @@ def test_update_imu_is_the_python_models_update(cfg):
     """One compiled IMU update against H from SensorModels.accelerometer/chain and the dense
     Kalman update."""
     ekf = _moving_filter(cfg, seed=4)
+    c_ku = ekf._carry[lay.CARRY_SURGE_INERTIA_COLUMN:lay.CARRY_SURGE_INERTIA_COLUMN + 6]
+    c_ku[:] = [0.2, -0.05, 0.01, 0.0, 0.02, -0.03]     # as a model step leaves it
     x0, P0 = ekf.xn.copy(), ekf.P.copy()
     sm, m = ekf.sensors, ekf.model
     j_nu, j_q = m.nu_dot_jacobian(x0[0:6], x0[9:13], ekf.force_n)
+    ku, _, dc_dnu, minv_e1 = surge_inertia_terms(m, x0, np.zeros(6))
+    j_nu += ku * dc_dnu - ku * minv_e1[:, None] * j_nu[0]     # the cached Jacobian's k_u terms
+    j_q -= ku * minv_e1[:, None] * j_q[0]
     h_a, Hx, Hn = sm.accelerometer(x0[:14], ekf.nu_dot)
     Hc = SensorModels.chain(Hx, Hn, j_nu, j_q)
     H = np.zeros((7, lay.ERR_SIZE))
@@ -327,6 +351,7 @@ def test_update_imu_is_the_python_models_update(cfg):
     H[3:6, 19:22] = Hn[:, 0:3]
     H[3:6, 25:28] = Hn[:, 3:6]
     H[3:6, 28:33] = Hn @ ekf._tg_rows.T
+    H[3:6, lay.ERR_SURGE_INERTIA] = Hn @ c_ku
     H[6, 12] = 1.0
     h = np.r_[x0[3:6] + x0[14:17], h_a + x0[17:20], x0[13]]
     z = h + np.array([0.001, -0.002, 0.001, 0.02, -0.01, 0.03, 0.05])   # readings within the gate
@@ -343,6 +368,7 @@ def test_update_imu_is_the_python_models_update(cfg):
     close(ekf.xn[14:], x0[14:] + dx[13:])
     # a clipped accelerometer axis is left out: the rows 0-3, 5, 6
     ekf2 = _moving_filter(cfg, seed=4)
+    ekf2._carry[lay.CARRY_SURGE_INERTIA_COLUMN:lay.CARRY_SURGE_INERTIA_COLUMN + 6] = c_ku
     keep = [0, 1, 2, 3, 5, 6]
     Hk = H[keep]
     Sk = Hk @ P0 @ Hk.T + np.diag(Rd[keep])

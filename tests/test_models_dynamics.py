@@ -3,12 +3,15 @@ Jacobian against central finite differences at random states, the two discretisa
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
 
+from gateway.contract.config import load_config
 from gateway.contract.icd import G
 from ekf.dynamics import VehicleModel
+from ekf.kernels.models import surge_inertia_column
 from ekf.quat import quat_conj, quat_exp, quat_mult
 from ekf.state import IQ, IR, IT, IV, IW, NX, make_state
 from geometry import random_geometry
@@ -105,6 +108,35 @@ def test_nu_dot_jacobian_vs_finite_differences(model):
         fd_u = fd_jacobian(lambda uu: model.nu_dot(nu, q, uu), u)
         worst = max(worst, rel_err(model.nu_dot_input_jacobian, fd_u))
     assert worst < RTOL, worst
+
+
+@pytest.mark.parametrize("seed", [3, 8])
+def test_the_surge_inertia_column_is_the_models_derivative_in_m11(seed):
+    """surge_inertia_column = d nu_dot / d k_u for M_11 = m + X_udot at (1 + k_u) times:
+    central differences of the model built with that surge added mass, for a vehicle with
+    full added mass and drag at random states, so the Coriolis and centripetal terms'
+    share (the turn's sway force and moments) is checked with the rest."""
+    cfg = rich_config(load_config(), seed)
+    base = VehicleModel(cfg)
+
+    def with_surge_inertia(k):
+        ma = np.array(cfg.vehicle.added_mass)
+        ma[0, 0] += k * base.M[0, 0]
+        return VehicleModel(cfg.replace(vehicle=dataclasses.replace(cfg.vehicle, added_mass=ma)))
+
+    h = 1e-6
+    up, down = with_surge_inertia(h), with_surge_inertia(-h)
+    worst, inertia_only = 0.0, math.inf
+    for x, u in random_states(12, seed):
+        nu, q = x[:6], x[IQ]
+        c = np.empty(6)
+        u_dot = base.nu_dot(nu, q, u)[0]
+        surge_inertia_column(base.par, nu, u_dot, c)
+        fd = (up.nu_dot(nu, q, u) - down.nu_dot(nu, q, u)) / (2 * h)
+        worst = max(worst, rel_err(c, fd))
+        inertia_only = min(inertia_only, rel_err(-base.M[0, 0] * base.M_inv[:, 0] * u_dot, fd))
+    assert worst < RTOL, worst
+    assert inertia_only > 0.01   # without C(nu) nu's share it would fail: that share is checked
 
 
 def test_continuous_jacobian_vs_finite_differences(model):

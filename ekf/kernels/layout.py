@@ -105,6 +105,7 @@ NOM_THRUST_GAIN = NOMINAL.add("thrust_gain", 5, "", "g_1..5: relative static-thr
 NOM_DEPTH_ZERO = NOMINAL.add("depth_zero", 1, "m", "z_0: the depth reading's zero offset")
 NOM_SOFT_IRON = NOMINAL.add("soft_iron", 6, "", "e_si: residual soft iron E (xx, yy, zz, xy, xz, yz)")
 NOM_TILT_ZERO = NOMINAL.add("tilt_zero", 2, "rad", "z_tilt: the inclinometer's zero (pitch, roll)")
+NOM_SURGE_INERTIA = NOMINAL.add("surge_inertia", 1, "", "k_u: relative error of the surge inertia m + X_udot")
 NOM_SIZE = NOMINAL.size
 
 # ---------------------------------------------------------------- error state
@@ -125,6 +126,7 @@ ERR_THRUST_GAIN = ERROR.add("thrust_gain", 5, "", "dg")
 ERR_DEPTH_ZERO = ERROR.add("depth_zero", 1, "m", "dz_0")
 ERR_SOFT_IRON = ERROR.add("soft_iron", 6, "", "de_si")
 ERR_TILT_ZERO = ERROR.add("tilt_zero", 2, "rad", "dz_tilt")
+ERR_SURGE_INERTIA = ERROR.add("surge_inertia", 1, "", "dk_u")
 ERR_SIZE = ERROR.size
 ERR_DYNAMIC = ERR_TEMPERATURE   # error states whose rows of F are not diagonal (v, w, r, theta)
 IMU_ROWS = 7                    # gyro (3), accelerometer (3), temperature: the largest measurement
@@ -201,6 +203,7 @@ CARRY = Layout("model-mode state between steps")
 CARRY_FORCE = CARRY.add("force", 5, "N", "thruster forces after the first-order lag")
 CARRY_NUDOT = CARRY.add("nu_dot", 6, "m/s^2, rad/s^2", "dnu/dt of the process model at the current state")
 CARRY_THRUST_GAIN_ROWS = CARRY.add("thrust_gain_rows", 30, "", "d nu_dot / d g_i at the current thrust, 5 rows of 6")
+CARRY_SURGE_INERTIA_COLUMN = CARRY.add("surge_inertia_column", 6, "m/s^2, rad/s^2", "c = d nu_dot / d k_u at the current state")
 CARRY_JAC_NU = CARRY.add("jacobian_nu", 36, "", "cached d nu_dot / d nu (6x6)")
 CARRY_JAC_Q = CARRY.add("jacobian_q", 24, "", "cached d nu_dot / d q (6x4)")
 CARRY_ACCEL_ERROR_VAR = CARRY.add("accel_error_var", 3, "m^2/s^4", "d's variance per axis (force-scaled)")

@@ -146,6 +146,51 @@ def nu_dot_jacobian(par, nu, q, j_nu, j_q):
 
 
 @jit
+def surge_inertia_column(par, nu, surge_accel, c):
+    """c = d nu_dot / d k_u, the surge inertia M_11 = m + X_udot at (1 + k_u) times the
+    model's: M gains k_u M_11 e_1 e_1^T and the momentum p = M nu gains k_u M_11 u e_1, so
+    C(nu) nu gains k_u M_11 u s, s = (0, r, -q, 0, w, -v) [3.3]. To first order in k_u
+
+        nu_dot + k_u c,   c = -M_11 M^-1 (u_dot e_1 + u s),
+
+    with u_dot (``surge_accel``) the model's at the nominal inertia."""
+    u = nu[0]
+    e = (surge_accel, u * nu[5], -u * nu[4], 0.0, u * nu[2], -u * nu[1])
+    for r in range(6):
+        s = 0.0
+        for k in range(6):
+            s += par[PAR_MASS_INV + 6 * r + k] * e[k]
+        c[r] = -par[PAR_MASS] * s
+
+
+@jit
+def add_surge_inertia_jacobian(par, ku, surge_row, rows):
+    """``rows`` (6 x n: d nu_dot / d y at the nominal inertia, for n quantities y) <- those of
+    nu_dot + k_u c: k_u dc/dy = -k_u M_11 M^-1 e_1 d u_dot/dy (``surge_row``: d u_dot/dy, a
+    copy of row 0 taken before). The u s part of c depends on nu alone:
+    surge_inertia_nu_jacobian adds it."""
+    for r in range(6):
+        f = ku * par[PAR_MASS] * par[PAR_MASS_INV + 6 * r]
+        for j in range(rows.shape[1]):
+            rows[r, j] -= f * surge_row[j]
+
+
+@jit
+def surge_inertia_nu_jacobian(par, nu, ku, j_nu):
+    """j_nu += k_u d(-M_11 M^-1 u s)/d nu, s = (0, r, -q, 0, w, -v) (surge_inertia_column)."""
+    u, v, w, q, r = nu[0], nu[1], nu[2], nu[4], nu[5]
+    for i in range(6):
+        f = ku * par[PAR_MASS]
+        m1, m2 = f * par[PAR_MASS_INV + 6 * i + 1], f * par[PAR_MASS_INV + 6 * i + 2]
+        m4, m5 = f * par[PAR_MASS_INV + 6 * i + 4], f * par[PAR_MASS_INV + 6 * i + 5]
+        j_nu[i, 0] -= m1 * r - m2 * q + m4 * w - m5 * v
+        j_nu[i, 1] += m5 * u
+        j_nu[i, 2] -= m4 * u
+        j_nu[i, 4] += m2 * u
+        j_nu[i, 5] -= m1 * u
+
+
+@jit
 def specific_force(g, x, nu_dot_, r0, r1, r2, f, dfx):
     """Specific force at r of the body, in {B} [4.1] (SensorModels.specific_force):
     f = (dv/dt + w x v) + dw/dt x r + w x (w x r) - g R(q)^T e_z; dfx = df/dx (3x14)."""

@@ -16,6 +16,7 @@ from ekf.kernels.layout import (
     CARRY_JAC_NU,
     CARRY_JAC_Q,
     CARRY_NUDOT,
+    CARRY_SURGE_INERTIA_COLUMN,
     CARRY_THRUST_GAIN_ROWS,
     ERR_ACCEL_BIAS,
     ERR_ACCEL_ERROR,
@@ -25,12 +26,14 @@ from ekf.kernels.layout import (
     ERR_GYRO_BIAS,
     ERR_RATE,
     ERR_SIZE,
+    ERR_SURGE_INERTIA,
     ERR_THRUST_GAIN,
     NOM_ACCEL_BIAS,
     NOM_ACCEL_ERROR,
     NOM_ANGULAR_ERROR,
     NOM_GYRO_BIAS,
     NOM_QUATERNION,
+    NOM_SURGE_INERTIA,
     NOM_THRUST_GAIN,
     PAR_ACCEL_ERROR_FLOOR_VAR,
     PAR_ACCEL_ERROR_TAU,
@@ -58,7 +61,15 @@ from ekf.kernels.layout import (
     jit,
     unpack,
 )
-from ekf.kernels.models import momentum_and_drag, coriolis_terms, nu_dot, nu_dot_jacobian
+from ekf.kernels.models import (
+    add_surge_inertia_jacobian,
+    coriolis_terms,
+    momentum_and_drag,
+    nu_dot,
+    nu_dot_jacobian,
+    surge_inertia_column,
+    surge_inertia_nu_jacobian,
+)
 from ekf.kernels.quaternion import rotation_matrix, skew_into, tangent_row, times_exp_normalised
 from ekf.kernels.sparse import sparse_times
 
@@ -81,6 +92,10 @@ def relinearise(par, xn, A, carry):
     j_q = carry[CARRY_JAC_Q:CARRY_JAC_Q + 24].reshape((6, 4))
     q = xn[NOM_QUATERNION:NOM_QUATERNION + 4]
     nu_dot_jacobian(par, xn[0:6], q, j_nu, j_q)
+    ku = xn[NOM_SURGE_INERTIA]          # at the estimated surge inertia (predict_model)
+    add_surge_inertia_jacobian(par, ku, j_nu[0].copy(), j_nu)
+    add_surge_inertia_jacobian(par, ku, j_q[0].copy(), j_q)
+    surge_inertia_nu_jacobian(par, xn[0:6], ku, j_nu)
     for i in range(6):
         for j in range(6):
             A[i, j] = j_nu[i, j]
@@ -180,16 +195,18 @@ def predict_model(par, xn, P, F, A, carry, work, dt, f0, f1, f2, f3, f4):
     """Vehicle-dynamics step over dt (docs/models.md 2, the paper's first-order Euler step) with
     the thrust command f0..f4 (N) through the thruster lag:
 
-        nu += dt (nu_dot(nu, q, F (1 + g)) + [d; d_w]),  r += dt R v,  q <- q (x) exp(w dt),
+        nu += dt (nu_dot(nu, q, F (1 + g)) + k_u c + [d; d_w]),  r += dt R v,  q <- q (x) exp(w dt),
         d <- exp(-dt/tau_d) d,  d_w <- exp(-dt/tau_dw) d_w
 
     and P <- F P F^T + Q dt, F = I + A dt with the error dynamics
 
-        d(dnu)/dt = J_nu dnu + J_q Xi(q) dth + [dd; dd_w] + M^-1 B_thr diag(F) dg
+        d(dnu)/dt = J_nu dnu + J_q Xi(q) dth + [dd; dd_w] + M^-1 B_thr diag(F) dg + c dk_u
         d(dr)/dt  = R dv - R S(v) dth,   d(dth)/dt = -S(w) dth + dw,   dd: Gauss-Markov.
 
     The model Jacobian (and the model errors' force-scaled spread) is re-linearised every
-    PAR_JACOBIAN_EVERY steps: it changes on the vehicle's time scales, not 10 ms."""
+    PAR_JACOBIAN_EVERY steps: it changes on the vehicle's time scales, not 10 ms. k_u is the
+    surge inertia's relative error (c: ekf/kernels/models.py surge_inertia_column); J_nu, J_q
+    and the thrust-gain columns are those of the sum, k_u's first-order terms included."""
     thrust_lag(par, carry, f0, f1, f2, f3, f4, dt)
     force = carry[CARRY_FORCE:CARRY_FORCE + 5]
     nd = carry[CARRY_NUDOT:CARRY_NUDOT + 6]
@@ -205,6 +222,15 @@ def predict_model(par, xn, P, F, A, carry, work, dt, f0, f1, f2, f3, f4):
         for i in range(5):
             s += xn[NOM_THRUST_GAIN + i] * tg[i, r]
         nd[r] += s
+    # the surge inertia m + X_udot, known to +/-20 % only: without it a thrust step's
+    # acceleration pins g_1, and a turn's sway force the surge speed, as if it were exact
+    ku = xn[NOM_SURGE_INERTIA]
+    c_ku = carry[CARRY_SURGE_INERTIA_COLUMN:CARRY_SURGE_INERTIA_COLUMN + 6]
+    surge_inertia_column(par, xn[0:6], nd[0], c_ku)
+    for r in range(6):
+        nd[r] += ku * c_ku[r]
+    tg_t = tg.T
+    add_surge_inertia_jacobian(par, ku, tg[:, 0].copy(), tg_t)
     if carry[CARRY_JAC_AGE] >= par[PAR_JACOBIAN_EVERY]:
         relinearise(par, xn, A, carry)
     carry[CARRY_JAC_AGE] += 1.0
@@ -214,6 +240,8 @@ def predict_model(par, xn, P, F, A, carry, work, dt, f0, f1, f2, f3, f4):
         for g in range(5):
             A[i, ERR_THRUST_GAIN + g] = tg[g, i]
             A[3 + i, ERR_THRUST_GAIN + g] = tg[g, 3 + i]
+    for i in range(6):
+        A[i, ERR_SURGE_INERTIA] = c_ku[i]
     R = rotation_matrix(xn[NOM_QUATERNION:NOM_QUATERNION + 4])
     v0, v1, v2 = xn[0], xn[1], xn[2]
     w0, w1, w2 = xn[3], xn[4], xn[5]

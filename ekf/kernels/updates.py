@@ -15,6 +15,7 @@ from ekf.kernels.layout import (
     CARRY_LAST_FUSED,
     CARRY_LAST_ROWS,
     CARRY_NUDOT,
+    CARRY_SURGE_INERTIA_COLUMN,
     CARRY_THRUST_GAIN_ROWS,
     ERR_ACCEL_BIAS,
     ERR_ACCEL_ERROR,
@@ -27,6 +28,7 @@ from ekf.kernels.layout import (
     ERR_SIZE,
     ERR_SOFT_IRON,
     ERR_TEMPERATURE,
+    ERR_SURGE_INERTIA,
     ERR_THRUST_GAIN,
     ERR_TILT_ZERO,
     ERR_VELOCITY,
@@ -94,11 +96,16 @@ def to_error_row(c, q, H, r):
     H[r, ERR_TEMPERATURE] = c[13]
 
 
-@typed(nt.void(_M, _M, _M, _I))
-def model_error_columns(Hn, tg, H, row0):
+@typed(nt.void(_M, _M, _V, _M, _I))
+def model_error_columns(Hn, tg, c_ku, H, row0):
     """The columns of the model's additions for readings of dnu/dt: dh/dd = dh/d(dv/dt),
-    dh/dd_w = dh/d(dw/dt), dh/dg_i = dh/dnu_dot (d nu_dot / d g_i)."""
+    dh/dd_w = dh/d(dw/dt), dh/dg_i = dh/dnu_dot (d nu_dot / d g_i), and
+    dh/dk_u = dh/dnu_dot c (the surge inertia's column, ekf/kernels/models.py)."""
     for i in range(Hn.shape[0]):
+        s = 0.0
+        for k in range(6):
+            s += Hn[i, k] * c_ku[k]
+        H[row0 + i, ERR_SURGE_INERTIA] = s
         r = row0 + i
         for j in range(3):
             H[r, ERR_ACCEL_ERROR + j] = Hn[i, j]
@@ -255,7 +262,7 @@ def imu_rows(par, xn, carry, work, m0, m1, m2, s0, s1, s2, temp, mask):
         chain_through_model(Hx, Hn, carry[CARRY_JAC_NU:CARRY_JAC_NU + 36].reshape((6, 6)), carry[CARRY_JAC_Q:CARRY_JAC_Q + 24].reshape((6, 4)), Hc)
         for i in range(3):
             to_error_row(Hc[i], xn[NOM_QUATERNION:NOM_QUATERNION + 4], H, 3 + i)
-        model_error_columns(Hn, carry[CARRY_THRUST_GAIN_ROWS:CARRY_THRUST_GAIN_ROWS + 30].reshape((5, 6)), H, 3)
+        model_error_columns(Hn, carry[CARRY_THRUST_GAIN_ROWS:CARRY_THRUST_GAIN_ROWS + 30].reshape((5, 6)), carry[CARRY_SURGE_INERTIA_COLUMN:CARRY_SURGE_INERTIA_COLUMN + 6], H, 3)
         for i in range(3):
             H[3 + i, ERR_ACCEL_BIAS + i] = 1.0
             y[3 + i] = accel[i] - (h[i] + xn[NOM_ACCEL_BIAS + i])
@@ -333,7 +340,7 @@ def inclinometer_rows(par, xn, carry, work, pitch_rad, roll_rad):
     chain_through_model(Hx, Hn, carry[CARRY_JAC_NU:CARRY_JAC_NU + 36].reshape((6, 6)), carry[CARRY_JAC_Q:CARRY_JAC_Q + 24].reshape((6, 4)), Hc)
     for i in range(2):
         to_error_row(Hc[i], xn[NOM_QUATERNION:NOM_QUATERNION + 4], H, i)
-    model_error_columns(Hn, carry[CARRY_THRUST_GAIN_ROWS:CARRY_THRUST_GAIN_ROWS + 30].reshape((5, 6)), H, 0)
+    model_error_columns(Hn, carry[CARRY_THRUST_GAIN_ROWS:CARRY_THRUST_GAIN_ROWS + 30].reshape((5, 6)), carry[CARRY_SURGE_INERTIA_COLUMN:CARRY_SURGE_INERTIA_COLUMN + 6], H, 0)
     # The module's own zero (mounting included): a constant the data sheet bounds, z_tilt.
     H[0, ERR_TILT_ZERO] = 1.0
     H[1, ERR_TILT_ZERO + 1] = 1.0

@@ -204,6 +204,7 @@ class Estimator:
     model_angular_accel_error_sd_rad_s2: float = param(0.0, 100.0)
     model_angular_accel_error_tau_s: float = param(0.01, 1e5)
     thrust_gain_sd: float = param(0.0, 10.0)
+    surge_inertia_sd: float = param(0.0, 1.0)
     mag_soft_iron_sd: float = param(1e-6, 1.0)
     model_jacobian_every: int = param(1, 1000)
     model_relative_error: float = param(0.0, 10.0)
