@@ -302,8 +302,15 @@ class KambaraEKF:
 
     def initialise(self, t_s: float, q: np.ndarray, *, depth_m: float = 0.0, temperature_c: float = 20.0,
                    sd: dict | None = None, biases: tuple | None = None) -> None:
-        """Start from attitude q at rest; ``sd`` overrides the initial standard deviations."""
+        """Start from attitude q at rest; ``sd`` overrides the initial standard deviations.
+        What the model mode carries between steps (its dnu/dt, Jacobian and columns) is
+        cleared too: after a reset it belongs to the state that was given up. Only the
+        thrusters' lagged forces, which the vehicle's and not the filter's, are kept."""
         est = self.cfg.estimator
+        force_n = self.force_n.copy()
+        self._carry[:] = 0.0
+        self.force_n[:] = force_n
+        self._carry[lay.CARRY_JAC_AGE] = math.inf
         self.xn[:] = 0.0
         self.xn[NQ] = q / np.linalg.norm(q)
         self.xn[_DEPTH_NOM] = depth_m

@@ -18,7 +18,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def test_layouts_are_contiguous_and_sized():
-    for layout, size in ((lay.NOMINAL, 43), (lay.ERROR, 42), (lay.ROW, 27), (lay.PARAMS, lay.PAR_SIZE),
+    for layout, size in ((lay.NOMINAL, 44), (lay.ERROR, 43), (lay.ROW, 27), (lay.PARAMS, lay.PAR_SIZE),
                          (lay.CARRY, lay.CARRY_SIZE), (lay.WORK, lay.WORK_SIZE), (lay.MEM, lay.MEM_SIZE)):
         at = 0
         for f in layout.fields.values():
