@@ -242,7 +242,7 @@ def print_faults(r, cfg):
 
 class TextbookEKF:
     """filterpy's ExtendedKalmanFilter over the full nominal state [v, w, r, q, T, b_g, b_a,
-    d, b_m, d_w, g_1..5, z_0, e_si] (41 numbers, q as four), the same process and sensor models and
+    d, b_m, d_w, g_1..5, z_0, e_si, z_tilt, k_u] (44 numbers, q as four), the same process and sensor models and
     noises, Jacobians by central finite differences, filterpy's own predict/update. Model
     mode only."""
 
@@ -271,9 +271,14 @@ class TextbookEKF:
         return G
 
     def nu_dot(self, x, q, force):
-        """The filter's dnu/dt: the model with the thrust gains, plus d and d_w."""
+        """The filter's dnu/dt: the model with the thrust gains and the surge inertia, plus d and d_w."""
         from ekf.filter import ND, NDW, NTG
+        from ekf.kernels.layout import NOM_SURGE_INERTIA
+        from ekf.kernels.models import surge_inertia_column
         nd = self.f.model.nu_dot(x[0:6], q, force * (1.0 + x[NTG]))
+        c = np.empty(6)
+        surge_inertia_column(self.f.par, x[0:6], nd[0], c)
+        nd += x[NOM_SURGE_INERTIA] * c
         nd[0:3] += x[ND]
         nd[3:6] += x[NDW]
         return nd
@@ -380,13 +385,14 @@ class TextbookEKF:
         self._update(s.field_body_ut, h, np.eye(3) * self.f.r_mag)
 
     def incl(self, s):
+        from ekf.filter import NTZ
         f = self.f
         sm = f.sensors
 
         def h(x):
             q = x[9:13] / np.linalg.norm(x[9:13])
             nd = self.nu_dot(x, q, self.force)
-            return sm.tcm2_inclinometer(np.r_[x[0:9], q, x[13]], nd)[0]
+            return sm.tcm2_inclinometer(np.r_[x[0:9], q, x[13]], nd)[0] + x[NTZ]
         sd = math.radians(f.cfg.sensors.tcm2.tilt_noise_deg)
         self._update([s.pitch_rad, s.roll_rad], h, np.eye(2) * sd * sd)
 
@@ -446,8 +452,8 @@ def textbook_comparison(cfg, samples, t_start_s, seconds):
     R = np.asarray(rows)
     O = np.asarray(out)
     n = min(len(R), len(O))
-    d_att = np.abs(wrap180(R[:n, 8:11] - O[:n, 1:4])).max(axis=0)
-    d_vel = np.abs(R[:n, 11:14] - O[:n, 4:7]).max(axis=0)
+    d_att = np.abs(wrap180(np.degrees(R[:n, ROW_EULER:ROW_EULER + 3]) - O[:n, 1:4])).max(axis=0)   # rows are SI
+    d_vel = np.abs(R[:n, ROW_VELOCITY:ROW_VELOCITY + 3] - O[:n, 4:7]).max(axis=0)
     conv = sum(isinstance(s, MotionPakSample) for s in seg)
     print(f"\n== textbook filterpy ExtendedKalmanFilter (finite-difference Jacobians) vs this filter,"
           f" {seconds:.0f} s of the survey from t={t_start_s:.0f} s ==")
