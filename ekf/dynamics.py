@@ -45,7 +45,7 @@ import math
 import numpy as np
 
 from gateway.contract.icd import G, thruster_geometry
-from ekf.kernels import models
+from ekf.kernels import model_step, models
 from ekf.kernels import quaternion as kq
 from ekf.kernels.layout import (PAR_BUOYANCY, PAR_BUOYANCY_CENTRE, PAR_DRAG_LINEAR, PAR_DRAG_QUADRATIC, PAR_GRAVITY,
                                 PAR_MASS, PAR_MASS_INV, PAR_MASS_INV_THRUST, PAR_NET_WEIGHT, PAR_NUDOT_Q_MAP,
@@ -97,7 +97,6 @@ class VehicleModel:
         self._jq_map = np.stack([(self._minv_gk @ _k_body_jacobian(e)).ravel() for e in basis], axis=1)
         self.par = np.zeros(PAR_SIZE)                 # the kernels' parameters (model section)
         self.pack(self.par)
-        self._no_force = np.zeros(5)
 
     def pack(self, par: np.ndarray) -> None:
         """The model section of the kernels' parameter vector (ekf/kernels/layout.py PARAMS)."""
@@ -193,37 +192,8 @@ class VehicleModel:
             return out
         if method != "rk4":
             raise ValueError(f"unknown integration method {method!r}: expected 'rk4' or 'euler'")
-        bu = u_acc.tolist()
-        n0 = x[:6].tolist()
-        qt = q0.tolist()
-        h2, s6 = 0.5 * dt, dt / 6.0
-        k1n, k1r, k1t = self._stage(n0, qt, None, bu)
-        k2n, k2r, k2t = self._stage([a + h2 * b for a, b in zip(n0, k1n)], qt, [h2 * b for b in k1t], bu)
-        k3n, k3r, k3t = self._stage([a + h2 * b for a, b in zip(n0, k2n)], qt, [h2 * b for b in k2t], bu)
-        k4n, k4r, k4t = self._stage([a + dt * b for a, b in zip(n0, k3n)], qt, [dt * b for b in k3t], bu)
-        out[:6] = [a + s6 * (b1 + 2.0 * (b2 + b3) + b4) for a, b1, b2, b3, b4 in zip(n0, k1n, k2n, k3n, k4n)]
-        out[IR] = [a + s6 * (b1 + 2.0 * (b2 + b3) + b4) for a, b1, b2, b3, b4 in zip(x[IR].tolist(), k1r, k2r, k3r, k4r)]
-        theta = [s6 * (b1 + 2.0 * (b2 + b3) + b4) for b1, b2, b3, b4 in zip(k1t, k2t, k3t, k4t)]
-        qn = _qmul_exp(qt, theta)
-        nq = math.sqrt(sum(c * c for c in qn))
-        out[IQ] = [c / nq for c in qn]
+        model_step.rk4_step(self.par, _vector(nu0), _vector(x[IR]), q0, u_acc, dt, out)
         return out
-
-    def _stage(self, nu: list, q0: list, theta, bu: list):
-        """One RK4 stage in (nu, r, theta): (nu_dot, r_dot, theta_dot), lists of floats."""
-        w0, w1, w2 = nu[3:]
-        if theta is None:
-            q, thd = q0, (w0, w1, w2)
-        else:
-            q = _qmul_exp(q0, theta)
-            t0, t1, t2 = theta
-            a0, a1, a2 = t1 * w2 - t2 * w1, t2 * w0 - t0 * w2, t0 * w1 - t1 * w0          # theta x w
-            b0, b1, b2 = t1 * a2 - t2 * a1, t2 * a0 - t0 * a2, t0 * a1 - t1 * a0          # theta x (theta x w)
-            # dexp^-1_theta(w), truncated at O(theta^2)
-            thd = (w0 + 0.5 * a0 + b0 / 12.0, w1 + 0.5 * a1 + b1 / 12.0, w2 + 0.5 * a2 + b2 / 12.0)
-        nd = self.nu_dot(nu, q, self._no_force).tolist()
-        nd = [a + b for a, b in zip(nd, bu)]
-        return nd, _rotate(q, nu[:3]), thd
 
     def step_jacobian(self, x, force_n, dt: float, method: str = "rk4") -> np.ndarray:
         """d x_{k+1} / d x_k, 14x14 (see the module docstring for each method's accuracy)."""

@@ -9,6 +9,7 @@ import pytest
 
 from gateway.contract.icd import G
 from ekf.dynamics import VehicleModel
+from ekf.kernels import model_step
 from ekf.quat import quat_conj, quat_exp, quat_mult
 from ekf.state import IQ, IR, IT, IV, IW, NX, make_state
 from geometry import random_geometry
@@ -230,7 +231,9 @@ def test_rk4_attitude_increment_rate_is_dexp_inverse(cfg):
         theta = rng.normal(size=3)
         theta *= rng.uniform(0.05, 0.3) / np.linalg.norm(theta)
         w = x[IW]
-        _, _, theta_dot = model._stage(x[:6].tolist(), x[IQ].tolist(), theta.tolist(), [0.0] * 6)
+        k, q = np.empty(12), np.empty(4)
+        model_step.rk4_stage(model.par, x[:6].copy(), x[IQ].copy(), theta, False, np.zeros(6), np.zeros(5), q, k)
+        theta_dot = k[9:12]
         e = 1e-6
         dq = quat_mult(quat_conj(quat_exp(theta - e * np.asarray(theta_dot))), quat_exp(theta + e * np.asarray(theta_dot)))
         rate = 2.0 * dq[1:] / (2 * e)     # the body rate of exp(theta(t)) (the difference spans 2 e)

@@ -7,7 +7,9 @@ other numba code (ekf/conversion.py, ekf/sample_loop.py) can call them too:
   ekf/dynamics.py and ekf/sensors.py call them);
 - propagation.py: the two predicts; updates.py: each sensor's rows and the Kalman update;
   censored_depth.py: the depth gauge at the surface; sparse.py: their shared products;
-- outputs.py: Euler angles and their sds, the health check.
+- outputs.py: Euler angles and their sds, the health check;
+- model_step.py: the process model's RK4 step (ekf/dynamics.py VehicleModel.step: the
+  simulator's truth).
 
 KambaraEKF (ekf/filter.py) keeps the filter's bookkeeping (modes, filterpy attributes,
 Innovation records) and makes one call per predict and one per update: from Python a call

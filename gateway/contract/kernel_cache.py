@@ -28,7 +28,8 @@ ROOT = Path(__file__).resolve().parents[2]
 KERNEL_SOURCES = ("drivers/can_kernel.py", "drivers/capture_kernel.py", "ekf/kernels/layout.py",
                   "ekf/kernels/quaternion.py", "ekf/kernels/models.py", "ekf/kernels/sparse.py",
                   "ekf/kernels/propagation.py", "ekf/kernels/updates.py", "ekf/kernels/censored_depth.py",
-                  "ekf/kernels/outputs.py", "ekf/conversion.py", "ekf/sample_loop.py")
+                  "ekf/kernels/outputs.py", "ekf/kernels/model_step.py", "ekf/conversion.py",
+                  "ekf/sample_loop.py")
 
 
 def source_key(root: Path = ROOT) -> str:
