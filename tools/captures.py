@@ -33,6 +33,7 @@ TRUTH_COLUMNS = ("t", "x", "y", "z", "qw", "qx", "qy", "qz", "u", "v", "w", "p",
 # Fixed decimals per column: 0.1 ms, 0.1 mm, 1e-7 in q, 10 um/s, 1 urad/s. Deterministic text.
 _TRUTH_FORMAT = ("{:.6f}", "{:.4f}", "{:.4f}", "{:.4f}", "{:.7f}", "{:.7f}", "{:.7f}", "{:.7f}",
                  "{:.5f}", "{:.5f}", "{:.5f}", "{:.6f}", "{:.6f}", "{:.6f}")
+_TRUTH_LINE = ",".join(_TRUTH_FORMAT)   # one format call a row (the simulator writes 100 a second)
 DEFAULT_CHANNEL = "can0"
 
 
@@ -481,7 +482,7 @@ def write_serial_log(path, lines: Iterable[tuple[float, str | bytes]]) -> int:
 def truth_row_text(row) -> str:
     if len(row) != len(TRUTH_COLUMNS):
         raise ValueError(f"a truth row has {len(TRUTH_COLUMNS)} values, got {len(row)}")
-    return ",".join(fmt.format(float(v)) for fmt, v in zip(_TRUTH_FORMAT, row))
+    return _TRUTH_LINE.format(*map(float, row))
 
 
 def write_truth(path, rows: Iterable) -> int:

@@ -24,6 +24,11 @@ from gateway.contract.config import Config
 _ROWS = (0, 2, 3, 4, 5)  # X, Z, K, M, N of the 6-vector [X Y Z K M N]; the vehicle cannot sway
 
 
+def _clamp(v: float, lo: float, hi: float) -> float:
+    """float(np.clip(v, lo, hi)) for one number, without numpy's per-call cost (20 Hz, 5 a call)."""
+    return float(min(max(v, lo), hi))
+
+
 def wrap_pi(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
@@ -103,19 +108,19 @@ class Autopilot:
         if self.z_ref is None:
             self.z_ref = float(r[2])
         step = g.depth_rate_max * dt
-        z_rate = float(np.clip(sp.depth_m - self.z_ref, -step, step))
+        z_rate = _clamp(sp.depth_m - self.z_ref, -step, step)
         self.z_ref += z_rate
         z_rate /= dt
         e_z = self.z_ref - r[2]
         lim = g.integral_limit_n / ki
         if abs(e_z) < 0.3:  # integrate near the reference only (no wind-up while lagging a ramp)
-            self.z_int = float(np.clip(self.z_int + e_z * dt, -lim, lim))
+            self.z_int = _clamp(self.z_int + e_z * dt, -lim, lim)
         drag_ff = self.drag_heave * z_rate * abs(z_rate)
         f_down = drag_ff + kp * e_z - kd * (w_inertial_z - z_rate) + ki * self.z_int - self.net_weight_n
 
         # Speed: PI plus drag feed-forward.
         e_u = sp.speed_m_s - v[0]
-        self.u_int = float(np.clip(self.u_int + e_u * dt, -g.integral_limit_n / g.speed_ki, g.integral_limit_n / g.speed_ki))
+        self.u_int = _clamp(self.u_int + e_u * dt, -g.integral_limit_n / g.speed_ki, g.integral_limit_n / g.speed_ki)
         f_x = self.drag_surge * sp.speed_m_s * abs(sp.speed_m_s) + g.speed_kp * e_u + g.speed_ki * self.u_int
 
         # Attitude: PD on roll, pitch; heading error -> bounded yaw rate -> moment.
@@ -131,9 +136,9 @@ class Autopilot:
         m = pd(g.att_wn, g.att_zeta, self.m_eff[4], wrap_pi(sp.pitch_rad - pitch), w[1]) - righting[1]
         e_psi = wrap_pi(sp.heading_rad - yaw)
         # Integrate only near the set-point (no wind-up through a turn).
-        self.psi_int = float(np.clip(self.psi_int + (e_psi * dt if abs(e_psi) < 0.2 else 0.0), -0.5, 0.5))
-        rate_cmd = float(np.clip(g.yaw_wn / (2 * g.yaw_zeta) * e_psi + g.yaw_ki * self.psi_int,
-                                 -g.yaw_rate_max, g.yaw_rate_max))
+        self.psi_int = _clamp(self.psi_int + (e_psi * dt if abs(e_psi) < 0.2 else 0.0), -0.5, 0.5)
+        rate_cmd = _clamp(g.yaw_wn / (2 * g.yaw_zeta) * e_psi + g.yaw_ki * self.psi_int, -g.yaw_rate_max,
+                          g.yaw_rate_max)
         n = self.m_eff[5] * 2 * g.yaw_zeta * g.yaw_wn * (rate_cmd - w[2])
 
         # The heave force wanted in {I} z, expressed along the body's Z (the vertical thrusters).

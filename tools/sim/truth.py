@@ -236,9 +236,10 @@ class Disturbance:
         self.rng = rng
         self.value = self.sd * rng.normal(0.0, 1.0, 6)
         self.age_s = 0.0
+        self.active = bool(self.sd.any())   # asked at every truth step
 
     def step(self, dt: float):
-        if not self.sd.any():
+        if not self.active:
             return None
         self.age_s += dt
         if self.age_s >= self.HOLD_S - 1e-12:
