@@ -438,8 +438,6 @@ def replay_files(cfg: Config, can_path, tcm2_path, out_path=None, *, progress: b
     The captures are read and decoded a chunk at a time (tools.captures.read_capture,
     drivers.can_decoder.decode_capture, compiled), each chunk's samples pushed together.
     Bad lines are counted and skipped, or with ``strict`` raise at the first."""
-    from tqdm import tqdm
-
     from tools.captures import Skipped, read_capture
     for p in (can_path, tcm2_path):
         if p is not None and not Path(p).is_file():
@@ -461,9 +459,10 @@ def replay_files(cfg: Config, can_path, tcm2_path, out_path=None, *, progress: b
                 continue
             t0 = chunk.first_t if t0 is None else t0
             t_last = chunk.last_t
-            if bar is None and t_end is not None:
-                bar = tqdm(total=round(t_end - t0, 1), unit="s", desc="replay", disable=progress is False
-                           if progress is not None else None, leave=False)
+            if bar is None and t_end is not None and progress is not False:
+                from tqdm import tqdm   # not imported when no bar is shown (start-up)
+                bar = tqdm(total=round(t_end - t0, 1), unit="s", desc="replay", leave=False,
+                           disable=None if progress is None else False)   # None: a bar on a terminal only
             if bar is not None:
                 bar.n = round(t_last - t0, 1)
                 bar.refresh()

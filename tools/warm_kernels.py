@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -29,13 +30,19 @@ def main() -> int:
     from tools.replay import Replay, replay_files
     cfg = load_config()
     if (FIXTURE / "can.log").is_file():
-        s = replay_files(cfg, FIXTURE / "can.log", FIXTURE / "tcm2.log", None, progress=False)
+        # To a file: the CSV's formatter (tools/replay.py) is a kernel too, called only when
+        # rows are written; left cold, the first `kambara replay` would compile it (~5 s here).
+        with tempfile.TemporaryDirectory() as d:
+            s = replay_files(cfg, FIXTURE / "can.log", FIXTURE / "tcm2.log", Path(d) / "state.csv", progress=False)
         what = "the fault fixture"
     else:   # an install without the fixtures: the same scenario from the simulator
+        from tools.replay import write_state_csv
         from tools.sim.run import simulate
         rep = Replay(cfg)
         rep.run_events(simulate("survey_faults", seed=1, duration_s=20.0).events)
         rep.finish()
+        with tempfile.TemporaryDirectory() as d:
+            write_state_csv(rep.rows, Path(d) / "state.csv")
         s, what = rep.summary(), "20 s of simulated survey_faults"
     # The models' Python API (ekf/dynamics.py, ekf/sensors.py) calls the model kernels
     # directly: a second of the simulator compiles (or loads) those entries for the --sim
