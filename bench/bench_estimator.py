@@ -28,6 +28,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from ekf.estimator import Estimator  # noqa: E402
+from ekf.filter import NBA, NBG, NBM, ND, NDW, NSI, NTG, NTZ, NZ0  # noqa: E402
 from ekf.kernels.layout import (ROW_EULER, ROW_POSITION, ROW_SD_EULER, ROW_SD_POSITION,  # noqa: E402
                                 ROW_SD_VELOCITY, ROW_VELOCITY, row_in_degrees)
 from ekf.quat import euler_from_quat, quat_exp, quat_mult  # noqa: E402
@@ -272,7 +273,6 @@ class TextbookEKF:
 
     def nu_dot(self, x, q, force):
         """The filter's dnu/dt: the model with the thrust gains and the surge inertia, plus d and d_w."""
-        from ekf.filter import ND, NDW, NTG
         from ekf.kernels.layout import NOM_SURGE_INERTIA
         from ekf.kernels.models import surge_inertia_column
         nd = self.f.model.nu_dot(x[0:6], q, force * (1.0 + x[NTG]))
@@ -293,8 +293,8 @@ class TextbookEKF:
         out[6:9] = x[6:9] + dt * d14[6:9]
         qn = q + dt * d14[9:13]
         out[9:13] = qn / np.linalg.norm(qn)
-        out[20:23] = x[20:23] * math.exp(-dt / f.tau_d)
-        out[26:29] = x[26:29] * math.exp(-dt / f.tau_dw)
+        out[ND] = x[ND] * math.exp(-dt / f.tau_d)
+        out[NDW] = x[NDW] * math.exp(-dt / f.tau_dw)
         return out
 
     def jac(self, fun, x, *a, eps=1e-6):
@@ -359,8 +359,8 @@ class TextbookEKF:
             q = x[9:13] / np.linalg.norm(x[9:13])
             x14 = np.r_[x[0:9], q, x[13]]
             nd = self.nu_dot(x, q, self.force)
-            a = sm.accelerometer(x14, nd)[0] + x[17:20]
-            return np.r_[x[3:6] + x[14:17], a, x[13]]
+            a = sm.accelerometer(x14, nd)[0] + x[NBA]
+            return np.r_[x[3:6] + x[NBG], a, x[13]]
         z = np.r_[s.rate_body_rad_s, s.specific_force_body_m_s2, s.temperature_c]
         R = np.diag([f.q_gyro * f.rate_hz] * 3 + [f.q_accel * f.rate_hz + f.q_model_ang * f.rate_hz * float(f.r_a @ f.r_a)] * 3
                     + [f.cfg.sensors.motionpak.temperature_noise_c ** 2])
@@ -371,7 +371,7 @@ class TextbookEKF:
 
         def h(x):
             q = x[9:13] / np.linalg.norm(x[9:13])
-            return sm.depth(np.r_[x[0:9], q, x[13]])[0] + x[34]   # + z_0
+            return sm.depth(np.r_[x[0:9], q, x[13]])[0] + x[NZ0]
         self._update([s.depth_m], h, np.array([[self.f.cfg.sensors.depth.noise_m ** 2]]))
 
     def mag(self, s):
@@ -379,13 +379,12 @@ class TextbookEKF:
 
         def h(x):
             q = x[9:13] / np.linalg.norm(x[9:13])
-            e = x[35:41]
+            e = x[NSI]
             S = np.eye(3) + np.array([[e[0], e[3], e[4]], [e[3], e[1], e[5]], [e[4], e[5], e[2]]])
-            return S @ sm.magnetometer(np.r_[x[0:9], q, x[13]])[0] + x[23:26]
+            return S @ sm.magnetometer(np.r_[x[0:9], q, x[13]])[0] + x[NBM]
         self._update(s.field_body_ut, h, np.eye(3) * self.f.r_mag)
 
     def incl(self, s):
-        from ekf.filter import NTZ
         f = self.f
         sm = f.sensors
 
