@@ -149,8 +149,6 @@ def test_a_stopped_component_is_caught_as_hung_and_restarted(cfg, hub):
         Component("a", "service_components:ticker", {"name": "a"}, progress_keys=("health/a",)),
         Component("slow", "service_components:ticker", {"name": "slow", "rate_hz": 1.0},
                   progress_keys=("health/slow",))], restart_backoff_s=0.2)
-    cut = len(bus.prefix) + 1
-    watch = bus.session.declare_subscriber(f"{bus.prefix}/**", lambda s: sup.observe(str(s.key_expr)[cut:]))
     stop = threading.Event()
     t = threading.Thread(target=sup.run, args=(stop,))
     t.start()
@@ -176,7 +174,6 @@ def test_a_stopped_component_is_caught_as_hung_and_restarted(cfg, hub):
     finally:
         stop.set()
         t.join(5)
-        watch.undeclare()
         for p in stopped:   # a stopped process left over would never die on SIGTERM
             try:
                 os.kill(p, signal.SIGKILL)

@@ -49,6 +49,8 @@ class Bus:
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._subscribers: list[zenoh.Subscriber] = []
         self._lock = threading.Lock()
+        self._counted: frozenset[str] = frozenset()   # keys whose puts call self._count
+        self._count: Callable[[], None] | None = None
 
     @classmethod
     def open(cls, zc: ZenohConfig, **overrides) -> "Bus":
@@ -66,6 +68,14 @@ class Bus:
                     key, encoding=zenoh.Encoding(type(msg).encoding()))
                 self._publishers[key] = pub
         pub.put(msg.to_bytes())
+        if key in self._counted:
+            self._count()
+
+    def count_puts(self, keys: Iterable[str], count: Callable[[], None]) -> None:
+        """Call ``count()`` after each put on one of ``keys`` (under the prefix): the
+        supervisor's view of this process's output (gateway/services/progress.py)."""
+        self._count = count
+        self._counted = frozenset(f"{self.prefix}/{k}" for k in keys)
 
     def subscribe(self, kind: type[Message], callback: Callable[[Message], None], *,
                   on_error: Callable[[str, Exception], None] | None = None, **names: str):

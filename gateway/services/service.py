@@ -257,10 +257,15 @@ def _run(args, cfg, tables, source, rundir: Path, stop: threading.Event) -> int:
     from gateway.contract.bus import Bus
     hub_extra, child_extra = _auth(cfg, rundir)
     comps = components(args, rundir)
-    hub_extra["access_control"] = bus_authority(cfg.zenoh.prefix, comps)
+    # The components are Zenoh peers that reach one another directly (supervisor.py
+    # _peer_endpoint), so no sample passes through the hub on its way between two of them;
+    # each enforces the parameters' authority on what it receives, as the hub does. The hub
+    # is a router: a peer would not forward the components' samples to a router on the
+    # tether (kambara router), a router does.
+    hub_extra["access_control"] = child_extra["access_control"] = bus_authority(cfg.zenoh.prefix, comps)
     hub_ep = f"unixsock-stream/{rundir / 'hub.sock'}"
     try:
-        hub = Bus.open(cfg.zenoh, listen=[*cfg.zenoh.listen, hub_ep], extra=hub_extra)
+        hub = Bus.open(cfg.zenoh, mode="router", listen=[*cfg.zenoh.listen, hub_ep], extra=hub_extra)
     except Exception as e:  # zenoh.ZError: endpoint in use, unreadable certificate ...
         log.error("cannot open the Zenoh hub on %s: %s", list(cfg.zenoh.listen), e)
         return EXIT_FAILURE
@@ -273,12 +278,9 @@ def _run(args, cfg, tables, source, rundir: Path, stop: threading.Event) -> int:
                      sim=args.sim)
     if cfg.service.fork_server:
         sup.start_fork_server(stop)
-    cut = len(hub.prefix) + 1
-    watch = hub.session.declare_subscriber(f"{hub.prefix}/**", lambda s: sup.observe(str(s.key_expr)[cut:]))
     try:
         sup.run(stop, args.duration)
     finally:
-        watch.undeclare()
         hub.close()
     log.info("stopped%s", "" if sup.clean_stop else " (a component had to be killed)")
     return EXIT_OK if sup.clean_stop else EXIT_KILLED

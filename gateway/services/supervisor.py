@@ -37,9 +37,12 @@ after ``restart_backoff_s``, doubling per consecutive crash up to
 first delay. It is never given up on: on the vehicle a driver must keep trying.
 
 Liveness. A process can be alive and still do nothing: stopped (SIGSTOP, a debugger), or
-wedged in a read or a lock. Each component's own output on the hub is its heartbeat (its
-samples, states or its 1 Hz health report; :attr:`Component.progress_keys`, fed to
-:meth:`Supervisor.observe`): that shows it handled something, not only that it exists. One
+wedged in a read or a lock. Each component's own output is its heartbeat (its samples,
+states or its 1 Hz health report; :attr:`Component.progress_keys`): that shows it handled
+something, not only that it exists. Each component counts its puts on those keys on a shared
+page (gateway/services/progress.py) that :meth:`Supervisor.step` reads, so no data message
+goes to the supervisor (:meth:`Supervisor.observe` takes one seen on a subscription instead,
+for a component run another way). One
 whose output was flowing (5 Hz or more) and stops for ``service.hang_fast_s``, or that is
 silent for ``service.hang_s`` (longer than a 1 Hz health report ever takes), is hung: it is
 killed (SIGKILL: a stopped process cannot take SIGTERM), reported as a ServiceEvent (the
@@ -64,6 +67,7 @@ from typing import Any, Callable
 
 from gateway.contract.schema import Message
 from gateway.contract.service_kinds import ServiceEvent, ServiceHealth
+from gateway.services.progress import ProgressBoard
 
 log = logging.getLogger(__name__)
 
@@ -136,6 +140,7 @@ class _Child:
     last_progress: float | None = None  # monotonic time of its last output since it started
     recent: deque = field(default_factory=lambda: deque(maxlen=FAST_COUNT))   # its last outputs' times
     hangs: int = 0
+    counted: int = 0                    # its output count on the progress board, last read
 
 
 class Supervisor:
@@ -160,6 +165,7 @@ class Supervisor:
         self.events: list[ServiceEvent] = []
         self.clean_stop = True
         self._fork = None   # gateway/services/forkserver.py, with service.fork_server
+        self.board = ProgressBoard(self.children)
 
     # -- reporting
     def _event(self, child: _Child, event: str, severity: str, text: str, code: int | None = None):
@@ -194,8 +200,13 @@ class Supervisor:
     def _spawn(self, child: _Child) -> None:
         spec = {"name": child.spec.name, "target": child.spec.target, "kwargs": child.spec.kwargs,
                 "config": self._tables, "source": self._source, "hub": self._hub,
+                "listen": self._peer_endpoint(child.spec.name),
                 "zenoh_extra": {**self._child_extra, **child.spec.zenoh_extra}, "log_format": self._log_format,
-                "log_level": logging.getLogger().getEffectiveLevel(), "parent": os.getpid()}
+                "log_level": logging.getLogger().getEffectiveLevel(), "parent": os.getpid(),
+                "progress": {"path": self.board.path, "slot": self.board.slots[child.spec.name],
+                             "keys": list(child.spec.progress_keys)}}
+        self.board.zero(child.spec.name)
+        child.counted = 0
         proc = None
         if self._fork is not None and self._fork.ready():
             try:
@@ -223,6 +234,14 @@ class Supervisor:
             self._event(child, "started", "notice", f"{child.spec.name} restarted (#{child.restarts})")
         else:
             self._event(child, "started", "info", f"{child.spec.name} started pid {proc.pid}")
+
+    def _peer_endpoint(self, name: str) -> str | None:
+        """The Unix socket a component listens on, beside the hub's, so that the components
+        reach one another directly (Zenoh peers) rather than through the hub."""
+        scheme, sep, path = self._hub.partition("/")
+        if scheme != "unixsock-stream" or not sep:
+            return None
+        return f"{scheme}/{os.path.join(os.path.dirname(path), name + '.sock')}"
 
     def _on_exit(self, child: _Child, code: int) -> None:
         now = time.monotonic()
@@ -252,9 +271,18 @@ class Supervisor:
         Called on a Zenoh thread; it only stores a time."""
         child = self._by_key.get(key)
         if child is not None and child.proc is not None:
-            now = time.monotonic()
-            child.last_progress = now
-            child.recent.append(now)
+            self._progressed(child, time.monotonic(), 1)
+
+    def _progressed(self, child: _Child, now: float, n: int) -> None:
+        child.last_progress = now
+        child.recent.extend([now] * min(n, FAST_COUNT))
+
+    def _read_board(self, child: _Child, now: float) -> None:
+        """The child's output since the last look (its count on the progress board)."""
+        n = self.board.count(child.spec.name)
+        if n > child.counted:
+            self._progressed(child, now, n - child.counted)
+        child.counted = n
 
     def _hung(self, child: _Child, now: float) -> float | None:
         """How long a running child has made no progress, when that is a hang; else None."""
@@ -288,7 +316,9 @@ class Supervisor:
                 code = child.proc.poll()
                 if code is not None:
                     self._on_exit(child, code)
-                elif (silent := self._hung(child, now)) is not None:
+                    continue
+                self._read_board(child, now)
+                if (silent := self._hung(child, now)) is not None:
                     self._kill_hung(child, silent)
             elif now >= child.next_start:
                 self._start_due(child, now)
@@ -364,6 +394,7 @@ class Supervisor:
         self._send(self.health())
         if self._fork is not None:
             self._fork.close()
+        self.board.close()
         self.clean_stop = clean
         return clean
 
@@ -379,6 +410,13 @@ def _die_with_parent(parent: int) -> None:
         pass
     if os.getppid() != parent:  # it is already gone
         os._exit(EXIT_STOPPED)
+
+
+def _unlink(path: str) -> None:
+    try:
+        os.unlink(path)
+    except FileNotFoundError:
+        pass
 
 
 def resolve(target: str) -> Callable:
@@ -408,11 +446,18 @@ def run_spec(spec: dict) -> int:
     cfg = from_dict(spec["config"], spec["source"])
     try:
         fn = resolve(spec["target"])
-        bus = Bus.open(cfg.zenoh, mode="client", connect=[spec["hub"]], listen=[],
-                       extra=spec["zenoh_extra"])
+        listen = spec.get("listen")
+        if listen:   # a killed predecessor's socket file: ours to take over
+            _unlink(listen.partition("/")[2])
+        bus = Bus.open(cfg.zenoh, mode="peer" if listen else "client", connect=[spec["hub"]],
+                       listen=[listen] if listen else [], extra=spec["zenoh_extra"])
     except Exception:
         log.error("%s cannot start:\n%s", spec["target"], traceback.format_exc())
         return EXIT_RAISED
+    progress = spec.get("progress")
+    if progress and progress["keys"]:
+        from gateway.services.progress import ProgressCounter
+        bus.count_puts(progress["keys"], ProgressCounter(progress["path"], progress["slot"]).tick)
     token = bus.liveliness_token(name)
     code = EXIT_STOPPED
     try:
