@@ -16,9 +16,8 @@ import time
 
 import zenoh
 
-from gateway.contract.bus import zenoh_config
+from gateway.contract.bus import by_any_encoding, zenoh_config
 from gateway.contract.config import load_config
-from gateway.contract.schema import KINDS
 
 
 def main() -> int:
@@ -26,7 +25,7 @@ def main() -> int:
     latency = "--latency" in sys.argv
     cfg = load_config()
     session = zenoh.open(zenoh_config(cfg.zenoh, connect=[endpoint], listen=[]))
-    by_encoding = {k.encoding(): k for k in KINDS.values()}
+    by_encoding = by_any_encoding()
     lock = threading.Lock()
     keys: dict[str, dict] = {}
 

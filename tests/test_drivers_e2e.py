@@ -83,7 +83,7 @@ def test_emulators_drivers_zenoh_subscriber_in_another_process(cfg):
     rates = {MotionPakSample: 100.0, DepthSample: 20.0, ThrustSample: 20.0, Tcm2Sample: 10.0}
     for kind, hz in rates.items():
         k = keys[f"{prefix}/{kind.KEY}"]
-        assert k["encodings"] == [kind.encoding()] and k["bad"] == 0
+        assert k["encodings"] == [kind.wire_encoding()] and k["bad"] == 0
         assert k["zenoh_ts"] == len(k["samples"])           # Zenoh timestamping on
         t = np.array([s["t_s"] for s in k["samples"]])
         assert np.all(np.diff(t) > 0), kind.__name__        # monotonic sensor times

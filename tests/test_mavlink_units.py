@@ -113,7 +113,7 @@ def test_angles_on_the_wire_pinned_to_a_state_in_si(tmp_path):
     row[lay.ROW["sd_euler"].slice] = [math.radians(0.5), math.radians(0.25), math.radians(2.0)]
     row[lay.ROW["sd_velocity"].slice] = [0.05, 0.06, 0.01]
     sent = state_message(row, [0.001, 0.002, 0.003], "model", [0.0] * 3, [0.0] * 3)
-    st = VehicleState.from_bytes(sent.to_bytes(), VehicleState.encoding())   # as the bus carries it
+    st = VehicleState.from_bytes(sent.to_wire(), VehicleState.wire_encoding())   # as the bus carries it
     assert st.euler_rad == pytest.approx([0.17453292520, -0.34906585040, -1.91986217719], abs=1e-10)
     w.wall_clock = lambda: st.t_s
     w.on_state(st, now=1.0)

@@ -4,7 +4,8 @@
     python -m tools.zenoh_doc --write    # replace it in docs/zenoh.md
 
 Each kind's fields come from its dataclass (type from the JSON Schema of
-:func:`gateway.contract.schema.json_schema`, description from the comment on the field's line).
+:func:`gateway.contract.schema.json_schema`, description from the comment on the field's line);
+a packed kind's byte layout from :meth:`gateway.contract.schema.Message.layout`.
 """
 from __future__ import annotations
 
@@ -74,6 +75,12 @@ def table(cls: type[Message]) -> str:
         req = "yes" if f.name in schema["required"] else "no"
         note = notes.get(f.name, "").replace("|", "\\|")  # a bar would end the table cell
         rows.append(f"| `{f.name}` | {_type(schema['properties'][f.name])} | {unit(f.name)} | {req} | {note} |")
+    if cls.PACKED:
+        lay = cls.layout()
+        rows += ["", f"On the bus packed, `{cls.packed_encoding()}` (gateway/contract/packed.py): "
+                 f"{lay.fixed.size} bytes before the texts, little-endian.", "",
+                 "| where | field | form |", "|---|---|---|"]
+        rows += [f"| {where} | `{name}` | {form} |" for where, name, form in lay.rows()]
     return "\n".join(rows)
 
 

@@ -1,7 +1,7 @@
 """The Zenoh bus: session set-up from the configuration and typed publish/subscribe.
 
 Keys are ``<prefix>/<Kind.KEY>``; payloads are :mod:`gateway.contract.schema` messages with their
-encoding declared on every sample. Sessions default to peer mode with explicit endpoints
+encoding declared on every sample (packed for the high-rate kinds, JSON for the rest). Sessions default to peer mode with explicit endpoints
 and multicast scouting off; Zenoh timestamping is on so that every sample also carries
 the bus's own HLC time next to the sensor time in the payload.
 """
@@ -65,9 +65,9 @@ class Bus:
         if pub is None:
             with self._lock:
                 pub = self._publishers.get(key) or self.session.declare_publisher(
-                    key, encoding=zenoh.Encoding(type(msg).encoding()))
+                    key, encoding=zenoh.Encoding(type(msg).wire_encoding()))
                 self._publishers[key] = pub
-        pub.put(msg.to_bytes())
+        pub.put(msg.to_wire())
         if key in self._counted:
             self._count()
 
@@ -97,14 +97,15 @@ class Bus:
 
     def subscribe_any(self, key_expr: str, callback: Callable[[str, Message | None, zenoh.Sample], None]):
         """Raw subscription under the prefix: decodes by the declared encoding when known."""
-        by_encoding = {k.encoding(): k for k in KINDS.values()}
+        by_encoding = by_any_encoding()
 
         def handler(sample: zenoh.Sample) -> None:
-            kind = by_encoding.get(str(sample.encoding))
+            encoding = str(sample.encoding)
+            kind = by_encoding.get(encoding)
             msg = None
             if kind is not None:
                 try:
-                    msg = kind.from_bytes(sample.payload.to_bytes())
+                    msg = kind.from_bytes(sample.payload.to_bytes(), encoding)
                 except SchemaError:
                     msg = None
             callback(str(sample.key_expr), msg, sample)
@@ -132,6 +133,13 @@ class Bus:
         self._publishers.clear()
         if self._owns:
             self.session.close()
+
+
+def by_any_encoding() -> dict[str, type[Message]]:
+    """Every kind by each encoding it may come in (JSON, and packed for the PACKED kinds)."""
+    out = {k.encoding(): k for k in KINDS.values()}
+    out.update({k.packed_encoding(): k for k in KINDS.values() if k.PACKED})
+    return out
 
 
 def _log_error(key: str, e: Exception) -> None:

@@ -1,10 +1,13 @@
 """Typed, versioned messages on the Zenoh bus: one dataclass per kind.
 
-Every message travels as JSON (UTF-8) with the Zenoh encoding
+A message travels as JSON (UTF-8) with the Zenoh encoding
 ``application/json;kambara.<Kind>/<version>`` so that any language can decode it, and the
 JSON Schema of each kind (generated from the dataclass, see :func:`json_schema`) is what
-MCAP recordings and docs/zenoh.md carry. SI units, named in the fields; times are sensor
-times in seconds on the capture/receive clock (``t_s``).
+MCAP recordings and docs/zenoh.md carry. The high-rate kinds (``PACKED``: the samples and
+the state) travel packed instead, ``application/octet-stream;kambara.<Kind>/<version>``, in
+the fixed binary layout of gateway/contract/packed.py; a receiver takes either encoding
+(:meth:`Message.from_bytes`), and :meth:`Message.to_bytes` stays the JSON form. SI units,
+named in the fields; times are sensor times in seconds on the capture/receive clock (``t_s``).
 
 Changing a kind's fields or units means bumping its ``VERSION``; decoders refuse other
 versions (reason ``version``: a peer of another release is refused, never misread). A kind may
@@ -20,6 +23,8 @@ import types
 import typing
 from dataclasses import dataclass, field
 from typing import Any, Callable, ClassVar
+
+from gateway.contract.packed import Layout, PackedError
 
 Vec3 = list[float]
 
@@ -41,6 +46,7 @@ class Message:
     SHAPES: ClassVar[dict[str, int]] = {}  # list fields of a fixed length
     # Older versions a recording may hold: version -> its fields (a dict) in this version's.
     OLDER: ClassVar[dict[int, Callable[[dict[str, Any]], dict[str, Any]]]] = {}
+    PACKED: ClassVar[bool] = False   # on the bus in the packed layout (gateway/contract/packed.py)
 
     @classmethod
     def schema_name(cls) -> str:
@@ -48,7 +54,28 @@ class Message:
 
     @classmethod
     def encoding(cls) -> str:
+        """The JSON encoding (what MCAP and the JSON Schema describe)."""
         return f"application/json;{cls.schema_name()}"
+
+    @classmethod
+    def packed_encoding(cls) -> str:
+        return f"{PACKED_MIME};{cls.schema_name()}"
+
+    @classmethod
+    def wire_encoding(cls) -> str:
+        """The encoding this kind is published with: packed for the PACKED kinds."""
+        return cls.packed_encoding() if cls.PACKED else cls.encoding()
+
+    @classmethod
+    def layout(cls) -> Layout:
+        lay = _LAYOUTS.get(cls)
+        if lay is None:
+            lay = _LAYOUTS[cls] = Layout(cls)
+        return lay
+
+    def to_wire(self) -> bytes:
+        """The payload in :meth:`wire_encoding`."""
+        return self.layout().pack(self) if self.PACKED else self.to_bytes()
 
     def to_dict(self) -> dict[str, Any]:
         return {f.name: _plain(getattr(self, f.name)) for f in dataclasses.fields(self)}
@@ -77,7 +104,14 @@ class Message:
 
     @classmethod
     def from_bytes(cls, payload: bytes, encoding: str | None = None):
+        """A message from its payload in ``encoding`` (JSON when None; packed when it is the
+        kind's packed encoding)."""
         if encoding is not None and encoding != cls.encoding():
+            if encoding == cls.packed_encoding():
+                try:
+                    return cls(**cls.layout().unpack(payload))
+                except PackedError as e:
+                    raise SchemaError(str(e), e.reason) from None
             version = _version_in(cls, encoding)
             if version is not None:
                 raise SchemaError(f"{cls.__name__} version {version} received, this build reads version "
@@ -109,10 +143,15 @@ class Message:
         return d
 
 
+PACKED_MIME = "application/octet-stream"
+_LAYOUTS: dict[type, Layout] = {}
+
+
 def _version_in(cls: type[Message], encoding: str) -> int | None:
     """The version in ``encoding`` when it names another version of ``cls``, else None."""
-    prefix = f"application/json;kambara.{cls.__name__}/"
-    tail = encoding[len(prefix):] if encoding.startswith(prefix) else ""
+    mime, _, schema = encoding.partition(";")
+    prefix = f"kambara.{cls.__name__}/"
+    tail = schema[len(prefix):] if mime in ("application/json", PACKED_MIME) and schema.startswith(prefix) else ""
     return int(tail) if tail.isdigit() and int(tail) != cls.VERSION else None
 
 
@@ -251,6 +290,7 @@ class MotionPakSample(Message):
     """One ADC1 conversion of the MotionPak (100 Hz), calibrated, in {B}."""
     KIND: ClassVar[str] = "motionpak"
     KEY: ClassVar[str] = "sensors/motionpak"
+    PACKED: ClassVar[bool] = True
     SHAPES: ClassVar[dict[str, int]] = {"rate_body_rad_s": 3, "specific_force_body_m_s2": 3,
                                         "gyro_clipped": 3, "accel_clipped": 3}
     t_s: float                              # sensor time: receive time less latency
@@ -271,6 +311,7 @@ class DepthSample(Message):
     """Depth transducer (20 Hz): depth of the transducer below the surface zero."""
     KIND: ClassVar[str] = "depth"
     KEY: ClassVar[str] = "sensors/depth"
+    PACKED: ClassVar[bool] = True
     t_s: float
     seq: int
     depth_m: float              # transducer depth below the surface zero, bias removed
@@ -318,6 +359,7 @@ class ThrustSample(Message):
     """THRUST_CMD (20 Hz) through the thrust model: the five thruster forces."""
     KIND: ClassVar[str] = "thrust"
     KEY: ClassVar[str] = "sensors/thrust"
+    PACKED: ClassVar[bool] = True
     SHAPES: ClassVar[dict[str, int]] = {"demand_pct": 5, "force_n": 5}
     t_s: float
     seq: int
@@ -349,6 +391,7 @@ class DriverHealth(Message):
 class StateFields(Message):
     """The fields of a vehicle state: :class:`VehicleState`, :class:`DelayedVehicleState`."""
     VERSION: ClassVar[int] = 3
+    PACKED: ClassVar[bool] = True
     SHAPES: ClassVar[dict[str, int]] = {
         "position_ned_m": 3, "quaternion_wxyz": 4, "euler_rad": 3, "velocity_body_m_s": 3, "rate_body_rad_s": 3,
         "sd_position_m": 3, "sd_euler_rad": 3, "sd_velocity_body_m_s": 3, "sd_rate_body_rad_s": 3,

@@ -4,8 +4,9 @@
 component of the onboard service) both use :class:`McapRecorder`:
 
 * one MCAP channel per Zenoh key (the topic is the full key, e.g.
-  ``kambara/kambara/sensors/motionpak``), message encoding ``json`` (the payload exactly
-  as it travelled), schema encoding ``jsonschema`` with :func:`gateway.contract.schema.json_schema`
+  ``kambara/kambara/sensors/motionpak``), message encoding ``json`` (the payload as it
+  travelled; a packed one, the high-rate kinds', in its JSON form, the same values),
+  schema encoding ``jsonschema`` with :func:`gateway.contract.schema.json_schema`
   of the kind named by the sample's Zenoh encoding. Foxglove plots the fields directly.
   Samples of an unknown encoding are kept too, on a schemaless channel.
 * log time = arrival at the recorder, publish time = the sample's Zenoh (HLC) timestamp,
@@ -85,6 +86,7 @@ class McapRecorder:
         self._q: queue.Queue = queue.Queue(rc.queue_max)
         self._thread = threading.Thread(target=self._loop, name="mcap-writer", daemon=True)
         self._by_encoding = {k.encoding(): k for k in KINDS.values()}
+        self._packed = {k.packed_encoding(): k for k in KINDS.values() if k.PACKED}
         self._writer = None
         self._file = None
         self._file_messages = 0
@@ -154,6 +156,14 @@ class McapRecorder:
             self.stats.bytes_closed += self._file.tell()
             self._file.close()
             self._writer = self._file = None
+
+    def _as_json(self, encoding: str, payload: bytes) -> tuple[str, bytes]:
+        """A packed sample in its JSON form, what the file's JSON Schemas describe (the same
+        values: the packed layout's float64 and the JSON text both keep every bit)."""
+        kind = self._packed.get(encoding)
+        if kind is None:
+            return encoding, payload
+        return kind.encoding(), kind.from_bytes(payload, encoding).to_bytes()
 
     def _channel(self, key: str, encoding: str) -> int:
         ch = self._channels.get((key, encoding))
@@ -239,6 +249,7 @@ class McapRecorder:
                             self._open()
                         key, encoding, payload, log_ns, pub_ns = item
                         try:
+                            encoding, payload = self._as_json(encoding, payload)
                             self._writer.add_message(self._channel(key, encoding), log_time=log_ns,
                                                      data=payload, publish_time=pub_ns)
                             self.stats.written += 1

@@ -266,7 +266,7 @@ class StatusModel:
         return "\n".join(out)
 
 
-_OURS = "application/json;kambara."   # the encodings of this project's kinds
+_OURS = ("application/json;kambara.", "application/octet-stream;kambara.")   # this project's kinds' encodings
 
 
 def _sensor_word(name: str, ok: bool) -> str:
