@@ -40,7 +40,10 @@ from drivers.tcm2 import Tcm2Parser
 from gateway.contract.config import Config
 
 DEPTH_ZERO_KEY = "cmd/depth/zero"
-_POLL_S = 0.02          # how long a read waits before the loop looks at time and stop
+_POLL_S = 0.02          # how long a CAN read waits before the loop looks at time and stop
+# ... and a TCM2 read: a word comes every 0.1 s or so and a read returns at its first byte, so
+# a longer wait only spares the idle wake-ups; the reply and silence checks work in seconds.
+_SERIAL_POLL_S = 0.1
 _MAX_LINE = 256         # a TCM2 line longer than this has lost its LF
 # What a port that went away raises: pyserial's own errors and OSError, but tcflush
 # (reset_input_buffer, at every start-up) raises a bare termios.error, not an OSError.
@@ -292,7 +295,7 @@ def run_tcm2(cfg: Config, bus, stop: threading.Event, port: str | None = None, n
             try:
                 ser = serial.Serial(port, baudrate=tc.baudrate, bytesize=serial.EIGHTBITS,
                                     parity=serial.PARITY_NONE, stopbits=serial.STOPBITS_ONE,
-                                    timeout=_POLL_S, write_timeout=1.0, xonxoff=False, rtscts=False)
+                                    timeout=_SERIAL_POLL_S, write_timeout=1.0, xonxoff=False, rtscts=False)
             except (serial.SerialException, OSError, ValueError) as e:
                 with lock:
                     st["connected"], st["state"] = False, "disconnected"
@@ -311,7 +314,7 @@ def run_tcm2(cfg: Config, bus, stop: threading.Event, port: str | None = None, n
                     link.begin()
                 while not stop.is_set():
                     try:
-                        n = link.step(bus)  # blocks up to _POLL_S in the read
+                        n = link.step(bus)  # blocks up to _SERIAL_POLL_S in the read
                     except _PORT_ERRORS:
                         raise
                     except Exception as e:  # a parser bug must not end the driver
