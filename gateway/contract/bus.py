@@ -1,9 +1,10 @@
 """The Zenoh bus: session set-up from the configuration and typed publish/subscribe.
 
 Keys are ``<prefix>/<Kind.KEY>``; payloads are :mod:`gateway.contract.schema` messages with their
-encoding declared on every sample (packed for the high-rate kinds, JSON for the rest). Sessions default to peer mode with explicit endpoints
-and multicast scouting off; Zenoh timestamping is on so that every sample also carries
-the bus's own HLC time next to the sensor time in the payload.
+encoding declared on every sample (packed for the high-rate kinds, JSON for the rest).
+Sessions default to peer mode with explicit endpoints and multicast scouting off; Zenoh
+timestamping is on so that every sample also carries the bus's own HLC time next to the
+sensor time in the payload.
 """
 from __future__ import annotations
 

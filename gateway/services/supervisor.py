@@ -10,9 +10,12 @@ The cost is memory (one interpreter each, ~40-60 MB) and one Zenoh hop between
 processes (tens of microseconds over a Unix socket; bench/bench_stack.py measures it).
 
 Data between the processes goes over Zenoh only. The supervisor's own session is the
-hub: it listens on a private Unix socket for its children (clients) and on the
-configured endpoints for the tether, so the onboard data path does not depend on the
-tether (a peer routes for its clients; a client could not). python-can's ``virtual``
+hub: it listens on a private Unix socket and on the configured endpoints for the tether.
+Each child is a Zenoh peer that connects to the hub and listens on a Unix socket of its
+own in the hub's directory (``spec["listen"]``), so the children reach one another
+directly: a sample between two components is one hop, and the hub carries only what the
+tether subscribes to (a hub on the path of every sample cost it some 6 % of a core in
+wake-ups at the nominal rates). The onboard data path does not depend on the tether. python-can's ``virtual``
 bus is in-process only, so in --sim the CAN "wire" between the simulated ADC1 and the
 CAN driver is :mod:`gateway.services.simwire`.
 
