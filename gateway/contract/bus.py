@@ -1,9 +1,10 @@
 """The Zenoh bus: session set-up from the configuration and typed publish/subscribe.
 
 Keys are ``<prefix>/<Kind.KEY>``; payloads are :mod:`gateway.contract.schema` messages with their
-encoding declared on every sample. Sessions default to peer mode with explicit endpoints
-and multicast scouting off; Zenoh timestamping is on so that every sample also carries
-the bus's own HLC time next to the sensor time in the payload.
+encoding declared on every sample (packed for the high-rate kinds, JSON for the rest).
+Sessions default to peer mode with explicit endpoints and multicast scouting off; Zenoh
+timestamping is on so that every sample also carries the bus's own HLC time next to the
+sensor time in the payload.
 """
 from __future__ import annotations
 
@@ -49,6 +50,8 @@ class Bus:
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._subscribers: list[zenoh.Subscriber] = []
         self._lock = threading.Lock()
+        self._counted: frozenset[str] = frozenset()   # keys whose puts call self._count
+        self._count: Callable[[], None] | None = None
 
     @classmethod
     def open(cls, zc: ZenohConfig, **overrides) -> "Bus":
@@ -63,9 +66,17 @@ class Bus:
         if pub is None:
             with self._lock:
                 pub = self._publishers.get(key) or self.session.declare_publisher(
-                    key, encoding=zenoh.Encoding(type(msg).encoding()))
+                    key, encoding=zenoh.Encoding(type(msg).wire_encoding()))
                 self._publishers[key] = pub
-        pub.put(msg.to_bytes())
+        pub.put(msg.to_wire())
+        if key in self._counted:
+            self._count()
+
+    def count_puts(self, keys: Iterable[str], count: Callable[[], None]) -> None:
+        """Call ``count()`` after each put on one of ``keys`` (under the prefix): the
+        supervisor's view of this process's output (gateway/services/progress.py)."""
+        self._count = count
+        self._counted = frozenset(f"{self.prefix}/{k}" for k in keys)
 
     def subscribe(self, kind: type[Message], callback: Callable[[Message], None], *,
                   on_error: Callable[[str, Exception], None] | None = None, **names: str):
@@ -87,14 +98,15 @@ class Bus:
 
     def subscribe_any(self, key_expr: str, callback: Callable[[str, Message | None, zenoh.Sample], None]):
         """Raw subscription under the prefix: decodes by the declared encoding when known."""
-        by_encoding = {k.encoding(): k for k in KINDS.values()}
+        by_encoding = by_any_encoding()
 
         def handler(sample: zenoh.Sample) -> None:
-            kind = by_encoding.get(str(sample.encoding))
+            encoding = str(sample.encoding)
+            kind = by_encoding.get(encoding)
             msg = None
             if kind is not None:
                 try:
-                    msg = kind.from_bytes(sample.payload.to_bytes())
+                    msg = kind.from_bytes(sample.payload.to_bytes(), encoding)
                 except SchemaError:
                     msg = None
             callback(str(sample.key_expr), msg, sample)
@@ -122,6 +134,13 @@ class Bus:
         self._publishers.clear()
         if self._owns:
             self.session.close()
+
+
+def by_any_encoding() -> dict[str, type[Message]]:
+    """Every kind by each encoding it may come in (JSON, and packed for the PACKED kinds)."""
+    out = {k.encoding(): k for k in KINDS.values()}
+    out.update({k.packed_encoding(): k for k in KINDS.values() if k.PACKED})
+    return out
 
 
 def _log_error(key: str, e: Exception) -> None:
