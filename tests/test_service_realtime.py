@@ -50,20 +50,16 @@ def test_the_state_path_is_marked_realtime_and_the_world_is_not():
 
 
 @needs_fifo
-def test_set_realtime_sets_fifo_for_the_thread_and_resets_in_a_child():
+def test_set_realtime_sets_fifo_for_the_thread_and_zero_leaves_it_alone():
     out = _run("""
-        import os, subprocess, sys
+        import os
         from gateway.services.supervisor import set_realtime
         print(os.sched_getscheduler(0), set_realtime(0) == "", os.sched_getscheduler(0))
-        print(set_realtime(7, reset_on_fork=True) == "", os.sched_getscheduler(0) & 0xff, os.sched_getparam(0).sched_priority)
-        child = subprocess.run([sys.executable, "-c", "import os; print(os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)"],
-                               capture_output=True, text=True).stdout
-        print(child)
+        print(set_realtime(7) == "", os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
     """)
     other, fifo = str(os.SCHED_OTHER), str(os.SCHED_FIFO)
     assert out[:3] == [other, "True", other]             # 0: left alone
-    assert out[3:6] == ["True", fifo, "7"]               # FIFO at 7 (the flag masked off)
-    assert out[6:8] == [other, "0"]                      # what it starts runs at normal scheduling
+    assert out[3:6] == ["True", fifo, "7"]
 
 
 @needs_fifo

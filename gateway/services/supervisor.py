@@ -10,9 +10,12 @@ The cost is memory (one interpreter each, ~40-60 MB) and one Zenoh hop between
 processes (tens of microseconds over a Unix socket; bench/bench_stack.py measures it).
 
 Data between the processes goes over Zenoh only. The supervisor's own session is the
-hub: it listens on a private Unix socket for its children (clients) and on the
-configured endpoints for the tether, so the onboard data path does not depend on the
-tether (a peer routes for its clients; a client could not). python-can's ``virtual``
+hub: it listens on a private Unix socket and on the configured endpoints for the tether.
+Each child is a Zenoh peer that connects to the hub and listens on a Unix socket of its
+own in the hub's directory (``spec["listen"]``), so the children reach one another
+directly: a sample between two components is one hop, and the hub carries only what the
+tether subscribes to (a hub on the path of every sample cost it some 6 % of a core in
+wake-ups at the nominal rates). The onboard data path does not depend on the tether. python-can's ``virtual``
 bus is in-process only, so in --sim the CAN "wire" between the simulated ADC1 and the
 CAN driver is :mod:`gateway.services.simwire`.
 
@@ -37,23 +40,25 @@ after ``restart_backoff_s``, doubling per consecutive crash up to
 first delay. It is never given up on: on the vehicle a driver must keep trying.
 
 Liveness. A process can be alive and still do nothing: stopped (SIGSTOP, a debugger), or
-wedged in a read or a lock. Each component's own output on the hub is its heartbeat (its
-samples, states or its 1 Hz health report; :attr:`Component.progress_keys`, fed to
-:meth:`Supervisor.observe`): that shows it handled something, not only that it exists. One
+wedged in a read or a lock. Each component's own output is its heartbeat (its samples,
+states or its 1 Hz health report; :attr:`Component.progress_keys`): that shows it handled
+something, not only that it exists. Each component counts its puts on those keys on a shared
+page (gateway/services/progress.py) that :meth:`Supervisor.step` reads, so no data message
+goes to the supervisor (:meth:`Supervisor.observe` takes one seen on a subscription instead,
+for a component run another way). One
 whose output was flowing (5 Hz or more) and stops for ``service.hang_fast_s``, or that is
 silent for ``service.hang_s`` (longer than a 1 Hz health report ever takes), is hung: it is
 killed (SIGKILL: a stopped process cannot take SIGTERM), reported as a ServiceEvent (the
 bridge forwards it as a STATUSTEXT) and started again at once.
 
 Scheduling. The components on the state's path (:attr:`Component.realtime` 0: the drivers,
-the estimator, the bridge) and the hub run under SCHED_FIFO at ``service.realtime_priority``
+the estimator, the bridge) run under SCHED_FIFO at ``service.realtime_priority``
 (:func:`set_realtime`), so that on a busy computer a conversion's hops are not queued behind
 other processes' time slices: bench/bench_stack.py shows the state's and the MAVLink
 messages' p99 age with and without it. Work that must keep up but is not on the path (the
 estimator's fusion worker, the simulated world standing in for hardware that does not wait
-for the computer) runs one priority below, so the path preempts it. The hub's own setting is
-reset in every process it starts (SCHED_RESET_ON_FORK); the recorder and the fork server run
-at normal scheduling. Where the priority is not allowed (no root, no RLIMIT_RTPRIO) it is
+for the computer) runs one priority below, so the path preempts it. The supervisor (and its
+hub, off the path), the recorder and the fork server run at normal scheduling. Where the priority is not allowed (no root, no RLIMIT_RTPRIO) it is
 logged once and the process runs on at normal scheduling.
 """
 from __future__ import annotations
@@ -75,6 +80,7 @@ from typing import Any, Callable
 
 from gateway.contract.schema import Message
 from gateway.contract.service_kinds import ServiceEvent, ServiceHealth
+from gateway.services.progress import ProgressBoard
 
 log = logging.getLogger(__name__)
 
@@ -95,14 +101,13 @@ def realtime_priority(priority: int, below: int | None) -> int:
     return 0 if below is None or priority <= 0 else max(1, priority - below)
 
 
-def set_realtime(priority: int, reset_on_fork: bool = False) -> str:
+def set_realtime(priority: int) -> str:
     """SCHED_FIFO at ``priority`` for the calling thread and the threads it starts from now on
     (0: leave the scheduling alone). "" when set, else why not (logged)."""
     if priority <= 0:
         return ""
-    policy = os.SCHED_FIFO | (os.SCHED_RESET_ON_FORK if reset_on_fork else 0)
     try:
-        os.sched_setscheduler(0, policy, os.sched_param(priority))
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
     except (OSError, AttributeError) as e:   # EPERM without root or RLIMIT_RTPRIO; not Linux
         why = f"SCHED_FIFO {priority} not allowed ({e}): normal scheduling"
         log.warning("%s", why)
@@ -171,6 +176,7 @@ class _Child:
     last_progress: float | None = None  # monotonic time of its last output since it started
     recent: deque = field(default_factory=lambda: deque(maxlen=FAST_COUNT))   # its last outputs' times
     hangs: int = 0
+    counted: int = 0                    # its output count on the progress board, last read
 
 
 class Supervisor:
@@ -195,6 +201,7 @@ class Supervisor:
         self.events: list[ServiceEvent] = []
         self.clean_stop = True
         self._fork = None   # gateway/services/forkserver.py, with service.fork_server
+        self.board = ProgressBoard(self.children)
 
     # -- reporting
     def _event(self, child: _Child, event: str, severity: str, text: str, code: int | None = None):
@@ -229,9 +236,14 @@ class Supervisor:
     def _spawn(self, child: _Child) -> None:
         spec = {"name": child.spec.name, "target": child.spec.target, "kwargs": child.spec.kwargs,
                 "config": self._tables, "source": self._source, "hub": self._hub,
+                "listen": self._peer_endpoint(child.spec.name),
                 "zenoh_extra": {**self._child_extra, **child.spec.zenoh_extra}, "log_format": self._log_format,
                 "log_level": logging.getLogger().getEffectiveLevel(), "parent": os.getpid(),
-                "realtime_priority": realtime_priority(self._svc.realtime_priority, child.spec.realtime)}
+                "realtime_priority": realtime_priority(self._svc.realtime_priority, child.spec.realtime),
+                "progress": {"path": self.board.path, "slot": self.board.slots[child.spec.name],
+                             "keys": list(child.spec.progress_keys)}}
+        self.board.zero(child.spec.name)
+        child.counted = 0
         proc = None
         if self._fork is not None and self._fork.ready():
             try:
@@ -259,6 +271,14 @@ class Supervisor:
             self._event(child, "started", "notice", f"{child.spec.name} restarted (#{child.restarts})")
         else:
             self._event(child, "started", "info", f"{child.spec.name} started pid {proc.pid}")
+
+    def _peer_endpoint(self, name: str) -> str | None:
+        """The Unix socket a component listens on, beside the hub's, so that the components
+        reach one another directly (Zenoh peers) rather than through the hub."""
+        scheme, sep, path = self._hub.partition("/")
+        if scheme != "unixsock-stream" or not sep:
+            return None
+        return f"{scheme}/{os.path.join(os.path.dirname(path), name + '.sock')}"
 
     def _on_exit(self, child: _Child, code: int) -> None:
         now = time.monotonic()
@@ -288,9 +308,18 @@ class Supervisor:
         Called on a Zenoh thread; it only stores a time."""
         child = self._by_key.get(key)
         if child is not None and child.proc is not None:
-            now = time.monotonic()
-            child.last_progress = now
-            child.recent.append(now)
+            self._progressed(child, time.monotonic(), 1)
+
+    def _progressed(self, child: _Child, now: float, n: int) -> None:
+        child.last_progress = now
+        child.recent.extend([now] * min(n, FAST_COUNT))
+
+    def _read_board(self, child: _Child, now: float) -> None:
+        """The child's output since the last look (its count on the progress board)."""
+        n = self.board.count(child.spec.name)
+        if n > child.counted:
+            self._progressed(child, now, n - child.counted)
+        child.counted = n
 
     def _hung(self, child: _Child, now: float) -> float | None:
         """How long a running child has made no progress, when that is a hang; else None."""
@@ -324,7 +353,9 @@ class Supervisor:
                 code = child.proc.poll()
                 if code is not None:
                     self._on_exit(child, code)
-                elif (silent := self._hung(child, now)) is not None:
+                    continue
+                self._read_board(child, now)
+                if (silent := self._hung(child, now)) is not None:
                     self._kill_hung(child, silent)
             elif now >= child.next_start:
                 self._start_due(child, now)
@@ -400,6 +431,7 @@ class Supervisor:
         self._send(self.health())
         if self._fork is not None:
             self._fork.close()
+        self.board.close()
         self.clean_stop = clean
         return clean
 
@@ -415,6 +447,13 @@ def _die_with_parent(parent: int) -> None:
         pass
     if os.getppid() != parent:  # it is already gone
         os._exit(EXIT_STOPPED)
+
+
+def _unlink(path: str) -> None:
+    try:
+        os.unlink(path)
+    except FileNotFoundError:
+        pass
 
 
 def resolve(target: str) -> Callable:
@@ -445,11 +484,18 @@ def run_spec(spec: dict) -> int:
     cfg = from_dict(spec["config"], spec["source"])
     try:
         fn = resolve(spec["target"])
-        bus = Bus.open(cfg.zenoh, mode="client", connect=[spec["hub"]], listen=[],
-                       extra=spec["zenoh_extra"])
+        listen = spec.get("listen")
+        if listen:   # a killed predecessor's socket file: ours to take over
+            _unlink(listen.partition("/")[2])
+        bus = Bus.open(cfg.zenoh, mode="peer" if listen else "client", connect=[spec["hub"]],
+                       listen=[listen] if listen else [], extra=spec["zenoh_extra"])
     except Exception:
         log.error("%s cannot start:\n%s", spec["target"], traceback.format_exc())
         return EXIT_RAISED
+    progress = spec.get("progress")
+    if progress and progress["keys"]:
+        from gateway.services.progress import ProgressCounter
+        bus.count_puts(progress["keys"], ProgressCounter(progress["path"], progress["slot"]).tick)
     token = bus.liveliness_token(name)
     code = EXIT_STOPPED
     try:
