@@ -3,7 +3,7 @@ unit norm, rotating {B} vectors into {I} (NED): v_I = R(q) v_B. Euler angles are
 (yaw psi about Z, then pitch theta about Y, then roll phi about X).
 
 Where the compiled kernels need a function too (R(q), q (x) exp(r), Xi(q), the Euler angles
-and their Jacobian, d(R^T v)/dq), its one implementation is ekf/kernels/quaternion.py's and
+and their Jacobian), its one implementation is ekf/kernels/quaternion.py's and
 the function here wraps it; the rest are plain numpy, used from Python only.
 """
 from __future__ import annotations
@@ -145,30 +145,6 @@ def rotate_jacobian(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     ])
 
 
-def rotate_inverse_jacobian(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """d(R(q)^T v)/dq, 3x4. R(q)^T v = v - 2w (u x v) + 2 u x (u x v)."""
-    J = np.empty((3, 4))
-    a, b, c = (float(x) for x in v)
-    kq.rotate_inverse_jacobian_into(_q(q), a, b, c, J)
-    return J
-
-
 def euler_jacobian(q: np.ndarray) -> np.ndarray:
     """d[roll, pitch, yaw]/dq, 3x4, of euler_from_quat (pitch away from +/-90 deg)."""
     return np.array(kq.euler_jacobian_rows(_q(q)))
-
-
-def quat_exp_jacobian(rotvec: np.ndarray) -> np.ndarray:
-    """d quat_exp(phi) / d phi, 4x3 (smooth through phi = 0)."""
-    phi = np.asarray(rotvec, dtype=float)
-    a2 = float(phi @ phi)
-    a = np.sqrt(a2)
-    if a < 1e-4:  # series: cos(a/2) ~ 1 - a^2/8, sin(a/2)/a ~ 1/2 - a^2/48
-        s, ds = 0.5 - a2 / 48.0, -1.0 / 24.0 + a2 / 960.0   # ds = (d s/da) / a
-    else:
-        s = np.sin(a / 2) / a
-        ds = (0.5 * np.cos(a / 2) / a - np.sin(a / 2) / a2) / a
-    J = np.empty((4, 3))
-    J[0] = -0.5 * s * phi            # d cos(a/2) = -sin(a/2)/2 * phi/a
-    J[1:] = s * np.eye(3) + ds * np.outer(phi, phi)
-    return J

@@ -78,17 +78,19 @@ def test_magnetometer_rows_are_the_vector_model_and_its_jacobian(ekf):
 def test_gravity_rows_are_the_reference_and_its_weight(ekf):
     par, xn = ekf.par, ekf.xn
     g, ra = par[lay.PAR_GRAVITY], ekf.sensors.r_a
-    w = xn[lay.NOM_RATE:lay.NOM_RATE + 3]
+    assert np.all(np.abs(ra) >= 0.05) and np.all(np.abs(xn[lay.NOM_RATE:lay.NOM_RATE + 3]) > 0.0)
 
     def h(x):
         k = quat_to_rot(x[lay.NOM_QUATERNION:lay.NOM_QUATERNION + 4])[2]
+        w = x[lay.NOM_RATE:lay.NOM_RATE + 3]
         return -g * k + x[lay.NOM_ACCEL_BIAS:lay.NOM_ACCEL_BIAS + 3] + np.cross(w, np.cross(w, ra))
 
     s = h(xn) + np.array([0.2, -0.1, 0.05])
     upd.gravity_rows(par, xn, ekf._work, *s)
     H, y, R = _rows(ekf, 3)
     assert np.allclose(y, [0.2, -0.1, 0.05], atol=1e-9)
-    cols = [*range(lay.ERR_ATTITUDE, lay.ERR_ATTITUDE + 3), *range(lay.ERR_ACCEL_BIAS, lay.ERR_ACCEL_BIAS + 3)]
+    cols = [*range(lay.ERR_RATE, lay.ERR_RATE + 3), *range(lay.ERR_ATTITUDE, lay.ERR_ATTITUDE + 3),
+            *range(lay.ERR_ACCEL_BIAS, lay.ERR_ACCEL_BIAS + 3)]
     for k, col in _fd_rows(h, xn, cols).items():
         assert np.allclose(H[:, k], col, atol=1e-6 * (1 + np.abs(col).max())), k
     others = [k for k in range(lay.ERR_SIZE) if k not in cols]
@@ -377,10 +379,10 @@ def test_the_kinematic_step_after_model_steps_is_its_error_dynamics():
     """After a model-mode stint (whose F decays d and d_w), one kinematic step: F = I + A dt
     in its rows of v, r and theta with
 
-        d(dv)/dt = -S(w) dv + g S(k) dth - S(v) db_g - db_a,
+        d(dv)/dt = -S(w) dv + g S(k) dth + (C - S(v)) db_g - db_a,
         d(dr)/dt = R dv - R S(v) dth,   d(dth)/dt = -S(w) dth - db_g,
 
-    d and d_w held (F = 1), and P = F P0 F^T + Q dt with the rate rows then -b_g's plus one
+    C = d(w x (w x r_a))/dw = (w.r_a) I + w r_a^T - 2 r_a w^T (w = gyro - b_g), d and d_w held (F = 1), and P = F P0 F^T + Q dt with the rate rows then -b_g's plus one
     sample's gyro noise; dv/dt kept as the carried dnu/dt, the lagged thrust untouched."""
     f = _moving_model_filter(46)
     f.predict_model(0.01, [5.0, 5.0, 0.0, 0.0, 1.0])
@@ -396,7 +398,8 @@ def test_the_kinematic_step_after_model_steps_is_its_error_dynamics():
     ev, ew, er, eth = (slice(o, o + 3) for o in (lay.ERR_VELOCITY, lay.ERR_RATE, lay.ERR_POSITION, lay.ERR_ATTITUDE))
     ebg, eba = slice(lay.ERR_GYRO_BIAS, lay.ERR_GYRO_BIAS + 3), slice(lay.ERR_ACCEL_BIAS, lay.ERR_ACCEL_BIAS + 3)
     A = np.zeros((lay.ERR_SIZE, lay.ERR_SIZE))
-    A[ev, ev], A[ev, eth], A[ev, ebg], A[ev, eba] = -skew(w), G * skew(R[2]), -skew(v), -np.eye(3)
+    C = (w @ ra) * np.eye(3) + np.outer(w, ra) - 2.0 * np.outer(ra, w)
+    A[ev, ev], A[ev, eth], A[ev, ebg], A[ev, eba] = -skew(w), G * skew(R[2]), C - skew(v), -np.eye(3)
     A[er, ev], A[er, eth] = R, -R @ skew(v)
     A[eth, eth], A[eth, ebg] = -skew(w), -np.eye(3)
     F = np.eye(lay.ERR_SIZE) + A * dt

@@ -9,8 +9,9 @@ import math
 import numpy as np
 import pytest
 
-from ekf.quat import (quat_conj, quat_exp, quat_exp_jacobian, quat_left, quat_log, quat_mult, quat_right, quat_to_rot,
-                      rot_to_quat, rotate_inverse_jacobian, rotate_jacobian, skew)
+from ekf.kernels.quaternion import rotate_inverse_jacobian_into
+from ekf.quat import (quat_conj, quat_exp, quat_left, quat_log, quat_mult, quat_right, quat_to_rot, rot_to_quat,
+                      rotate_jacobian, skew)
 
 rng = np.random.default_rng(17)
 
@@ -59,27 +60,19 @@ def test_rot_to_quat_keeps_its_precision_at_180_deg_about_a_nearly_principal_axi
         assert _same_rotation(got, q) and np.allclose(got, q if q @ got >= 0 else -q, rtol=0.0, atol=1e-13), (got, q)
 
 
-def test_quat_exp_jacobian_is_the_derivative_and_smooth_through_its_series():
-    """d quat_exp(phi)/d phi against central differences at random angles, and the small-angle
-    series (|phi| < 1e-4) meeting the closed form at the switch (J continuous to 1e-13)."""
-    h = 1e-6
-    for phi in [rng.normal(0, 1.0, 3) for _ in range(10)]:
-        J = quat_exp_jacobian(phi)
-        fd = np.stack([(quat_exp(phi + h * e) - quat_exp(phi - h * e)) / (2 * h) for e in np.eye(3)], axis=1)
-        assert np.allclose(J, fd, rtol=0.0, atol=1e-9)
-    u = _unit([0.3, -0.8, 0.5])
-    below, above = quat_exp_jacobian(u * 1e-4 * (1 - 1e-9)), quat_exp_jacobian(u * 1e-4 * (1 + 1e-9))
-    assert np.allclose(below, above, rtol=0.0, atol=1e-13)
-    assert np.allclose(quat_exp_jacobian(np.zeros(3)), np.r_[np.zeros((1, 3)), 0.5 * np.eye(3)], rtol=0.0, atol=0.0)
+def _rotate_inverse_jacobian(q, v):
+    J = np.empty((3, 4))
+    rotate_inverse_jacobian_into(q, *v, J)
+    return J
 
 
 def test_rotation_jacobians_are_the_derivatives_in_q():
-    """d(R(q) v)/dq and d(R(q)^T v)/dq (R's formula in q's four components, not only unit q)
-    against central differences."""
+    """d(R(q) v)/dq (ekf/quat.py) and the magnetometer's d(R(q)^T v)/dq (ekf/kernels/quaternion.py;
+    R's formula in q's four components, not only unit q) against central differences."""
     h = 1e-6
     for _ in range(10):
         q, v = rng.normal(size=4), rng.normal(size=3)
-        for jac, f in ((rotate_jacobian, lambda p: quat_to_rot(p) @ v), (rotate_inverse_jacobian, lambda p: quat_to_rot(p).T @ v)):
+        for jac, f in ((rotate_jacobian, lambda p: quat_to_rot(p) @ v), (_rotate_inverse_jacobian, lambda p: quat_to_rot(p).T @ v)):
             fd = np.stack([(f(q + h * e) - f(q - h * e)) / (2 * h) for e in np.eye(4)], axis=1)
             assert np.allclose(jac(q, v), fd, rtol=0.0, atol=1e-8)
 

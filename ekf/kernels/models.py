@@ -9,10 +9,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import types as nt
 
 from ekf.kernels.layout import (
     NOM_POSITION,
     NOM_QUATERNION,
+    NOM_RATE,
     NOM_TEMPERATURE,
     PAR_ACCEL_BIAS,
     PAR_ACCEL_LEVER_ARM,
@@ -37,10 +39,12 @@ from ekf.kernels.layout import (
     PAR_TCM2_ROTATION,
     VEHICLE_STATE_SIZE,
     jit,
+    typed,
 )
 from ekf.kernels.quaternion import down_axis, rotate_inverse_jacobian_into
 
 _DEPTH = NOM_POSITION + 2   # r_z, NED down
+_M, _F, _I = nt.float64[:, ::1], nt.float64, nt.int64
 
 
 @jit
@@ -146,6 +150,25 @@ def nu_dot_jacobian(par, nu, q, j_nu, j_q):
 
 
 @jit
+def centripetal(w0, w1, w2, r0, r1, r2):
+    """w x (w x r) as 3 floats: the centripetal acceleration of the point r of a body turning
+    at w [4.1]."""
+    c0, c1, c2 = w1 * r2 - w2 * r1, w2 * r0 - w0 * r2, w0 * r1 - w1 * r0   # w x r
+    return w1 * c2 - w2 * c1, w2 * c0 - w0 * c2, w0 * c1 - w1 * c0
+
+
+@typed(nt.void(_M, _I, _I, _F, _F, _F, _F, _F, _F, _F, _F, _F))
+def turn_rate_jacobian_into(M, row, col, v0, v1, v2, w0, w1, w2, r0, r1, r2):
+    """M[row:row+3, col:col+3] = d(w x v + w x (w x r))/dw = -S(v) + (w.r) I + w r^T - 2 r w^T:
+    how the specific force at r [4.1] moves with the rate w (v = 0: the centripetal term
+    alone). Every entry is written."""
+    wdr = w0 * r0 + w1 * r1 + w2 * r2
+    M[row, col], M[row, col + 1], M[row, col + 2] = wdr - r0 * w0, v2 + w0 * r1 - 2 * r0 * w1, -v1 + w0 * r2 - 2 * r0 * w2
+    M[row + 1, col], M[row + 1, col + 1], M[row + 1, col + 2] = -v2 + w1 * r0 - 2 * r1 * w0, wdr - r1 * w1, v0 + w1 * r2 - 2 * r1 * w2
+    M[row + 2, col], M[row + 2, col + 1], M[row + 2, col + 2] = v1 + w2 * r0 - 2 * r2 * w0, -v0 + w2 * r1 - 2 * r2 * w1, wdr - r2 * w2
+
+
+@jit
 def specific_force(g, x, nu_dot_, r0, r1, r2, f, dfx):
     """Specific force at r of the body, in {B} [4.1] (SensorModels.specific_force):
     f = (dv/dt + w x v) + dw/dt x r + w x (w x r) - g R(q)^T e_z; dfx = df/dx (3x14)."""
@@ -153,26 +176,22 @@ def specific_force(g, x, nu_dot_, r0, r1, r2, f, dfx):
     iq = NOM_QUATERNION
     qw, qx, qy, qz = x[iq], x[iq + 1], x[iq + 2], x[iq + 3]
     a0, a1, a2, b0, b1, b2 = nu_dot_[0], nu_dot_[1], nu_dot_[2], nu_dot_[3], nu_dot_[4], nu_dot_[5]
-    wr0, wr1, wr2 = w1 * r2 - w2 * r1, w2 * r0 - w0 * r2, w0 * r1 - w1 * r0   # w x r
-    f[0] = a0 + (w1 * v2 - w2 * v1) + (b1 * r2 - b2 * r1) + (w1 * wr2 - w2 * wr1) - g * 2.0 * (qx * qz - qw * qy)
-    f[1] = a1 + (w2 * v0 - w0 * v2) + (b2 * r0 - b0 * r2) + (w2 * wr0 - w0 * wr2) - g * 2.0 * (qy * qz + qw * qx)
-    f[2] = a2 + (w0 * v1 - w1 * v0) + (b0 * r1 - b1 * r0) + (w0 * wr1 - w1 * wr0) - g * (1.0 - 2.0 * (qx * qx + qy * qy))
-    # d(w x v)/dv = S(w); d(w x v)/dw = -S(v); d(w x (w x r))/dw = (w.r) I + w r^T - 2 r w^T;
-    # d(-g R^T e_z)/dq = -g dk/dq.
-    wdr = w0 * r0 + w1 * r1 + w2 * r2
+    cp0, cp1, cp2 = centripetal(w0, w1, w2, r0, r1, r2)
+    f[0] = a0 + (w1 * v2 - w2 * v1) + (b1 * r2 - b2 * r1) + cp0 - g * 2.0 * (qx * qz - qw * qy)
+    f[1] = a1 + (w2 * v0 - w0 * v2) + (b2 * r0 - b0 * r2) + cp1 - g * 2.0 * (qy * qz + qw * qx)
+    f[2] = a2 + (w0 * v1 - w1 * v0) + (b0 * r1 - b1 * r0) + cp2 - g * (1.0 - 2.0 * (qx * qx + qy * qy))
+    # d(w x v)/dv = S(w); the rate columns turn_rate_jacobian_into's; d(-g R^T e_z)/dq = -g dk/dq.
     g2, g4 = 2.0 * g, 4.0 * g
     for i in range(3):
         for j in range(VEHICLE_STATE_SIZE):
             dfx[i, j] = 0.0
     # columns: v 0-2, w 3-5, q 9-12 (NOMINAL)
     dfx[0, 1], dfx[0, 2] = -w2, w1
-    dfx[0, 3], dfx[0, 4], dfx[0, 5] = wdr - r0 * w0, v2 + w0 * r1 - 2 * r0 * w1, -v1 + w0 * r2 - 2 * r0 * w2
-    dfx[0, 9], dfx[0, 10], dfx[0, 11], dfx[0, 12] = g2 * qy, -g2 * qz, g2 * qw, -g2 * qx
     dfx[1, 0], dfx[1, 2] = w2, -w0
-    dfx[1, 3], dfx[1, 4], dfx[1, 5] = -v2 + w1 * r0 - 2 * r1 * w0, wdr - r1 * w1, v0 + w1 * r2 - 2 * r1 * w2
-    dfx[1, 9], dfx[1, 10], dfx[1, 11], dfx[1, 12] = -g2 * qx, -g2 * qw, -g2 * qz, -g2 * qy
     dfx[2, 0], dfx[2, 1] = -w1, w0
-    dfx[2, 3], dfx[2, 4], dfx[2, 5] = v1 + w2 * r0 - 2 * r2 * w0, -v0 + w2 * r1 - 2 * r2 * w1, wdr - r2 * w2
+    turn_rate_jacobian_into(dfx, 0, NOM_RATE, v0, v1, v2, w0, w1, w2, r0, r1, r2)
+    dfx[0, 9], dfx[0, 10], dfx[0, 11], dfx[0, 12] = g2 * qy, -g2 * qz, g2 * qw, -g2 * qx
+    dfx[1, 9], dfx[1, 10], dfx[1, 11], dfx[1, 12] = -g2 * qx, -g2 * qw, -g2 * qz, -g2 * qy
     dfx[2, 10], dfx[2, 11] = g4 * qx, g4 * qy
 
 

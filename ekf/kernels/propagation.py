@@ -26,6 +26,7 @@ from ekf.kernels.layout import (
     ERR_RATE,
     ERR_SIZE,
     ERR_THRUST_GAIN,
+    ERR_VELOCITY,
     NOM_ACCEL_BIAS,
     NOM_ACCEL_ERROR,
     NOM_ANGULAR_ERROR,
@@ -58,7 +59,7 @@ from ekf.kernels.layout import (
     jit,
     unpack,
 )
-from ekf.kernels.models import momentum_and_drag, coriolis_terms, nu_dot, nu_dot_jacobian
+from ekf.kernels.models import centripetal, coriolis_terms, momentum_and_drag, nu_dot, nu_dot_jacobian, turn_rate_jacobian_into
 from ekf.kernels.quaternion import rotation_matrix, skew_into, tangent_row, times_exp_normalised
 from ekf.kernels.sparse import sparse_times
 
@@ -261,7 +262,8 @@ def predict_kinematic(par, xn, P, F, A, carry, work, dt, m0, m1, m2, s0, s1, s2,
 
     and the error dynamics of the same equations, F = I + A dt (dw = -db_g in this mode):
 
-        d(dv)/dt = -S(w) dv + g S(k) dth - S(v) db_g - db_a
+        d(dv)/dt = -S(w) dv + g S(k) dth + (C(w, r_a) - S(v)) db_g - db_a,
+                   C(w, r) = d(w x (w x r))/dw = (w.r) I + w r^T - 2 r w^T
         d(dr)/dt = R dv - R S(v) dth,   d(dth)/dt = -S(w) dth - db_g
 
     ``clipped``: bit i set when gyro axis i clipped; ``accel_clipped``: an accelerometer axis did."""
@@ -272,10 +274,10 @@ def predict_kinematic(par, xn, P, F, A, carry, work, dt, m0, m1, m2, s0, s1, s2,
     ra0, ra1, ra2 = par[PAR_ACCEL_LEVER_ARM], par[PAR_ACCEL_LEVER_ARM + 1], par[PAR_ACCEL_LEVER_ARM + 2]
     # w x (w x r_a): the centripetal part of the lever-arm acceleration (dw/dt x r_a is not
     # known in this mode; its spread is in the velocity noise).
-    c0, c1, c2 = w1 * ra2 - w2 * ra1, w2 * ra0 - w0 * ra2, w0 * ra1 - w1 * ra0
-    f0 = s0 - xn[NOM_ACCEL_BIAS] - (w1 * c2 - w2 * c1)
-    f1 = s1 - xn[NOM_ACCEL_BIAS + 1] - (w2 * c0 - w0 * c2)
-    f2 = s2 - xn[NOM_ACCEL_BIAS + 2] - (w0 * c1 - w1 * c0)
+    c0, c1, c2 = centripetal(w0, w1, w2, ra0, ra1, ra2)
+    f0 = s0 - xn[NOM_ACCEL_BIAS] - c0
+    f1 = s1 - xn[NOM_ACCEL_BIAS + 1] - c1
+    f2 = s2 - xn[NOM_ACCEL_BIAS + 2] - c2
     R = rotation_matrix(xn[NOM_QUATERNION:NOM_QUATERNION + 4])
     k0, k1, k2 = R[6], R[7], R[8]          # R^T e_z: down in {B}
     v0, v1, v2 = xn[0], xn[1], xn[2]
@@ -293,7 +295,8 @@ def predict_kinematic(par, xn, P, F, A, carry, work, dt, m0, m1, m2, s0, s1, s2,
     carry[CARRY_NUDOT], carry[CARRY_NUDOT + 1], carry[CARRY_NUDOT + 2] = a0, a1, a2
     skew_into(A, 0, 0, w0, w1, w2, -1.0)
     skew_into(A, 0, 9, k0, k1, k2, g)
-    skew_into(A, 0, 13, v0, v1, v2, -1.0)
+    # w = w_m - b_g: d(dv/dt)/db_g = d(w x v + w x (w x r_a))/dw
+    turn_rate_jacobian_into(A, ERR_VELOCITY, ERR_GYRO_BIAS, v0, v1, v2, w0, w1, w2, ra0, ra1, ra2)
     position_attitude_rows(A, R, v0, v1, v2, w0, w1, w2)
     for i in range(3):
         F[ERR_ACCEL_ERROR + i, ERR_ACCEL_ERROR + i] = 1.0    # d, d_w held

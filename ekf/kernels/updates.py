@@ -70,10 +70,12 @@ from ekf.kernels.layout import (
 )
 from ekf.kernels.models import (
     accelerometer_reading,
+    centripetal,
     chain_through_model,
     depth_reading,
     inclinometer_reading,
     magnetometer_reading,
+    turn_rate_jacobian_into,
 )
 from ekf.kernels.quaternion import rotation_matrix, skew_into, tangent_row, times_exp_normalised, wrap_pi
 from ekf.kernels.sparse import mirror_upper, sparse_times
@@ -375,7 +377,8 @@ def gravity_rows(par, xn, work, s0, s1, s2):
     specific force is s = a - g k + b_a + w x (w x r_a), k = R^T e_z; with the non-gravity
     acceleration a taken as noise:
 
-        h = -g k + b_a + w x (w x r_a),   dh/dtheta = -g S(k),   dh/db_a = I
+        h = -g k + b_a + w x (w x r_a),   dh/dtheta = -g S(k),   dh/db_a = I,
+        dh/dw = (w.r_a) I + w r_a^T - 2 r_a w^T
 
     (k = k_hat + S(k_hat) dtheta for q = q_hat (x) exp(dtheta)). Its sd per axis grows with
     what says a is not zero: sigma^2 = sd0^2 + c^2 (| |s| - g |^2 + |y|^2), y = s - h the
@@ -388,13 +391,14 @@ def gravity_rows(par, xn, work, s0, s1, s2):
     k0, k1, k2 = R[6], R[7], R[8]
     w0, w1, w2 = xn[NOM_RATE], xn[NOM_RATE + 1], xn[NOM_RATE + 2]
     ra0, ra1, ra2 = par[PAR_ACCEL_LEVER_ARM], par[PAR_ACCEL_LEVER_ARM + 1], par[PAR_ACCEL_LEVER_ARM + 2]
-    c0, c1, c2 = w1 * ra2 - w2 * ra1, w2 * ra0 - w0 * ra2, w0 * ra1 - w1 * ra0
-    h0 = -g * k0 + xn[NOM_ACCEL_BIAS] + (w1 * c2 - w2 * c1)
-    h1 = -g * k1 + xn[NOM_ACCEL_BIAS + 1] + (w2 * c0 - w0 * c2)
-    h2 = -g * k2 + xn[NOM_ACCEL_BIAS + 2] + (w0 * c1 - w1 * c0)
+    c0, c1, c2 = centripetal(w0, w1, w2, ra0, ra1, ra2)
+    h0 = -g * k0 + xn[NOM_ACCEL_BIAS] + c0
+    h1 = -g * k1 + xn[NOM_ACCEL_BIAS + 1] + c1
+    h2 = -g * k2 + xn[NOM_ACCEL_BIAS + 2] + c2
     y0, y1, y2 = s0 - h0, s1 - h1, s2 - h2
     H = work[WORK_H:WORK_H + 3 * ERR_SIZE].reshape((3, ERR_SIZE))
     skew_into(H, 0, ERR_ATTITUDE, k0, k1, k2, -g)
+    turn_rate_jacobian_into(H, 0, ERR_RATE, 0.0, 0.0, 0.0, w0, w1, w2, ra0, ra1, ra2)
     for i in range(3):
         H[i, ERR_ACCEL_BIAS + i] = 1.0
     work[WORK_Y], work[WORK_Y + 1], work[WORK_Y + 2] = y0, y1, y2
