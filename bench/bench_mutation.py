@@ -92,11 +92,11 @@ GROUPS = {
         sources=("ekf/kernels/models.py", "ekf/kernels/quaternion.py", "ekf/sensors.py", "ekf/dynamics.py",
                  "ekf/quat.py"),
         tests=("tests/test_models_sensors.py", "tests/test_models_dynamics.py", "tests/test_models_quat.py",
-               "tests/test_ekf_kernels.py")),
+               "tests/test_ekf_kernels.py", "tests/test_ekf_whole_jacobians.py")),
     "kernels": Group(
         sources=("ekf/kernels/propagation.py", "ekf/kernels/updates.py", "ekf/kernels/censored_depth.py",
                  "ekf/kernels/outputs.py", "ekf/kernels/sparse.py"),
-        tests=("tests/test_ekf_kernels.py", "tests/test_ekf_kernel_rows.py",
+        tests=("tests/test_ekf_kernels.py", "tests/test_ekf_kernel_rows.py", "tests/test_ekf_whole_jacobians.py",
                "tests/test_models_sensors.py::test_gauge_posterior_is_the_censored_likelihood_times_the_prior",
                "tests/test_models_sensors.py::test_gauge_posterior_far_below_is_the_ordinary_update",
                "tests/test_models_sensors.py::test_log_ndtr_matches_scipy_into_the_far_tail", "tests/test_ekf_layout.py"),
