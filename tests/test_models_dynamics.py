@@ -86,6 +86,22 @@ def test_coriolis_and_forces_match_models_md(model):
         np.testing.assert_allclose(model.M @ model.nu_dot(nu, q, u), rhs, rtol=1e-12, atol=1e-9)
 
 
+def test_energy_changes_only_by_the_drag_power(model, cfg):
+    """Without thrust the Coriolis terms do no work and g(q) is -grad U, so along the model
+    d(T + U)/dt = -nu^T (Diag(|nu|) D nu + D_lin nu); and T of a pure surge is
+    (m + A_11) u^2 / 2."""
+    for x, _ in random_states(10, seed=5):
+        nu = x[:6]
+        xdot = model.f(x, np.zeros(5))
+        h = 1e-6
+        energy = [model.kinetic_energy((x + s * h * xdot)[:6]) + model.potential_energy(x + s * h * xdot) for s in (1, -1)]
+        power = -nu @ (np.abs(nu) * (model.D_quad @ nu) + model.D_lin * nu)
+        assert (energy[0] - energy[1]) / (2 * h) == pytest.approx(power, rel=1e-6, abs=1e-6)
+    surge = VehicleModel(cfg)
+    mass = cfg.vehicle.mass_kg + np.asarray(cfg.vehicle.added_mass)[0, 0]
+    assert surge.kinetic_energy([0.7, 0, 0, 0, 0, 0]) == pytest.approx(0.5 * mass * 0.49, rel=1e-12)
+
+
 def test_thruster_geometry_nominal(cfg):
     """Equal horizontal pair: pure surge; differential pair: pure yaw of 2 * 0.55 F."""
     vm = VehicleModel(cfg)
