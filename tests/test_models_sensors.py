@@ -13,7 +13,7 @@ from ekf.dynamics import VehicleModel
 from ekf.quat import euler_from_quat, quat_from_euler, quat_mult, quat_to_rot, rot_to_quat
 from ekf.kernels.censored_depth import gauge_posterior, log_ndtr
 from ekf.sensors import SensorModels, wrap_pi
-from ekf.state import IQ, IT, make_state, to_error_jacobians
+from ekf.state import IQ, IT, IV, IW, make_state, to_error_jacobians
 from geometry import random_geometry
 
 N_STATES = 60
@@ -144,6 +144,26 @@ def test_accelerometer_terms_at_known_motion(cfg):
     # angular acceleration 2 rad/s^2 in pitch: dw/dt x r_a = [0,2,0] x [0.2,0,-0.3] = [-0.6, 0, -0.4]
     h, _, _ = sm.accelerometer(make_state(), np.array([0, 0, 0, 0, 2.0, 0]))
     np.testing.assert_allclose(h, [-0.6, 0.0, -0.4 - G], atol=1e-12)
+
+
+def test_accelerometer_and_inclinometer_at_random_geometry(cfg):
+    """Both readings of the specific force, at a MotionPak and a TCM2 placed and mounted at
+    random (every component off zero), against docs/models.md's formulas written out:
+    f(r) = dv/dt + w x v + dw/dt x r + w x (w x r) - g R^T e_z, a_m = S_a f(r_a) + k_a T + b_a,
+    f_C = R_BC^T f(r_c), [pitch, roll] = [atan2(fx, hypot(fy, fz)), atan2(-fy, -fz)]."""
+    sm = SensorModels(rich_config(cfg, seed=12))
+    assert np.all(np.abs(sm.r_a) >= 0.05) and np.all(np.abs(sm.r_c) >= 0.05)
+
+    def f(x, nd, r):
+        v, w = x[IV], x[IW]
+        return nd[:3] + np.cross(w, v) + np.cross(nd[3:], r) + np.cross(w, np.cross(w, r)) - G * quat_to_rot(x[IQ])[2]
+
+    for x, nd, _ in random_states(10, seed=13):
+        a, _, _ = sm.accelerometer(x, nd)
+        np.testing.assert_allclose(a, sm.S_a @ f(x, nd, sm.r_a) + sm.k_a * x[IT] + sm.b_a, rtol=0, atol=1e-12)
+        fx, fy, fz = sm.R_BC.T @ f(x, nd, sm.r_c)
+        inc, _, _ = sm.tcm2_inclinometer(x, nd)
+        np.testing.assert_allclose(inc, [math.atan2(fx, math.hypot(fy, fz)), math.atan2(-fy, -fz)], rtol=0, atol=1e-12)
 
 
 def test_tcm2_euler_angles_and_declination(cfg):
