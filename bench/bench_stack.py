@@ -64,6 +64,7 @@ from gateway.contract.bus import Bus  # noqa: E402
 from gateway.contract.config import load_config  # noqa: E402
 from gateway.contract.schema import MotionPakSample, VehicleState  # noqa: E402
 from gateway.contract.service_kinds import ServiceHealth  # noqa: E402
+from gateway.services.supervisor import set_realtime  # noqa: E402
 
 TARGET_STATE_P99_MS = 2.0
 TARGET_MAVLINK_P99_MS = 15.0
@@ -188,12 +189,17 @@ def measure(tree: Path, config: str | None, args, label: str) -> dict:
            "--mavlink", f"udpout:127.0.0.1:{gcs.port}"] + (["--config", config] if config else []) + \
         (["--record", rec] if args.record else []) + [a for w in args.without for a in ("--without", w)]
     env = {**os.environ, "PYTHONPATH": str(tree)}
-    stack = subprocess.Popen(cmd, cwd=tree, env=env, stderr=subprocess.DEVNULL, process_group=0)
+    stack = subprocess.Popen(cmd, cwd=tree, env=env, stderr=subprocess.DEVNULL, process_group=0,
+                             preexec_fn=normal_scheduling)   # the stack sets its own (service.realtime_priority)
     try:
         return _measure(args, cfg, stack, zep, gcs, label)
     finally:
         stack.send_signal(signal.SIGTERM)
         stack.wait(10)
+
+
+def normal_scheduling() -> None:
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
 
 
 def connect(cfg, zep: str) -> Bus:
@@ -406,7 +412,13 @@ def main() -> None:
     ap.add_argument("--only", choices=("baseline", "new"), help="run one of the two")
     ap.add_argument("--record", action="store_true", help="with --record (MCAP) as well")
     ap.add_argument("--without", action="append", default=[], help="leave a component out (kambara run --without)")
+    ap.add_argument("--subscriber-priority", type=int, default=None,
+                    help="SCHED_FIFO of this bench's subscriber, as a controller on the vehicle would run "
+                         "(default: service.realtime_priority; 0: normal scheduling)")
     args = ap.parse_args()
+    prio = load_config().service.realtime_priority if args.subscriber_priority is None else args.subscriber_priority
+    why = set_realtime(prio)   # before any Bus opens: Zenoh's threads inherit it
+    print(f"subscriber: {'SCHED_FIFO ' + str(prio) if prio > 0 and not why else 'normal scheduling'}")
     with tempfile.TemporaryDirectory() as d:
         overlay = Path(d) / "baseline.toml"
         overlay.write_text(BASELINE_OVERLAY)

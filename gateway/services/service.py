@@ -41,7 +41,7 @@ from pathlib import Path
 
 from gateway.contract.config import finite_float
 from gateway.contract.config import ConfigError, from_dict, load_raw, _merge, _resolve, NOMINAL
-from gateway.services.supervisor import Component, Supervisor, configure_logging
+from gateway.services.supervisor import Component, Supervisor, configure_logging, set_realtime
 
 log = logging.getLogger(__name__)
 
@@ -269,11 +269,18 @@ def _run(args, cfg, tables, source, rundir: Path, stop: threading.Event) -> int:
     # tether (kambara router), a router does.
     hub_extra["access_control"] = child_extra["access_control"] = bus_authority(cfg.zenoh.prefix, comps)
     hub_ep = f"unixsock-stream/{rundir / 'hub.sock'}"
+    # The hub's Zenoh threads (started by the open, and inheriting its thread's policy) carry
+    # the state to every subscriber outside the components: SCHED_FIFO like the path. The
+    # supervisor's own thread, and so the components it starts, goes back to normal.
+    realtime = not set_realtime(cfg.service.realtime_priority) and cfg.service.realtime_priority > 0
     try:
         hub = Bus.open(cfg.zenoh, mode="router", listen=[*cfg.zenoh.listen, hub_ep], extra=hub_extra)
     except Exception as e:  # zenoh.ZError: endpoint in use, unreadable certificate ...
         log.error("cannot open the Zenoh hub on %s: %s", list(cfg.zenoh.listen), e)
         return EXIT_FAILURE
+    finally:
+        if realtime:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     log.info("gateway %s%s: Zenoh on %s (prefix %s), MAVLink to %s", cfg.vehicle.name,
              " (sim)" if args.sim else "", list(cfg.zenoh.listen), cfg.zenoh.prefix,
              list(cfg.mavlink.endpoints))

@@ -57,9 +57,11 @@ the estimator, the bridge) run under SCHED_FIFO at ``service.realtime_priority``
 other processes' time slices: bench/bench_stack.py shows the state's and the MAVLink
 messages' p99 age with and without it. Work that must keep up but is not on the path (the
 estimator's fusion worker, the simulated world standing in for hardware that does not wait
-for the computer) runs one priority below, so the path preempts it. The supervisor (and its
-hub, off the path), the recorder and the fork server run at normal scheduling. Where the priority is not allowed (no root, no RLIMIT_RTPRIO) it is
-logged once and the process runs on at normal scheduling.
+for the computer) runs one priority below, so the path preempts it. The hub's Zenoh threads,
+which carry the state to every subscriber outside the components (the tether, a controller),
+run at the path's priority too (gateway/services/service.py); the supervisor's own thread,
+the recorder and the fork server at normal scheduling. Where the priority is not allowed
+(no root, no RLIMIT_RTPRIO) it is logged once and the process runs on at normal scheduling.
 """
 from __future__ import annotations
 
