@@ -37,7 +37,8 @@ def ekf():
     return f
 
 
-def _perturbed(xn, k, h):
+def error_step(xn, k, h):
+    """xn (+) h e_k: the nominal state moved by h along error state k."""
     x = xn.copy()
     dx = np.zeros(lay.ERR_SIZE)
     dx[k] = h
@@ -49,7 +50,7 @@ def _fd_rows(hfun, xn, cols):
     """d h / d(error state) by central differences, the columns ``cols``."""
     out = {}
     for k in cols:
-        out[k] = (np.asarray(hfun(_perturbed(xn, k, H_FD))) - np.asarray(hfun(_perturbed(xn, k, -H_FD)))) / (2 * H_FD)
+        out[k] = (np.asarray(hfun(error_step(xn, k, H_FD))) - np.asarray(hfun(error_step(xn, k, -H_FD)))) / (2 * H_FD)
     return out
 
 

@@ -18,7 +18,7 @@ from ekf.kernels import propagation as prop
 from ekf.kernels import updates as upd
 from ekf.quat import quat_conj, quat_log, quat_mult
 from ekf.sensors import wrap_pi
-from test_ekf_kernel_rows import _moving_model_filter, _nu_dot_total
+from test_ekf_kernel_rows import _moving_model_filter, _nu_dot_total, error_step
 
 SEEDS = (51, 52, 53)
 H_FD = 1e-6
@@ -27,15 +27,6 @@ DT_S = 1e-3
 EW = slice(lay.ERR_RATE, lay.ERR_RATE + 3)
 EBG = slice(lay.ERR_GYRO_BIAS, lay.ERR_GYRO_BIAS + 3)
 ERR_NAMES = lay.ERROR.columns()
-
-
-def _plus(xn, k, h):
-    """xn (+) h e_k."""
-    x = xn.copy()
-    dx = np.zeros(lay.ERR_SIZE)
-    dx[k] = h
-    upd.inject(x, dx)
-    return x
 
 
 def _minus(x1, x0):
@@ -57,7 +48,7 @@ def _with_state(mem0, xn):
 
 def _fd_columns(fun, xn, h):
     """d fun / d(error state), every column, by central differences; fun returns a vector."""
-    return np.stack([(fun(_plus(xn, k, h)) - fun(_plus(xn, k, -h))) / (2 * h) for k in range(lay.ERR_SIZE)], axis=1)
+    return np.stack([(fun(error_step(xn, k, h)) - fun(error_step(xn, k, -h))) / (2 * h) for k in range(lay.ERR_SIZE)], axis=1)
 
 
 def _assert_close(J, J_fd, atol, what, rows=None):
