@@ -29,6 +29,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from ekf.estimator import Estimator  # noqa: E402
 from ekf.filter import NBA, NBG, NBM, ND, NDW, NSI, NTG, NTZ, NZ0  # noqa: E402
+from ekf.kernels.layout import NOM_SURGE_INERTIA  # noqa: E402
+from ekf.kernels.models import surge_inertia_column  # noqa: E402
 from ekf.kernels.layout import (ROW_EULER, ROW_POSITION, ROW_SD_EULER, ROW_SD_POSITION,  # noqa: E402
                                 ROW_SD_VELOCITY, ROW_VELOCITY, row_in_degrees)
 from ekf.quat import euler_from_quat, quat_exp, quat_mult  # noqa: E402
@@ -273,8 +275,6 @@ class TextbookEKF:
 
     def nu_dot(self, x, q, force):
         """The filter's dnu/dt: the model with the thrust gains and the surge inertia, plus d and d_w."""
-        from ekf.kernels.layout import NOM_SURGE_INERTIA
-        from ekf.kernels.models import surge_inertia_column
         nd = self.f.model.nu_dot(x[0:6], q, force * (1.0 + x[NTG]))
         c = np.empty(6)
         surge_inertia_column(self.f.par, x[0:6], nd[0], c)

@@ -187,15 +187,15 @@ def surge_inertia_column(par, nu, surge_accel, c):
 
 
 @jit
-def add_surge_inertia_jacobian(par, ku, surge_row, rows):
+def add_surge_inertia_jacobian(par, ku, rows):
     """``rows`` (6 x n: d nu_dot / d y at the nominal inertia, for n quantities y) <- those of
-    nu_dot + k_u c: k_u dc/dy = -k_u M_11 M^-1 e_1 d u_dot/dy (``surge_row``: d u_dot/dy, a
-    copy of row 0 taken before). The u s part of c depends on nu alone:
+    nu_dot + k_u c: k_u dc/dy = -k_u M_11 M^-1 e_1 d u_dot/dy, d u_dot/dy being row 0 (updated
+    last, so the others read it unchanged). The u s part of c depends on nu alone:
     surge_inertia_nu_jacobian adds it."""
-    for r in range(6):
+    for r in range(5, -1, -1):
         f = ku * par[PAR_MASS] * par[PAR_MASS_INV + 6 * r]
         for j in range(rows.shape[1]):
-            rows[r, j] -= f * surge_row[j]
+            rows[r, j] -= f * rows[0, j]
 
 
 @jit

@@ -96,8 +96,8 @@ def relinearise(par, xn, A, carry):
     q = xn[NOM_QUATERNION:NOM_QUATERNION + 4]
     nu_dot_jacobian(par, xn[0:6], q, j_nu, j_q)
     ku = xn[NOM_SURGE_INERTIA]          # at the estimated surge inertia (predict_model)
-    add_surge_inertia_jacobian(par, ku, j_nu[0].copy(), j_nu)
-    add_surge_inertia_jacobian(par, ku, j_q[0].copy(), j_q)
+    add_surge_inertia_jacobian(par, ku, j_nu)
+    add_surge_inertia_jacobian(par, ku, j_q)
     surge_inertia_nu_jacobian(par, xn[0:6], ku, j_nu)
     for i in range(6):
         for j in range(6):
@@ -232,8 +232,7 @@ def predict_model(par, xn, P, F, A, carry, work, dt, f0, f1, f2, f3, f4):
     surge_inertia_column(par, xn[0:6], nd[0], c_ku)
     for r in range(6):
         nd[r] += ku * c_ku[r]
-    tg_t = tg.T
-    add_surge_inertia_jacobian(par, ku, tg[:, 0].copy(), tg_t)
+    add_surge_inertia_jacobian(par, ku, tg.T)
     if carry[CARRY_JAC_AGE] >= par[PAR_JACOBIAN_EVERY]:
         relinearise(par, xn, A, carry)
     carry[CARRY_JAC_AGE] += 1.0
