@@ -5,6 +5,11 @@ encoding declared on every sample (packed for the high-rate kinds, JSON for the 
 Sessions default to peer mode with explicit endpoints and multicast scouting off; Zenoh
 timestamping is on so that every sample also carries the bus's own HLC time next to the
 sensor time in the payload.
+
+Subscriber callbacks run on the Zenoh thread that received the sample (``indirect=False``),
+not handed to a Python thread of their own per subscriber: one wake-up a sample fewer, its
+CPU and its latency (bench/bench_stack.py). A callback must therefore be short and never
+wait on another sample: the services' callbacks check, decode and queue.
 """
 from __future__ import annotations
 
@@ -92,7 +97,7 @@ class Bus:
                 return
             callback(msg)
 
-        sub = self.session.declare_subscriber(key, handler)
+        sub = self.session.declare_subscriber(key, direct(handler))
         self._subscribers.append(sub)
         return sub
 
@@ -111,7 +116,7 @@ class Bus:
                     msg = None
             callback(str(sample.key_expr), msg, sample)
 
-        sub = self.session.declare_subscriber(f"{self.prefix}/{key_expr}", handler)
+        sub = self.session.declare_subscriber(f"{self.prefix}/{key_expr}", direct(handler))
         self._subscribers.append(sub)
         return sub
 
@@ -134,6 +139,11 @@ class Bus:
         self._publishers.clear()
         if self._owns:
             self.session.close()
+
+
+def direct(callback: Callable[[zenoh.Sample], None]) -> zenoh.handlers.Callback:
+    """``callback`` run on the receiving Zenoh thread (see the module's docstring)."""
+    return zenoh.handlers.Callback(callback, indirect=False)
 
 
 def by_any_encoding() -> dict[str, type[Message]]:
