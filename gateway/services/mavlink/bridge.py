@@ -1,9 +1,13 @@
 """The bridge loop: Zenoh in, MAVLink 2 out to every configured endpoint, requests answered.
 
-One thread owns all MAVLink I/O. Zenoh callbacks (their own threads) only queue the decoded
-message with its receipt time and wake the loop through a pipe; the loop then updates the
-World and sends every state-driven message that is due, so a state goes out within one pass
-of the loop (bench/bench_mavlink.py measures it). The loop also waits on every link's
+One thread owns all MAVLink I/O. Zenoh callbacks (Zenoh's threads) only queue the decoded
+message with its receipt time, and wake the loop through a pipe when the message drives one
+that is due (a state while ATTITUDE or ODOMETRY is due, a MotionPak sample while SCALED_IMU
+is); the loop then updates the World and sends every message that is due, so a state goes
+out within one pass of the loop (bench/bench_mavlink.py measures it). The rest (a state
+between two ATTITUDEs at 10 Hz, the samples between two SCALED_IMUs, health reports) waits
+in the queue for the loop's next pass, at most MAX_WAIT_S later: at the nominal rates most
+inputs then cost no wake-up of the loop, nor its pass. The loop also waits on every link's
 sockets, answers requests (commands.Protocol), sends the timer-driven messages, tracks ground
 stations by their heartbeats (``<prefix>/mavlink/links``), turns World events into STATUSTEXT
 and publishes its own health on ``health/mavlink`` once a second.
@@ -13,6 +17,7 @@ and publishes its own health on ``health/mavlink`` once a second.
 from __future__ import annotations
 
 import logging
+import math
 import os
 import select
 import struct
@@ -46,6 +51,9 @@ HEALTH_PERIOD_S = 1.0         # health/mavlink, like every driver's DriverHealth
 CHECK_PERIOD_S = 0.1          # World silence checks (sensor lost), well below sensor_lost_s
 MAX_WAIT_S = 0.05             # longest select() wait: link upkeep and stop checks
 INBOX_MAX = 10_000            # Zenoh messages queued for the loop (about 30 s of every input)
+# The inputs that drive messages (telemetry.SPECS's triggers), by kind.
+TRIGGERS = {VehicleState: "state", MotionPakSample: "motionpak", DepthSample: "depth"}
+TRIGGER_NAMES = tuple(TRIGGERS.values())
 
 
 class Tlog:
@@ -114,6 +122,9 @@ class Bridge:
         self.gcs: dict[tuple[int, str, int, int], float] = {}   # (link, peer, sys, comp) -> last heartbeat
         self.counts: Counter[str] = Counter()
         self.inbox: deque = deque()
+        # trigger -> the earliest time a message it drives is due (the loop's view after its
+        # last pass): an input before then is queued without waking the loop.
+        self._wake_at: dict[str, float] = {}
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_r, False)
         os.set_blocking(self._wake_w, False)
@@ -151,15 +162,16 @@ class Bridge:
         return self
 
     def _subscribe(self) -> None:
-        def queue(msg) -> None:
-            if len(self.inbox) >= INBOX_MAX:   # the loop is stalled: drop, count, keep memory flat
-                self.counts["inbox_dropped"] += 1
-                return
-            self.inbox.append((self.clock(), msg))
-            try:
-                os.write(self._wake_w, b"x")
-            except (BlockingIOError, OSError):
-                pass  # the loop is already awake (pipe full) or closing
+        def queuer(trigger: str | None):
+            def queue(msg) -> None:
+                if len(self.inbox) >= INBOX_MAX:   # the loop is stalled: drop, count, keep memory flat
+                    self.counts["inbox_dropped"] += 1
+                    return
+                rx = self.clock()
+                self.inbox.append((rx, msg))
+                if trigger is not None and rx >= self._wake_at.get(trigger, -math.inf):
+                    self._wake()
+            return queue
 
         def bad(key: str, e: Exception) -> None:
             self.counts["zenoh_undecodable"] += 1
@@ -168,7 +180,13 @@ class Bridge:
 
         for kind in (VehicleState, EstimatorHealth, DriverHealth, MotionPakSample, DepthSample,
                      Tcm2Sample, ThrustSample, *EXTRA_KINDS):
-            self._subs.append(self.bus.subscribe(kind, queue, on_error=bad))
+            self._subs.append(self.bus.subscribe(kind, queuer(TRIGGERS.get(kind)), on_error=bad))
+
+    def _wake(self) -> None:
+        try:
+            os.write(self._wake_w, b"x")
+        except (BlockingIOError, OSError):
+            pass  # the loop is already awake (pipe full) or closing
 
     def close(self) -> None:
         for sub in self._subs:
@@ -263,6 +281,7 @@ class Bridge:
         self._drain_inbox()
         now = self.clock()
         self._timers(now)
+        self._wake_at = {t: self.sched.next_deadline(t) for t in TRIGGER_NAMES}
         for link in self.links:
             try:
                 link.maintain(now)
@@ -345,7 +364,7 @@ class Bridge:
         w = self.world
         if isinstance(msg, VehicleState):
             w.on_state(msg, rx)
-            triggers.add("state")
+            self._drives(VehicleState, rx, triggers)
         elif isinstance(msg, EstimatorHealth):
             w.on_estimator(msg, rx)
         elif isinstance(msg, DriverHealth):
@@ -357,10 +376,14 @@ class Bridge:
             w.events.append((max(0, min(7, int(msg.severity))), msg.text))
         else:
             w.on_sample(msg, rx)
-            if isinstance(msg, MotionPakSample):
-                triggers.add("motionpak")
-            elif isinstance(msg, DepthSample):
-                triggers.add("depth")
+            self._drives(type(msg), rx, triggers)
+
+    def _drives(self, kind: type, rx: float, triggers: set[str]) -> None:
+        """An input drives the messages of its trigger when it came while one was due: one
+        that came before (queued without a wake-up) is not sent late by the next pass."""
+        trigger = TRIGGERS.get(kind)
+        if trigger is not None and rx >= self._wake_at.get(trigger, -math.inf):
+            triggers.add(trigger)
 
     def _send_due(self, trigger: str, now: float) -> None:
         for msgid in self.sched.messages(trigger):
