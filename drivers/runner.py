@@ -29,6 +29,7 @@ import sys
 import termios
 import threading
 import time
+from collections import deque
 
 import can
 import serial
@@ -45,6 +46,9 @@ _POLL_S = 0.02          # how long a CAN read waits before the loop looks at tim
 # a longer wait only spares the idle wake-ups; the reply and silence checks work in seconds.
 _SERIAL_POLL_S = 0.1
 _MAX_LINE = 256         # a TCM2 line longer than this has lost its LF
+# Bytes before a word's expected end at which the reader reads each byte again: consecutive
+# words differ by a digit or a sign here and there, rarely by more.
+_WORD_END_MARGIN = 8
 # What a port that went away raises: pyserial's own errors and OSError, but tcflush
 # (reset_input_buffer, at every start-up) raises a bare termios.error, not an OSError.
 _PORT_ERRORS = (serial.SerialException, OSError, termios.error)
@@ -156,24 +160,43 @@ def _shutdown(can_bus) -> None:
 # ============================================================================ TCM2
 
 class _LineReader:
-    """Bytes from the port -> (end-of-line time, text) per LF-terminated line."""
+    """Bytes from the port -> (end-of-line time, text) per LF-terminated line.
 
-    def __init__(self, ser: serial.Serial, c: Counters):
+    A word's bytes come one at a time at the baud rate (about a millisecond apart at 9600),
+    and a read returns at the first: reading each as it comes would wake the driver some 50
+    times a word. Once a word has begun, the reader instead sleeps through the part of it
+    that is sure to come yet (the shortest of the last words' lengths, less
+    _WORD_END_MARGIN bytes), then reads byte by byte again, so the LF is still stamped when
+    it arrives. A word that much shorter than the last ones ends within the sleep; its LF is
+    then stamped at the read after it (counted as ``late_stamps``)."""
+
+    def __init__(self, ser: serial.Serial, c: Counters, byte_s: float = 0.0):
         self.ser, self.c = ser, c
+        self.byte_s = byte_s
         self.buf = bytearray()
         self.fresh = True   # the next line may be the tail of a word already in flight
         self.dropping = False  # an overlong line was cut: its rest, up to the LF, is dropped too
+        self.word_lens: deque[int] = deque(maxlen=4)   # the last words' lengths, CR LF included
+        self.quiet_until = 0.0   # time.time() until which the word in flight needs no read
+        self.reads = 0
 
     def restart(self) -> None:
         self.buf.clear()
         self.fresh = True
         self.dropping = False
+        self.quiet_until = 0.0
 
     def poll(self) -> list[tuple[float, str]]:
+        slept = self.quiet_until - time.time()
+        if slept > 0:
+            time.sleep(slept)
         data = self.ser.read(max(1, self.ser.in_waiting))  # blocks up to the port timeout
         t = time.time()
+        self.reads += 1
         if not data:
+            self.quiet_until = 0.0
             return []
+        lf_in_sleep = slept > 0 and b"\n" in data
         self.buf += data
         out = []
         while True:
@@ -192,10 +215,19 @@ class _LineReader:
                     self.c.inc("leading_fragments")
                     continue
             out.append((t, line.decode("latin-1")))
+            if line.startswith(b"$"):
+                self.word_lens.append(i + 1)
+                if lf_in_sleep:
+                    self.c.inc("late_stamps")
         if len(self.buf) > _MAX_LINE:
             self.c.reject("overlong_line", f"{len(self.buf)} bytes without LF")
             self.buf.clear()
             self.dropping = True
+        self.quiet_until = 0.0
+        if self.byte_s > 0 and self.word_lens and self.buf[:1] == b"$" and not self.dropping:
+            still = min(self.word_lens) - len(self.buf) - _WORD_END_MARGIN
+            if still > 0:
+                self.quiet_until = t + still * self.byte_s
         return out
 
 
@@ -206,7 +238,7 @@ class _Tcm2Link:
         self.ser, self.parser, self.c, self.st = ser, parser, parser.counters, st
         self.silence_s = cfg.sensors.tcm2.restart_silence_s
         self.commands = icd.tcm2_startup_commands(cfg.sensors.tcm2.rate_hz)
-        self.reader = _LineReader(ser, self.c)
+        self.reader = _LineReader(ser, self.c, byte_s=10.0 / cfg.sensors.tcm2.baudrate)   # 8N1: 10 bits
         self.cmd_i = None           # index of the command awaiting its reply; None when not starting
         self.sent_t = 0.0
         self.retry_at = 0.0         # after a failed attempt, the next one

@@ -151,6 +151,56 @@ def test_overlong_line_is_one_reject(cfg):
     assert dict(c.rejects) == {"overlong_line": 1}
 
 
+def test_line_reader_sleeps_through_a_word_and_stamps_its_lf(cfg):
+    """Over a pty, a byte at a time at 9600 baud: the reader reads a few times a word, not at
+    every byte, and still stamps each LF within a couple of milliseconds of its writing; a word
+    much shorter than the ones before it is counted as a late stamp."""
+    import os
+    import pty
+    import threading
+    import time
+
+    import serial
+
+    from drivers.base import Counters
+    from drivers.runner import _LineReader
+    byte_s = 10.0 / 9600
+    words = [icd.tcm2_format_word({"C": 100.0 + k, "P": 1.5, "R": -2.5, "X": 20.25, "Y": -3.5, "Z": 40.75})
+             for k in range(12)] + ["$C1.0*00"]
+    master, slave = pty.openpty()
+    ser = serial.Serial(os.ttyname(slave), 9600, timeout=0.1)
+    written = []
+
+    def write():
+        t = time.time() + 0.05
+        for w in words:
+            for b in (w + "\r\n").encode():
+                t += byte_s
+                time.sleep(max(0.0, t - time.time()))
+                os.write(master, bytes([b]))
+            written.append(time.time())
+            t += 0.05
+    c = Counters("tcm2-test")
+    r = _LineReader(ser, c, byte_s=byte_s)
+    r.fresh = False
+    writer = threading.Thread(target=write, daemon=True)
+    writer.start()
+    got, deadline = [], time.time() + 5.0
+    while len(got) < len(words) and time.time() < deadline:
+        got += r.poll()
+    writer.join()
+    ser.close()
+    os.close(master)
+    os.close(slave)
+    assert [text for _t, text in got] == words
+    lag_ms = 1e3 * (np.array([t for t, _ in got[:-1]]) - np.array(written[:-1]))
+    assert np.median(lag_ms) < 2.0 and lag_ms.min() > -0.5, lag_ms
+    assert r.reads < len(words) * len(words[0]) / 3, r.reads   # a read a byte: more than len(words[0])
+    # the short word; a writer thread that falls behind on a loaded machine and catches up
+    # sends a word faster than the baud rate, which can cost another
+    assert 1 <= c.counts["late_stamps"] <= 3
+
+
 def test_emulator_distortion_alarm_off_clears_only_e001(cfg):
     """ed=d: the module leaves the distortion bit out of E; other error bits stay."""
     from tools.emulators.tcm2_device import Tcm2Device
