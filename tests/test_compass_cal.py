@@ -146,7 +146,7 @@ def test_the_live_estimator_keeps_what_it_learned_and_the_next_start_applies_it(
             svc.handle(s)
     finally:
         logging.disable(logging.NOTSET)
-    assert svc.errors == 0 and svc.published > 5000
+    assert svc.errors == 0 and svc.est.counts.conversions > 5000
     with caplog.at_level(logging.INFO):
         svc.keep_compass()
     assert "compass calibration kept in" in caplog.text

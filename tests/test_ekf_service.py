@@ -100,3 +100,37 @@ def test_service_publishes_state_and_health(cfg, zenoh_pair, monkeypatch):
     assert set(h.sensors_ok) >= {"imu", "depth", "tcm2"}
     # test ratios of the updates the compiled loop runs (ekf/conversion.py L_*) and Python's
     assert {"imu", "depth", "magnetometer"} <= set(h.test_ratios) and 0 < h.test_ratios["imu"] < 1
+
+
+def test_fused_state_is_put_only_while_someone_reads_it(cfg, zenoh_pair):
+    """With the output predictor, <prefix>/state/delayed (the fused state) is built and put only
+    while a subscriber matches it; without the predictor the fused state is <prefix>/state and
+    goes out at every conversion, read or not."""
+    import dataclasses
+    from gateway.contract.schema import DelayedVehicleState
+    svc_bus, reader, _ = zenoh_pair
+    samples = _samples(cfg, 6.0)
+    half = len(samples) // 2
+    svc = estimator_service.EstimatorService(cfg, svc_bus)
+    for s in samples[:half]:
+        svc.handle(s)        # the fusion only: no output predictor step, no state of its own
+    first = svc.est.counts.conversions
+    assert first > 250 and svc.published == 0 and svc.errors == 0
+    got = []
+    reader.subscribe(DelayedVehicleState, got.append)
+    deadline = time.monotonic() + 5.0
+    while not svc_bus.subscribed(DelayedVehicleState) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    for s in samples[half:]:
+        svc.handle(s)
+    second = svc.est.counts.conversions - first
+    deadline = time.monotonic() + 5.0
+    while len(got) < svc.published and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert second > 250 and svc.published >= second - 2 and len(got) == svc.published
+    assert got[-1].t_s == svc.est.vehicle_state().t_s
+    plain = cfg.replace(estimator=dataclasses.replace(cfg.estimator, output_predictor=False))
+    svc = estimator_service.EstimatorService(plain, svc_bus)
+    for s in samples[:half]:
+        svc.handle(s)
+    assert svc.published >= svc.est.counts.conversions - 2 > 250

@@ -67,15 +67,23 @@ class Bus:
 
     def publish(self, msg: Message, **names: str) -> None:
         key = self.key(type(msg), **names)
+        self._publisher(key, type(msg)).put(msg.to_wire())
+        if key in self._counted:
+            self._count()
+
+    def subscribed(self, kind: type[Message], **names: str) -> bool:
+        """Whether a subscriber anywhere (this session or the network) matches ``kind``'s key
+        now: a message nobody reads need not be built."""
+        return self._publisher(self.key(kind, **names), kind).matching_status.matching
+
+    def _publisher(self, key: str, kind: type[Message]) -> zenoh.Publisher:
         pub = self._publishers.get(key)
         if pub is None:
             with self._lock:
                 pub = self._publishers.get(key) or self.session.declare_publisher(
-                    key, encoding=zenoh.Encoding(type(msg).wire_encoding()))
+                    key, encoding=zenoh.Encoding(kind.wire_encoding()))
                 self._publishers[key] = pub
-        pub.put(msg.to_wire())
-        if key in self._counted:
-            self._count()
+        return pub
 
     def count_puts(self, keys: Iterable[str], count: Callable[[], None]) -> None:
         """Call ``count()`` after each put on one of ``keys`` (under the prefix): the

@@ -11,8 +11,9 @@ runs), and publishes
   conversion's time ``t_s`` by the output predictor (ekf/output_predictor.py; the whole
   state, Euler angles, the fused state's standard deviations and biases, mode);
 - ``<prefix>/state/delayed`` — :class:`gateway.contract.schema.DelayedVehicleState`, the fused state
-  itself after every fused conversion, ``estimator.reorder_window_s`` later (with
-  ``estimator.output_predictor = false`` this is what ``<prefix>/state`` carries instead);
+  itself after every fused conversion, ``estimator.reorder_window_s`` later, while anyone
+  subscribes to it (with ``estimator.output_predictor = false`` this is what
+  ``<prefix>/state`` carries instead, always);
 - ``<prefix>/estimator/health`` — :class:`gateway.contract.schema.EstimatorHealth` at 1 Hz (wall
   clock): innovation test ratios per sensor (1 = at the gate), fused and gated counts,
   late drops, resets with the last reason, per-sensor freshness, mode.
@@ -21,7 +22,8 @@ It also subscribes to ``<prefix>/params`` (ParamChange, from the MAVLink bridge)
 each change live with ``Estimator.retune`` (state and covariance kept).
 
 Zenoh callbacks check and enqueue; one worker (this function's thread) runs the filter,
-so samples are never processed concurrently and a slow step cannot block Zenoh. A sample that
+so samples are never processed concurrently and a slow step cannot block Zenoh. The worker
+takes the queue every ``FUSION_PERIOD_S`` (20 ms) rather than waking for each sample. A sample that
 makes the estimator raise is counted and logged (rate-limited), never fatal. The output
 predictor steps in the callback of each MotionPak sample (under a lock it shares with the
 worker's fused states): the current state does not wait behind a TCM2 update, a health report
@@ -69,6 +71,9 @@ from gateway.services.validation import Limits, Rejections, implausible, stale_o
 log = logging.getLogger(__name__)
 INPUTS = (MotionPakSample, DepthSample, Tcm2Sample, ThrustSample)
 HEALTH_PERIOD_S = 1.0
+# The fusion worker takes its queue this often, not at every sample: the fused state is the
+# reorder window's (0.1 s) behind anyway, and one wake-up fuses two or three conversions.
+FUSION_PERIOD_S = 0.02
 QUARANTINE_ORDER = (ThrustSample, DepthSample, Tcm2Sample)
 MAVLINK_KEYS = frozenset((d.name, d.key) for d in DEFS if not d.readonly)
 
@@ -282,7 +287,17 @@ class EstimatorService:
                 else:   # the filter was reset, and the output with it: tell the state's readers
                     self.predicted.predictor.reset()
                     self._publish(VehicleState(**vars(msg)))
+            if not self._read(DelayedVehicleState):   # nobody reads the fused state: not put
+                return
         self._publish(msg)
+
+    def _read(self, kind) -> bool:
+        """Whether anyone subscribes to ``kind`` (a bus that cannot tell: yes)."""
+        subscribed = getattr(self.bus, "subscribed", None)
+        try:
+            return subscribed is None or subscribed(kind)
+        except Exception:  # a bus hiccup: publish, as without the check
+            return True
 
     def _predict(self, sample: MotionPakSample) -> None:
         """The output predictor at a new conversion: its state published at once."""
@@ -373,15 +388,14 @@ def run(cfg: Config, bus, stop: threading.Event, checkpoint: str = "") -> None:
         log.debug("no liveliness token: %s", e)
     svc.subscribe()
     next_health = time.monotonic() + HEALTH_PERIOD_S
-    get = svc.inbox.get
+    get = svc.inbox.get_nowait
     try:
-        while not stop.is_set():
-            timeout = max(0.0, min(0.1, next_health - time.monotonic()))
-            try:
-                svc.handle(get(timeout=timeout))
-                # drain what is queued (bounded) before looking at the clock again
+        stopping = False
+        while not stopping:
+            stopping = stop.wait(FUSION_PERIOD_S)   # and then what came before the stop
+            try:   # what is queued (bounded) before looking at the clock again
                 for _ in range(1000):
-                    svc.handle(svc.inbox.get_nowait())
+                    svc.handle(get())
             except queue.Empty:
                 pass
             if time.monotonic() >= next_health:
