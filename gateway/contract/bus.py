@@ -54,6 +54,8 @@ class Bus:
         self._owns = owns_session
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._subscribers: list[zenoh.Subscriber] = []
+        self._matching: dict[str, list[bool]] = {}   # key -> [whether a subscriber matches it]
+        self._listeners: list = []
         self._lock = threading.Lock()
         self._counted: frozenset[str] = frozenset()   # keys whose puts call self._count
         self._count: Callable[[], None] | None = None
@@ -73,8 +75,19 @@ class Bus:
 
     def subscribed(self, kind: type[Message], **names: str) -> bool:
         """Whether a subscriber anywhere (this session or the network) matches ``kind``'s key
-        now: a message nobody reads need not be built."""
-        return self._publisher(self.key(kind, **names), kind).matching_status.matching
+        now: a message nobody reads need not be built. Kept by a matching listener (asking
+        Zenoh at every message contends with its receiving threads)."""
+        key = self.key(kind, **names)
+        flag = self._matching.get(key)
+        if flag is None:
+            pub = self._publisher(key, kind)
+            flag = self._matching[key] = [True]
+
+            def changed(status) -> None:
+                flag[0] = status.matching
+            self._listeners.append(pub.declare_matching_listener(direct(changed)))
+            flag[0] = pub.matching_status.matching   # after the listener's start: no change missed
+        return flag[0]
 
     def _publisher(self, key: str, kind: type[Message]) -> zenoh.Publisher:
         pub = self._publishers.get(key)
@@ -139,6 +152,12 @@ class Bus:
             except Exception:  # already gone with the session
                 pass
         self._subscribers.clear()
+        for listener in self._listeners:
+            try:
+                listener.undeclare()
+            except Exception:
+                pass
+        self._listeners.clear()
         for pub in self._publishers.values():
             try:
                 pub.undeclare()
@@ -149,7 +168,7 @@ class Bus:
             self.session.close()
 
 
-def direct(callback: Callable[[zenoh.Sample], None]) -> zenoh.handlers.Callback:
+def direct(callback: Callable) -> zenoh.handlers.Callback:
     """``callback`` run on the receiving Zenoh thread (see the module's docstring)."""
     return zenoh.handlers.Callback(callback, indirect=False)
 
