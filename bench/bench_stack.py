@@ -4,7 +4,7 @@ invocation: the baseline (today's design) and this tree. Per component and in to
 share them, so the sum is what the stack takes); the age of the state on Zenoh and of the
 MAVLink ATTITUDE and ODOMETRY at 50, 25 and 10 Hz requested.
 
-    .venv/bin/python bench/bench_stack.py [--seconds 90] [--baseline-tree DIR] [--record]
+    .venv/bin/python bench/bench_stack.py [--seconds 90] [--baseline-tree DIR] [--record] [--hops]
 
 Baseline: by default this tree with ``estimator.output_predictor = false`` (the fused state
 on the reorder window's horizon as ``<prefix>/state``), ``service.fork_server = false``
@@ -30,7 +30,11 @@ for with MAV_CMD_SET_MESSAGE_INTERVAL, as a ground station does.
 
 Hops. Zenoh stamps each sample with its publisher's clock at the put (HLC, this machine's wall
 clock), so the age splits into: CAN frame -> MotionPakSample put (the CAN driver), -> state put
-(the hub's hop and the estimator), -> arrival (the hub's hop and the receiving process).
+(the hop and the estimator), -> arrival (the hub's hop and the receiving process). The first
+needs this bench to subscribe to the MotionPak samples as well (``--hops``): 100 more samples a
+second routed through the hub to the tether and a third destination of the CAN driver's puts,
+some 2-3 % of a core that is the measurement's, not the stack's, so it is off by default (the
+state put's stamp is there either way).
 
 Memory over the run: the summed RSS and PSS at the end of each minute; growth from the second
 minute to the last (``--only new --seconds 3600`` is the one-hour soak's figure, without
@@ -259,7 +263,8 @@ def _measure(args, cfg, stack, zep, gcs: Gcs, label: str) -> dict:
             put_sample.append(put_s(sample) - (m.t_s + lag))
 
     bus.subscribe_any(VehicleState.KEY, on_state)
-    bus.subscribe_any(MotionPakSample.KEY, on_sample)
+    if args.hops:
+        bus.subscribe_any(MotionPakSample.KEY, on_sample)
     up_s = wait_running(health, 5 - len(args.without), label)
     time.sleep(5.0)   # imports done, filters converged
     pids = {name: c["pid"] for name, c in health[-1].components.items()}
@@ -390,8 +395,9 @@ def report(results: dict[str, dict]) -> None:
             line += f"   {labels[-1]} p99 vs {target:g} ms: {pct(a, 99) / target:.2f}"
         print(line)
 
-    row("CAN frame -> MotionPakSample put", lambda r: r.get("sample_put_ms", []))
-    row("CAN frame -> MotionPakSample", lambda r: r["sample_ms"])
+    if any(len(r["sample_ms"]) for r in results.values()):
+        row("CAN frame -> MotionPakSample put", lambda r: r.get("sample_put_ms", []))
+        row("CAN frame -> MotionPakSample", lambda r: r["sample_ms"])
     row("CAN frame -> state put", lambda r: r.get("state_put_ms", []))
     row("CAN frame -> state on Zenoh", lambda r: r["state_ms"], TARGET_STATE_P99_MS)
     for hz in RATES_HZ:
@@ -412,6 +418,8 @@ def main() -> None:
     ap.add_argument("--only", choices=("baseline", "new"), help="run one of the two")
     ap.add_argument("--record", action="store_true", help="with --record (MCAP) as well")
     ap.add_argument("--without", action="append", default=[], help="leave a component out (kambara run --without)")
+    ap.add_argument("--hops", action="store_true", help="also subscribe to the MotionPak samples: the CAN "
+                                                        "driver's hop (costs the stack the route to this bench)")
     ap.add_argument("--subscriber-priority", type=int, default=None,
                     help="SCHED_FIFO of this bench's subscriber, as a controller on the vehicle would run "
                          "(default: service.realtime_priority; 0: normal scheduling)")
