@@ -13,6 +13,7 @@ wait on another sample: the services' callbacks check, decode and queue.
 """
 from __future__ import annotations
 
+import ctypes
 import json
 import logging
 import threading
@@ -170,7 +171,24 @@ class Bus:
 
 def direct(callback: Callable) -> zenoh.handlers.Callback:
     """``callback`` run on the receiving Zenoh thread (see the module's docstring)."""
-    return zenoh.handlers.Callback(callback, indirect=False)
+    def on_zenoh_thread(arg) -> None:
+        if not getattr(_thread, "kept", False):
+            _keep_thread_state()
+        callback(arg)
+    return zenoh.handlers.Callback(on_zenoh_thread, indirect=False)
+
+
+_thread = threading.local()
+
+
+def _keep_thread_state() -> None:
+    """Keep this (Zenoh's) thread's Python thread state between callbacks. The binding takes
+    the GIL for each callback with PyGILState_Ensure and gives it back with PyGILState_Release,
+    which on a thread Python did not start deletes the thread state when its count returns to
+    zero: every sample built and tore down one, a third of a callback's cost. One Ensure that
+    is never released keeps the count above zero; later callbacks only take the GIL."""
+    ctypes.pythonapi.PyGILState_Ensure()
+    _thread.kept = True
 
 
 def by_any_encoding() -> dict[str, type[Message]]:
