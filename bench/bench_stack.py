@@ -34,7 +34,10 @@ clock), so the age splits into: CAN frame -> MotionPakSample put (the CAN driver
 
 Memory over the run: the summed RSS and PSS at the end of each minute; growth from the second
 minute to the last (``--only new --seconds 3600`` is the one-hour soak's figure, without
-bench_soak's fault injector).
+bench_soak's fault injector). Queues: the largest depth each one reports in its health
+(EstimatorHealth.queue_depth: the estimator's inbox and reorder buffer; DriverHealth.extra
+"*_depth": the MAVLink bridge's inbox, the recorder's queue) per minute, first minute beside
+the last.
 
 Targets: state on Zenoh p99 <= 2 ms; ATTITUDE and ODOMETRY p99 <=
 15 ms at any rate up to 50 Hz; the stack <= 10 % of one core and <= 250 MB.
@@ -62,7 +65,7 @@ sys.path.insert(0, str(REPO))
 
 from gateway.contract.bus import Bus  # noqa: E402
 from gateway.contract.config import load_config  # noqa: E402
-from gateway.contract.schema import MotionPakSample, VehicleState  # noqa: E402
+from gateway.contract.schema import DriverHealth, EstimatorHealth, MotionPakSample, VehicleState  # noqa: E402
 from gateway.contract.service_kinds import ServiceHealth  # noqa: E402
 from gateway.services.supervisor import set_realtime  # noqa: E402
 
@@ -228,6 +231,17 @@ def _measure(args, cfg, stack, zep, gcs: Gcs, label: str) -> dict:
     bus = connect(cfg, zep)
     health: list[ServiceHealth] = []
     bus.subscribe(ServiceHealth, health.append)
+    queues: dict[int, dict[str, int]] = {}   # minute -> queue -> the largest depth reported in it
+
+    def on_queues(depths: dict[str, int]) -> None:
+        if measuring.is_set():
+            m = queues.setdefault(int((time.monotonic() - w0) // 60), {})
+            for q, n in depths.items():
+                m[q] = max(m.get(q, 0), int(n))
+
+    bus.subscribe(EstimatorHealth, lambda h: on_queues({f"estimator {k}": v for k, v in h.queue_depth.items()}))
+    bus.subscribe(DriverHealth, lambda h: on_queues({f"{h.driver} {k.removesuffix('_depth')}": v
+                                                     for k, v in h.extra.items() if k.endswith("depth")}))
     states: dict[tuple, tuple[float, float]] = {}   # float32 roll, pitch, rates -> (t_s, arrival)
     lock = threading.Lock()
     lat_sample: list[float] = []
@@ -276,9 +290,9 @@ def _measure(args, cfg, stack, zep, gcs: Gcs, label: str) -> dict:
     unmatched = 0
     pending: list[tuple[float, float, tuple]] = []    # ATTITUDE that came before the bench saw its state
     gcs.drain()
-    measuring.set()
     c0 = {n: cpu_s(p) for n, p in pids.items()}
     w0 = time.monotonic()
+    measuring.set()
     peak = {"stack": [0.0, 0.0], "world": [0.0, 0.0]}
     per_minute: dict[int, list[float]] = {}   # the stack's RSS, PSS (kB) at the end of each minute
     next_sample = w0
@@ -343,7 +357,7 @@ def _measure(args, cfg, stack, zep, gcs: Gcs, label: str) -> dict:
             "state_put_ms": np.array(put_state) * 1e3, "sample_put_ms": np.array(put_sample) * 1e3,
             "att_ms": {hz: np.array(v) * 1e3 for hz, v in att.items()},
             "odo_ms": {hz: np.array(v) * 1e3 for hz, v in odo.items()},
-            "unmatched": unmatched, "restarts": restarts}
+            "unmatched": unmatched, "restarts": restarts, "queues": queues}
 
 
 def report(results: dict[str, dict]) -> None:
@@ -373,11 +387,20 @@ def report(results: dict[str, dict]) -> None:
               f"{cpu / TARGET_CPU_PCT:.2f}); memory RSS {rss:.0f} MB, PSS {pss:.0f} MB (target <= "
               f"{TARGET_MEM_MB:.0f}: ratio RSS {rss / TARGET_MEM_MB:.2f}, PSS {pss / TARGET_MEM_MB:.2f})")
         pm = r["per_minute_mb"]
-        if len(pm) >= 3:   # a soak's figure: growth from the second minute to the last
-            first, last = pm[min(pm) + 1], pm[max(pm)]
-            print(f"  {lb:<9} memory over the run: minute 1 RSS {first[0]:.0f} PSS {first[1]:.0f} MB, minute "
+        if len(pm) >= 3:   # a soak's figure: growth from minute 5 (the second of a short run) to the last
+            m0 = 5 if max(pm) >= 10 else min(pm) + 1
+            first, last = pm[m0], pm[max(pm)]
+            print(f"  {lb:<9} memory over the run: minute {m0} RSS {first[0]:.0f} PSS {first[1]:.0f} MB, minute "
                   f"{max(pm)} RSS {last[0]:.0f} PSS {last[1]:.0f} MB: growth RSS {100 * (last[0] / first[0] - 1):+.1f} %"
                   f", PSS {100 * (last[1] / first[1] - 1):+.1f} % (target <= 5 %)")
+        qs = r.get("queues", {})
+        if qs:   # the largest depth each queue reported, in the first minute measured and in the last
+            names_q = sorted({q for m in qs.values() for q in m})
+            a, b = qs[min(qs)], qs[max(qs)]
+            grew = [q for q in names_q if b.get(q, 0) > max(2 * a.get(q, 0), 10)]
+            print(f"  {lb:<9} queues, largest depth in minute {min(qs)} / {max(qs)} / the run: " + ", ".join(
+                f"{q} {a.get(q, 0)}/{b.get(q, 0)}/{max(m.get(q, 0) for m in qs.values())}" for q in names_q)
+                + (f": GROWING {', '.join(grew)}" if grew else ": none grows"))
     print(f"\n{'age, ms':<34}" + "".join(f"{lb + ' p50':>14}{'p99':>8}" for lb in labels))
 
     def row(title, pick, target=None):

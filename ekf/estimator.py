@@ -567,7 +567,8 @@ class Estimator:
             test_ratios={k: float(v.ratio) for k, v in self.ekf.last_innovation.items() if math.isfinite(v.ratio)},
             fused=dict(c.fused), rejected=dict(c.rejected), late_dropped=c.late_dropped, resets=c.resets,
             sensors_ok=self.sensors_ok(now), last_reset_reason=c.last_reset_reason,
-            compass=self.compass.state, compass_events=dict(self.compass.counts))
+            compass=self.compass.state, compass_events=dict(self.compass.counts),
+            queue_depth={"reorder": int(self._held[cv.HELD_COUNT])})
 
     def summary(self) -> dict:
         c = self.counts

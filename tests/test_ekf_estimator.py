@@ -228,6 +228,25 @@ def test_reorder_buffer_fuses_in_sensor_time_and_drops_late():
     assert est.counts.fused["magnetometer"] > 20 and est.counts.fused["depth"] > 50
 
 
+@pytest.mark.parametrize("window_s", [0.1, 0.25])
+def test_health_reports_what_the_reorder_window_holds(window_s):
+    """queue_depth["reorder"] is the number of samples held for the window: everything newer
+    than the newest sensor time less the window, at 100 Hz IMU plus 20 Hz depth."""
+    cfg = load_config()
+    cfg = dataclasses.replace(cfg, estimator=dataclasses.replace(cfg.estimator, reorder_window_s=window_s))
+    est = Estimator(cfg, on_state=lambda row: None)
+    for k in range(200):
+        t = 50.0 + 0.01 * k
+        est.push(_imu(t, k))
+        if k % 5 == 0:
+            est.push(_depth(t + 0.0005, k))
+    held = est.health(0.0).queue_depth["reorder"]
+    expect = round(window_s / 0.01) * (1 + 1 / 5)
+    assert abs(held - expect) <= 2, (held, expect)
+    est.flush()
+    assert est.health(0.0).queue_depth["reorder"] == 0
+
+
 def test_nan_guard_resets_reports_and_recovers():
     cfg = load_config()
     rows = []

@@ -98,5 +98,6 @@ def test_service_publishes_state_and_health(cfg, zenoh_pair, monkeypatch):
     late = services[-1].est.counts.late_dropped
     assert len(arrivals) == len(samples) + 1 and late >= 1 and late == _late(arrivals, cfg.estimator.reorder_window_s)
     assert set(h.sensors_ok) >= {"imu", "depth", "tcm2"}
+    assert 0 <= h.queue_depth["inbox"] < 50 and 0 <= h.queue_depth["reorder"] < 50   # drained, not growing
     # test ratios of the updates the compiled loop runs (ekf/conversion.py L_*) and Python's
     assert {"imu", "depth", "magnetometer"} <= set(h.test_ratios) and 0 < h.test_ratios["imu"] < 1

@@ -393,7 +393,9 @@ def test_an_input_with_fields_of_the_wrong_type_is_counted_not_fatal(tmp_path):
     b.statustext = lambda severity, text, now: sent.append((severity, text))
     b.inbox.append((b.clock(), ServiceEvent(0.0, "loud", "x", "started", "bad severity")))
     b.inbox.append((b.clock(), ServiceEvent(0.0, 4, "x", "started", "good one")))
+    assert b.health().extra["inbox_depth"] == 2
     b.step(0.0)
+    assert b.health().extra["inbox_depth"] == 0
     assert b.counts["input_error"] == 1
     assert b.health().rejects["input_error"] == 1
     assert sent == [(4, "good one")]            # the next input is still served

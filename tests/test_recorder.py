@@ -132,6 +132,7 @@ def test_offer_never_blocks_the_data_path(cfg, tmp_path):
         rec.offer("k", "application/json", payload)
     total_s = time.perf_counter() - t
     assert rec.stats.received == 2000 and rec.stats.dropped == 1990
+    assert rec.queue_depth == 10                  # the bound, reported (DriverHealth.extra)
     # 1990 offers into a full queue: one that waited even 1 ms each would take 2 s. (A bound
     # on the single worst call flaked on a loaded host: one preemption is not blocking.)
     assert total_s < 1.0

@@ -468,6 +468,7 @@ class EstimatorHealth(Message):
     quarantined: list[str] = field(default_factory=list)   # inputs set aside after a reset storm
     invalid_states: int = 0             # states published with valid = False
     started: str = ""                   # how this process started: resumed from a checkpoint, or cold and why
+    queue_depth: dict[str, int] = field(default_factory=dict)   # at the report: "inbox" (samples not yet fused), "reorder" (held for the window)
 
 
 KINDS: dict[str, type[Message]] = {

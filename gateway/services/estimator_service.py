@@ -342,6 +342,7 @@ class EstimatorService:
         h.quarantined = sorted(k.KIND for k in self.quarantine)
         h.invalid_states = self.invalid_states
         h.started = self.started
+        h.queue_depth["inbox"] = self.inbox.qsize()
         try:
             self.bus.publish(h)
         except Exception as e:

@@ -114,6 +114,11 @@ class McapRecorder:
         return self
 
     @property
+    def queue_depth(self) -> int:
+        """Messages received and not yet written (bounded by recorder.queue_max)."""
+        return self._q.qsize()
+
+    @property
     def alive(self) -> bool:
         """The writer thread is running (False after close() or a write failure)."""
         return self._thread.is_alive()
@@ -399,7 +404,7 @@ def record(cfg, bus, stop: threading.Event, out_dir: str, key_expr: str | None =
                         frames_seen=st.received, published=st.written, gaps=0,
                         rejects={"queue_full": st.dropped, "no_space": st.dropped_no_space, "errors": st.errors},
                         last_error=f"no space left on {rec.no_space}" if rec.no_space else "",
-                        extra={"files": st.files}), name="recorder")
+                        extra={"files": st.files, "queue_depth": rec.queue_depth}), name="recorder")
                 except Exception as e:
                     log.debug("recorder health not published: %s", e)
             if not rec.alive:

@@ -470,7 +470,7 @@ class Bridge:
                             0, rejects, "", {"gcs": len(self.gcs), "links": links,
                                              "system_id": self.cfg.mavlink.system_id,
                                              "load_pct": round(self.tel.load_pct, 1),
-                                             "param_sets": self.params.sets})
+                                             "param_sets": self.params.sets, "inbox_depth": len(self.inbox)})
 
     def _publish_health(self) -> None:
         if self.bus is None:
