@@ -72,7 +72,6 @@ import dataclasses
 import math
 
 import numpy as np
-from scipy.special import chdtri   # chi2.ppf(p, k) = chdtri(k, 1 - p); scipy.stats costs 1 s to import
 
 from gateway.contract.icd import G
 from ekf.kernels import censored_depth as depth_gauge
@@ -139,6 +138,26 @@ def _symmetric(B: np.ndarray) -> np.ndarray:
     """(B + B^T) / 2: a covariance block set from numpy products, exactly symmetric as the
     kernels keep P (their H P reads P's rows for its columns)."""
     return 0.5 * (B + B.T)
+
+
+# chi2.ppf(p, k) for k = 1..7 at the gate probabilities the configurations use: the values of
+# scipy.special.chdtri(k, 1 - p) (tests/test_ekf_gate_table.py checks them), since importing
+# scipy.special costs ~0.3 s of a replay's start-up. Another probability asks scipy.
+_CHI2_PPF = {
+    0.9999: (15.136705226623606, 18.420680743952584, 21.107513466160444, 23.512742444991076,
+             25.74483195905612, 27.85634123601417, 29.87750390922517),
+    0.999: (10.827566170662733, 13.815510557964274, 16.26623619623813, 18.46682695290317,
+            20.515005652432873, 22.457744484825323, 24.321886347856854),
+}
+
+
+def chi2_ppf(p: float, dof: int) -> float:
+    """The chi-square quantile chi2.ppf(p, dof) = chdtri(dof, 1 - p) (scipy.stats costs 1 s to import)."""
+    row = _CHI2_PPF.get(p)
+    if row is not None and 1 <= dof <= len(row):
+        return row[dof - 1]
+    from scipy.special import chdtri
+    return float(chdtri(dof, 1.0 - p))
 
 
 def _floats(v):
@@ -297,7 +316,7 @@ class KambaraEKF:
     def gate(self, dof: int) -> float:
         g = self._gate.get(dof)
         if g is None:
-            g = self._gate[dof] = float(chdtri(dof, 1.0 - self.gate_p))
+            g = self._gate[dof] = chi2_ppf(self.gate_p, dof)
         return g
 
     def initialise(self, t_s: float, q: np.ndarray, *, depth_m: float = 0.0, temperature_c: float = 20.0,

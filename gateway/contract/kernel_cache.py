@@ -13,12 +13,22 @@ writable) a directory of this tree's own under ``~/.cache/kambara``, so that one
 pruning never removes another's cache. Every kernel module imports this before it defines a
 kernel (tools/replay.py's CSV kernel calls nothing outside its file, so numba's own check
 covers it and its source is not in the key).
+
+numba's lowering registries load at the first kernel (compiled or from the cache); one of them,
+numba.np.arraymath, imports scipy.linalg only to ask whether np.dot may call BLAS (a quarter of a
+second, a fifth of a replay's start-up). No kernel here calls BLAS (test_kernel_cache.py checks
+the sources), so :func:`load_registries` loads them with scipy out of sight: numba then takes
+the plain loops for the dot products it writes itself (np.cov, np.correlate; none used here).
+scipy.linalg stays importable after that; a process that has imported it already is not
+touched.
 """
 from __future__ import annotations
 
 import hashlib
+import importlib.abc
 import os
 import shutil
+import sys
 import tempfile
 from pathlib import Path
 
@@ -69,4 +79,28 @@ def cache_dir(root: Path = ROOT, environ=os.environ) -> Path:
     raise OSError(f"no writable directory for numba's cache: {', '.join(map(str, _bases(root, environ)))}")
 
 
+class _NoScipy(importlib.abc.MetaPathFinder):
+    """Refuses scipy.linalg's import, so that numba's BLAS probe answers "no BLAS"."""
+
+    def find_spec(self, name, path=None, target=None):
+        if name == "scipy.linalg" or name.startswith("scipy.linalg."):
+            raise ImportError(f"{name}: not while numba loads its registries (gateway/contract/kernel_cache.py)")
+        return None
+
+
+def load_registries() -> None:
+    """numba's target registries, loaded now without importing scipy (module docstring)."""
+    from numba.core.registry import cpu_target
+    if "scipy.linalg" in sys.modules:
+        cpu_target.target_context.refresh()
+        return
+    finder = _NoScipy()
+    sys.meta_path.insert(0, finder)
+    try:
+        cpu_target.target_context.refresh()
+    finally:
+        sys.meta_path.remove(finder)
+
+
 numba.config.CACHE_DIR = str(cache_dir())
+load_registries()
