@@ -40,8 +40,11 @@ from collections import Counter, deque
 
 import numpy as np
 
+from ekf.kernels import updates as upd
+
 OK, DISTURBED, RELEARNING = "ok", "disturbed", "relearning"
 STATES = (OK, DISTURBED, RELEARNING)
+_FAILED = {upd.FIELD_FITS: "", upd.FIELD_NORM: "norm", upd.FIELD_DIP: "dip"}
 
 
 class CompassGuard:
@@ -73,18 +76,25 @@ class CompassGuard:
 
     @staticmethod
     def norm_and_dip(field_body_ut, hard_iron_ut, down_body) -> tuple[float, float]:
-        b = np.asarray(field_body_ut, dtype=float) - hard_iron_ut
-        n = float(np.linalg.norm(b))
-        return n, math.asin(max(-1.0, min(1.0, float(b @ down_body) / n))) if n > 0 else 0.0
+        """|B_m - b_m| and its dip (ekf/kernels/updates.py field_norm_and_dip)."""
+        b = (np.asarray(field_body_ut, dtype=float) - hard_iron_ut).tolist()
+        return upd.field_norm_and_dip(*b, *np.asarray(down_body, dtype=float).tolist())
+
+    def site(self) -> tuple[float, float, float, float]:
+        """The site field's norm (uT) and dip (rad), and their tolerances: what :meth:`check`
+        compares with (the sample loop takes them too, ekf/sample_loop.py release_tcm2)."""
+        return self.norm_ut, self.dip_rad, self.norm_tol, self.dip_tol_rad
 
     def check(self, field_body_ut, hard_iron_ut, down_body) -> str:
-        """'' when the reading looks like the site field, else the failed check's name."""
-        n, dip = self.norm_and_dip(field_body_ut, hard_iron_ut, down_body)
-        if not abs(n / self.norm_ut - 1.0) <= self.norm_tol:
-            return "norm"
-        if not abs(dip - self.dip_rad) <= self.dip_tol_rad:
-            return "dip"
-        return ""
+        """'' when the reading looks like the site field, else the failed check's name
+        (ekf/kernels/updates.py field_check)."""
+        b = (np.asarray(field_body_ut, dtype=float) - hard_iron_ut).tolist()
+        return _FAILED[upd.field_check(*b, *np.asarray(down_body, dtype=float).tolist(), *self.site())]
+
+    @property
+    def learning_site_field(self) -> bool:
+        """Still collecting the first readings for the site field (:meth:`learn_start`)."""
+        return self.start_s > 0.0 and self._start is not None
 
     def learn_start(self, t: float, field_body_ut, hard_iron_ut, down_body) -> np.ndarray | None:
         """Collect the first readings; at ``site_field_from_start_s`` the site field (NED) their
@@ -125,6 +135,14 @@ class CompassGuard:
             self.counts["relearns"] += 1
             return True
         return False
+
+    def passed(self, t: float) -> None:
+        """:meth:`outcome` of a reading that passed every check (the sample loop's, which
+        fuses only while the state is OK): it stays OK."""
+        rec = self._recent
+        rec.append((t, False))
+        while rec and t - rec[0][0] > self.relearn_after_s:
+            rec.popleft()
 
     def start_relearning(self, failed: str) -> None:
         """Re-learn at once (the first reading already fails): counted like a lasting one."""

@@ -84,6 +84,14 @@ HELD_HAVE_DEPTH = HELD.add("have_depth", 1, doc="a usable depth reading was seen
 HELD_LAST_DEPTH = HELD.add("last_depth", 1, doc="and its value, m")
 HELD_DEPTH_REJECTS = HELD.add("depth_rejects", 1, doc="depth readings gated in a row")
 HELD_DEPTH_ANCHORED = HELD.add("depth_anchored", 1, doc="a depth reading was fused since the start (0/1)")
+HELD_SEEN_TCM2 = HELD.add("seen_tcm2", 1, doc="sensor time of the last TCM2 word the initialised filter took; -inf: never")
+HELD_HAVE_FIELD = HELD.add("have_field", 1, doc="a valid field was seen (0/1)")
+HELD_FIELD = HELD.add("field", 3, "uT", "and its value, {B}")
+HELD_SITE_FIELD = HELD.add("site_field", 4, doc="the compass guard's |B_I| (uT), dip (rad), and their tolerances "
+                           "(relative; rad): ekf/compass.py")
+TCM2_DONE_MAX = 256
+HELD_TCM2_DONE_N = HELD.add("tcm2_done_n", 1, doc="TCM2 words the sample loop took whole since Python last looked")
+HELD_TCM2_DONE = HELD.add("tcm2_done", 2 * TCM2_DONE_MAX, doc="their (SAMPLE_REF, sensor time)")
 HELD_OUT_STATUS = HELD.add("out_status", 1, doc="a stop's details for Python: the row's guard status,")
 HELD_OUT = HELD.add("out", lay.SAMPLE_WIDTH, doc="the sample row (ekf/kernels/layout.py SAMPLE)")
 # Counters the kernel adds to; the estimator folds them into Counts and zeroes them.
@@ -94,10 +102,12 @@ COUNT_LATE = HELD.add("late", 1)
 COUNT_BAD_TIME = HELD.add("bad_time", 1, doc="samples with a non-finite sensor time, dropped")
 COUNT_SKIPPED_SURFACE = HELD.add("skipped_surface", 1, doc="depth readings near the surface's zero with the state above them")
 COUNT_DEPTH_CENSORED = HELD.add("depth_censored", 1, doc="... with the state below them, fused censored")
-AID_SENSORS = ("imu", "zero_velocity", "zero_rate", "velocity_prior", "depth", "gravity")
-AID_IMU, AID_ZERO_VELOCITY, AID_ZERO_RATE, AID_VELOCITY_PRIOR, AID_DEPTH, AID_GRAVITY = range(6)
-COUNT_FUSED = HELD.add("fused", 6, doc="per AID_SENSORS")
-COUNT_REJECTED = HELD.add("rejected", 6)
+AID_SENSORS = ("imu", "zero_velocity", "zero_rate", "velocity_prior", "depth", "gravity", "magnetometer",
+               "inclinometer")
+(AID_IMU, AID_ZERO_VELOCITY, AID_ZERO_RATE, AID_VELOCITY_PRIOR, AID_DEPTH, AID_GRAVITY, AID_MAGNETOMETER,
+ AID_INCLINOMETER) = range(len(AID_SENSORS))
+COUNT_FUSED = HELD.add("fused", len(AID_SENSORS), doc="per AID_SENSORS")
+COUNT_REJECTED = HELD.add("rejected", len(AID_SENSORS))
 # Totals (never zeroed): time in each mode, and which mode was counted first (1 model, 2 kinematic).
 COUNT_TIME_MODEL = HELD.add("time_model", 1)
 COUNT_TIME_KINEMATIC = HELD.add("time_kinematic", 1)
@@ -105,10 +115,10 @@ COUNT_TIME_FIRST = HELD.add("time_first", 1)
 COUNT_TIME_SEEN = HELD.add("time_seen", 2)
 # The last outcome of each update the kernel runs: nis, nis / threshold, accepted, fresh (not
 # yet on the filter's last_innovation).
-LAST_NIS = HELD.add("nis", 6)
-LAST_RATIO = HELD.add("ratio", 6)
-LAST_OK = HELD.add("ok", 6)
-LAST_FRESH = HELD.add("fresh", 6)
+LAST_NIS = HELD.add("nis", len(AID_SENSORS))
+LAST_RATIO = HELD.add("ratio", len(AID_SENSORS))
+LAST_OK = HELD.add("ok", len(AID_SENSORS))
+LAST_FRESH = HELD.add("fresh", len(AID_SENSORS))
 HELD_SIZE = HELD.size
 
 # ---------------------------------------------------------------- flags of a conversion
@@ -154,7 +164,8 @@ def state_vector() -> np.ndarray:
     """A fresh ``held``: nothing held, no prior due yet, no healthy state kept."""
     held = np.zeros(HELD_SIZE)
     held[HELD_ACCEL + 2] = -G
-    for k in (HELD_PRIOR_DUE, HELD_GOOD_T, HELD_TAIL_T, HELD_NEWEST, HELD_THRUST_T, HELD_SEEN_IMU, HELD_SEEN_DEPTH):
+    for k in (HELD_PRIOR_DUE, HELD_GOOD_T, HELD_TAIL_T, HELD_NEWEST, HELD_THRUST_T, HELD_SEEN_IMU, HELD_SEEN_DEPTH,
+              HELD_SEEN_TCM2):
         held[k] = -math.inf
     held[HELD_T_START] = math.inf
     return held

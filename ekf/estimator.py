@@ -2,9 +2,10 @@
 NaN/PD guard and the bookkeeping that health reports. The same object runs live
 (gateway/services/estimator_service.py) and offline (tools/replay.py).
 
-Its per-sample work is compiled (ekf/sample_loop.py: the reorder buffer, THRUST_CMD, depth;
-ekf/conversion.py: a MotionPak conversion); this class drives that loop and does what it
-stops for: the TCM2 words, the start and resets, mode changes, the guard's second opinion.
+Its per-sample work is compiled (ekf/sample_loop.py: the reorder buffer, THRUST_CMD, depth,
+the TCM2 words while the heading logic has nothing to decide; ekf/conversion.py: a MotionPak
+conversion); this class drives that loop and does what it stops for: the other TCM2 words,
+the start and resets, mode changes, the guard's second opinion.
 
 Timing. Samples are pushed in arrival order; a buffer ordered on sensor time releases them
 once the newest sensor time seen is ``reorder_window_s`` ahead (so a TCM2 word, whose sample time
@@ -141,9 +142,7 @@ class Estimator:
         self._next_ref = 0
         self.initialised = False
         self.heading_known = False
-        self._field: np.ndarray | None = None
         self.compass = CompassGuard(est, lay.site_field(self.ekf.par))
-        self._tcm2_seen = -math.inf
         self.mode = "kinematic"
         if est.tcm2_fusion not in ("vector", "euler"):
             raise ConfigError(f"estimator.tcm2_fusion = {est.tcm2_fusion!r}: expected 'vector' or 'euler'")
@@ -207,6 +206,14 @@ class Estimator:
             row[lay.THRUST_SAMPLE.slice("force")] = s.force_n
         elif kind is Tcm2Sample:
             row[lay.SAMPLE_KIND] = lay.KIND_TCM2
+            flags = 0
+            if s.field_valid and s.field_body_ut is not None:
+                flags |= lay.TCM2_FIELD
+                row[lay.TCM2_SAMPLE.slice("field")] = s.field_body_ut
+            if s.tilt_valid and s.pitch_rad is not None and s.roll_rad is not None:
+                flags |= lay.TCM2_TILT
+                row[lay.SAMPLE_PITCH], row[lay.SAMPLE_ROLL] = s.pitch_rad, s.roll_rad
+            row[lay.SAMPLE_FLAGS] = flags
             if math.isfinite(s.t_s):   # else the loop drops the row (counted): nothing to keep
                 row[lay.SAMPLE_REF] = ref = self._next_ref
                 self._next_ref += 1
@@ -229,15 +236,52 @@ class Estimator:
                 block, n = sink.block, sink.n
             flags = ((sl.RUN_INITIALISED if self.initialised else 0) | (sl.RUN_MODEL if self.mode == "model" else 0)
                      | (sl.RUN_LIVE if sink is None else 0) | (sl.RUN_FLUSH if flush else 0))
+            if self._tcm2_in_loop():
+                flags |= sl.RUN_TCM2
+                held[cv.HELD_SITE_FIELD:cv.HELD_SITE_FIELD + 4] = self.compass.site()
             tf = ekf.t if ekf.t is not None else -math.inf
             code, j, n, tf = sl.run(ekf.par, ekf._mem, self._conf, held, self._rb, rows, j, block, n, tf, flags)
             if self.initialised:
                 ekf.t = tf
             if sink is not None:
                 sink.n = n
+            if held[cv.HELD_TCM2_DONE_N]:
+                self._tcm2_taken()
             if code == sl.DONE:
                 return
             self._stop(code, block, n)
+
+    def _tcm2_in_loop(self) -> bool:
+        """The sample loop may take a TCM2 word whole (ekf/sample_loop.py RUN_TCM2): the heading
+        logic (seeding, the Euler option, the compass guard's disturbance and learning) has
+        nothing to decide until a word fails a check."""
+        guard = self.compass
+        return (self.initialised and self.heading_known and self.fusion == "vector" and guard.state == OK
+                and not guard.learning_site_field)
+
+    def _tcm2_taken(self) -> None:
+        """The words the sample loop took whole (HELD_TCM2_DONE), in order: each a passed
+        reading in the compass guard's window, its sample object let go."""
+        held = self._held
+        k = int(held[cv.HELD_TCM2_DONE_N])
+        done = held[cv.HELD_TCM2_DONE:cv.HELD_TCM2_DONE + 2 * k].tolist()
+        objects, passed = self._objects, self.compass.passed
+        for i in range(0, 2 * k, 2):
+            del objects[int(done[i])]
+            passed(done[i + 1])
+        held[cv.HELD_TCM2_DONE_N] = 0.0
+
+    @property
+    def _field(self) -> np.ndarray | None:
+        """The last valid field seen, uT in {B} (None before one); kept in ``held``, where the
+        sample loop writes it too."""
+        held = self._held
+        return held[cv.HELD_FIELD:cv.HELD_FIELD + 3].copy() if held[cv.HELD_HAVE_FIELD] else None
+
+    @_field.setter
+    def _field(self, field_body_ut) -> None:
+        self._held[cv.HELD_FIELD:cv.HELD_FIELD + 3] = field_body_ut
+        self._held[cv.HELD_HAVE_FIELD] = 1.0
 
     def _stop(self, code: int, block: np.ndarray, n: int) -> None:
         """What the compiled loop left to Python (ekf/sample_loop.py STOP_*)."""
@@ -260,6 +304,13 @@ class Estimator:
             self._imu_start(t, out)
         elif code == sl.STOP_DEPTH_RECOVER:
             self._depth_recover(float(out[lay.SAMPLE_DEPTH]))
+        elif code == sl.STOP_TCM2_GATED:
+            s = self._objects.pop(int(out[lay.SAMPLE_REF]))
+            self._sync_innovations()
+            self._guard_outcome(t, "innovation")
+            self._inclinometer(s)
+        elif code == sl.STOP_TCM2_DONE:
+            pass   # HELD_TCM2_DONE taken in _run: the word goes on in the loop
         elif code == sl.STOP_TCM2_LATE:
             del self._objects[int(out[lay.SAMPLE_REF])]
         elif code == sl.STOP_FULL:
@@ -313,7 +364,10 @@ class Estimator:
         self._count(ekf.update_depth(depth_m))
 
     def _tcm2(self, s: Tcm2Sample) -> None:
-        self._tcm2_seen = s.t_s
+        """A TCM2 word the sample loop left to Python (ekf/sample_loop.py release_tcm2 takes
+        the others the same way)."""
+        self._held[cv.HELD_SEEN_TCM2] = s.t_s
+        self._sync_innovations()   # the loop's outcomes first: this word's are newer
         ekf = self.ekf
         self._predict_to(s.t_s, self._conf[cv.CONF_TOLERANCE])
         field_ok = s.field_valid and s.field_body_ut is not None
@@ -334,11 +388,15 @@ class Estimator:
             self._magnetometer(s.t_s, self._field)
         else:
             self._counts.skipped["magnetometer"] += 1
+        self._inclinometer(s)
+
+    def _inclinometer(self, s: Tcm2Sample) -> None:
+        """Model mode: the word's pitch and roll after its field."""
         if self.mode == "model":
             # In kinematic mode the "modelled" specific force is the accelerometer's own, so
             # the compensated inclinometer would say nothing about attitude: skipped there.
             if s.tilt_valid and s.pitch_rad is not None and s.roll_rad is not None:
-                self._count(ekf.update_inclinometer(s.pitch_rad, s.roll_rad))
+                self._count(self.ekf.update_inclinometer(s.pitch_rad, s.roll_rad))
             else:
                 self._counts.skipped["inclinometer"] += 1
 
@@ -370,6 +428,12 @@ class Estimator:
             failed = "" if inn.accepted else "innovation"
         else:
             self._counts.rejected["magnetometer"] += 1
+        self._guard_outcome(t, failed)
+
+    def _guard_outcome(self, t: float, failed: str) -> None:
+        """A checked reading's outcome (``failed``: '' or why) through the compass guard: a
+        lasting disturbance re-opens the hard iron."""
+        ekf, guard = self.ekf, self.compass
         was = guard.state
         if guard.outcome(t, failed):
             ekf.reopen_hard_iron(guard.relearn_sd_ut)
@@ -555,7 +619,7 @@ class Estimator:
     def sensors_ok(self, t: float) -> dict[str, bool]:
         lost = self.cfg.estimator.sensor_lost_s
         held = self._held
-        seen = {"imu": held[cv.HELD_SEEN_IMU], "depth": held[cv.HELD_SEEN_DEPTH], "tcm2": self._tcm2_seen}
+        seen = {"imu": held[cv.HELD_SEEN_IMU], "depth": held[cv.HELD_SEEN_DEPTH], "tcm2": held[cv.HELD_SEEN_TCM2]}
         return {k: bool(t - seen[k] <= lost) for k in ("imu", "depth", "tcm2")} | {"thrust": self.mode == "model"}
 
     def health(self, t_s: float) -> EstimatorHealth:

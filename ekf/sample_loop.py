@@ -13,8 +13,13 @@ builds them from the CAN decoder's output arrays, ekf/estimator.py from sample o
   ekf/conversion.py's step; a THRUST_CMD is the model's input from now on; a depth reading is
   predicted to and fused (fuse_depth: gated, or censored near the surface's zero; a gate
   recovery goes to Python);
-- stops and returns to Python (ekf/estimator.py) where Python decides: a TCM2 word (10 Hz,
-  the heading logic), the first conversion after a start or reset, a mode change, a row the
+- a TCM2 word, while Python says the heading logic has nothing to decide (RUN_TCM2: started,
+  heading seeded, vector fusion, the compass guard OK): predicted to, its field checked
+  against the site field (the guard's check) and fused, then in model mode the inclinometer
+  (release_tcm2); the words so taken are listed for Python (HELD_TCM2_DONE: the guard's
+  window of outcomes, the sample objects to let go);
+- stops and returns to Python (ekf/estimator.py) where Python decides: any other TCM2 word
+  (the heading logic), the first conversion after a start or reset, a mode change, a row the
   guard flags, a depth reading gated too often, a full buffer, and in
   live use every row (its subscriber reads the filter at that row). Python handles the stop
   and calls again: the loop resumes where it stopped.
@@ -29,15 +34,17 @@ import gateway.contract.kernel_cache  # noqa: F401  (before any kernel: numba's 
 from ekf import conversion as cv
 from ekf.kernels import censored_depth as depth_gauge
 from ekf.kernels import layout as lay
+from ekf.kernels import quaternion as qk
 from ekf.kernels import updates as upd
 from ekf.kernels.layout import (DEPTH_CLIPPED, DEPTH_VALID, KIND_DEPTH, KIND_IMU, KIND_TCM2, KIND_THRUST, SAMPLE_DEPTH,
-                                SAMPLE_FLAGS, SAMPLE_FORCE, SAMPLE_GYRO, SAMPLE_KIND, SAMPLE_SPECIFIC_FORCE, SAMPLE_T,
-                                SAMPLE_TEMPERATURE, SAMPLE_WIDTH, THRUST_ON)
+                                SAMPLE_FIELD, SAMPLE_FLAGS, SAMPLE_FORCE, SAMPLE_GYRO, SAMPLE_KIND, SAMPLE_PITCH,
+                                SAMPLE_REF, SAMPLE_ROLL, SAMPLE_SPECIFIC_FORCE, SAMPLE_T, SAMPLE_TEMPERATURE,
+                                SAMPLE_WIDTH, TCM2_FIELD, TCM2_TILT, THRUST_ON)
 
 jit = numba.njit(cache=True)
 
 # ---------------------------------------------------------------- run's flags and stops
-RUN_INITIALISED, RUN_MODEL, RUN_LIVE, RUN_FLUSH = 1, 2, 4, 8
+RUN_INITIALISED, RUN_MODEL, RUN_LIVE, RUN_FLUSH, RUN_TCM2 = 1, 2, 4, 8, 16
 DONE = 0
 STOP_STATUS = 1           # the guard flagged the row just written (HELD_OUT_STATUS; HELD_OUT's t)
 STOP_IMU = 2              # a conversion while not initialised (HELD_OUT: the row)
@@ -47,6 +54,9 @@ STOP_DEPTH_RECOVER = 6    # a depth reading gated the N-th time in a row (HELD_O
 STOP_ROW = 7              # live: a row was written
 STOP_FULL = 8             # the buffer is full: grow rb
 STOP_TCM2_LATE = 9        # a TCM2 word dropped late (counted; HELD_OUT: its row, SAMPLE_REF the object's)
+STOP_TCM2_GATED = 10      # the gate refused a TCM2 word's field (counted; HELD_OUT: its row): the guard's
+                          # outcome and the inclinometer are Python's
+STOP_TCM2_DONE = 11       # HELD_TCM2_DONE is full (the word still buffered)
 
 
 @jit
@@ -166,6 +176,49 @@ def fuse_depth(par, mem, conf, held, z):
 
 
 @jit
+def release_tcm2(par, mem, conf, held, row, tf, model):
+    """A TCM2 word's row (RUN_TCM2: the module docstring), as ekf/estimator.py Estimator._tcm2
+    would take it. Returns (DONE, STOP_TCM2 or STOP_TCM2_GATED; the filter time).
+
+    DONE: predicted to (within the tolerance: at the filter time), the field checked against
+    the site field (updates.field_check, HELD_SITE_FIELD) and fused, in model mode the
+    inclinometer fused after it; the word listed in HELD_TCM2_DONE. STOP_TCM2, nothing fused
+    (Python takes the whole word: the predict and the field kept are the same again): a word
+    without a valid field, or in model mode without valid tilt or before a model Jacobian,
+    or whose field fails the check. STOP_TCM2_GATED: the gate refused the field (counted)."""
+    flags = int(row[SAMPLE_FLAGS])
+    xn, _, _, _, _, carry, _ = lay.unpack(mem)
+    if not flags & TCM2_FIELD or (model and (not flags & TCM2_TILT or carry[lay.CARRY_JAC_AGE] == math.inf)):
+        return STOP_TCM2, tf
+    t = row[SAMPLE_T]
+    held[cv.HELD_SEEN_TCM2] = t
+    tf = cv.predict_to(par, mem, held, t, tf, conf[cv.CONF_TOLERANCE], model)
+    f = SAMPLE_FIELD
+    b0, b1, b2 = row[f], row[f + 1], row[f + 2]
+    held[cv.HELD_HAVE_FIELD] = 1.0
+    held[cv.HELD_FIELD], held[cv.HELD_FIELD + 1], held[cv.HELD_FIELD + 2] = b0, b1, b2
+    hb = lay.NOM_MAG_BIAS
+    k0, k1, k2 = qk.down_axis(xn[lay.NOM_QUATERNION:lay.NOM_QUATERNION + 4])
+    s = cv.HELD_SITE_FIELD
+    if upd.field_check(b0 - xn[hb], b1 - xn[hb + 1], b2 - xn[hb + 2], k0, k1, k2,
+                       held[s], held[s + 1], held[s + 2], held[s + 3]) != upd.FIELD_FITS:
+        return STOP_TCM2, tf
+    m, nis, thr, ok = upd.update(upd.UPDATE_MAGNETOMETER, par, mem, b0, b1, b2, 0.0, 0.0, 0.0, 0.0, 0, False)
+    cv.record(held, cv.AID_MAGNETOMETER, m, nis, thr, ok)
+    if not ok:
+        return STOP_TCM2_GATED, tf
+    if model:
+        m, nis, thr, ok = upd.update(upd.UPDATE_INCLINOMETER, par, mem, row[SAMPLE_PITCH], row[SAMPLE_ROLL],
+                                     0.0, 0.0, 0.0, 0.0, 0.0, 0, False)
+        cv.record(held, cv.AID_INCLINOMETER, m, nis, thr, ok)
+    k = int(held[cv.HELD_TCM2_DONE_N])
+    held[cv.HELD_TCM2_DONE + 2 * k] = row[SAMPLE_REF]
+    held[cv.HELD_TCM2_DONE + 2 * k + 1] = t
+    held[cv.HELD_TCM2_DONE_N] = k + 1
+    return DONE, tf
+
+
+@jit
 def run(par, mem, conf, held, rb, rows, j, block, n, tf, flags):
     """Push rows[j:] and process what the buffer releases (module docstring); rows go to
     block[n:]. Returns (DONE or a STOP_*, the next row to push, the rows written, the filter
@@ -174,6 +227,7 @@ def run(par, mem, conf, held, rb, rows, j, block, n, tf, flags):
     model = (flags & RUN_MODEL) != 0
     live = (flags & RUN_LIVE) != 0
     flush = (flags & RUN_FLUSH) != 0
+    tcm2 = (flags & RUN_TCM2) != 0
     out = held[cv.HELD_OUT:cv.HELD_OUT + SAMPLE_WIDTH]
     mflag = cv.CONV_MODEL if model else 0
     while True:
@@ -220,6 +274,13 @@ def run(par, mem, conf, held, rb, rows, j, block, n, tf, flags):
                     code, tf = release_depth(par, mem, conf, held, t, int(out[SAMPLE_FLAGS]), out[SAMPLE_DEPTH], tf, model)
                     if code != DONE:
                         return code, j, n, tf
+            elif tcm2:
+                if held[cv.HELD_TCM2_DONE_N] == cv.TCM2_DONE_MAX:
+                    return STOP_TCM2_DONE, j, n, tf
+                pop(held, rb, out)
+                code, tf = release_tcm2(par, mem, conf, held, out, tf, model)
+                if code != DONE:
+                    return code, j, n, tf
             else:
                 pop(held, rb, out)
                 return STOP_TCM2, j, n, tf

@@ -200,16 +200,26 @@ def test_a_vehicle_floating_at_rest_keeps_its_depth():
     assert c.skipped["depth_at_surface"] > 1000 and c.rejected["depth"] == 0 and est.mode == "model"
 
 
-def test_reorder_buffer_fuses_in_sensor_time_and_drops_late():
+@pytest.mark.parametrize("in_loop", [True, False])
+def test_reorder_buffer_fuses_in_sensor_time_and_drops_late(in_loop, monkeypatch):
+    """Rows and TCM2 words in sensor-time order, the words taken by the compiled sample loop
+    (in_loop) or, with that path closed, by Python."""
+    if not in_loop:
+        monkeypatch.setattr(Estimator, "_tcm2_in_loop", lambda self: False)
     cfg = load_config()
     fused = []                             # (sensor time, filter time before it) of each row and TCM2 word
     est = Estimator(cfg, on_state=lambda row: fused.append((row[0], row[0])))
-    orig = est._tcm2
+    orig, orig_passed = est._tcm2, est.compass.passed
 
     def spy(s):
         fused.append((s.t_s, est.ekf.t))
         orig(s)
+
+    def spy_loop(t):                       # a word the loop took (its filter time is not Python's to see)
+        fused.append((t, None))
+        orig_passed(t)
     est._tcm2 = spy
+    est.compass.passed = spy_loop
     # IMU at 100 Hz; TCM2 samples pushed 55 ms after their sample time (as they arrive).
     for k in range(300):
         t = 100.0 + 0.01 * k
@@ -223,8 +233,9 @@ def test_reorder_buffer_fuses_in_sensor_time_and_drops_late():
     assert est.counts.late_dropped == 1
     times = [t for t, _ in fused]
     assert times == sorted(times)          # rows and TCM2 words went in sensor-time order
-    assert all(before <= t for t, before in fused)   # nothing later was fused before a word
+    assert all(before is None or before <= t for t, before in fused)   # nothing later was fused before a word
     assert sum(1 for t, b in fused if b != t) == 30 and len(times) == 300 + 30
+    assert (sum(1 for _, b in fused if b is None) >= 25) == in_loop   # the first seeds the heading in Python
     assert est.counts.fused["magnetometer"] > 20 and est.counts.fused["depth"] > 50
 
 

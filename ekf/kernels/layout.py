@@ -274,14 +274,20 @@ DEPTH_SAMPLE = Layout("a depth reading's values", start=SAMPLE.size)
 SAMPLE_DEPTH = DEPTH_SAMPLE.add("depth", 1, "m", "transducer depth below the surface zero, bias removed")
 THRUST_SAMPLE = Layout("a THRUST_CMD's values", start=SAMPLE.size)
 SAMPLE_FORCE = THRUST_SAMPLE.add("force", 5, "N", "static thrust per thruster (0: disabled or stopped)")
-SAMPLE_VALUES = SAMPLE.add("values", max(k.size for k in (IMU_SAMPLE, DEPTH_SAMPLE, THRUST_SAMPLE)) - SAMPLE.size,
+TCM2_SAMPLE = Layout("a TCM2 word's values", start=SAMPLE.size)
+SAMPLE_FIELD = TCM2_SAMPLE.add("field", 3, "uT", "magnetometer, {B} (TCM2_FIELD set)")
+SAMPLE_PITCH = TCM2_SAMPLE.add("pitch", 1, "rad", "the module's pitch (TCM2_TILT set)")
+SAMPLE_ROLL = TCM2_SAMPLE.add("roll", 1, "rad", "the module's roll (TCM2_TILT set)")
+SAMPLE_VALUES = SAMPLE.add("values", max(k.size for k in (IMU_SAMPLE, DEPTH_SAMPLE, THRUST_SAMPLE, TCM2_SAMPLE))
+                           - SAMPLE.size,
                            "", "the kind's values, as its layout above says")
 SAMPLE_WIDTH = SAMPLE.size
 # The kinds, in release order of simultaneous samples: thrust first (it is an input), then
-# the conversion, the depth, the TCM2 (whose row carries only SAMPLE_REF).
+# the conversion, the depth, the TCM2 (its sample object kept aside too, by SAMPLE_REF).
 KIND_THRUST, KIND_IMU, KIND_DEPTH, KIND_TCM2 = range(4)
 DEPTH_VALID, DEPTH_CLIPPED = 1, 2   # a depth reading's flags
 THRUST_ON = 1                       # a thrust command's flag: enabled and not emergency-stopped
+TCM2_FIELD, TCM2_TILT = 1, 2        # a TCM2 word's flags: a valid field (all three axes); valid pitch and roll
 
 # ---------------------------------------------------------------- the estimator's output row
 # One row per MotionPak conversion (ekf/conversion.py row_values), SI, as the VehicleState

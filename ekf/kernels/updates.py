@@ -326,6 +326,33 @@ def magnetometer_rows(par, xn, work, b0, b1, b2):
     H[2, ERR_SOFT_IRON + 2], H[2, ERR_SOFT_IRON + 4], H[2, ERR_SOFT_IRON + 5] = b[2], b[0], b[1]
 
 
+FIELD_FITS, FIELD_NORM, FIELD_DIP = 0, 1, 2   # field_check's answers
+
+
+@jit
+def field_norm_and_dip(b0, b1, b2, k0, k1, k2):
+    """|b| (uT) and the dip asin(b . k / |b|) (rad, 0 for b = 0) of a field b in {B} (a
+    reading less the hard iron), k the down axis in {B}: what ekf/compass.py checks a
+    reading by."""
+    n = math.sqrt(b0 * b0 + b1 * b1 + b2 * b2)
+    if n > 0.0:
+        return n, math.asin(max(-1.0, min(1.0, (b0 * k0 + b1 * k1 + b2 * k2) / n)))
+    return n, 0.0
+
+
+@jit
+def field_check(b0, b1, b2, k0, k1, k2, norm_ut, dip_rad, norm_tol, dip_tol_rad):
+    """The compass guard's check of a field b (:func:`field_norm_and_dip`) against the site
+    field's norm and dip (ekf/compass.py CompassGuard.check): FIELD_FITS, or the first check
+    it fails (FIELD_NORM, FIELD_DIP)."""
+    n, dip = field_norm_and_dip(b0, b1, b2, k0, k1, k2)
+    if not abs(n / norm_ut - 1.0) <= norm_tol:
+        return FIELD_NORM
+    if not abs(dip - dip_rad) <= dip_tol_rad:
+        return FIELD_DIP
+    return FIELD_FITS
+
+
 @jit
 def inclinometer_rows(par, xn, carry, work, pitch_rad, roll_rad):
     """Acceleration-compensated inclinometer (model mode): pitch and roll as the direction of
