@@ -318,11 +318,6 @@ class Estimator:
         else:
             raise RuntimeError(f"sample loop: unknown stop {code}")
 
-    def _predict_to(self, t: float, tolerance_s: float = 0.0) -> None:
-        """Predict to ``t`` (ekf/conversion.py predict_to: the TCM2's, as the loop's own)."""
-        ekf = self.ekf
-        ekf.t = cv.predict_to(ekf.par, ekf._mem, self._held, t, ekf.t, tolerance_s, self.mode == "model")
-
     # ------------------------------------------------------------------ MotionPak
 
     def _imu_start(self, t: float, row: np.ndarray) -> None:
@@ -364,15 +359,11 @@ class Estimator:
         self._count(ekf.update_depth(depth_m))
 
     def _tcm2(self, s: Tcm2Sample) -> None:
-        """A TCM2 word the sample loop left to Python (ekf/sample_loop.py release_tcm2 takes
-        the others the same way)."""
-        self._held[cv.HELD_SEEN_TCM2] = s.t_s
+        """A TCM2 word the sample loop left to Python once it had predicted to it and kept its
+        field (ekf/sample_loop.py release_tcm2, which takes the others whole)."""
         self._sync_innovations()   # the loop's outcomes first: this word's are newer
         ekf = self.ekf
-        self._predict_to(s.t_s, self._conf[cv.CONF_TOLERANCE])
         field_ok = s.field_valid and s.field_body_ut is not None
-        if field_ok:
-            self._field = np.asarray(s.field_body_ut, dtype=float)
         if not self.heading_known:
             self._seed_heading(s, field_ok)
             return

@@ -13,11 +13,11 @@ builds them from the CAN decoder's output arrays, ekf/estimator.py from sample o
   ekf/conversion.py's step; a THRUST_CMD is the model's input from now on; a depth reading is
   predicted to and fused (fuse_depth: gated, or censored near the surface's zero; a gate
   recovery goes to Python);
-- a TCM2 word, while Python says the heading logic has nothing to decide (RUN_TCM2: started,
-  heading seeded, vector fusion, the compass guard OK): predicted to, its field checked
-  against the site field (the guard's check) and fused, then in model mode the inclinometer
-  (release_tcm2); the words so taken are listed for Python (HELD_TCM2_DONE: the guard's
-  window of outcomes, the sample objects to let go);
+- a TCM2 word, initialised: predicted to and its field kept; while Python says the heading
+  logic has nothing to decide (RUN_TCM2: heading seeded, vector fusion, the compass guard
+  OK), its field checked against the site field (the guard's check) and fused, then in
+  model mode the inclinometer (release_tcm2); the words so taken are listed for Python
+  (HELD_TCM2_DONE: the guard's window of outcomes, the sample objects to let go);
 - stops and returns to Python (ekf/estimator.py) where Python decides: any other TCM2 word
   (the heading logic), the first conversion after a start or reset, a mode change, a row the
   guard flags, a depth reading gated too often, a full buffer, and in
@@ -176,27 +176,30 @@ def fuse_depth(par, mem, conf, held, z):
 
 
 @jit
-def release_tcm2(par, mem, conf, held, row, tf, model):
-    """A TCM2 word's row (RUN_TCM2: the module docstring), as ekf/estimator.py Estimator._tcm2
-    would take it. Returns (DONE, STOP_TCM2 or STOP_TCM2_GATED; the filter time).
+def release_tcm2(par, mem, conf, held, row, tf, model, whole):
+    """A TCM2 word's row, initialised, as ekf/estimator.py Estimator._tcm2 would take it:
+    predicted to (within the tolerance: at the filter time), its field (TCM2_FIELD) kept.
+    With ``whole`` (RUN_TCM2: the module docstring) the rest too. Returns (DONE, STOP_TCM2 or
+    STOP_TCM2_GATED; the filter time).
 
-    DONE: predicted to (within the tolerance: at the filter time), the field checked against
-    the site field (updates.field_check, HELD_SITE_FIELD) and fused, in model mode the
-    inclinometer fused after it; the word listed in HELD_TCM2_DONE. STOP_TCM2, nothing fused
-    (Python takes the whole word: the predict and the field kept are the same again): a word
+    DONE: the field checked against the site field (updates.field_check, HELD_SITE_FIELD) and
+    fused, in model mode the inclinometer fused after it; the word listed in HELD_TCM2_DONE.
+    STOP_TCM2, nothing fused (Python takes the rest of the word): not ``whole``, a word
     without a valid field, or in model mode without valid tilt or before a model Jacobian,
     or whose field fails the check. STOP_TCM2_GATED: the gate refused the field (counted)."""
-    flags = int(row[SAMPLE_FLAGS])
-    xn, _, _, _, _, carry, _ = lay.unpack(mem)
-    if not flags & TCM2_FIELD or (model and (not flags & TCM2_TILT or carry[lay.CARRY_JAC_AGE] == math.inf)):
-        return STOP_TCM2, tf
     t = row[SAMPLE_T]
     held[cv.HELD_SEEN_TCM2] = t
     tf = cv.predict_to(par, mem, held, t, tf, conf[cv.CONF_TOLERANCE], model)
+    flags = int(row[SAMPLE_FLAGS])
     f = SAMPLE_FIELD
     b0, b1, b2 = row[f], row[f + 1], row[f + 2]
-    held[cv.HELD_HAVE_FIELD] = 1.0
-    held[cv.HELD_FIELD], held[cv.HELD_FIELD + 1], held[cv.HELD_FIELD + 2] = b0, b1, b2
+    if flags & TCM2_FIELD:
+        held[cv.HELD_HAVE_FIELD] = 1.0
+        held[cv.HELD_FIELD], held[cv.HELD_FIELD + 1], held[cv.HELD_FIELD + 2] = b0, b1, b2
+    xn, _, _, _, _, carry, _ = lay.unpack(mem)
+    if not whole or not flags & TCM2_FIELD or (model and (not flags & TCM2_TILT
+                                                          or carry[lay.CARRY_JAC_AGE] == math.inf)):
+        return STOP_TCM2, tf
     hb = lay.NOM_MAG_BIAS
     k0, k1, k2 = qk.down_axis(xn[lay.NOM_QUATERNION:lay.NOM_QUATERNION + 4])
     s = cv.HELD_SITE_FIELD
@@ -274,11 +277,11 @@ def run(par, mem, conf, held, rb, rows, j, block, n, tf, flags):
                     code, tf = release_depth(par, mem, conf, held, t, int(out[SAMPLE_FLAGS]), out[SAMPLE_DEPTH], tf, model)
                     if code != DONE:
                         return code, j, n, tf
-            elif tcm2:
-                if held[cv.HELD_TCM2_DONE_N] == cv.TCM2_DONE_MAX:
+            elif initialised:
+                if tcm2 and held[cv.HELD_TCM2_DONE_N] == cv.TCM2_DONE_MAX:
                     return STOP_TCM2_DONE, j, n, tf
                 pop(held, rb, out)
-                code, tf = release_tcm2(par, mem, conf, held, out, tf, model)
+                code, tf = release_tcm2(par, mem, conf, held, out, tf, model, tcm2)
                 if code != DONE:
                     return code, j, n, tf
             else:

@@ -208,7 +208,8 @@ def test_reorder_buffer_fuses_in_sensor_time_and_drops_late(in_loop, monkeypatch
         monkeypatch.setattr(Estimator, "_tcm2_in_loop", lambda self: False)
     cfg = load_config()
     fused = []                             # (sensor time, filter time before it) of each row and TCM2 word
-    est = Estimator(cfg, on_state=lambda row: fused.append((row[0], row[0])))
+    row_times = set()
+    est = Estimator(cfg, on_state=lambda row: (fused.append((row[0], row[0])), row_times.add(row[0])))
     orig, orig_passed = est._tcm2, est.compass.passed
 
     def spy(s):
@@ -233,8 +234,10 @@ def test_reorder_buffer_fuses_in_sensor_time_and_drops_late(in_loop, monkeypatch
     assert est.counts.late_dropped == 1
     times = [t for t, _ in fused]
     assert times == sorted(times)          # rows and TCM2 words went in sensor-time order
-    assert all(before is None or before <= t for t, before in fused)   # nothing later was fused before a word
-    assert sum(1 for t, b in fused if b != t) == 30 and len(times) == 300 + 30
+    # nothing later was fused before a word: the filter at the word's time when Python takes it
+    assert all(before is None or before <= t + 1e-9 for t, before in fused)
+    rows = [t for t, b in fused if b == t and t in row_times]
+    assert len(rows) == 300 and len(times) == 300 + 30
     assert (sum(1 for _, b in fused if b is None) >= 25) == in_loop   # the first seeds the heading in Python
     assert est.counts.fused["magnetometer"] > 20 and est.counts.fused["depth"] > 50
 

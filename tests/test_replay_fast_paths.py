@@ -142,3 +142,31 @@ def test_replay_files_equals_the_reference_path(tmp_path):
         fmt % tuple(row_in_degrees(r).tolist()) for r in rows)
     s_ref = ref.summary()
     assert {k: s[k] for k in s_ref} == s_ref and s["rows_written"] == len(rows) > 1000
+
+
+@pytest.mark.parametrize("slice_rows", [7, 64, 100_000])
+def test_a_chunk_pushed_in_slices_gives_the_same_csv(slice_rows, monkeypatch, tmp_path):
+    """replay_files hands a chunk's rows over replay._PUSH_ROWS at a time, each TCM2 word with
+    the slice of the CAN row it arrived before, the CSV written between: the same bytes as the
+    whole chunk at once (slices of 7 rows put words on every boundary)."""
+    fx = FIXTURES / "faults_20s"
+    cfg = load_config()
+    whole = tmp_path / "whole.csv"
+    logging.disable(logging.WARNING)
+    try:
+        with monkeypatch.context() as m:
+            m.setattr(replay, "_PUSH_ROWS", 10 ** 9)
+            s_whole = replay.replay_files(cfg, fx / "can.log", fx / "tcm2.log", whole, progress=False)
+        flushes = []
+        sliced = tmp_path / "sliced.csv"
+        monkeypatch.setattr(replay, "_PUSH_ROWS", slice_rows)
+        orig = replay.StateCsv.flush
+        monkeypatch.setattr(replay.StateCsv, "flush", lambda self: (flushes.append(len(self.sink)), orig(self)))
+        s_sliced = replay.replay_files(cfg, fx / "can.log", fx / "tcm2.log", sliced, progress=False)
+    finally:
+        logging.disable(logging.NOTSET)
+    assert sliced.read_bytes() == whole.read_bytes() and s_sliced["rows_written"] == s_whole["rows_written"] > 1000
+    for k in ("estimator", "samples", "tcm2"):
+        assert s_sliced[k] == s_whole[k]
+    if slice_rows < 1000:   # the sink held a slice's rows and what the reorder window kept, no more
+        assert max(flushes) <= slice_rows + 40 and len(flushes) >= s_whole["rows_written"] / slice_rows

@@ -64,6 +64,10 @@ _PAIRS = np.frombuffer("".join(f"{i:02d}" for i in range(100)).encode(), dtype=n
 U64 = numba.uint64   # unsigned digit arithmetic: numba mixes signed and unsigned 64-bit ints as floats
 _CSV_BLOCK_ROWS = 2048
 _PUSH_BATCH = 256   # decoded samples the replay hands the estimator at a time
+# A chunk's decoded rows handed over this many at a time, the CSV written between: the
+# estimator's row block (_CSV_BLOCK_ROWS) then holds a slice's rows and its reorder buffer
+# without growing (a chunk is minutes of rows).
+_PUSH_ROWS = _CSV_BLOCK_ROWS - 64
 _ROW_STRUCT = struct.Struct(f"={len(STATE_COLUMNS)}d")
 _MAX_CHARS = 28   # a value: sign, 16 integer digits (< 2**53), point, 8 decimals; its separator
 
@@ -100,8 +104,10 @@ def rows_from_decoder(O: np.ndarray, OF: np.ndarray) -> np.ndarray:
 class Replay:
     """Decoders + estimator. Feed receive-ordered events, collect rows (or stream them)."""
 
-    def __init__(self, cfg: Config, on_row: Callable[[tuple], None] | None = None, sink: StateRows | None = None):
-        """Rows to ``on_row`` (tuples), else into ``sink`` (Estimator's ``rows``), else :attr:`rows`."""
+    def __init__(self, cfg: Config, on_row: Callable[[tuple], None] | None = None, sink: StateRows | None = None,
+                 on_flush: Callable[[], None] | None = None):
+        """Rows to ``on_row`` (tuples), else into ``sink`` (Estimator's ``rows``), else :attr:`rows`.
+        ``on_flush``: called whenever the sink may be emptied (after each slice of a chunk)."""
         from drivers.can_decoder import CanDecoder
         from drivers.tcm2 import Tcm2Parser
         self.cfg = cfg
@@ -116,6 +122,7 @@ class Replay:
         self.limits = Limits.from_config(cfg)
         self.rejected: Counter = Counter()  # samples refused as implausible, "<kind>/<reason>"
         self._queue: list = []
+        self.on_flush = on_flush
 
     def plausible(self, samples) -> list:
         """The samples within the vehicle's limits (gateway/services/validation.py); the rest counted."""
@@ -191,7 +198,19 @@ class Replay:
                 before = [b for s, b in zip(tcm2, before) if implausible(s, self.limits) is None]
                 tcm2 = keep
         self._count_kinds(rows[:, SAMPLE_KIND], tcm2, before)
-        self.est.push_decoded(rows, tcm2, before)
+        if self.on_flush is None:
+            self.est.push_decoded(rows, tcm2, before)
+            return
+        # _PUSH_ROWS rows at a time; TCM2 word k goes with the slice holding CAN row before[k]
+        # (the last slice: those after every row), before[k] made relative to it.
+        before = np.asarray(before, dtype=np.int64)
+        k = 0
+        for a in range(0, max(len(rows), 1), _PUSH_ROWS):
+            b = a + _PUSH_ROWS
+            hi = len(before) if b >= len(rows) else int(np.searchsorted(before, b, side="left"))
+            self.est.push_decoded(rows[a:b], tcm2[k:hi], before[k:hi] - a)
+            k = hi
+            self.on_flush()
 
     def _count_kinds(self, kinds: np.ndarray, tcm2: list, before: list) -> None:
         """:attr:`pushed` of a chunk of rows and TCM2 samples, kinds first seen first (as
@@ -443,7 +462,7 @@ def replay_files(cfg: Config, can_path, tcm2_path, out_path=None, *, progress: b
         if p is not None and not Path(p).is_file():
             raise FileNotFoundError(f"capture not found: {p}")
     out = StateCsv(out_path)
-    rep = Replay(cfg, sink=out.sink)
+    rep = Replay(cfg, sink=out.sink, on_flush=out.flush)
     ends = [t for t in (_last_time(can_path) if can_path else None, _last_time(tcm2_path) if tcm2_path else None)
             if t is not None]
     t_end = max(ends) if ends else None
