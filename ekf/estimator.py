@@ -52,6 +52,10 @@ STATE_COLUMNS = lay.row_columns_in_degrees()
 SENSORS = ("imu", "depth", "magnetometer", "inclinometer", "euler", "zero_velocity", "zero_rate",
            "velocity_prior", "gravity")
 _NO_ROWS = np.zeros((0, lay.SAMPLE_WIDTH))
+# Estimator._tcm2_row builds its row as a tuple in the layout's order.
+assert (lay.SAMPLE_T, lay.SAMPLE_KIND, lay.SAMPLE_FLAGS, lay.SAMPLE_REF, lay.SAMPLE_FIELD, lay.SAMPLE_PITCH,
+        lay.SAMPLE_ROLL) == (0, 1, 2, 3, 4, 7, 8)
+_TCM2_PAD = (0.0,) * (lay.SAMPLE_WIDTH - 9)
 
 
 def _not_finite_or_pd(xn: np.ndarray, dP: np.ndarray) -> bool:
@@ -169,7 +173,7 @@ class Estimator:
         samples as rows (ekf/sample_loop.py rows_from_decoder), TCM2 sample k arriving before
         CAN row ``before[k]``. No sample objects for the 95 % of samples that are CAN."""
         if len(tcm2_samples):
-            extra = np.array([self._row_of(s) for s in tcm2_samples])
+            extra = np.array([self._tcm2_row(s) for s in tcm2_samples])
             can_rows = np.insert(can_rows, np.asarray(before, dtype=np.int64), extra, axis=0)
         if len(can_rows):
             self._run(can_rows)
@@ -205,22 +209,24 @@ class Estimator:
             row[lay.SAMPLE_FLAGS] = lay.THRUST_ON if s.enabled and not s.emergency_stop else 0
             row[lay.THRUST_SAMPLE.slice("force")] = s.force_n
         elif kind is Tcm2Sample:
-            row[lay.SAMPLE_KIND] = lay.KIND_TCM2
-            flags = 0
-            if s.field_valid and s.field_body_ut is not None:
-                flags |= lay.TCM2_FIELD
-                row[lay.TCM2_SAMPLE.slice("field")] = s.field_body_ut
-            if s.tilt_valid and s.pitch_rad is not None and s.roll_rad is not None:
-                flags |= lay.TCM2_TILT
-                row[lay.SAMPLE_PITCH], row[lay.SAMPLE_ROLL] = s.pitch_rad, s.roll_rad
-            row[lay.SAMPLE_FLAGS] = flags
-            if math.isfinite(s.t_s):   # else the loop drops the row (counted): nothing to keep
-                row[lay.SAMPLE_REF] = ref = self._next_ref
-                self._next_ref += 1
-                self._objects[ref] = s
+            row[:] = self._tcm2_row(s)
         else:
             raise KeyError(kind)   # not a kind the estimator takes
         return row
+
+    def _tcm2_row(self, s: Tcm2Sample) -> tuple:
+        """A TCM2 sample's row (ekf/kernels/layout.py SAMPLE, TCM2_SAMPLE) as a tuple (a chunk's
+        words make one array at once); the sample kept aside by its SAMPLE_REF."""
+        flags, (f0, f1, f2), pitch, roll, ref = 0, (0.0, 0.0, 0.0), 0.0, 0.0, 0.0
+        if s.field_valid and s.field_body_ut is not None:
+            flags, (f0, f1, f2) = lay.TCM2_FIELD, s.field_body_ut
+        if s.tilt_valid and s.pitch_rad is not None and s.roll_rad is not None:
+            flags, pitch, roll = flags | lay.TCM2_TILT, s.pitch_rad, s.roll_rad
+        if math.isfinite(s.t_s):   # else the loop drops the row (counted): nothing to keep
+            ref = self._next_ref
+            self._next_ref += 1
+            self._objects[ref] = s
+        return (s.t_s, lay.KIND_TCM2, flags, ref, f0, f1, f2, pitch, roll) + _TCM2_PAD
 
     def _run(self, rows: np.ndarray, flush: bool = False) -> None:
         """ekf/sample_loop.py run over ``rows``, handling its stops, until done."""
