@@ -37,8 +37,9 @@ mirrored). No fastmath: IEEE results, reproducible.
 
 Cold start: numba links every callee into each entry compiled and LLVM inlines it at each
 call, so the entries are few (fuse has one call site, in ``update``, where its row count is
-not a constant) and helpers that get constant int arguments have one explicit signature
-(layout.typed: numba would compile one per constant). numba freezes globals at compile
+not a constant) and helpers that get constant int arguments are inlined by numba into
+their callers (layout.inlined: numba would compile one per constant, and each entry of its
+own is one more to load from the cache at start-up). numba freezes globals at compile
 time and checks only a function's own file for changes, so every module here is in
 gateway/kernel_cache.py's KERNEL_SOURCES, the cache's key; g comes in ``par``.
 """

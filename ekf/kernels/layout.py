@@ -23,10 +23,10 @@ jit = numba.njit(cache=True)
 DEG_PER_RAD = 180.0 / math.pi
 
 
-def typed(sig):
-    """jit with one explicit signature: for helpers that kernels call with constant ints,
-    which numba would otherwise compile once per constant (Literal[int] types)."""
-    return numba.njit(sig, cache=True)
+# A small helper the kernels call with constant ints: inlined into each caller by numba
+# itself (its IR), so it is typed there, not compiled once per constant (Literal[int] types)
+# nor compiled or loaded on its own (a cached entry costs ~3 ms to load at every start).
+inlined = numba.njit(inline="always", cache=True)
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import types as nt
 
 from ekf.kernels.layout import (
     NOM_POSITION,
@@ -38,13 +37,12 @@ from ekf.kernels.layout import (
     PAR_TCM2_POSITION,
     PAR_TCM2_ROTATION,
     VEHICLE_STATE_SIZE,
+    inlined,
     jit,
-    typed,
 )
 from ekf.kernels.quaternion import down_axis, rotate_inverse_jacobian_into
 
 _DEPTH = NOM_POSITION + 2   # r_z, NED down
-_M, _F, _I = nt.float64[:, ::1], nt.float64, nt.int64
 
 
 @jit
@@ -157,7 +155,7 @@ def centripetal(w0, w1, w2, r0, r1, r2):
     return w1 * c2 - w2 * c1, w2 * c0 - w0 * c2, w0 * c1 - w1 * c0
 
 
-@typed(nt.void(_M, _I, _I, _F, _F, _F, _F, _F, _F, _F, _F, _F))
+@inlined
 def turn_rate_jacobian_into(M, row, col, v0, v1, v2, w0, w1, w2, r0, r1, r2):
     """M[row:row+3, col:col+3] = d(w x v + w x (w x r))/dw = -S(v) + (w.r) I + w r^T - 2 r w^T:
     how the specific force at r [4.1] moves with the rate w (v = 0: the centripetal term

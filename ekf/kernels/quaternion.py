@@ -5,11 +5,7 @@ from __future__ import annotations
 
 import math
 
-from numba import types as nt
-
-from ekf.kernels.layout import jit, typed
-
-_M, _F, _I = nt.float64[:, ::1], nt.float64, nt.int64
+from ekf.kernels.layout import inlined, jit
 
 
 @jit
@@ -83,7 +79,7 @@ def tangent_row(h0, h1, h2, h3, q):
             0.5 * (-h0 * z + h1 * y - h2 * x + h3 * w))
 
 
-@typed(nt.void(_M, _I, _I, _F, _F, _F, _F))
+@inlined
 def skew_into(M, r0, c0, a0, a1, a2, s):
     """M[r0:r0+3, c0:c0+3] = s S(a) off the diagonal (S(a) b = a x b; the diagonal is left)."""
     M[r0, c0 + 1] = -s * a2

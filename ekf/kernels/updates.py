@@ -6,7 +6,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import types as nt
 
 from ekf.kernels.layout import (
     CARRY_JAC_AGE,
@@ -66,8 +65,8 @@ from ekf.kernels.layout import (
     WORK_W,
     WORK_Y,
     WORK_Z,
+    inlined,
     jit,
-    typed,
     unpack,
 )
 from ekf.kernels.models import (
@@ -82,13 +81,11 @@ from ekf.kernels.models import (
 from ekf.kernels.quaternion import rotation_matrix, skew_into, tangent_row, times_exp_normalised, wrap_pi
 from ekf.kernels.sparse import mirror_upper, sparse_times
 
-_V, _M, _I = nt.float64[::1], nt.float64[:, ::1], nt.int64
-
 
 UPDATE_IMU, UPDATE_DEPTH, UPDATE_MAGNETOMETER, UPDATE_INCLINOMETER, UPDATE_VELOCITY, UPDATE_ZERO_RATE, UPDATE_FUSE, UPDATE_GRAVITY = range(8)
 
 
-@typed(nt.void(_V, _V, _M, _I))
+@inlined
 def to_error_row(c, q, H, r):
     """A 14-state Jacobian row c (q in raw components) as row r of the error-state H:
     q's four columns times Xi(q), the rest in place (ekf/filter.py _to_error)."""
@@ -98,7 +95,7 @@ def to_error_row(c, q, H, r):
     H[r, ERR_TEMPERATURE] = c[13]
 
 
-@typed(nt.void(_M, _M, _V, _M, _I))
+@inlined
 def model_error_columns(Hn, tg, c_ku, H, row0):
     """The columns of the model's additions for readings of dnu/dt: dh/dd = dh/d(dv/dt),
     dh/dd_w = dh/d(dw/dt), dh/dg_i = dh/dnu_dot (d nu_dot / d g_i), and
@@ -226,7 +223,7 @@ def fuse(par, xn, P, work, m, gate, gate_scale, lo, hi):
     return nis, thr, True
 
 
-@typed(nt.void(_V, _I))
+@inlined
 def _clear_rows(work, m):
     for i in range(WORK_H, WORK_H + m * ERR_SIZE):
         work[i] = 0.0
