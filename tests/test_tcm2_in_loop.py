@@ -19,9 +19,8 @@ from tools.replay import Replay, replay_files
 BROAD_MAGNET = SHARED / "data" / "broad" / "32_disturbed_attached_magnet_1cm"
 
 
-def _replay_rows(monkeypatch, cfg, can, tcm2, in_loop: bool, until_s: float):
-    """(state rows, summary, compass guard counts and state, words the loop took) of the first
-    ``until_s`` of a replay."""
+def _replay_rows(monkeypatch, cfg, can, tcm2, in_loop: bool):
+    """(state rows, summary, compass guard counts and state, words the loop took) of a replay."""
     from tools.captures import read_capture
     taken = []
     with monkeypatch.context() as m:
@@ -31,12 +30,8 @@ def _replay_rows(monkeypatch, cfg, can, tcm2, in_loop: bool, until_s: float):
         m.setattr(CompassGuard, "passed", lambda self, t: (taken.append(t), orig(self, t)))
         sink = StateRows()
         rep = Replay(cfg, sink=sink)
-        t0 = None
         for chunk in read_capture(can, tcm2):
-            t0 = chunk.first_t if t0 is None else t0
             rep.feed_chunk(chunk)
-            if chunk.last_t is not None and chunk.last_t - t0 > until_s:
-                break
         rep.finish()
     return sink.values().copy(), rep.summary(), dict(rep.est.compass.counts), rep.est.compass.state, taken
 
@@ -75,7 +70,7 @@ def test_a_magnet_on_the_compass_goes_through_python_and_back(monkeypatch):
     cfg = load_config(FIXTURES / "broad-rig.toml")
     logging.disable(logging.WARNING)
     try:
-        runs = {k: _replay_rows(monkeypatch, cfg, BROAD_MAGNET / "can.log", BROAD_MAGNET / "tcm2.log", k, until_s=240.0)
+        runs = {k: _replay_rows(monkeypatch, cfg, BROAD_MAGNET / "can.log", BROAD_MAGNET / "tcm2.log", k)
                 for k in (True, False)}
     finally:
         logging.disable(logging.NOTSET)
