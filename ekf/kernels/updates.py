@@ -6,7 +6,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import types as nt
 
 from ekf.kernels.layout import (
     CARRY_JAC_AGE,
@@ -66,8 +65,8 @@ from ekf.kernels.layout import (
     WORK_W,
     WORK_Y,
     WORK_Z,
+    inlined,
     jit,
-    typed,
     unpack,
 )
 from ekf.kernels.models import (
@@ -82,13 +81,11 @@ from ekf.kernels.models import (
 from ekf.kernels.quaternion import rotation_matrix, skew_into, tangent_row, times_exp_normalised, wrap_pi
 from ekf.kernels.sparse import mirror_upper, sparse_times
 
-_V, _M, _I = nt.float64[::1], nt.float64[:, ::1], nt.int64
-
 
 UPDATE_IMU, UPDATE_DEPTH, UPDATE_MAGNETOMETER, UPDATE_INCLINOMETER, UPDATE_VELOCITY, UPDATE_ZERO_RATE, UPDATE_FUSE, UPDATE_GRAVITY = range(8)
 
 
-@typed(nt.void(_V, _V, _M, _I))
+@inlined
 def to_error_row(c, q, H, r):
     """A 14-state Jacobian row c (q in raw components) as row r of the error-state H:
     q's four columns times Xi(q), the rest in place (ekf/filter.py _to_error)."""
@@ -98,7 +95,7 @@ def to_error_row(c, q, H, r):
     H[r, ERR_TEMPERATURE] = c[13]
 
 
-@typed(nt.void(_M, _M, _V, _M, _I))
+@inlined
 def model_error_columns(Hn, tg, c_ku, H, row0):
     """The columns of the model's additions for readings of dnu/dt: dh/dd = dh/d(dv/dt),
     dh/dd_w = dh/d(dw/dt), dh/dg_i = dh/dnu_dot (d nu_dot / d g_i), and
@@ -226,7 +223,7 @@ def fuse(par, xn, P, work, m, gate, gate_scale, lo, hi):
     return nis, thr, True
 
 
-@typed(nt.void(_V, _I))
+@inlined
 def _clear_rows(work, m):
     for i in range(WORK_H, WORK_H + m * ERR_SIZE):
         work[i] = 0.0
@@ -324,6 +321,33 @@ def magnetometer_rows(par, xn, work, b0, b1, b2):
     H[0, ERR_SOFT_IRON], H[0, ERR_SOFT_IRON + 3], H[0, ERR_SOFT_IRON + 4] = b[0], b[1], b[2]
     H[1, ERR_SOFT_IRON + 1], H[1, ERR_SOFT_IRON + 3], H[1, ERR_SOFT_IRON + 5] = b[1], b[0], b[2]
     H[2, ERR_SOFT_IRON + 2], H[2, ERR_SOFT_IRON + 4], H[2, ERR_SOFT_IRON + 5] = b[2], b[0], b[1]
+
+
+FIELD_FITS, FIELD_NORM, FIELD_DIP = 0, 1, 2   # field_check's answers
+
+
+@jit
+def field_norm_and_dip(b0, b1, b2, k0, k1, k2):
+    """|b| (uT) and the dip asin(b . k / |b|) (rad, 0 for b = 0) of a field b in {B} (a
+    reading less the hard iron), k the down axis in {B}: what ekf/compass.py checks a
+    reading by."""
+    n = math.sqrt(b0 * b0 + b1 * b1 + b2 * b2)
+    if n > 0.0:
+        return n, math.asin(max(-1.0, min(1.0, (b0 * k0 + b1 * k1 + b2 * k2) / n)))
+    return n, 0.0
+
+
+@jit
+def field_check(b0, b1, b2, k0, k1, k2, norm_ut, dip_rad, norm_tol, dip_tol_rad):
+    """The compass guard's check of a field b (:func:`field_norm_and_dip`) against the site
+    field's norm and dip (ekf/compass.py CompassGuard.check): FIELD_FITS, or the first check
+    it fails (FIELD_NORM, FIELD_DIP)."""
+    n, dip = field_norm_and_dip(b0, b1, b2, k0, k1, k2)
+    if not abs(n / norm_ut - 1.0) <= norm_tol:
+        return FIELD_NORM
+    if not abs(dip - dip_rad) <= dip_tol_rad:
+        return FIELD_DIP
+    return FIELD_FITS
 
 
 @jit
