@@ -77,7 +77,10 @@ def test_service_publishes_state_and_health(cfg, zenoh_pair, monkeypatch):
             stale = None
     n_imu = sum(isinstance(s, MotionPakSample) for s in samples)
     deadline = time.monotonic() + 10.0
-    while time.monotonic() < deadline and (len(states) < n_imu - 20 or not health):
+    # the states come from the receiving threads at once, the fusion every 20 ms: wait for
+    # the worker to have taken every sample too
+    while time.monotonic() < deadline and (len(states) < n_imu - 20 or not health
+                                           or len(arrivals) < len(samples) + 1):
         time.sleep(0.1)
     stop.set()
     th.join(timeout=5.0)
