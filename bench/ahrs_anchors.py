@@ -18,7 +18,7 @@ import math
 
 import numpy as np
 
-from ekf.quat import euler_from_quat, quat_exp, quat_mult, quat_to_rot, rot_to_quat
+from ekf.quat import euler_from_quat, quat_exp, quat_from_euler, quat_mult, quat_to_rot, rot_to_quat
 from gateway.contract.schema import MotionPakSample, Tcm2Sample
 
 G = 9.80665
@@ -66,17 +66,14 @@ def gyro_restbias(t, w, q0, t_rest_end_s):
 
 # ahrs's Mahony takes magnetic north on the earth's y axis, z up (ENU), where its Madgwick and
 # EKF (frame "NED") take it on x, z down: for Mahony the vectors go to FLU and the attitude to
-# ENU, R_ENU_FLU = P R_NED_FRD F.
+# ENU, R_ENU_FLU = P R_NED_FRD F. P and F are their own inverses, so the same map goes back.
 _F = np.diag([1.0, -1.0, -1.0])                                     # FRD <-> FLU
 _P = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])   # NED <-> ENU
 
 
-def _to_enu(q_ned_frd):
-    return rot_to_quat(_P @ quat_to_rot(q_ned_frd) @ _F)
-
-
-def _from_enu(q_enu_flu):
-    return rot_to_quat(_P @ quat_to_rot(q_enu_flu) @ _F)
+def _ned_enu(q):
+    """A {B}-to-NED (FRD) attitude as ENU (FLU), or back."""
+    return rot_to_quat(_P @ quat_to_rot(q) @ _F)
 
 
 def _ahrs(kind: str, t, w, f, m, q0, dip_deg):
@@ -84,7 +81,7 @@ def _ahrs(kind: str, t, w, f, m, q0, dip_deg):
     dt = float(np.median(np.diff(t)))
     q = np.array(q0, dtype=float)
     if kind == "mahony":
-        w, f, m, q = w @ _F, f @ _F, m @ _F, _to_enu(q)
+        w, f, m, q = w @ _F, f @ _F, m @ _F, _ned_enu(q)
     if kind == "madgwick":
         filt, step = Madgwick(frequency=1.0 / dt), "updateMARG"
     elif kind == "mahony":
@@ -105,7 +102,7 @@ def _ahrs(kind: str, t, w, f, m, q0, dip_deg):
                 q = update(q, gyr=w[k], acc=a, dt=t[k] - t[k - 1])
             else:
                 q = filt.updateIMU(q, gyr=w[k], acc=a, dt=t[k] - t[k - 1])
-        out[k] = heading_deg(_from_enu(q) if kind == "mahony" else q)
+        out[k] = heading_deg(_ned_enu(q) if kind == "mahony" else q)
     return out
 
 
@@ -141,8 +138,7 @@ def anchor_headings(samples, q0_wxyz, t_rest_end_s: float, declination_deg: floa
     t, w, f, m = imu_series(samples)
     out = {"gyro_restbias": (t, gyro_restbias(t, w, q0_wxyz, t_rest_end_s))}
     # the magnetometer filters work from magnetic north: start them there
-    d = math.radians(declination_deg)
-    q0_mag = quat_mult(np.array([math.cos(-d / 2), 0.0, 0.0, math.sin(-d / 2)]), np.asarray(q0_wxyz, dtype=float))
+    q0_mag = quat_mult(quat_from_euler(0.0, 0.0, -math.radians(declination_deg)), np.asarray(q0_wxyz, dtype=float))
     for kind in ("madgwick", "mahony", "ekf"):
         out[kind] = (t, (_ahrs(kind, t, w, f, m, q0_mag, dip_deg) + declination_deg) % 360.0)
     out["fusion"] = (t, (_fusion(t, w, f, m, q0_mag) + declination_deg) % 360.0)

@@ -36,6 +36,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.ahrs_anchors import MAG_AHRS, NAMES, anchor_headings  # noqa: E402
+from bench.bench_estimator import rms, wrap180  # noqa: E402
 from ekf.kernels.layout import ROW_EULER, ROW_SD_EULER  # noqa: E402
 from ekf.quat import euler_from_quat  # noqa: E402
 from gateway.contract.config import load_config  # noqa: E402
@@ -59,12 +60,7 @@ def heading_errors(t, heading_deg, T, t_from_s) -> np.ndarray:
     """truth - heading (wrapped), deg, at the series' times from t_from_s on."""
     yaw_true = np.unwrap([euler_from_quat(q)[2] for q in T[:, 4:8]])
     keep = t >= t_from_s
-    ty = np.degrees(np.interp(t[keep], T[:, 0], yaw_true))
-    return (ty - heading_deg[keep] + 180.0) % 360.0 - 180.0
-
-
-def rms(e) -> float:
-    return float(np.sqrt(np.mean(np.square(e))))
+    return wrap180(np.degrees(np.interp(t[keep], T[:, 0], yaw_true)) - heading_deg[keep])
 
 
 def one(job) -> tuple:
